@@ -1,0 +1,379 @@
+//! `crossroom-sitl`: fly the expert, render camera frames, print room specs, benchmark.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use crossroom_sitl::camera::CameraConfig;
+use crossroom_sitl::camera::render::Renderer;
+use crossroom_sitl::plot::{FlightPlot, plot_room, ramp};
+use crossroom_sitl::room::{Room, RoomSet, Start, resolve_room};
+use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, Trajectory, fly_expert};
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::{UnitQuaternion, Vector3};
+
+#[derive(Parser)]
+#[command(name = "crossroom-sitl", version, about = "crossroom software-in-the-loop simulator")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Fly the expert through rooms; write trajectories (CSV) and top/side views (PNG).
+    FlyExpert(FlyArgs),
+    /// Render one camera frame (and optionally the expert's depth) at a pose to PNG.
+    Render(RenderArgs),
+    /// Print a room's spec as TOML (a starting point for your own rooms).
+    Spec {
+        /// Room id: rc1:N, rc2:N or a spec file.
+        #[arg(long)]
+        room: String,
+    },
+    /// Real-time factor of lockstep stepping with the camera rig and the expert's depth.
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct RoomSelect {
+    /// Room ids: rc1:N, rc2:N or a .toml/.json spec file (repeatable).
+    #[arg(long = "room")]
+    rooms: Vec<String>,
+    /// A whole set: rc1 or rc2.
+    #[arg(long)]
+    set: Option<String>,
+    /// Seed used to resolve spec files.
+    #[arg(long, default_value_t = 0)]
+    room_seed: u64,
+}
+
+impl RoomSelect {
+    fn resolve(&self) -> Result<Vec<Room>> {
+        let mut rooms = Vec::new();
+        if let Some(set) = &self.set {
+            let set = RoomSet::parse(set).with_context(|| format!("unknown room set `{set}`: expected rc1 or rc2"))?;
+            rooms.extend(set.rooms()?);
+        }
+        for id in &self.rooms {
+            rooms.push(resolve_room(id, self.room_seed)?);
+        }
+        if rooms.is_empty() {
+            bail!("no rooms selected: pass --room ID or --set rc1|rc2");
+        }
+        Ok(rooms)
+    }
+}
+
+fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f32; N]> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{what} `{s}`: expected {N} comma-separated numbers"))?;
+    let arr: [f32; N] = v.try_into().map_err(|_| anyhow::anyhow!("{what} `{s}`: expected {N} numbers"))?;
+    if arr.iter().any(|x| !x.is_finite()) {
+        bail!("{what} `{s}`: numbers must be finite");
+    }
+    Ok(arr)
+}
+
+#[derive(Args)]
+struct FlyArgs {
+    #[command(flatten)]
+    select: RoomSelect,
+    /// Fly from all six RC1 training starts (z ∈ {1, 2} × x ∈ {-0.5, 0, 0.5}).
+    #[arg(long)]
+    all_starts: bool,
+    /// Start as X,Z (default: the test start 0,1.5).
+    #[arg(long)]
+    start: Option<String>,
+    /// Seed of the expert's noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Switch the expert's Ornstein–Uhlenbeck noise off.
+    #[arg(long)]
+    no_noise: bool,
+    /// Stop each flight after this many frames.
+    #[arg(long)]
+    max_frames: Option<u64>,
+    /// Output directory.
+    #[arg(long, default_value = "out/fly-expert")]
+    out: PathBuf,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    /// Room id: rc1:N, rc2:N or a spec file.
+    #[arg(long)]
+    room: String,
+    /// Seed used to resolve a spec file.
+    #[arg(long, default_value_t = 0)]
+    room_seed: u64,
+    /// Camera pose X,Y,Z,YAW_DEG (yaw 90 looks down the room, +y).
+    #[arg(long, default_value = "0,-16,1.5,90")]
+    pose: String,
+    /// Output PNG (recovery cameras, if any, go to NAME-left.png / NAME-right.png).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the expert's depth image (grey, near = bright) to this PNG.
+    #[arg(long)]
+    depth_out: Option<PathBuf>,
+    #[command(flatten)]
+    camera: CameraArgs,
+}
+
+#[derive(Args)]
+struct CameraArgs {
+    /// Image width.
+    #[arg(long, default_value_t = CameraConfig::default().width)]
+    width: u32,
+    /// Image height.
+    #[arg(long, default_value_t = CameraConfig::default().height)]
+    height: u32,
+    /// Horizontal field of view (degrees).
+    #[arg(long, default_value_t = CameraConfig::default().hfov_deg)]
+    hfov: f32,
+    /// Add left/right recovery cameras yawed by this many degrees.
+    #[arg(long)]
+    recovery: Option<f32>,
+}
+
+impl CameraArgs {
+    fn config(&self) -> Result<CameraConfig> {
+        let c = CameraConfig {
+            width: self.width,
+            height: self.height,
+            hfov_deg: self.hfov,
+            recovery_yaw_deg: self.recovery,
+        };
+        c.validate().map_err(anyhow::Error::msg)?;
+        Ok(c)
+    }
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Room id.
+    #[arg(long, default_value = "rc1:9")]
+    room: String,
+    /// Simulated seconds per configuration.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f32,
+    #[command(flatten)]
+    camera: CameraArgs,
+}
+
+/// Mesa's Vulkan WSI prints `error: XDG_RUNTIME_DIR is invalid` at instance creation when
+/// the variable is unset (headless machines, CI); give it a private directory instead.
+#[allow(unsafe_code)]
+fn quiet_headless_vulkan() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let dir = std::env::temp_dir().join("crossroom-xdg");
+        if std::fs::create_dir_all(&dir).is_ok() {
+            // SAFETY: called first thing in main, before any other thread exists.
+            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+        }
+    }
+}
+
+fn main() {
+    quiet_headless_vulkan();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::FlyExpert(a) => fly(a),
+        Command::Render(a) => render(a),
+        Command::Spec { room } => {
+            let (spec, seed) = match room.split_once(':').and_then(|(s, i)| Some((RoomSet::parse(s)?, i.parse().ok()?)))
+            {
+                Some((set, idx)) => set.spec(idx)?,
+                None => (crossroom_sitl::RoomSpec::load(Path::new(&room))?, 0),
+            };
+            println!("# {room}: resolve with seed {seed}\n{}", toml::to_string(&spec)?);
+            Ok(())
+        }
+        Command::Bench(a) => bench(a),
+    }
+}
+
+fn start_label(s: &Start) -> String {
+    format!("x{:+.1}_z{:.1}", s.x, s.z)
+}
+
+fn fly(a: FlyArgs) -> Result<()> {
+    let rooms = a.select.resolve()?;
+    let starts: Vec<Start> = if a.all_starts {
+        Start::rc1_training().to_vec()
+    } else if let Some(s) = &a.start {
+        let [x, z] = parse_floats::<2>(s, "--start")?;
+        vec![Start { x, z, yaw_offset: 0.0 }]
+    } else {
+        vec![Start::TEST]
+    };
+    let mut config = SimConfig::default();
+    if a.no_noise {
+        config.expert.noise = None;
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let jobs: Vec<(usize, Start)> = (0..rooms.len()).flat_map(|r| starts.iter().map(move |s| (r, *s))).collect();
+    let bar = ProgressBar::new(jobs.len() as u64).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} flights {elapsed} {msg}")
+            .unwrap_or(ProgressStyle::default_bar()),
+    );
+    let queue = Mutex::new(jobs.iter().enumerate());
+    let results: Mutex<Vec<Option<Trajectory>>> = Mutex::new(vec![None; jobs.len()]);
+    let workers = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    std::thread::scope(|scope| -> Result<()> {
+        let handles: Vec<_> = (0..workers)
+            .map(|_| {
+                scope.spawn(|| -> Result<()> {
+                    let mut sim = Sim::new(config.clone())?;
+                    loop {
+                        let next = queue.lock().map_err(|_| anyhow::anyhow!("worker panicked"))?.next();
+                        let Some((i, (r, start))) = next else { return Ok(()) };
+                        let t = fly_expert(&mut sim, rooms[*r].clone(), *start, a.seed, a.max_frames)?;
+                        std::fs::write(
+                            a.out.join(format!("{}-{}.csv", rooms[*r].name.replace(':', "-"), start_label(start))),
+                            t.to_csv(),
+                        )?;
+                        bar.inc(1);
+                        results.lock().map_err(|_| anyhow::anyhow!("worker panicked"))?[i] = Some(t);
+                    }
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join().map_err(|_| anyhow::anyhow!("a flight worker panicked"))??;
+        }
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    let results: Vec<Trajectory> =
+        results.into_inner().map_err(|_| anyhow::anyhow!("worker panicked"))?.into_iter().flatten().collect();
+    let mut crossed = 0;
+    for (ri, room) in rooms.iter().enumerate() {
+        let flights: Vec<&Trajectory> =
+            results.iter().zip(&jobs).filter(|(_, (r, _))| *r == ri).map(|(t, _)| t).collect();
+        let n = flights.len().max(2) - 1;
+        let plots: Vec<FlightPlot> = flights
+            .iter()
+            .enumerate()
+            .map(|(k, t)| FlightPlot { trajectory: t, color: ramp(k as f32 / n as f32), label: start_label(&t.start) })
+            .collect();
+        let png = a.out.join(format!("{}.png", room.name.replace(':', "-")));
+        plot_room(room, &plots, &png).with_context(|| format!("writing {}", png.display()))?;
+        for t in flights {
+            let ok = t.outcome() == FlightStatus::Crossed;
+            crossed += ok as usize;
+            println!(
+                "{:8} {:12} {:>16} max_y {:6.2} frames {:4} digest {}",
+                room.name,
+                start_label(&t.start),
+                format!("{:?}", t.outcome()).to_lowercase(),
+                t.max_y(),
+                t.rows.len(),
+                &t.digest()[..16]
+            );
+        }
+    }
+    println!("plots and trajectories in {}", a.out.display());
+    println!("{crossed}/{} crossed", results.len());
+    if crossed != results.len() && a.max_frames.is_none() {
+        std::process::exit(2);
+    }
+    Ok(())
+}
+
+fn render(a: RenderArgs) -> Result<()> {
+    let room = resolve_room(&a.room, a.room_seed)?;
+    let [x, y, z, yaw] = parse_floats::<4>(&a.pose, "--pose")?;
+    let config = a.camera.config()?;
+    let mut r = Renderer::new(config)?;
+    r.set_room(&room)?;
+    let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw.to_radians());
+    let images = r.render([x, y, z], &rot)?;
+    let stem = a.out.with_extension("");
+    for (i, img) in images.iter().enumerate() {
+        let path = match i {
+            0 => a.out.clone(),
+            1 => PathBuf::from(format!("{}-left.png", stem.display())),
+            _ => PathBuf::from(format!("{}-right.png", stem.display())),
+        };
+        img.save_png(&path).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {} ({}x{}, {})", path.display(), img.width, img.height, r.adapter());
+    }
+    if let Some(dp) = a.depth_out {
+        let cfg = SimConfig::default();
+        let phys = crossroom_sitl::vehicle::Physics::new(
+            &room,
+            cfg.vehicle,
+            cfg.physics_hz as f32,
+            [x, y, z],
+            yaw.to_radians(),
+        );
+        let cam = crossroom_sitl::camera::depth::DepthCamera::new(cfg.depth);
+        let d = cam.capture(&phys, [x, y, z], &rot);
+        let grey: Vec<u8> = d.data.iter().flat_map(|v| [(255.0 * (1.0 - v / d.range)) as u8; 3]).collect();
+        crossroom_sitl::camera::render::RgbImage { width: d.width, height: d.height, data: grey }
+            .save_png(&dp)
+            .with_context(|| format!("writing {}", dp.display()))?;
+        println!("wrote {} ({}x{} depth, range {})", dp.display(), d.width, d.height, d.range);
+    }
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> Result<()> {
+    let room = resolve_room(&a.room, 0)?;
+    let base = a.camera.config()?;
+    let configs = [
+        ("expert depth only", None),
+        ("1 RGB camera + depth", Some(CameraConfig { recovery_yaw_deg: None, ..base })),
+        (
+            "3 RGB cameras + depth",
+            Some(CameraConfig { recovery_yaw_deg: Some(base.recovery_yaw_deg.unwrap_or(30.0)), ..base }),
+        ),
+    ];
+    println!(
+        "room {}, {}x{} RGB, {} simulated s per row, lockstep, one thread",
+        room.name, base.width, base.height, a.seconds
+    );
+    for (name, cam) in configs {
+        let config = SimConfig { camera: cam, ..SimConfig::default() };
+        let frames = (a.seconds * config.camera_hz as f32) as u64;
+        let mut sim = Sim::new(config.clone())?;
+        if let Some(r) = sim.renderer() {
+            println!("  adapter: {}", r.adapter());
+        }
+        let mut done = 0u64;
+        let t0 = Instant::now();
+        let mut status = sim.reset(room.clone(), Start::TEST, 0)?.status;
+        while done < frames {
+            if status.is_over() {
+                sim.reset(room.clone(), Start::TEST, done)?;
+            }
+            let c = sim.expert()?;
+            status = sim.step(c)?.status;
+            done += 1;
+        }
+        let wall = t0.elapsed().as_secs_f64();
+        let sim_s = done as f64 / config.camera_hz as f64;
+        println!(
+            "{name:24} {:8.1}x real time  ({:.3} ms per frame, {} frames)",
+            sim_s / wall,
+            wall * 1e3 / done as f64,
+            done
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,504 @@
+//! wgpu offscreen renderer for the student's camera rig.
+//!
+//! The room is a set of axis-aligned boxes drawn as instances of one unit cube. Materials
+//! are procedural (evaluated in the fragment shader from world position), lighting is
+//! ambient + a directional sun + a point lamp, so RC2's lighting and texture changes show.
+//! All cameras of the rig render side by side into one texture (one viewport each) and come
+//! back in a single readback.
+
+use bytemuck::{Pod, Zeroable};
+use nalgebra::UnitQuaternion;
+use wgpu::util::DeviceExt;
+
+use super::{CameraConfig, camera_rotation, projection, view_matrix};
+use crate::room::Room;
+
+/// Most materials a room may have (floor, ceiling, walls + 13 obstacles).
+pub const MAX_MATERIALS: usize = 16;
+/// Most boxes a room may have.
+pub const MAX_BOXES: usize = 64;
+const UNIFORM_STRIDE: u64 = 256;
+const FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
+const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+
+/// Rendering errors.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    /// No adapter: no GPU and no software Vulkan driver.
+    #[error(
+        "no graphics adapter found ({0}). On a machine without a GPU install Mesa's lavapipe \
+         Vulkan driver: `apt-get install mesa-vulkan-drivers libvulkan1` (the README's commands do this)"
+    )]
+    NoAdapter(String),
+    /// The adapter refused to create a device.
+    #[error("graphics device creation failed: {0}")]
+    Device(String),
+    /// The camera configuration is invalid.
+    #[error("invalid camera configuration: {0}")]
+    Config(String),
+    /// The room does not fit the renderer's fixed tables.
+    #[error("room {room} has {what}, more than the renderer's limit of {limit}")]
+    RoomTooLarge {
+        /// Room name.
+        room: String,
+        /// What overflowed.
+        what: &'static str,
+        /// The limit.
+        limit: usize,
+    },
+    /// Reading the image back failed.
+    #[error("frame readback failed: {0}")]
+    Readback(String),
+}
+
+/// One RGB8 image, row-major, top row first.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RgbImage {
+    /// Width.
+    pub width: u32,
+    /// Height.
+    pub height: u32,
+    /// `width * height * 3` bytes.
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    /// Pixel at column `u`, row `v`.
+    pub fn pixel(&self, u: u32, v: u32) -> [u8; 3] {
+        let i = ((v * self.width + u) * 3) as usize;
+        [self.data[i], self.data[i + 1], self.data[i + 2]]
+    }
+
+    /// Write as PNG (atomically: temporary file, then rename).
+    pub fn save_png(&self, path: &std::path::Path) -> std::io::Result<()> {
+        let tmp = path.with_extension("png.tmp");
+        {
+            let file = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+            let mut enc = png::Encoder::new(file, self.width, self.height);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut w = enc.write_header().map_err(std::io::Error::other)?;
+            w.write_image_data(&self.data).map_err(std::io::Error::other)?;
+            w.finish().map_err(std::io::Error::other)?;
+        }
+        std::fs::rename(tmp, path)
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Vertex {
+    pos: [f32; 3],
+    normal: [f32; 3],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Instance {
+    center: [f32; 3],
+    material: u32,
+    half: [f32; 3],
+    _pad: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct CameraUniform {
+    view_proj: [[f32; 4]; 4],
+    eye: [f32; 4],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct MaterialUniform {
+    color_a: [f32; 4],
+    color_b: [f32; 4],
+    params: [f32; 4],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct SceneUniform {
+    ambient: [f32; 4],
+    sun_dir: [f32; 4],
+    sun_color: [f32; 4],
+    lamp_pos: [f32; 4],
+    lamp_color: [f32; 4],
+    materials: [MaterialUniform; MAX_MATERIALS],
+}
+
+fn cube() -> Vec<Vertex> {
+    // Each face: normal, and two in-plane axes (u, v) with u × v = normal, so the triangles
+    // wind counter-clockwise seen from outside.
+    let faces: [([f32; 3], [f32; 3], [f32; 3]); 6] = [
+        ([1., 0., 0.], [0., 1., 0.], [0., 0., 1.]),
+        ([-1., 0., 0.], [0., 0., 1.], [0., 1., 0.]),
+        ([0., 1., 0.], [0., 0., 1.], [1., 0., 0.]),
+        ([0., -1., 0.], [1., 0., 0.], [0., 0., 1.]),
+        ([0., 0., 1.], [1., 0., 0.], [0., 1., 0.]),
+        ([0., 0., -1.], [0., 1., 0.], [1., 0., 0.]),
+    ];
+    let mut v = Vec::with_capacity(36);
+    for (n, a, b) in faces {
+        let corner = |su: f32, sv: f32| Vertex { pos: [0, 1, 2].map(|i| n[i] + su * a[i] + sv * b[i]), normal: n };
+        for (su, sv) in [(-1., -1.), (1., -1.), (1., 1.), (-1., -1.), (1., 1.), (-1., 1.)] {
+            v.push(corner(su, sv));
+        }
+    }
+    v
+}
+
+/// The offscreen renderer.
+pub struct Renderer {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    pipeline: wgpu::RenderPipeline,
+    bind_group: wgpu::BindGroup,
+    camera_buf: wgpu::Buffer,
+    scene_buf: wgpu::Buffer,
+    vertices: wgpu::Buffer,
+    instances: wgpu::Buffer,
+    n_instances: u32,
+    color: wgpu::Texture,
+    color_view: wgpu::TextureView,
+    depth_view: wgpu::TextureView,
+    readback: wgpu::Buffer,
+    padded_row: u32,
+    config: CameraConfig,
+    n_cameras: u32,
+    adapter: String,
+}
+
+impl Renderer {
+    /// Open the first adapter wgpu finds (a GPU, or lavapipe on CPU) and set up the rig.
+    pub fn new(config: CameraConfig) -> Result<Self, RenderError> {
+        config.validate().map_err(RenderError::Config)?;
+        // Vulkan/Metal/DX12 (lavapipe on a CPU-only machine); WGPU_BACKEND overrides. GL is
+        // left out by default: its EGL probing complains about missing display servers.
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = wgpu::Backends::PRIMARY;
+        let instance = wgpu::Instance::new(desc.with_env());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| RenderError::NoAdapter(e.to_string()))?;
+        let info = adapter.get_info();
+        let adapter_name = format!("{} ({:?}, {})", info.name, info.backend, info.driver);
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("crossroom-camera"),
+            required_limits: wgpu::Limits::downlevel_defaults().using_resolution(adapter.limits()),
+            ..Default::default()
+        }))
+        .map_err(|e| RenderError::Device(e.to_string()))?;
+
+        let n_cameras = config.yaw_offsets().len() as u32;
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("camera.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("render.wgsl").into()),
+        });
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("camera-bgl"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::VERTEX,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: true,
+                        min_binding_size: wgpu::BufferSize::new(size_of::<CameraUniform>() as u64),
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: wgpu::BufferSize::new(size_of::<SceneUniform>() as u64),
+                    },
+                    count: None,
+                },
+            ],
+        });
+        let camera_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("cameras"),
+            size: UNIFORM_STRIDE * n_cameras as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let scene_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("scene"),
+            size: size_of::<SceneUniform>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("camera-bg"),
+            layout: &layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &camera_buf,
+                        offset: 0,
+                        size: wgpu::BufferSize::new(size_of::<CameraUniform>() as u64),
+                    }),
+                },
+                wgpu::BindGroupEntry { binding: 1, resource: scene_buf.as_entire_binding() },
+            ],
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("camera-pl"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("camera-pipeline"),
+            layout: Some(&pl),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_main"),
+                compilation_options: Default::default(),
+                buffers: &[
+                    Some(wgpu::VertexBufferLayout {
+                        array_stride: size_of::<Vertex>() as u64,
+                        step_mode: wgpu::VertexStepMode::Vertex,
+                        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3],
+                    }),
+                    Some(wgpu::VertexBufferLayout {
+                        array_stride: size_of::<Instance>() as u64,
+                        step_mode: wgpu::VertexStepMode::Instance,
+                        attributes: &wgpu::vertex_attr_array![2 => Float32x3, 3 => Uint32, 4 => Float32x3],
+                    }),
+                ],
+            },
+            primitive: wgpu::PrimitiveState {
+                topology: wgpu::PrimitiveTopology::TriangleList,
+                front_face: wgpu::FrontFace::Ccw,
+                cull_mode: Some(wgpu::Face::Back),
+                ..Default::default()
+            },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: Default::default(),
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some("fs_main"),
+                compilation_options: Default::default(),
+                targets: &[Some(wgpu::ColorTargetState {
+                    format: FORMAT,
+                    blend: None,
+                    write_mask: wgpu::ColorWrites::ALL,
+                })],
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
+        let vertices = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("cube"),
+            contents: bytemuck::cast_slice(&cube()),
+            usage: wgpu::BufferUsages::VERTEX,
+        });
+        let instances = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("boxes"),
+            size: (size_of::<Instance>() * MAX_BOXES) as u64,
+            usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let extent =
+            wgpu::Extent3d { width: config.width * n_cameras, height: config.height, depth_or_array_layers: 1 };
+        let color = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("rig-color"),
+            size: extent,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: FORMAT,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+            view_formats: &[],
+        });
+        let depth = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("rig-depth"),
+            size: extent,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: DEPTH_FORMAT,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+            view_formats: &[],
+        });
+        let padded_row =
+            (extent.width * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+        let readback = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: padded_row as u64 * config.height as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Ok(Renderer {
+            depth_view: depth.create_view(&Default::default()),
+            color_view: color.create_view(&Default::default()),
+            device,
+            queue,
+            pipeline,
+            bind_group,
+            camera_buf,
+            scene_buf,
+            vertices,
+            instances,
+            n_instances: 0,
+            color,
+            readback,
+            padded_row,
+            config,
+            n_cameras,
+            adapter: adapter_name,
+        })
+    }
+
+    /// The adapter in use, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, llvmpipe)`.
+    pub fn adapter(&self) -> &str {
+        &self.adapter
+    }
+
+    /// The rig configuration.
+    pub fn config(&self) -> &CameraConfig {
+        &self.config
+    }
+
+    /// Upload a room's geometry, materials and lighting.
+    pub fn set_room(&mut self, room: &Room) -> Result<(), RenderError> {
+        let boxes = room.boxes();
+        if boxes.len() > MAX_BOXES {
+            return Err(RenderError::RoomTooLarge { room: room.name.clone(), what: "boxes", limit: MAX_BOXES });
+        }
+        if room.materials.len() > MAX_MATERIALS {
+            return Err(RenderError::RoomTooLarge { room: room.name.clone(), what: "materials", limit: MAX_MATERIALS });
+        }
+        // Obstacles first, then the shell: nearer surfaces drawn first let the depth test
+        // reject most of the shell's fragments before shading (lavapipe shades per fragment).
+        let shell = boxes.len().min(6);
+        let inst: Vec<Instance> = boxes[shell..]
+            .iter()
+            .chain(&boxes[..shell])
+            .map(|(b, m)| Instance { center: b.center(), material: *m as u32, half: b.half_extents(), _pad: 0 })
+            .collect();
+        self.queue.write_buffer(&self.instances, 0, bytemuck::cast_slice(&inst));
+        self.n_instances = inst.len() as u32;
+        let l = &room.lighting;
+        let v4 = |v: [f32; 3]| [v[0], v[1], v[2], 0.0];
+        let mut scene = SceneUniform {
+            ambient: v4(l.ambient),
+            sun_dir: v4(l.sun_direction),
+            sun_color: v4(l.sun_color),
+            lamp_pos: v4(l.lamp_position),
+            lamp_color: v4(l.lamp_color),
+            materials: [MaterialUniform::zeroed(); MAX_MATERIALS],
+        };
+        for (dst, m) in scene.materials.iter_mut().zip(&room.materials) {
+            *dst = MaterialUniform {
+                color_a: v4(m.color_a),
+                color_b: v4(m.color_b),
+                params: [m.pattern as u32 as f32, m.scale, 0.0, 0.0],
+            };
+        }
+        self.queue.write_buffer(&self.scene_buf, 0, bytemuck::bytes_of(&scene));
+        Ok(())
+    }
+
+    /// Render every camera of the rig from a body at `eye` with rotation `body` (body →
+    /// world). Returns one image per camera: centre, then left and right recovery cameras.
+    pub fn render(&mut self, eye: [f32; 3], body: &UnitQuaternion<f32>) -> Result<Vec<RgbImage>, RenderError> {
+        let (w, h) = (self.config.width, self.config.height);
+        let proj = projection(self.config.vfov(), w as f32 / h as f32, 0.05, 80.0);
+        let mut cams = vec![0u8; (UNIFORM_STRIDE * self.n_cameras as u64) as usize];
+        for (i, yaw) in self.config.yaw_offsets().into_iter().enumerate() {
+            let rot = camera_rotation(body, yaw);
+            let vp = proj * view_matrix(eye, &rot);
+            let u = CameraUniform { view_proj: vp.into(), eye: [eye[0], eye[1], eye[2], 1.0] };
+            let off = i * UNIFORM_STRIDE as usize;
+            cams[off..off + size_of::<CameraUniform>()].copy_from_slice(bytemuck::bytes_of(&u));
+        }
+        self.queue.write_buffer(&self.camera_buf, 0, &cams);
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
+        {
+            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("rig"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &self.color_view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color::BLACK),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &self.depth_view,
+                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Discard }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_vertex_buffer(0, self.vertices.slice(..));
+            pass.set_vertex_buffer(1, self.instances.slice(..));
+            for i in 0..self.n_cameras {
+                pass.set_viewport((i * w) as f32, 0.0, w as f32, h as f32, 0.0, 1.0);
+                pass.set_bind_group(0, &self.bind_group, &[i * UNIFORM_STRIDE as u32]);
+                pass.draw(0..36, 0..self.n_instances);
+            }
+        }
+        enc.copy_texture_to_buffer(
+            self.color.as_image_copy(),
+            wgpu::TexelCopyBufferInfo {
+                buffer: &self.readback,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(self.padded_row),
+                    rows_per_image: Some(h),
+                },
+            },
+            wgpu::Extent3d { width: w * self.n_cameras, height: h, depth_or_array_layers: 1 },
+        );
+        self.queue.submit([enc.finish()]);
+        let slice = self.readback.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            // The receiver outlives this callback; a send error cannot happen while we wait.
+            let _ = tx.send(r);
+        });
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Readback(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| RenderError::Readback(e.to_string()))?
+            .map_err(|e| RenderError::Readback(e.to_string()))?;
+        let mut out: Vec<RgbImage> = (0..self.n_cameras)
+            .map(|_| RgbImage { width: w, height: h, data: Vec::with_capacity((w * h * 3) as usize) })
+            .collect();
+        {
+            let bytes = slice.get_mapped_range().map_err(|e| RenderError::Readback(e.to_string()))?;
+            for row in 0..h as usize {
+                let line = &bytes[row * self.padded_row as usize..];
+                for (c, img) in out.iter_mut().enumerate() {
+                    let px = &line[c * w as usize * 4..(c + 1) * w as usize * 4];
+                    for p in px.chunks_exact(4) {
+                        img.data.extend_from_slice(&p[..3]);
+                    }
+                }
+            }
+        }
+        self.readback.unmap();
+        Ok(out)
+    }
+}

@@ -1,0 +1,21 @@
+//! crossroom-sitl: the software-in-the-loop world the crossroom firmware flies in.
+//!
+//! * [`room`] — room specs (TOML/JSON), seeded rooms, the RC1 and RC2 sets;
+//! * [`vehicle`] — the rapier3d quadrotor behind a velocity-setpoint autopilot emulation;
+//! * [`camera`] — the wgpu RGB camera rig and the expert's ray-cast depth camera;
+//! * [`expert`] — the behaviour-arbitration expert;
+//! * [`sim`] — the lockstep stepping API used by the other crates;
+//! * [`plot`] — top and side views of rooms and flights as PNG.
+
+pub mod camera;
+pub mod expert;
+pub mod plot;
+pub mod room;
+pub mod sim;
+pub mod vehicle;
+
+pub use camera::CameraConfig;
+pub use expert::{Expert, ExpertParams};
+pub use room::{Room, RoomSet, RoomSpec, Start};
+pub use sim::{FlightStatus, Observation, Sim, SimConfig, Trajectory};
+pub use vehicle::{Control, Pose, Setpoint, VehicleParams};

@@ -1,0 +1,119 @@
+//! Top (x–y) and side (y–z) views of a room, its obstacles and flights, as PNG.
+
+use std::path::Path;
+use std::sync::Once;
+
+use plotters::prelude::*;
+
+use crate::room::{ObstacleKind, Room};
+use crate::sim::Trajectory;
+
+static FONT: Once = Once::new();
+
+fn register_font() {
+    FONT.call_once(|| {
+        // The font ships in the crate, so plots render the same on every machine.
+        let bytes: &'static [u8] = include_bytes!("../assets/DejaVuSansCondensed.ttf");
+        if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_err() {
+            eprintln!("warning: the embedded plot font failed to load; labels will be missing");
+        }
+    });
+}
+
+/// One flight to draw, with its colour and legend label.
+pub struct FlightPlot<'a> {
+    /// The flight.
+    pub trajectory: &'a Trajectory,
+    /// Line colour.
+    pub color: RGBColor,
+    /// Legend label.
+    pub label: String,
+}
+
+/// A colour from blue (t = 0) to red (t = 1), for iterations or starts.
+pub fn ramp(t: f32) -> RGBColor {
+    let t = t.clamp(0.0, 1.0);
+    RGBColor((30.0 + 215.0 * t) as u8, (60.0 + 40.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8, (235.0 - 205.0 * t) as u8)
+}
+
+fn err(e: impl std::fmt::Display) -> std::io::Error {
+    std::io::Error::other(e.to_string())
+}
+
+/// Draw `room` with `flights`: the top view above the side view. Written atomically.
+pub fn plot_room(room: &Room, flights: &[FlightPlot<'_>], path: &Path) -> std::io::Result<()> {
+    register_font();
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (1000, 780)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let (top, side) = root.split_vertically(520);
+        let (hw, hl, h) = (room.width / 2.0, room.length / 2.0, room.height);
+        let mut t = ChartBuilder::on(&top)
+            .caption(format!("{} — top view", room.name), ("sans-serif", 22))
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d(-hl..hl, -hw..hw)
+            .map_err(err)?;
+        t.configure_mesh().x_desc("y (m)").y_desc("x (m)").light_line_style(WHITE.mix(0.0)).draw().map_err(err)?;
+        for o in &room.obstacles {
+            let b = o.aabb;
+            let (color, alpha) = match o.kind {
+                ObstacleKind::Block => (RGBColor(200, 90, 60), 0.35),
+                ObstacleKind::Wall => (RGBColor(60, 60, 70), 0.9),
+                ObstacleKind::Overhang => (RGBColor(70, 120, 200), 0.25),
+            };
+            t.draw_series([Rectangle::new([(b.min[1], b.min[0]), (b.max[1], b.max[0])], color.mix(alpha).filled())])
+                .map_err(err)?;
+        }
+        for line in [room.start_y, room.goal_y] {
+            t.draw_series(LineSeries::new([(line, -hw), (line, hw)], BLACK.mix(0.3))).map_err(err)?;
+        }
+        for f in flights {
+            let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[0]));
+            t.draw_series(LineSeries::new(pts, f.color.stroke_width(2)))
+                .map_err(err)?
+                .label(f.label.clone())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], f.color.stroke_width(2)));
+            if let Some(last) = f.trajectory.rows.last()
+                && matches!(last.status, crate::sim::FlightStatus::Crashed(_))
+            {
+                let p = (last.pose.position[1], last.pose.position[0]);
+                t.draw_series([Cross::new(p, 6, RED.stroke_width(2))]).map_err(err)?;
+            }
+        }
+        if !flights.is_empty() && flights.len() <= 12 {
+            t.configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK.mix(0.3))
+                .label_font(("sans-serif", 13))
+                .draw()
+                .map_err(err)?;
+        }
+        let mut s = ChartBuilder::on(&side)
+            .caption("side view", ("sans-serif", 18))
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d(-hl..hl, 0.0f32..h)
+            .map_err(err)?;
+        s.configure_mesh().x_desc("y (m)").y_desc("z (m)").light_line_style(WHITE.mix(0.0)).draw().map_err(err)?;
+        for o in &room.obstacles {
+            let b = o.aabb;
+            let (color, alpha) = match o.kind {
+                ObstacleKind::Block => (RGBColor(200, 90, 60), 0.7),
+                ObstacleKind::Wall => (RGBColor(60, 60, 70), 0.2),
+                ObstacleKind::Overhang => (RGBColor(70, 120, 200), 0.7),
+            };
+            s.draw_series([Rectangle::new([(b.min[1], b.min[2]), (b.max[1], b.max[2])], color.mix(alpha).filled())])
+                .map_err(err)?;
+        }
+        for f in flights {
+            let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[2]));
+            s.draw_series(LineSeries::new(pts, f.color.stroke_width(2))).map_err(err)?;
+        }
+        root.present().map_err(err)?;
+    }
+    std::fs::rename(&tmp, path)
+}

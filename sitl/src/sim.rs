@@ -1,0 +1,337 @@
+//! The lockstep stepping API: `reset(room, start, seed)`, `step(control) → Observation`,
+//! `expert() → Control`.
+//!
+//! One [`Sim::step`] is one camera frame: the control is held for `physics_hz / camera_hz`
+//! physics steps, then the depth camera (and, if configured, the RGB rig) captures.
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::camera::CameraConfig;
+use crate::camera::depth::{DepthCamera, DepthConfig, DepthImage};
+use crate::camera::render::{RenderError, Renderer, RgbImage};
+use crate::expert::{Expert, ExpertParams};
+use crate::room::{Room, Start};
+use crate::vehicle::{Control, Physics, Pose, Surface, VehicleParams};
+
+/// Simulation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SimConfig {
+    /// Physics rate (Hz).
+    pub physics_hz: u32,
+    /// Camera (and control) rate (Hz); must divide `physics_hz`.
+    pub camera_hz: u32,
+    /// Flights end as timed out after this long (s).
+    pub time_limit_s: f32,
+    /// Airframe and autopilot.
+    pub vehicle: VehicleParams,
+    /// Student camera rig; `None` renders no RGB (expert-only flights need none).
+    pub camera: Option<CameraConfig>,
+    /// The expert's depth camera.
+    pub depth: DepthConfig,
+    /// The expert.
+    pub expert: ExpertParams,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            physics_hz: 250,
+            camera_hz: 10,
+            time_limit_s: 150.0,
+            vehicle: VehicleParams::default(),
+            camera: None,
+            depth: DepthConfig::default(),
+            expert: ExpertParams::default(),
+        }
+    }
+}
+
+/// How the flight stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FlightStatus {
+    /// Still flying.
+    Flying,
+    /// Hit something: the flight is over.
+    Crashed(Surface),
+    /// Reached the goal line without collision.
+    Crossed,
+    /// Ran out of time.
+    TimedOut,
+}
+
+impl FlightStatus {
+    /// Whether the flight has ended.
+    pub fn is_over(self) -> bool {
+        self != FlightStatus::Flying
+    }
+}
+
+/// Errors of the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// Bad configuration.
+    #[error("invalid simulation config: {0}")]
+    Config(String),
+    /// The renderer failed.
+    #[error(transparent)]
+    Render(#[from] RenderError),
+    /// `step` before `reset`.
+    #[error("the simulation has no room yet: call reset first")]
+    NotReset,
+}
+
+/// What the drone and the expert see after a step.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// Frame number since reset (0 = the reset frame).
+    pub frame: u64,
+    /// Simulated time since reset (s).
+    pub time: f32,
+    /// Vehicle state.
+    pub pose: Pose,
+    /// Flight status.
+    pub status: FlightStatus,
+    /// RGB images of the rig (centre, left, right), empty without a camera.
+    pub rgb: Vec<RgbImage>,
+    /// The expert's depth image.
+    pub depth: DepthImage,
+}
+
+struct Flight {
+    room: Room,
+    physics: Physics,
+    expert: Expert,
+    frame: u64,
+    status: FlightStatus,
+    last: Option<Observation>,
+}
+
+/// The simulator.
+pub struct Sim {
+    config: SimConfig,
+    depth_camera: DepthCamera,
+    renderer: Option<Renderer>,
+    flight: Option<Flight>,
+}
+
+impl Sim {
+    /// Build a simulator; opens the graphics adapter if a camera is configured.
+    pub fn new(config: SimConfig) -> Result<Self, SimError> {
+        if config.physics_hz == 0 || config.camera_hz == 0 || !config.physics_hz.is_multiple_of(config.camera_hz) {
+            return Err(SimError::Config(format!(
+                "physics_hz ({}) must be a positive multiple of camera_hz ({})",
+                config.physics_hz, config.camera_hz
+            )));
+        }
+        if config.time_limit_s.is_nan() || config.time_limit_s <= 0.0 {
+            return Err(SimError::Config(format!("time_limit_s must be positive, got {}", config.time_limit_s)));
+        }
+        let renderer = config.camera.map(Renderer::new).transpose()?;
+        Ok(Sim { depth_camera: DepthCamera::new(config.depth), renderer, flight: None, config })
+    }
+
+    /// Configuration.
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    /// The renderer, if a camera is configured.
+    pub fn renderer(&self) -> Option<&Renderer> {
+        self.renderer.as_ref()
+    }
+
+    /// The current room.
+    pub fn room(&self) -> Option<&Room> {
+        self.flight.as_ref().map(|f| &f.room)
+    }
+
+    /// Start a flight in `room` from `start`; `seed` drives the expert's noise.
+    pub fn reset(&mut self, room: Room, start: Start, seed: u64) -> Result<Observation, SimError> {
+        let yaw = std::f32::consts::FRAC_PI_2 + start.yaw_offset;
+        let physics = Physics::new(
+            &room,
+            self.config.vehicle,
+            self.config.physics_hz as f32,
+            [start.x, room.start_y, start.z],
+            yaw,
+        );
+        let expert =
+            Expert::new(&room, self.config.expert, self.config.vehicle, 1.0 / self.config.camera_hz as f32, seed);
+        if let Some(r) = self.renderer.as_mut() {
+            r.set_room(&room)?;
+        }
+        self.flight = Some(Flight { room, physics, expert, frame: 0, status: FlightStatus::Flying, last: None });
+        self.observe()
+    }
+
+    /// Hold `control` for one camera frame and observe.
+    pub fn step(&mut self, control: Control) -> Result<Observation, SimError> {
+        let ticks = self.config.physics_hz / self.config.camera_hz;
+        let limit = (self.config.time_limit_s * self.config.camera_hz as f32).round() as u64;
+        let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
+        if !f.status.is_over() {
+            let sp = f.physics.params().setpoint(control);
+            for _ in 0..ticks {
+                if let Some(s) = f.physics.step(sp) {
+                    f.status = FlightStatus::Crashed(s);
+                    break;
+                }
+            }
+            f.frame += 1;
+            if !f.status.is_over() {
+                if f.physics.pose().position[1] >= f.room.goal_y {
+                    f.status = FlightStatus::Crossed;
+                } else if f.frame >= limit {
+                    f.status = FlightStatus::TimedOut;
+                }
+            }
+        }
+        self.observe()
+    }
+
+    fn observe(&mut self) -> Result<Observation, SimError> {
+        let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
+        let pose = f.physics.pose();
+        let rot = f.physics.rotation();
+        let depth = self.depth_camera.capture(&f.physics, pose.position, &rot);
+        let rgb = match self.renderer.as_mut() {
+            Some(r) => r.render(pose.position, &rot)?,
+            None => Vec::new(),
+        };
+        let obs = Observation {
+            frame: f.frame,
+            time: f.frame as f32 / self.config.camera_hz as f32,
+            pose,
+            status: f.status,
+            rgb,
+            depth,
+        };
+        f.last = Some(Observation { rgb: Vec::new(), ..obs.clone() });
+        Ok(obs)
+    }
+
+    /// The expert's control for the last observation (advances the expert's state).
+    pub fn expert(&mut self) -> Result<Control, SimError> {
+        let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
+        let obs = f.last.as_ref().ok_or(SimError::NotReset)?;
+        let rot = f.physics.rotation();
+        Ok(f.expert.control(&obs.pose, &self.depth_camera, &obs.depth, &rot))
+    }
+}
+
+/// One row of a flight log.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryRow {
+    /// Frame number.
+    pub frame: u64,
+    /// Time (s).
+    pub time: f32,
+    /// Vehicle state at the frame.
+    pub pose: Pose,
+    /// Control applied from this frame on.
+    pub control: Control,
+    /// Status at the frame.
+    pub status: FlightStatus,
+}
+
+/// A whole flight.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    /// Room name.
+    pub room: String,
+    /// Start.
+    pub start: Start,
+    /// Seed of the expert's noise.
+    pub seed: u64,
+    /// Rows, one per frame.
+    pub rows: Vec<TrajectoryRow>,
+}
+
+impl Trajectory {
+    /// Final status.
+    pub fn outcome(&self) -> FlightStatus {
+        self.rows.last().map_or(FlightStatus::Flying, |r| r.status)
+    }
+
+    /// Largest y reached.
+    pub fn max_y(&self) -> f32 {
+        self.rows.iter().map(|r| r.pose.position[1]).fold(f32::NEG_INFINITY, f32::max)
+    }
+
+    /// SHA-256 over every row's frame, position, attitude and control, little-endian: the
+    /// golden digest of a flight.
+    pub fn digest(&self) -> String {
+        let mut h = Sha256::new();
+        for r in &self.rows {
+            h.update(r.frame.to_le_bytes());
+            let p = &r.pose;
+            for v in p.position.iter().chain(&[p.roll, p.pitch, p.yaw]).chain(&r.control.to_array()) {
+                h.update(v.to_le_bytes());
+            }
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// CSV with a header line.
+    pub fn to_csv(&self) -> String {
+        let mut s =
+            String::from("frame,time,x,y,z,roll,pitch,yaw,vx,vy,vz,c_vx,c_vy,c_vz,c_roll,c_pitch,c_yaw,status\n");
+        for r in &self.rows {
+            let p = &r.pose;
+            let c = r.control.to_array();
+            let status = match r.status {
+                FlightStatus::Flying => "flying".to_string(),
+                FlightStatus::Crossed => "crossed".to_string(),
+                FlightStatus::TimedOut => "timedout".to_string(),
+                FlightStatus::Crashed(s) => format!("crashed:{s:?}").to_lowercase(),
+            };
+            s += &format!(
+                "{},{:.2},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{}\n",
+                r.frame,
+                r.time,
+                p.position[0],
+                p.position[1],
+                p.position[2],
+                p.roll,
+                p.pitch,
+                p.yaw,
+                p.velocity[0],
+                p.velocity[1],
+                p.velocity[2],
+                c[0],
+                c[1],
+                c[2],
+                c[3],
+                c[4],
+                c[5],
+                status
+            );
+        }
+        s
+    }
+}
+
+/// Fly the expert from `start` until the flight ends or `max_frames` frames have passed.
+pub fn fly_expert(
+    sim: &mut Sim,
+    room: Room,
+    start: Start,
+    seed: u64,
+    max_frames: Option<u64>,
+) -> Result<Trajectory, SimError> {
+    let name = room.name.clone();
+    let mut obs = sim.reset(room, start, seed)?;
+    let mut rows = Vec::new();
+    loop {
+        let control = sim.expert()?;
+        rows.push(TrajectoryRow { frame: obs.frame, time: obs.time, pose: obs.pose, control, status: obs.status });
+        if obs.status.is_over() || max_frames.is_some_and(|m| obs.frame >= m) {
+            break;
+        }
+        obs = sim.step(control)?;
+    }
+    Ok(Trajectory { room: name, start, seed, rows })
+}

@@ -1,0 +1,72 @@
+//! The expert crosses rooms without collision, and a seeded flight matches its golden digest.
+
+use crossroom_sitl::room::{RoomSet, Start};
+use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, fly_expert};
+
+fn assert_crosses(set: RoomSet, rooms: &[usize], starts: &[Start]) {
+    let mut sim = Sim::new(SimConfig::default()).expect("sim without camera");
+    for &i in rooms {
+        for s in starts {
+            let room = set.room(i).expect("room");
+            let t = fly_expert(&mut sim, room, *s, 11, None).expect("flight");
+            assert_eq!(t.outcome(), FlightStatus::Crossed, "{}:{i} from {s:?}: max y {}", set.name(), t.max_y());
+            assert!(t.rows.iter().all(|r| !matches!(r.status, FlightStatus::Crashed(_))));
+            // The paper's expert flies about 0.4 m/s: ~800 frames for 32 m at 10 Hz.
+            assert!((700..1300).contains(&t.rows.len()), "{} frames", t.rows.len());
+        }
+    }
+}
+
+#[test]
+fn expert_crosses_rc1_subset_from_all_training_starts() {
+    // The easiest, a middle and the hardest room; `crossroom-sitl fly-expert --set rc1
+    // --all-starts` checks all 108 flights.
+    assert_crosses(RoomSet::Rc1, &[0, 9, 17], &Start::rc1_training());
+}
+
+#[test]
+fn expert_crosses_rc2_subset_from_the_test_start() {
+    // Training, DAgger and unknown rooms; `fly-expert --set rc2` checks all 15.
+    assert_crosses(RoomSet::Rc2, &[0, 6, 11, 14], &[Start::TEST]);
+}
+
+/// Digest of rc1:4 flown by the expert (noise seed 7, yaw offset 0.05) for 400 frames.
+/// Regenerate with `cargo test --release -p crossroom-sitl --test expert -- --nocapture`
+/// after an intentional change to physics, autopilot or expert, and say why in the commit.
+const GOLDEN_RC1_4: &str = "6b7786b0694c3060e5852d50650970c532399399808afe2b2eac819c4a6ab8d5";
+
+#[test]
+fn seeded_flight_matches_golden_digest() {
+    let mut sim = Sim::new(SimConfig::default()).expect("sim");
+    let room = RoomSet::Rc1.room(4).expect("room");
+    let start = Start { x: 0.5, z: 1.0, yaw_offset: 0.05 };
+    let a = fly_expert(&mut sim, room.clone(), start, 7, Some(400)).expect("flight");
+    let b = fly_expert(&mut sim, room.clone(), start, 7, Some(400)).expect("flight");
+    assert_eq!(a.rows.len(), 401);
+    assert_eq!(a, b, "same seed, same flight");
+    let c = fly_expert(&mut sim, room, start, 8, Some(400)).expect("flight");
+    assert_ne!(a.digest(), c.digest(), "the noise seed must matter");
+    println!("digest {}", a.digest());
+    assert_eq!(a.digest(), GOLDEN_RC1_4);
+}
+
+#[test]
+fn noise_off_is_deterministic_regardless_of_seed() {
+    let mut config = SimConfig::default();
+    config.expert.noise = None;
+    let mut sim = Sim::new(config).expect("sim");
+    let room = RoomSet::Rc2.room(2).expect("room");
+    let a = fly_expert(&mut sim, room.clone(), Start::TEST, 1, Some(200)).expect("flight");
+    let b = fly_expert(&mut sim, room, Start::TEST, 2, Some(200)).expect("flight");
+    assert_eq!(a.digest(), b.digest());
+}
+
+#[test]
+fn step_before_reset_is_an_error() {
+    let mut sim = Sim::new(SimConfig::default()).expect("sim");
+    let e = sim.step(Default::default()).expect_err("no room yet");
+    assert!(e.to_string().contains("reset"), "{e}");
+    let bad = SimConfig { physics_hz: 250, camera_hz: 7, ..SimConfig::default() };
+    let e = Sim::new(bad).err().expect("250 is not a multiple of 7");
+    assert!(e.to_string().contains("camera_hz"), "{e}");
+}
