@@ -1,0 +1,13 @@
+//! crossroom-firmware: the onboard flight software.
+//!
+//! The core is `no_std` and allocation-free: the MAVLink link ([`link`]) with fixed-capacity
+//! camera-frame reassembly. With feature `std` it also provides the companion-computer
+//! transports ([`host`]) and the `crossroom-fw` binary.
+#![cfg_attr(not(feature = "std"), no_std)]
+
+pub mod link;
+
+#[cfg(feature = "std")]
+pub mod host;
+
+pub use mavlink;
