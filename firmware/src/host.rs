@@ -47,7 +47,9 @@ impl UdpLink {
         let bind = if target.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" };
         let socket = UdpSocket::bind(bind).map_err(|e| OpenError::Io(addr.into(), e))?;
         socket.connect(target).map_err(|e| OpenError::Io(addr.into(), e))?;
-        socket.set_read_timeout(Some(poll.max(Duration::from_micros(100)))).map_err(|e| OpenError::Io(addr.into(), e))?;
+        socket
+            .set_read_timeout(Some(poll.max(Duration::from_micros(100))))
+            .map_err(|e| OpenError::Io(addr.into(), e))?;
         Ok(UdpLink { socket })
     }
 }
@@ -64,7 +66,11 @@ impl Link for UdpLink {
     fn recv(&mut self, buf: &mut [u8]) -> Result<usize, IoError> {
         match self.socket.recv(buf) {
             Ok(n) => Ok(n),
-            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::ConnectionRefused) => Ok(0),
+            Err(e)
+                if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::ConnectionRefused) =>
+            {
+                Ok(0)
+            }
             Err(_) => Err(IoError::Other),
         }
     }

@@ -187,6 +187,9 @@ fn camera_drops_are_counted_by_reason() {
     }
     assert_eq!(done.as_deref(), Some(&rgb[..]));
     let c = asm.counts();
-    assert_eq!((c.completed, c.incomplete, c.out_of_order, c.duplicate, c.too_large, c.bad_handshake), (1, 1, 1, 1, 1, 1));
+    assert_eq!(
+        (c.completed, c.incomplete, c.out_of_order, c.duplicate, c.too_large, c.bad_handshake),
+        (1, 1, 1, 1, 1, 1)
+    );
     assert_eq!(hs.packets as usize, (20 * 10 * 3usize).div_ceil(CHUNK));
 }

@@ -11,6 +11,7 @@ pub mod camera;
 pub mod expert;
 pub mod plot;
 pub mod room;
+pub mod server;
 pub mod sim;
 pub mod vehicle;
 

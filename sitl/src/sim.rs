@@ -12,7 +12,7 @@ use crate::camera::depth::{DepthCamera, DepthConfig, DepthImage};
 use crate::camera::render::{RenderError, Renderer, RgbImage};
 use crate::expert::{Expert, ExpertParams};
 use crate::room::{Room, Start};
-use crate::vehicle::{Control, Physics, Pose, Surface, VehicleParams};
+use crate::vehicle::{Control, Physics, Pose, Setpoint, Surface, VehicleParams};
 
 /// Simulation settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -167,13 +167,18 @@ impl Sim {
         self.observe()
     }
 
-    /// Hold `control` for one camera frame and observe.
+    /// Hold the normalised `control` for one camera frame and observe.
     pub fn step(&mut self, control: Control) -> Result<Observation, SimError> {
+        let sp = self.config.vehicle.setpoint(control);
+        self.step_setpoint(sp)
+    }
+
+    /// Hold a physical body-velocity setpoint (what MAVLink carries) for one camera frame.
+    pub fn step_setpoint(&mut self, sp: Setpoint) -> Result<Observation, SimError> {
         let ticks = self.config.physics_hz / self.config.camera_hz;
         let limit = (self.config.time_limit_s * self.config.camera_hz as f32).round() as u64;
         let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
         if !f.status.is_over() {
-            let sp = f.physics.params().setpoint(control);
             for _ in 0..ticks {
                 if let Some(s) = f.physics.step(sp) {
                     f.status = FlightStatus::Crashed(s);

@@ -151,11 +151,16 @@ impl<const CAP: usize> FrameAssembler<CAP> {
     /// A handshake announces a new frame. Returns the reason if the previous frame was
     /// dropped as incomplete or the new one is refused.
     pub fn on_handshake(&mut self, hs: &DATA_TRANSMISSION_HANDSHAKE_DATA) -> Result<(), DropReason> {
-        let prev = if matches!(self.state, State::Receiving(_)) { Err(self.drop_frame(DropReason::Incomplete)) } else { Ok(()) };
+        let prev = if matches!(self.state, State::Receiving(_)) {
+            Err(self.drop_frame(DropReason::Incomplete))
+        } else {
+            Ok(())
+        };
         let size = hs.size as usize;
         let px = hs.width as usize * hs.height as usize * CHANNELS;
         let packets_ok = hs.payload as usize == CHUNK && hs.packets as usize == size.div_ceil(CHUNK);
-        if hs.mavtype != MavlinkDataStreamType::MAVLINK_DATA_STREAM_IMG_RAW8U || size == 0 || size != px || !packets_ok {
+        if hs.mavtype != MavlinkDataStreamType::MAVLINK_DATA_STREAM_IMG_RAW8U || size == 0 || size != px || !packets_ok
+        {
             return Err(self.drop_frame(DropReason::BadHandshake));
         }
         if size > CAP {

@@ -87,7 +87,18 @@ impl Default for FrameParser {
 impl FrameParser {
     /// An empty parser.
     pub const fn new() -> Self {
-        FrameParser { buf: [0; MAX_FRAME], len: 0, stats: LinkStats { frames: 0, bad_crc: 0, unknown_message: 0, malformed: 0, unsupported_flags: 0, skipped_bytes: 0 } }
+        FrameParser {
+            buf: [0; MAX_FRAME],
+            len: 0,
+            stats: LinkStats {
+                frames: 0,
+                bad_crc: 0,
+                unknown_message: 0,
+                malformed: 0,
+                unsupported_flags: 0,
+                skipped_bytes: 0,
+            },
+        }
     }
 
     /// What the parser has seen so far.
@@ -188,8 +199,11 @@ impl FrameParser {
                 LinkError::BadCrc
             });
         }
-        let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
-        MavMessage::parse(MavlinkVersion::V2, id, raw.payload()).map(|m| (header, m)).map_err(|_| LinkError::Malformed(id))
+        let header =
+            MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
+        MavMessage::parse(MavlinkVersion::V2, id, raw.payload())
+            .map(|m| (header, m))
+            .map_err(|_| LinkError::Malformed(id))
     }
 }
 
@@ -211,7 +225,8 @@ impl Endpoint {
 
     /// Encode `msg` as a MAVLink 2 frame into `out`; returns the frame length.
     pub fn encode(&mut self, msg: &MavMessage, out: &mut [u8]) -> Result<usize, LinkError> {
-        let header = MavHeader { system_id: self.system_id as u32, component_id: self.component_id, sequence: self.sequence };
+        let header =
+            MavHeader { system_id: self.system_id as u32, component_id: self.component_id, sequence: self.sequence };
         let n = encode(header, msg, out)?;
         self.sequence = self.sequence.wrapping_add(1);
         Ok(n)

@@ -35,6 +35,59 @@ enum Command {
     },
     /// Real-time factor of lockstep stepping with the camera rig and the expert's depth.
     Bench(BenchArgs),
+    /// Be the autopilot + camera over MAVLink/UDP for one flight (the firmware flies it).
+    Serve(ServeArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Room id: rc1:N, rc2:N or a spec file.
+    #[arg(long, default_value = "rc1:0")]
+    room: String,
+    /// Seed used to resolve a spec file.
+    #[arg(long, default_value_t = 0)]
+    room_seed: u64,
+    /// Start as X,Z (default: the test start 0,1.5).
+    #[arg(long)]
+    start: Option<String>,
+    /// API/offboard port to bind (the firmware sends here).
+    #[arg(long, default_value = "127.0.0.1:14540")]
+    api: std::net::SocketAddr,
+    /// Ground-station address to stream to (QGroundControl, MAVProxy, pymavlink listen on 14550).
+    #[arg(long, default_value = "127.0.0.1:14550")]
+    gcs: std::net::SocketAddr,
+    /// Do not stream to a ground station.
+    #[arg(long)]
+    no_gcs: bool,
+    /// lockstep (deterministic, the default) or realtime.
+    #[arg(long, default_value = "lockstep")]
+    clock: String,
+    /// Lockstep: longest wait for the firmware's answer to a frame (ms).
+    #[arg(long, default_value_t = 2000)]
+    lockstep_timeout_ms: u64,
+    /// Real time: added one-way latency (ms).
+    #[arg(long, default_value_t = 0)]
+    latency_ms: u64,
+    /// Real time: probability of dropping each datagram, 0..1.
+    #[arg(long, default_value_t = 0.0)]
+    loss: f32,
+    /// Real time: seed of the loss process.
+    #[arg(long, default_value_t = 0)]
+    fault_seed: u64,
+    /// Offboard-loss failsafe timeout (ms), as PX4's COM_OF_LOSS_T.
+    #[arg(long, default_value_t = 1000)]
+    setpoint_timeout_ms: u64,
+    /// Keep serving this long after the flight ended (s).
+    #[arg(long, default_value_t = 2.0)]
+    linger_s: f32,
+    /// Stop after this much wall time in any case (s).
+    #[arg(long)]
+    max_wall_s: Option<f32>,
+    /// Write the flight as CSV here.
+    #[arg(long)]
+    log: Option<PathBuf>,
+    #[command(flatten)]
+    camera: CameraArgs,
 }
 
 #[derive(Args)]
@@ -204,6 +257,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench(a) => bench(a),
+        Command::Serve(a) => serve(a),
     }
 }
 
@@ -330,6 +384,69 @@ fn render(a: RenderArgs) -> Result<()> {
             .with_context(|| format!("writing {}", dp.display()))?;
         println!("wrote {} ({}x{} depth, range {})", dp.display(), d.width, d.height, d.range);
     }
+    Ok(())
+}
+
+fn serve(a: ServeArgs) -> Result<()> {
+    use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+    use std::time::Duration;
+    let room = resolve_room(&a.room, a.room_seed)?;
+    let start = match &a.start {
+        Some(s) => {
+            let [x, z] = parse_floats::<2>(s, "--start")?;
+            Start { x, z, yaw_offset: 0.0 }
+        }
+        None => Start::TEST,
+    };
+    if !(0.0..=1.0).contains(&a.loss) {
+        bail!("--loss {} must lie in [0, 1]", a.loss);
+    }
+    let clock = match a.clock.as_str() {
+        "lockstep" => ClockMode::Lockstep { timeout: Duration::from_millis(a.lockstep_timeout_ms) },
+        "realtime" => {
+            ClockMode::RealTime { latency: Duration::from_millis(a.latency_ms), loss: a.loss, seed: a.fault_seed }
+        }
+        other => bail!("--clock `{other}`: expected lockstep or realtime"),
+    };
+    let sim = Sim::new(SimConfig { camera: Some(a.camera.config()?), ..SimConfig::default() })?;
+    let config = ServeConfig {
+        api: a.api,
+        gcs: if a.no_gcs { None } else { Some(a.gcs) },
+        clock,
+        setpoint_timeout: Duration::from_millis(a.setpoint_timeout_ms),
+        linger_after_end: Some(Duration::from_secs_f32(a.linger_s.max(0.0))),
+        max_wall: a.max_wall_s.map(|s| Duration::from_secs_f32(s.max(0.0))),
+    };
+    let mut server = Server::bind(sim, config)?;
+    eprintln!(
+        "crossroom-sitl: autopilot 1/1 + camera 1/100 on {} ({}), room {}, ground station {}",
+        server.api_addr()?,
+        a.clock,
+        room.name,
+        if a.no_gcs { "off".to_string() } else { a.gcs.to_string() }
+    );
+    let out = server.run(room, start, 0)?;
+    let t = &out.trajectory;
+    if let Some(path) = &a.log {
+        let tmp = path.with_extension("csv.tmp");
+        std::fs::write(&tmp, t.to_csv()).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let s = out.stats;
+    println!(
+        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {}",
+        t.room,
+        format!("{:?}", t.outcome()).to_lowercase(),
+        t.max_y(),
+        t.rows.len(),
+        t.digest(),
+        s.frames_sent,
+        s.setpoints,
+        s.setpoints_refused,
+        s.lockstep_timeouts,
+        s.failsafes,
+        s.injected_drops
+    );
     Ok(())
 }
 

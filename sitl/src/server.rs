@@ -1,0 +1,783 @@
+//! The SITL as a MAVLink autopilot (system 1, component 1) with a camera (component 100),
+//! over UDP: an offboard/API port for the firmware and a ground-station stream.
+//!
+//! * **Telemetry**: HEARTBEAT (QUADROTOR, GENERIC; armed flag and PX4-style custom mode)
+//!   and SYS_STATUS once a second of wall time; ATTITUDE and LOCAL_POSITION_NED every camera
+//!   frame, stamped with the simulation time (`time_boot_ms`). World → NED only here:
+//!   north = +y, east = +x, down = −z, NED yaw = π/2 − yaw.
+//! * **Commands** (COMMAND_LONG → COMMAND_ACK): arm/disarm (400), set mode (176: OFFBOARD is
+//!   param1 = 1, param2 = 6, and needs a setpoint in the last second, as PX4; HOLD is
+//!   param2 = 4, param3 = 3), takeoff (22: the vehicle spawns hovering at the start height,
+//!   the paper's flights begin after take-off, so it completes at once), land (21: ends the
+//!   flight), set message interval (511, acknowledged). Others: UNSUPPORTED.
+//! * **Setpoints**: SET_POSITION_TARGET_LOCAL_NED with type_mask 1479 (velocity + yaw rate)
+//!   in BODY_NED (8) or LOCAL_NED (1); anything else is refused with a STATUSTEXT.
+//! * **Failsafe**: in OFFBOARD, setpoints older than `setpoint_timeout` (1 s) switch to HOLD
+//!   (zero velocity) with a STATUSTEXT.
+//! * **Camera**: each frame as DATA_TRANSMISSION_HANDSHAKE then ENCAPSULATED_DATA chunks, to
+//!   the API peer only (see `crossroom_firmware::link::camera` for the format).
+//! * **Clocks**: lockstep (frame k+1 is simulated only once a setpoint stamped ≥ frame k's
+//!   time arrived, or after `lockstep_timeout` of wall time) or real time (one frame per
+//!   camera period of wall time) with injected latency and loss.
+
+use std::collections::VecDeque;
+use std::net::{SocketAddr, UdpSocket};
+use std::time::{Duration, Instant};
+
+use crossroom_firmware::link::camera as cam;
+use crossroom_firmware::link::frame::{Endpoint, FrameParser, MAX_FRAME};
+use crossroom_firmware::link::messages as fwmsg;
+use crossroom_firmware::mavlink::dialects::common::{
+    ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavCmd,
+    MavFrame, MavMessage, MavModeFlag, MavParamType, MavResult, MavSeverity, MavState, MavSysStatusSensor, MavType,
+    PARAM_VALUE_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, SYS_STATUS_DATA,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::room::{Room, Start};
+use crate::sim::{FlightStatus, Observation, Sim, SimError, Trajectory, TrajectoryRow};
+use crate::vehicle::{Control, Setpoint};
+
+/// `time_boot_ms` of frame 0: the flight starts one second after the autopilot booted, so
+/// setpoints a pilot sends before its first frame (stamped 0) never answer a frame.
+pub const BOOT_OFFSET_MS: u32 = 1000;
+
+/// Largest UDP datagram the camera stream sends: five ENCAPSULATED_DATA frames.
+pub const DATAGRAM_BUDGET: usize = 1400;
+
+/// PX4 custom_mode for AUTO.LOITER (hold): main mode 4, sub mode 3.
+pub const PX4_HOLD_CUSTOM_MODE: u32 = (4 << 16) | (3 << 24);
+
+/// How simulated time advances.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ClockMode {
+    /// Deterministic: wait for the firmware's answer to each frame (or the timeout).
+    Lockstep {
+        /// Longest wall-time wait for an answer before stepping anyway.
+        timeout: Duration,
+    },
+    /// Wall clock, with fault injection on every datagram in both directions.
+    RealTime {
+        /// Added one-way latency.
+        latency: Duration,
+        /// Probability of dropping a datagram.
+        loss: f32,
+        /// Seed of the loss process.
+        seed: u64,
+    },
+}
+
+/// Server settings.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// Address the API/offboard port binds (the firmware sends here).
+    pub api: SocketAddr,
+    /// Where the ground-station stream goes (QGroundControl listens on 14550).
+    pub gcs: Option<SocketAddr>,
+    /// Clock mode.
+    pub clock: ClockMode,
+    /// Offboard-loss failsafe timeout.
+    pub setpoint_timeout: Duration,
+    /// Stop serving once the flight has ended and this long has passed.
+    pub linger_after_end: Option<Duration>,
+    /// Stop serving after this much wall time in any case.
+    pub max_wall: Option<Duration>,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        ServeConfig {
+            api: SocketAddr::from(([127, 0, 0, 1], 14540)),
+            gcs: Some(SocketAddr::from(([127, 0, 0, 1], 14550))),
+            clock: ClockMode::Lockstep { timeout: Duration::from_secs(2) },
+            setpoint_timeout: Duration::from_secs(1),
+            linger_after_end: Some(Duration::from_secs(2)),
+            max_wall: None,
+        }
+    }
+}
+
+/// Server errors.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// Socket trouble.
+    #[error("UDP {what}: {source}")]
+    Io {
+        /// What was being done.
+        what: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The simulator failed.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// A camera is required to serve frames.
+    #[error("the SITL server needs a camera: set SimConfig::camera")]
+    NoCamera,
+}
+
+fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> ServeError {
+    let what = what.into();
+    move |source| ServeError::Io { what, source }
+}
+
+/// Counters reported at the end of a session.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ServeStats {
+    /// Camera frames sent.
+    pub frames_sent: u64,
+    /// Setpoints accepted.
+    pub setpoints: u64,
+    /// Setpoints refused (bad frame or mask).
+    pub setpoints_refused: u64,
+    /// Lockstep waits that timed out.
+    pub lockstep_timeouts: u64,
+    /// Times the offboard-loss failsafe triggered.
+    pub failsafes: u64,
+    /// Datagrams dropped by fault injection.
+    pub injected_drops: u64,
+}
+
+/// What a session produced.
+#[derive(Debug, Clone)]
+pub struct ServeOutcome {
+    /// The flight.
+    pub trajectory: Trajectory,
+    /// Counters.
+    pub stats: ServeStats,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    Hold,
+    Offboard,
+}
+
+struct Delayed {
+    due: Instant,
+    bytes: Vec<u8>,
+    to: SocketAddr,
+    gcs: bool,
+}
+
+/// The autopilot + camera endpoint.
+pub struct Server {
+    config: ServeConfig,
+    sim: Sim,
+    api: UdpSocket,
+    gcs: UdpSocket,
+    api_peer: Option<SocketAddr>,
+    autopilot: Endpoint,
+    camera: Endpoint,
+    parser: FrameParser,
+    armed: bool,
+    mode: Mode,
+    last_setpoint: Option<(Instant, u32, Setpoint)>,
+    rng: ChaCha8Rng,
+    outbox: VecDeque<Delayed>,
+    stats: ServeStats,
+    params: Vec<(&'static str, f32)>,
+    /// Status and yaw of the latest observation.
+    status: FlightStatus,
+    yaw: f32,
+    /// LAND ended the flight.
+    landed: bool,
+}
+
+/// `time_boot_ms` of an observation.
+pub fn stamp(obs: &Observation) -> u32 {
+    BOOT_OFFSET_MS + (obs.time * 1000.0).round() as u32
+}
+
+impl Server {
+    /// Bind the sockets. `sim` must have a camera.
+    pub fn bind(sim: Sim, config: ServeConfig) -> Result<Self, ServeError> {
+        let cam = sim.config().camera.ok_or(ServeError::NoCamera)?;
+        let api = UdpSocket::bind(config.api).map_err(io(format!("binding API port {}", config.api)))?;
+        api.set_read_timeout(Some(Duration::from_millis(1))).map_err(io("socket option"))?;
+        let gcs = UdpSocket::bind(if config.api.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" })
+            .map_err(io("binding the ground-station socket"))?;
+        gcs.set_nonblocking(true).map_err(io("socket option"))?;
+        let seed = match config.clock {
+            ClockMode::RealTime { seed, .. } => seed,
+            ClockMode::Lockstep { .. } => 0,
+        };
+        let sc = sim.config();
+        let params = vec![
+            ("SIM_PHYS_HZ", sc.physics_hz as f32),
+            ("SIM_CAM_HZ", sc.camera_hz as f32),
+            ("SIM_CAM_W", cam.width as f32),
+            ("SIM_CAM_H", cam.height as f32),
+            ("SIM_CAM_HFOV", cam.hfov_deg),
+            ("MPC_XY_VEL_MAX", sc.vehicle.max_speed),
+            ("MPC_Z_VEL_MAX", sc.vehicle.max_vertical_speed),
+            ("MPC_YAWRAUTO_MAX", sc.vehicle.max_yaw_rate.to_degrees()),
+            ("COM_OF_LOSS_T", config.setpoint_timeout.as_secs_f32()),
+            ("SIM_TIME_LIMIT", sc.time_limit_s),
+        ];
+        Ok(Server {
+            config,
+            sim,
+            api,
+            gcs,
+            api_peer: None,
+            autopilot: Endpoint::new(fwmsg::AUTOPILOT_SYSTEM, fwmsg::AUTOPILOT_COMPONENT),
+            camera: Endpoint::new(fwmsg::AUTOPILOT_SYSTEM, fwmsg::CAMERA_COMPONENT),
+            parser: FrameParser::new(),
+            armed: false,
+            mode: Mode::Hold,
+            last_setpoint: None,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            outbox: VecDeque::new(),
+            stats: ServeStats::default(),
+            params,
+            status: FlightStatus::Flying,
+            yaw: 0.0,
+            landed: false,
+        })
+    }
+
+    /// The address the API port is bound to.
+    pub fn api_addr(&self) -> Result<SocketAddr, ServeError> {
+        self.api.local_addr().map_err(io("local address"))
+    }
+
+    /// Fly one flight in `room` from `start` (expert noise seed `seed` only matters for the
+    /// expert annotation): serve until it ends (plus the linger time) or `max_wall`.
+    pub fn run(&mut self, room: Room, start: Start, seed: u64) -> Result<ServeOutcome, ServeError> {
+        let name = room.name.clone();
+        let mut obs = self.sim.reset(room, start, seed)?;
+        self.status = obs.status;
+        self.yaw = obs.pose.yaw;
+        self.landed = false;
+        self.armed = false;
+        self.mode = Mode::Hold;
+        self.last_setpoint = None;
+        let t0 = Instant::now();
+        let mut rows = Vec::new();
+        let mut last_heartbeat: Option<Instant> = None;
+        let mut ended_at: Option<Instant> = None;
+        let frame_period = Duration::from_secs_f64(1.0 / self.sim.config().camera_hz as f64);
+        let mut next_frame = Instant::now();
+        let mut frame_sent_for: Option<u64> = None;
+        let mut wait_started = Instant::now();
+        let mut answered_since = 0u32; // frames without an answer (lockstep)
+        loop {
+            let now = Instant::now();
+            if self.config.max_wall.is_some_and(|m| now - t0 > m) {
+                break;
+            }
+            if let (Some(e), Some(l)) = (ended_at, self.config.linger_after_end)
+                && now - e > l
+            {
+                break;
+            }
+            if last_heartbeat.is_none_or(|t| now - t >= Duration::from_secs(1)) {
+                self.send_heartbeat(obs.status)?;
+                if !(self.armed && self.mode == Mode::Offboard) {
+                    // Idle: position and attitude at 1 Hz so a ground station sees the vehicle.
+                    self.send_telemetry(&obs)?;
+                }
+                last_heartbeat = Some(now);
+            }
+            self.poll_incoming()?;
+            self.flush_outbox(false)?;
+            if obs.status.is_over() || self.landed {
+                ended_at.get_or_insert(now);
+                std::thread::sleep(Duration::from_millis(2));
+                continue;
+            }
+            let flying = self.armed && self.mode == Mode::Offboard;
+            let frame_time_ms = stamp(&obs);
+            match self.config.clock {
+                ClockMode::Lockstep { timeout } => {
+                    if !flying {
+                        // The world waits while the vehicle is not flying offboard.
+                        frame_sent_for = None;
+                        std::thread::sleep(Duration::from_millis(1));
+                        continue;
+                    }
+                    if frame_sent_for != Some(obs.frame) {
+                        self.send_frame(&obs)?;
+                        frame_sent_for = Some(obs.frame);
+                        wait_started = Instant::now();
+                    }
+                    // The answer: a setpoint stamped with this frame's time, received after
+                    // the frame went out.
+                    let answer = self.last_setpoint.filter(|(at, t, _)| *t == frame_time_ms && *at >= wait_started);
+                    let timed_out = Instant::now() - wait_started > timeout;
+                    if answer.is_none() && !timed_out {
+                        continue;
+                    }
+                    if answer.is_none() {
+                        self.stats.lockstep_timeouts += 1;
+                        answered_since += 1;
+                    } else {
+                        answered_since = 0;
+                    }
+                    // Sim-time failsafe: no answer for setpoint_timeout of simulated time.
+                    let limit = (self.config.setpoint_timeout.as_secs_f64() / frame_period.as_secs_f64()).ceil() as u32;
+                    let sp = if answered_since >= limit.max(1) {
+                        self.failsafe("lockstep: no setpoint answers")?;
+                        Setpoint::default()
+                    } else {
+                        self.last_setpoint.map(|(_, _, s)| s).unwrap_or_default()
+                    };
+                    obs = self.advance(&mut rows, obs, sp)?;
+                }
+                ClockMode::RealTime { .. } => {
+                    if Instant::now() < next_frame {
+                        continue;
+                    }
+                    next_frame += frame_period;
+                    if flying {
+                        let fresh = self
+                            .last_setpoint
+                            .filter(|(at, _, _)| Instant::now() - *at <= self.config.setpoint_timeout);
+                        let sp = match fresh {
+                            Some((_, _, s)) => s,
+                            None => {
+                                self.failsafe("offboard setpoints lost")?;
+                                Setpoint::default()
+                            }
+                        };
+                        obs = self.advance(&mut rows, obs, sp)?;
+                    }
+                    self.send_frame(&obs)?;
+                }
+            }
+        }
+        self.flush_outbox(true)?;
+        if rows.last().is_none_or(|r: &TrajectoryRow| r.frame != obs.frame) {
+            rows.push(TrajectoryRow {
+                frame: obs.frame,
+                time: obs.time,
+                pose: obs.pose,
+                control: Control::default(),
+                status: obs.status,
+            });
+        }
+        Ok(ServeOutcome { trajectory: Trajectory { room: name, start, seed, rows }, stats: self.stats })
+    }
+
+    fn advance(
+        &mut self,
+        rows: &mut Vec<TrajectoryRow>,
+        obs: Observation,
+        sp: Setpoint,
+    ) -> Result<Observation, ServeError> {
+        let v = self.sim.config().vehicle;
+        let control = Control {
+            vx: sp.forward / v.max_speed,
+            vy: sp.left / v.max_speed,
+            vz: sp.up / v.max_vertical_speed,
+            yaw_rate: sp.yaw_rate / v.max_yaw_rate,
+            ..Control::default()
+        };
+        rows.push(TrajectoryRow { frame: obs.frame, time: obs.time, pose: obs.pose, control, status: obs.status });
+        let next = self.sim.step_setpoint(sp)?;
+        self.status = next.status;
+        self.yaw = next.pose.yaw;
+        if let FlightStatus::Crashed(s) = next.status {
+            self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, &format!("crash: hit {s:?}"))?;
+            self.armed = false;
+        } else if next.status == FlightStatus::Crossed {
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, "goal reached: room crossed")?;
+        } else if next.status == FlightStatus::TimedOut {
+            self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "time limit reached")?;
+        }
+        Ok(next)
+    }
+
+    fn failsafe(&mut self, why: &str) -> Result<(), ServeError> {
+        if self.mode == Mode::Offboard {
+            self.mode = Mode::Hold;
+            self.stats.failsafes += 1;
+            self.statustext(MavSeverity::MAV_SEVERITY_WARNING, &format!("failsafe: {why}; holding"))?;
+        }
+        Ok(())
+    }
+
+    // ---- outgoing ----
+
+    fn send(&mut self, from_camera: bool, msg: &MavMessage, to_gcs: bool, to_api: bool) -> Result<(), ServeError> {
+        let mut buf = [0u8; MAX_FRAME];
+        let ep = if from_camera { &mut self.camera } else { &mut self.autopilot };
+        // Our buffers always fit a frame: encoding cannot fail here.
+        let n = ep.encode(msg, &mut buf).unwrap_or(0);
+        let bytes = &buf[..n];
+        if to_api && let Some(peer) = self.api_peer {
+            self.emit(bytes, peer, false)?;
+        }
+        if to_gcs && let Some(g) = self.config.gcs {
+            self.emit(bytes, g, true)?;
+        }
+        Ok(())
+    }
+
+    fn emit_api(&mut self, bytes: &[u8]) -> Result<(), ServeError> {
+        match self.api_peer {
+            Some(peer) if !bytes.is_empty() => self.emit(bytes, peer, false),
+            _ => Ok(()),
+        }
+    }
+
+    fn emit(&mut self, bytes: &[u8], to: SocketAddr, gcs: bool) -> Result<(), ServeError> {
+        if let ClockMode::RealTime { latency, loss, .. } = self.config.clock {
+            if loss > 0.0 && self.rng.random::<f32>() < loss {
+                self.stats.injected_drops += 1;
+                return Ok(());
+            }
+            if !latency.is_zero() {
+                self.outbox.push_back(Delayed { due: Instant::now() + latency, bytes: bytes.to_vec(), to, gcs });
+                return Ok(());
+            }
+        }
+        self.raw_send(bytes, to, gcs)
+    }
+
+    fn raw_send(&self, bytes: &[u8], to: SocketAddr, gcs: bool) -> Result<(), ServeError> {
+        let sock = if gcs { &self.gcs } else { &self.api };
+        match sock.send_to(bytes, to) {
+            Ok(_) => Ok(()),
+            // No ground station listening, or a full buffer: telemetry is best effort.
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::ConnectionRefused
+                        | std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                Ok(())
+            }
+            Err(e) => Err(ServeError::Io { what: format!("sending to {to}"), source: e }),
+        }
+    }
+
+    fn flush_outbox(&mut self, all: bool) -> Result<(), ServeError> {
+        let now = Instant::now();
+        while self.outbox.front().is_some_and(|d| all || d.due <= now) {
+            if let Some(d) = self.outbox.pop_front() {
+                self.raw_send(&d.bytes, d.to, d.gcs)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn statustext(&mut self, severity: MavSeverity, text: &str) -> Result<(), ServeError> {
+        self.send(false, &fwmsg::statustext(severity, text), true, true)
+    }
+
+    fn send_heartbeat(&mut self, status: FlightStatus) -> Result<(), ServeError> {
+        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+        if self.armed {
+            base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        if self.mode == Mode::Offboard {
+            base |= MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED;
+        }
+        let system_status = match status {
+            FlightStatus::Crashed(_) => MavState::MAV_STATE_EMERGENCY,
+            _ if self.armed => MavState::MAV_STATE_ACTIVE,
+            _ => MavState::MAV_STATE_STANDBY,
+        };
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: if self.mode == Mode::Offboard {
+                fwmsg::PX4_OFFBOARD_CUSTOM_MODE
+            } else {
+                PX4_HOLD_CUSTOM_MODE
+            },
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
+            base_mode: base,
+            system_status,
+            mavlink_version: 3,
+        });
+        self.send(false, &hb, true, true)?;
+        let sensors = MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_GYRO
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_VISION_POSITION;
+        let ss = MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+            onboard_control_sensors_present: sensors,
+            onboard_control_sensors_enabled: sensors,
+            onboard_control_sensors_health: sensors,
+            load: 0,
+            voltage_battery: 12_600,
+            current_battery: -1,
+            drop_rate_comm: 0,
+            errors_comm: self.parser.stats().bad_crc.min(u16::MAX as u32) as u16,
+            errors_count1: 0,
+            errors_count2: 0,
+            errors_count3: 0,
+            errors_count4: 0,
+            battery_remaining: -1,
+            ..Default::default()
+        });
+        self.send(false, &ss, true, true)
+    }
+
+    fn send_frame(&mut self, obs: &Observation) -> Result<(), ServeError> {
+        self.send_telemetry(obs)?;
+        if let Some(img) = obs.rgb.first() {
+            let (w, h) = (img.width as u16, img.height as u16);
+            let hs = cam::handshake(w, h);
+            self.send(true, &MavMessage::DATA_TRANSMISSION_HANDSHAKE(hs.clone()), false, true)?;
+            // Several chunks per datagram (under a 1500-byte MTU): a burst of hundreds of
+            // small datagrams overflows the receiver's socket buffer.
+            let mut batch = Vec::with_capacity(DATAGRAM_BUDGET);
+            let mut buf = [0u8; MAX_FRAME];
+            for i in 0..hs.packets {
+                let n =
+                    self.camera.encode(&MavMessage::ENCAPSULATED_DATA(cam::chunk(&img.data, i)), &mut buf).unwrap_or(0);
+                if batch.len() + n > DATAGRAM_BUDGET {
+                    self.emit_api(&batch)?;
+                    batch.clear();
+                }
+                batch.extend_from_slice(&buf[..n]);
+            }
+            self.emit_api(&batch)?;
+            self.stats.frames_sent += 1;
+        }
+        Ok(())
+    }
+
+    fn send_telemetry(&mut self, obs: &Observation) -> Result<(), ServeError> {
+        let t = stamp(obs);
+        let p = obs.pose;
+        let ned_yaw = wrap(std::f32::consts::FRAC_PI_2 - p.yaw);
+        let lp = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms: t,
+            x: p.position[1],
+            y: p.position[0],
+            z: -p.position[2],
+            vx: p.velocity[1],
+            vy: p.velocity[0],
+            vz: -p.velocity[2],
+        });
+        // Body rates FLU → FRD: roll rate keeps its sign, pitch and yaw rates flip.
+        let att = MavMessage::ATTITUDE(ATTITUDE_DATA {
+            time_boot_ms: t,
+            roll: p.roll,
+            pitch: p.pitch,
+            yaw: ned_yaw,
+            rollspeed: p.body_rates[0],
+            pitchspeed: -p.body_rates[1],
+            yawspeed: -p.body_rates[2],
+        });
+        self.send(false, &lp, true, true)?;
+        self.send(false, &att, true, true)
+    }
+
+    // ---- incoming ----
+
+    fn poll_incoming(&mut self) -> Result<(), ServeError> {
+        let mut buf = [0u8; 2048];
+        let mut msgs = Vec::new();
+        for gcs in [false, true] {
+            loop {
+                let sock = if gcs { &self.gcs } else { &self.api };
+                let r = sock.recv_from(&mut buf);
+                let (n, from) = match r {
+                    Ok(x) => x,
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            std::io::ErrorKind::WouldBlock
+                                | std::io::ErrorKind::TimedOut
+                                | std::io::ErrorKind::ConnectionRefused
+                        ) =>
+                    {
+                        break;
+                    }
+                    Err(e) => return Err(ServeError::Io { what: "receiving".into(), source: e }),
+                };
+                if let ClockMode::RealTime { loss, .. } = self.config.clock
+                    && loss > 0.0
+                    && self.rng.random::<f32>() < loss
+                {
+                    self.stats.injected_drops += 1;
+                    continue;
+                }
+                if !gcs {
+                    self.api_peer = Some(from);
+                }
+                self.parser.feed(&buf[..n], |r| {
+                    if let Ok((_, m)) = r {
+                        msgs.push(m);
+                    }
+                });
+            }
+        }
+        for m in msgs {
+            self.handle(m)?;
+        }
+        Ok(())
+    }
+
+    fn handle(&mut self, m: MavMessage) -> Result<(), ServeError> {
+        match m {
+            MavMessage::COMMAND_LONG(c) => {
+                if matches!(c.target_system, 0 | 1) && matches!(c.target_component, 0 | 1) {
+                    let result = self.command(&c)?;
+                    let ack =
+                        MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result, ..Default::default() });
+                    self.send(false, &ack, true, true)?;
+                }
+            }
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.setpoint(&sp)?,
+            MavMessage::PARAM_REQUEST_LIST(_) => {
+                for i in 0..self.params.len() {
+                    self.send_param(i)?;
+                }
+            }
+            MavMessage::PARAM_REQUEST_READ(r) => {
+                let idx = if r.param_index >= 0 {
+                    Some(r.param_index as usize).filter(|&i| i < self.params.len())
+                } else {
+                    let id = r.param_id.to_str().unwrap_or("");
+                    self.params.iter().position(|(n, _)| *n == id)
+                };
+                if let Some(i) = idx {
+                    self.send_param(i)?;
+                }
+            }
+            MavMessage::PARAM_SET(p) => {
+                let id = p.param_id.to_str().unwrap_or("").to_string();
+                if let Some(i) = self.params.iter().position(|(n, _)| *n == id) {
+                    self.statustext(MavSeverity::MAV_SEVERITY_WARNING, &format!("{id} is read-only in the SITL"))?;
+                    self.send_param(i)?;
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn send_param(&mut self, i: usize) -> Result<(), ServeError> {
+        let (name, value) = self.params[i];
+        let pv = MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+            param_value: value,
+            param_count: self.params.len() as u16,
+            param_index: i as u16,
+            param_id: name.into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        });
+        self.send(false, &pv, true, true)
+    }
+
+    fn command(&mut self, c: &COMMAND_LONG_DATA) -> Result<MavResult, ServeError> {
+        Ok(match c.command {
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                if c.param1 == 1.0 {
+                    if self.sim_status().is_over() {
+                        self.statustext(MavSeverity::MAV_SEVERITY_ERROR, "arming denied: flight is over")?;
+                        MavResult::MAV_RESULT_DENIED
+                    } else {
+                        if !self.armed {
+                            self.statustext(MavSeverity::MAV_SEVERITY_INFO, "armed")?;
+                        }
+                        self.armed = true;
+                        MavResult::MAV_RESULT_ACCEPTED
+                    }
+                } else {
+                    if self.armed {
+                        self.statustext(MavSeverity::MAV_SEVERITY_INFO, "disarmed")?;
+                    }
+                    self.armed = false;
+                    self.mode = Mode::Hold;
+                    MavResult::MAV_RESULT_ACCEPTED
+                }
+            }
+            MavCmd::MAV_CMD_DO_SET_MODE => {
+                let main = c.param2 as u32;
+                if c.param1 as u32 & 1 == 0 {
+                    MavResult::MAV_RESULT_UNSUPPORTED
+                } else if main == 6 {
+                    let recent =
+                        self.last_setpoint.is_some_and(|(at, _, _)| Instant::now() - at <= Duration::from_secs(1));
+                    if recent {
+                        if self.mode != Mode::Offboard {
+                            self.statustext(MavSeverity::MAV_SEVERITY_INFO, "mode: offboard")?;
+                        }
+                        self.mode = Mode::Offboard;
+                        MavResult::MAV_RESULT_ACCEPTED
+                    } else {
+                        self.statustext(
+                            MavSeverity::MAV_SEVERITY_WARNING,
+                            "offboard rejected: stream setpoints first",
+                        )?;
+                        MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+                    }
+                } else if main == 4 {
+                    self.mode = Mode::Hold;
+                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, "mode: hold")?;
+                    MavResult::MAV_RESULT_ACCEPTED
+                } else {
+                    MavResult::MAV_RESULT_UNSUPPORTED
+                }
+            }
+            MavCmd::MAV_CMD_NAV_TAKEOFF => {
+                if self.armed {
+                    MavResult::MAV_RESULT_ACCEPTED
+                } else {
+                    MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+                }
+            }
+            MavCmd::MAV_CMD_NAV_LAND => {
+                self.armed = false;
+                self.mode = Mode::Hold;
+                self.statustext(MavSeverity::MAV_SEVERITY_INFO, "landing: flight ended")?;
+                self.landed = true;
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => MavResult::MAV_RESULT_ACCEPTED,
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        })
+    }
+
+    fn sim_status(&self) -> FlightStatus {
+        if self.landed { FlightStatus::TimedOut } else { self.status }
+    }
+
+    fn setpoint(&mut self, sp: &SET_POSITION_TARGET_LOCAL_NED_DATA) -> Result<(), ServeError> {
+        let mask = sp.type_mask.bits();
+        #[allow(deprecated)]
+        let frame_ok = matches!(sp.coordinate_frame, MavFrame::MAV_FRAME_BODY_NED | MavFrame::MAV_FRAME_LOCAL_NED);
+        let finite = [sp.vx, sp.vy, sp.vz, sp.yaw_rate].iter().all(|v| v.is_finite());
+        if mask != fwmsg::TYPE_MASK_VELOCITY_YAW_RATE || !frame_ok || !finite {
+            self.stats.setpoints_refused += 1;
+            if self.stats.setpoints_refused.is_power_of_two() {
+                self.statustext(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    &format!("setpoint refused: frame {:?} mask {mask}", sp.coordinate_frame as u8),
+                )?;
+            }
+            return Ok(());
+        }
+        // NED → FLU body: right → left, down → up, clockwise → counter-clockwise.
+        let (mut forward, mut left) = (sp.vx, -sp.vy);
+        #[allow(deprecated)]
+        if sp.coordinate_frame == MavFrame::MAV_FRAME_LOCAL_NED {
+            // World NED velocity (north = +y, east = +x) → body forward/left by the yaw.
+            let yaw = self.current_yaw();
+            let (vx_w, vy_w) = (sp.vy, sp.vx);
+            let (s, c) = yaw.sin_cos();
+            forward = c * vx_w + s * vy_w;
+            left = -s * vx_w + c * vy_w;
+        }
+        let v = Setpoint { forward, left, up: -sp.vz, yaw_rate: -sp.yaw_rate };
+        self.stats.setpoints += 1;
+        self.last_setpoint = Some((Instant::now(), sp.time_boot_ms, v));
+        Ok(())
+    }
+
+    fn current_yaw(&self) -> f32 {
+        self.yaw
+    }
+}
+
+fn wrap(a: f32) -> f32 {
+    (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
+}
