@@ -22,6 +22,8 @@
 
 use std::collections::VecDeque;
 use std::net::{SocketAddr, UdpSocket};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crossroom_firmware::link::camera as cam;
@@ -83,6 +85,8 @@ pub struct ServeConfig {
     pub linger_after_end: Option<Duration>,
     /// Stop serving after this much wall time in any case.
     pub max_wall: Option<Duration>,
+    /// Stop serving when this flag is set (from another thread).
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl Default for ServeConfig {
@@ -94,6 +98,7 @@ impl Default for ServeConfig {
             setpoint_timeout: Duration::from_secs(1),
             linger_after_end: Some(Duration::from_secs(2)),
             max_wall: None,
+            stop: None,
         }
     }
 }
@@ -137,6 +142,12 @@ pub struct ServeStats {
     pub failsafes: u64,
     /// Datagrams dropped by fault injection.
     pub injected_drops: u64,
+    /// Lockstep answers received.
+    pub answers: u64,
+    /// Sum of lockstep round trips, last chunk of a frame sent → its answer handled (µs).
+    pub answer_rtt_us_sum: u64,
+    /// Largest such round trip (µs).
+    pub answer_rtt_us_max: u64,
 }
 
 /// What a session produced.
@@ -195,7 +206,9 @@ impl Server {
     pub fn bind(sim: Sim, config: ServeConfig) -> Result<Self, ServeError> {
         let cam = sim.config().camera.ok_or(ServeError::NoCamera)?;
         let api = UdpSocket::bind(config.api).map_err(io(format!("binding API port {}", config.api)))?;
-        api.set_read_timeout(Some(Duration::from_millis(1))).map_err(io("socket option"))?;
+        // Non-blocking: socket read timeouts round up to a kernel tick (4–10 ms), which would
+        // cap lockstep at a few tens of frames per second; the loop sleeps 100 µs instead.
+        api.set_nonblocking(true).map_err(io("socket option"))?;
         let gcs = UdpSocket::bind(if config.api.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" })
             .map_err(io("binding the ground-station socket"))?;
         gcs.set_nonblocking(true).map_err(io("socket option"))?;
@@ -263,9 +276,12 @@ impl Server {
         let mut frame_sent_for: Option<u64> = None;
         let mut wait_started = Instant::now();
         let mut answered_since = 0u32; // frames without an answer (lockstep)
+        let mut started = false; // the flight clock starts at the first OFFBOARD
         loop {
             let now = Instant::now();
-            if self.config.max_wall.is_some_and(|m| now - t0 > m) {
+            if self.config.max_wall.is_some_and(|m| now - t0 > m)
+                || self.config.stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed))
+            {
                 break;
             }
             if let (Some(e), Some(l)) = (ended_at, self.config.linger_after_end)
@@ -281,7 +297,9 @@ impl Server {
                 }
                 last_heartbeat = Some(now);
             }
-            self.poll_incoming()?;
+            if self.poll_incoming()? == 0 {
+                std::thread::sleep(Duration::from_micros(100));
+            }
             self.flush_outbox(false)?;
             if obs.status.is_over() || self.landed {
                 ended_at.get_or_insert(now);
@@ -293,11 +311,17 @@ impl Server {
             match self.config.clock {
                 ClockMode::Lockstep { timeout } => {
                     if !flying {
-                        // The world waits while the vehicle is not flying offboard.
+                        if self.armed && started {
+                            // HOLD after the flight began (failsafe): the autopilot holds
+                            // position on its own; no answer to wait for.
+                            obs = self.advance(&mut rows, obs, Setpoint::default())?;
+                            continue;
+                        }
+                        // Not yet flying: the world waits (the clock starts at OFFBOARD).
                         frame_sent_for = None;
-                        std::thread::sleep(Duration::from_millis(1));
                         continue;
                     }
+                    started = true;
                     if frame_sent_for != Some(obs.frame) {
                         self.send_frame(&obs)?;
                         frame_sent_for = Some(obs.frame);
@@ -315,6 +339,10 @@ impl Server {
                         answered_since += 1;
                     } else {
                         answered_since = 0;
+                        let rtt = wait_started.elapsed().as_micros() as u64;
+                        self.stats.answers += 1;
+                        self.stats.answer_rtt_us_sum += rtt;
+                        self.stats.answer_rtt_us_max = self.stats.answer_rtt_us_max.max(rtt);
                     }
                     // Sim-time failsafe: no answer for setpoint_timeout of simulated time.
                     let limit = (self.config.setpoint_timeout.as_secs_f64() / frame_period.as_secs_f64()).ceil() as u32;
@@ -331,7 +359,10 @@ impl Server {
                         continue;
                     }
                     next_frame += frame_period;
-                    if flying {
+                    started |= flying;
+                    if !flying && self.armed && started {
+                        obs = self.advance(&mut rows, obs, Setpoint::default())?;
+                    } else if flying {
                         let fresh = self
                             .last_setpoint
                             .filter(|(at, _, _)| Instant::now() - *at <= self.config.setpoint_timeout);
@@ -513,7 +544,6 @@ impl Server {
             errors_count3: 0,
             errors_count4: 0,
             battery_remaining: -1,
-            ..Default::default()
         });
         self.send(false, &ss, true, true)
     }
@@ -572,8 +602,10 @@ impl Server {
 
     // ---- incoming ----
 
-    fn poll_incoming(&mut self) -> Result<(), ServeError> {
+    /// Read and handle every datagram waiting on both sockets; returns how many arrived.
+    fn poll_incoming(&mut self) -> Result<usize, ServeError> {
         let mut buf = [0u8; 2048];
+        let mut count = 0;
         let mut msgs = Vec::new();
         for gcs in [false, true] {
             loop {
@@ -600,6 +632,7 @@ impl Server {
                     self.stats.injected_drops += 1;
                     continue;
                 }
+                count += 1;
                 if !gcs {
                     self.api_peer = Some(from);
                 }
@@ -613,18 +646,15 @@ impl Server {
         for m in msgs {
             self.handle(m)?;
         }
-        Ok(())
+        Ok(count)
     }
 
     fn handle(&mut self, m: MavMessage) -> Result<(), ServeError> {
         match m {
-            MavMessage::COMMAND_LONG(c) => {
-                if matches!(c.target_system, 0 | 1) && matches!(c.target_component, 0 | 1) {
-                    let result = self.command(&c)?;
-                    let ack =
-                        MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result, ..Default::default() });
-                    self.send(false, &ack, true, true)?;
-                }
+            MavMessage::COMMAND_LONG(c) if matches!(c.target_system, 0 | 1) && matches!(c.target_component, 0 | 1) => {
+                let result = self.command(&c)?;
+                let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result });
+                self.send(false, &ack, true, true)?;
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.setpoint(&sp)?,
             MavMessage::PARAM_REQUEST_LIST(_) => {

@@ -70,6 +70,11 @@ pub struct PilotReport {
     pub bad_frames: u32,
     /// Whether the autopilot ended the flight (disarmed after flying, or said so).
     pub flight_ended: bool,
+    /// Sum over answered frames of the time from the frame's last chunk parsed to its
+    /// setpoint handed to the link (µs).
+    pub answer_us_sum: u64,
+    /// Largest such time (µs).
+    pub answer_us_max: u64,
 }
 
 /// Fly the SITL over `link` with [`scripted_control`]: wait for the autopilot's heartbeat,
@@ -158,6 +163,7 @@ pub fn fly_over_link(link: &mut dyn Link, max_frames: u64, max_wall: Duration) -
                     let _ = asm.on_handshake(&hs);
                 }
                 MavMessage::ENCAPSULATED_DATA(chunk) => {
+                    let t_chunk = Instant::now();
                     if let Ok(Some(frame)) = asm.on_chunk(&chunk) {
                         report.frames += 1;
                         if offboard {
@@ -167,6 +173,9 @@ pub fn fly_over_link(link: &mut dyn Link, max_frames: u64, max_wall: Duration) -
                             let v = BodyVelocity { forward: c.vx, right: -c.vy, down: -c.vz, yaw_rate: -c.yaw_rate };
                             send(link, &mut me, &messages::setpoint(stamp, v));
                             report.answers += 1;
+                            let us = t_chunk.elapsed().as_micros() as u64;
+                            report.answer_us_sum += us;
+                            report.answer_us_max = report.answer_us_max.max(us);
                         }
                     }
                 }

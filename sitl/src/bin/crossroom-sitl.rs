@@ -416,6 +416,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         setpoint_timeout: Duration::from_millis(a.setpoint_timeout_ms),
         linger_after_end: Some(Duration::from_secs_f32(a.linger_s.max(0.0))),
         max_wall: a.max_wall_s.map(|s| Duration::from_secs_f32(s.max(0.0))),
+        stop: None,
     };
     let mut server = Server::bind(sim, config)?;
     eprintln!(

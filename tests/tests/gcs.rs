@@ -1,0 +1,70 @@
+//! Interoperability with a real MAVLink peer: pymavlink, as a ground station on the GCS
+//! port, sees HEARTBEAT and LOCAL_POSITION_NED, reads parameters, arms, switches to
+//! OFFBOARD, streams velocity setpoints and sees the vehicle move forward, up and yaw; a bad
+//! setpoint is refused and the failsafe holds when the stream stops
+//! (`tests/python/gcs_interop.py`).
+//!
+//! Needs Python with pymavlink: `./run test` creates `.venv` from
+//! `tests/python/requirements.txt`; set CROSSROOM_PYTHON to use another interpreter.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use crossroom_sitl::camera::CameraConfig;
+use crossroom_sitl::room::{RoomSet, Start};
+use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+use crossroom_sitl::sim::{Sim, SimConfig};
+
+fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("CROSSROOM_PYTHON") {
+        return p.into();
+    }
+    let venv = workspace().join(".venv/bin/python");
+    assert!(venv.exists(), "no Python with pymavlink: run `./run test` (it creates .venv) or set CROSSROOM_PYTHON");
+    venv
+}
+
+fn free_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("free port")
+}
+
+#[test]
+fn pymavlink_ground_station_flies_the_sitl() {
+    let py = python();
+    let (api, gcs) = (free_port(), free_port());
+    let stop = Arc::new(AtomicBool::new(false));
+    let sim = Sim::new(SimConfig { camera: Some(CameraConfig::default()), ..SimConfig::default() }).expect("sim");
+    let config = ServeConfig {
+        api: ([127, 0, 0, 1], api).into(),
+        gcs: Some(([127, 0, 0, 1], gcs).into()),
+        clock: ClockMode::RealTime { latency: Duration::ZERO, loss: 0.0, seed: 0 },
+        max_wall: Some(Duration::from_secs(90)),
+        stop: Some(stop.clone()),
+        ..ServeConfig::default()
+    };
+    let mut server = Server::bind(sim, config).expect("bind");
+    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0));
+    let out = Command::new(py)
+        .arg(workspace().join("tests/python/gcs_interop.py"))
+        .arg(gcs.to_string())
+        .output()
+        .expect("run the pymavlink script");
+    stop.store(true, Ordering::Relaxed);
+    let served = handle.join().expect("server thread").expect("server ran");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "pymavlink checks failed:\n{stdout}\n{stderr}");
+    assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
+    assert!(
+        served.stats.setpoints > 50 && served.stats.setpoints_refused >= 1 && served.stats.failsafes == 1,
+        "{:?}",
+        served.stats
+    );
+}
