@@ -1,0 +1,106 @@
+//! Benchmark: int8 policy step latency against the float reference implementation of the
+//! same network, for lstm (2 × 100), fc (2 × 400) and fc5 (2 × 100) at D = 1280; the
+//! policy's RAM (size of `Policy`) and blob sizes. Run:
+//! `cargo bench -p crossroom-firmware --features std --bench policy`.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use crossroom_firmware::policy::blob::Arch;
+use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::{CONTROLS, Policy};
+
+fn w(n: usize, s: f32, seed: usize) -> Vec<f32> {
+    (0..n).map(|i| (((i + seed) * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect()
+}
+
+fn dense(i: usize, o: usize, relu: bool, seed: usize) -> FloatLayer {
+    FloatLayer::Dense(FloatDense {
+        inputs: i,
+        outputs: o,
+        w: w(i * o, 1.0 / (i as f32).sqrt(), seed),
+        b: w(o, 0.1, seed + 1),
+        relu,
+    })
+}
+
+fn lstm(i: usize, h: usize, seed: usize) -> FloatLayer {
+    FloatLayer::Lstm(FloatLstm {
+        inputs: i,
+        hidden: h,
+        wx: w(4 * h * i, 1.0 / (i as f32).sqrt(), seed),
+        wh: w(4 * h * h, 0.1, seed + 2),
+        b: w(4 * h, 0.1, seed + 3),
+    })
+}
+
+fn time(mut f: impl FnMut(), iters: u32) -> f64 {
+    for _ in 0..iters / 10 {
+        f();
+    }
+    let t = Instant::now();
+    for _ in 0..iters {
+        f();
+    }
+    t.elapsed().as_secs_f64() * 1e6 / iters as f64
+}
+
+fn main() {
+    let d = 1280;
+    let nets = [
+        (
+            "lstm 2x100",
+            FloatPolicy {
+                arch: Arch::Lstm,
+                input_dim: d,
+                layers: vec![lstm(d, 100, 1), lstm(100, 100, 2), dense(100, CONTROLS, false, 3)],
+            },
+        ),
+        (
+            "fc 2x400",
+            FloatPolicy {
+                arch: Arch::Fc,
+                input_dim: d,
+                layers: vec![dense(d, 400, true, 4), dense(400, 400, true, 5), dense(400, CONTROLS, false, 6)],
+            },
+        ),
+        (
+            "fc5 2x100",
+            FloatPolicy {
+                arch: Arch::Fc5,
+                input_dim: d,
+                layers: vec![dense(5 * d, 100, true, 7), dense(100, 100, true, 8), dense(100, CONTROLS, false, 9)],
+            },
+        ),
+    ];
+    let frames: Vec<Vec<f32>> = (0..16).map(|t| w(d, 2.0, t * 7).iter().map(|v| v.abs()).collect()).collect();
+    println!("policy bench, D = {d}, one thread, {}", std::env::consts::ARCH);
+    println!("  size_of::<Policy>() = {} bytes (activations, fc5 ring, LSTM state)", std::mem::size_of::<Policy>());
+    for (name, net) in nets {
+        let blob = net.quantize(std::slice::from_ref(&frames)).expect("quantize");
+        let mut p = Box::new(Policy::load(&blob, d).expect("load"));
+        let mut out = [0.0; CONTROLS];
+        let mut k = 0;
+        let q = time(
+            || {
+                p.step(black_box(&frames[k % 16]), &mut out).expect("step");
+                k += 1;
+            },
+            2000,
+        );
+        let mut st = net.new_state();
+        let mut k = 0;
+        let f = time(
+            || {
+                black_box(net.step(&mut st, black_box(&frames[k % 16])));
+                k += 1;
+            },
+            500,
+        );
+        println!(
+            "  {name:10} int8 {q:8.1} µs/step   float reference {f:8.1} µs/step   ({:.1}x)   blob {} bytes",
+            f / q,
+            blob.len()
+        );
+    }
+}

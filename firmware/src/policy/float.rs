@@ -1,0 +1,324 @@
+//! (feature `std`) The float reference of the control networks and the quantiser that turns
+//! one into an int8 blob from calibration frames. `crossroom quantize` reads an ONNX policy
+//! into a [`FloatPolicy`] and calls [`FloatPolicy::quantize`]; tests compare the int8
+//! [`super::Policy`] against [`FloatPolicy::step`].
+
+// Weights, scales and biases are parallel per-row arrays: index loops read clearest.
+#![allow(clippy::needless_range_loop)]
+
+use super::CONTROLS;
+use super::blob::{self, Arch, MAGIC, VERSION};
+use crate::quant::{GATE_FRAC, HIDDEN_SCALE, Multiplier, QParams};
+
+/// A dense layer, row-major weights `[outputs][inputs]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatDense {
+    /// Inputs.
+    pub inputs: usize,
+    /// Outputs.
+    pub outputs: usize,
+    /// Weights.
+    pub w: Vec<f32>,
+    /// Bias.
+    pub b: Vec<f32>,
+    /// ReLU after the layer.
+    pub relu: bool,
+}
+
+/// An LSTM layer; gate rows in ONNX order (input, output, forget, cell).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatLstm {
+    /// Inputs.
+    pub inputs: usize,
+    /// Hidden size.
+    pub hidden: usize,
+    /// Input weights `[4H][inputs]`.
+    pub wx: Vec<f32>,
+    /// Recurrent weights `[4H][H]`.
+    pub wh: Vec<f32>,
+    /// Bias `[4H]` (ONNX's Wb + Rb).
+    pub b: Vec<f32>,
+}
+
+/// A layer.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FloatLayer {
+    /// Dense.
+    Dense(FloatDense),
+    /// LSTM.
+    Lstm(FloatLstm),
+}
+
+/// A float control network.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatPolicy {
+    /// Architecture.
+    pub arch: Arch,
+    /// Features per frame.
+    pub input_dim: usize,
+    /// Layers; the last is dense with 6 outputs.
+    pub layers: Vec<FloatLayer>,
+}
+
+/// Recurrent and ring state of a float policy.
+#[derive(Debug, Clone, Default)]
+pub struct FloatState {
+    h: Vec<Vec<f32>>,
+    c: Vec<Vec<f32>>,
+    ring: Vec<Vec<f32>>,
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn dense(l: &FloatDense, x: &[f32]) -> Vec<f32> {
+    (0..l.outputs)
+        .map(|o| {
+            let v = l.w[o * l.inputs..(o + 1) * l.inputs].iter().zip(x).map(|(w, x)| w * x).sum::<f32>() + l.b[o];
+            if l.relu { v.max(0.0) } else { v }
+        })
+        .collect()
+}
+
+impl FloatPolicy {
+    /// Fresh state (zero LSTM state, empty ring).
+    pub fn new_state(&self) -> FloatState {
+        let mut s = FloatState::default();
+        for l in &self.layers {
+            if let FloatLayer::Lstm(l) = l {
+                s.h.push(vec![0.0; l.hidden]);
+                s.c.push(vec![0.0; l.hidden]);
+            }
+        }
+        s
+    }
+
+    /// One frame; `trace` sees every layer's output (for calibration).
+    pub fn step_traced(
+        &self,
+        state: &mut FloatState,
+        x: &[f32],
+        mut trace: impl FnMut(usize, &[f32]),
+    ) -> [f32; CONTROLS] {
+        let mut cur: Vec<f32> = match self.arch {
+            Arch::Fc5 => {
+                if state.ring.is_empty() {
+                    state.ring = vec![x.to_vec(); 5];
+                } else {
+                    state.ring.remove(0);
+                    state.ring.push(x.to_vec());
+                }
+                state.ring.concat()
+            }
+            _ => x.to_vec(),
+        };
+        let mut k = 0;
+        for (i, l) in self.layers.iter().enumerate() {
+            cur = match l {
+                FloatLayer::Dense(l) => dense(l, &cur),
+                FloatLayer::Lstm(l) => {
+                    let (h, c) = (&mut state.h[k], &mut state.c[k]);
+                    let n = l.hidden;
+                    let g: Vec<f32> = (0..4 * n)
+                        .map(|r| {
+                            let a: f32 =
+                                l.wx[r * l.inputs..(r + 1) * l.inputs].iter().zip(&cur).map(|(w, x)| w * x).sum();
+                            let b: f32 = l.wh[r * n..(r + 1) * n].iter().zip(h.iter()).map(|(w, x)| w * x).sum();
+                            a + b + l.b[r]
+                        })
+                        .collect();
+                    for u in 0..n {
+                        let (ig, og, fg, cg) =
+                            (sigmoid(g[u]), sigmoid(g[n + u]), sigmoid(g[2 * n + u]), g[3 * n + u].tanh());
+                        c[u] = fg * c[u] + ig * cg;
+                        h[u] = og * c[u].tanh();
+                    }
+                    k += 1;
+                    h.clone()
+                }
+            };
+            trace(i, &cur);
+        }
+        let mut out = [0.0; CONTROLS];
+        out.copy_from_slice(&cur[..CONTROLS]);
+        out
+    }
+
+    /// One frame.
+    pub fn step(&self, state: &mut FloatState, x: &[f32]) -> [f32; CONTROLS] {
+        self.step_traced(state, x, |_, _| {})
+    }
+
+    /// Check the structure: sizes chain and the output is 6 controls.
+    pub fn validate(&self) -> Result<(), String> {
+        let mut width = self.input_dim * if self.arch == Arch::Fc5 { 5 } else { 1 };
+        if self.layers.is_empty() {
+            return Err("policy has no layers".into());
+        }
+        for (i, l) in self.layers.iter().enumerate() {
+            let (inputs, outputs, ok) = match l {
+                FloatLayer::Dense(d) => {
+                    (d.inputs, d.outputs, d.w.len() == d.inputs * d.outputs && d.b.len() == d.outputs)
+                }
+                FloatLayer::Lstm(l) => (
+                    l.inputs,
+                    l.hidden,
+                    l.wx.len() == 4 * l.hidden * l.inputs
+                        && l.wh.len() == 4 * l.hidden * l.hidden
+                        && l.b.len() == 4 * l.hidden,
+                ),
+            };
+            if inputs != width || !ok {
+                return Err(format!("layer {i}: shape mismatch (expects {inputs} inputs, gets {width})"));
+            }
+            width = outputs;
+        }
+        if width != CONTROLS || !matches!(self.layers.last(), Some(FloatLayer::Dense(_))) {
+            return Err(format!("the last layer must be dense with {CONTROLS} outputs"));
+        }
+        Ok(())
+    }
+
+    /// Quantise to an int8 blob. `calibration` holds sequences of feature frames (each
+    /// sequence run from a fresh state), which set the activation ranges.
+    pub fn quantize(&self, calibration: &[Vec<Vec<f32>>]) -> Result<Vec<u8>, String> {
+        self.validate()?;
+        let n = self.layers.len();
+        let mut ranges = vec![(0.0f32, 0.0f32); n];
+        let mut input = (0.0f32, 0.0f32);
+        let mut frames = 0;
+        for seq in calibration {
+            let mut st = self.new_state();
+            for x in seq {
+                if x.len() != self.input_dim {
+                    return Err(format!(
+                        "calibration frame has {} features, the policy takes {}",
+                        x.len(),
+                        self.input_dim
+                    ));
+                }
+                for &v in x {
+                    input = (input.0.min(v), input.1.max(v));
+                }
+                self.step_traced(&mut st, x, |i, y| {
+                    for &v in y {
+                        ranges[i] = (ranges[i].0.min(v), ranges[i].1.max(v));
+                    }
+                });
+                frames += 1;
+            }
+        }
+        if frames == 0 {
+            return Err("no calibration frames".into());
+        }
+        let in_q = QParams::from_range(input.0, input.1);
+        let mut out = Vec::new();
+        out.extend_from_slice(&MAGIC);
+        out.extend_from_slice(&VERSION.to_le_bytes());
+        out.push(self.arch as u8);
+        out.push(0);
+        out.extend_from_slice(&(self.input_dim as u32).to_le_bytes());
+        out.extend_from_slice(&(if self.arch == Arch::Fc5 { 5u32 } else { 1 }).to_le_bytes());
+        out.extend_from_slice(&in_q.scale.to_le_bytes());
+        out.extend_from_slice(&in_q.zero_point.to_le_bytes());
+        out.extend_from_slice(&(n as u32).to_le_bytes());
+        let mut q = in_q;
+        for (i, l) in self.layers.iter().enumerate() {
+            let last = i + 1 == n;
+            match l {
+                FloatLayer::Dense(d) => {
+                    header(&mut out, 1, d.relu, last, d.inputs, d.outputs);
+                    let (wq, sw) = per_channel(&d.w, d.outputs, d.inputs);
+                    push_padded(&mut out, &wq);
+                    for o in 0..d.outputs {
+                        let b = round_i32(d.b[o] as f64 / (q.scale as f64 * sw[o]));
+                        push_i32(&mut out, b.saturating_sub(q.zero_point.saturating_mul(row_sum(&wq, o, d.inputs))));
+                    }
+                    if last {
+                        for o in 0..d.outputs {
+                            out.extend_from_slice(&((q.scale as f64 * sw[o]) as f32).to_le_bytes());
+                        }
+                    } else {
+                        let oq = QParams::from_range(ranges[i].0, ranges[i].1);
+                        let ms: Vec<Multiplier> = (0..d.outputs)
+                            .map(|o| mult(q.scale as f64 * sw[o] / oq.scale as f64, i))
+                            .collect::<Result<_, _>>()?;
+                        ms.iter().for_each(|m| push_i32(&mut out, m.mult));
+                        ms.iter().for_each(|m| push_i32(&mut out, m.shift));
+                        out.extend_from_slice(&oq.scale.to_le_bytes());
+                        push_i32(&mut out, oq.zero_point);
+                        q = oq;
+                    }
+                }
+                FloatLayer::Lstm(l) => {
+                    header(&mut out, 2, false, last, l.inputs, l.hidden);
+                    let g = 4 * l.hidden;
+                    let (wxq, sx) = per_channel(&l.wx, g, l.inputs);
+                    let (whq, sh) = per_channel(&l.wh, g, l.hidden);
+                    push_padded(&mut out, &wxq);
+                    push_padded(&mut out, &whq);
+                    for r in 0..g {
+                        let b = round_i32(l.b[r] as f64 / (q.scale as f64 * sx[r]));
+                        push_i32(&mut out, b.saturating_sub(q.zero_point.saturating_mul(row_sum(&wxq, r, l.inputs))));
+                    }
+                    let gate = (1u32 << GATE_FRAC) as f64;
+                    let mx: Vec<Multiplier> =
+                        (0..g).map(|r| mult(q.scale as f64 * sx[r] * gate, i)).collect::<Result<_, _>>()?;
+                    let mh: Vec<Multiplier> =
+                        (0..g).map(|r| mult(HIDDEN_SCALE as f64 * sh[r] * gate, i)).collect::<Result<_, _>>()?;
+                    mx.iter().for_each(|m| push_i32(&mut out, m.mult));
+                    mx.iter().for_each(|m| push_i32(&mut out, m.shift));
+                    mh.iter().for_each(|m| push_i32(&mut out, m.mult));
+                    mh.iter().for_each(|m| push_i32(&mut out, m.shift));
+                    q = QParams { scale: HIDDEN_SCALE, zero_point: 0 };
+                }
+            }
+        }
+        let crc = blob::crc32(&out);
+        out.extend_from_slice(&crc.to_le_bytes());
+        Ok(out)
+    }
+}
+
+fn mult(real: f64, layer: usize) -> Result<Multiplier, String> {
+    Multiplier::from_real(real).ok_or_else(|| format!("layer {layer}: requantisation scale {real} out of range"))
+}
+
+fn header(out: &mut Vec<u8>, kind: u8, relu: bool, float_out: bool, inputs: usize, outputs: usize) {
+    out.extend_from_slice(&[kind, relu as u8, float_out as u8, 0]);
+    out.extend_from_slice(&(inputs as u32).to_le_bytes());
+    out.extend_from_slice(&(outputs as u32).to_le_bytes());
+    out.extend_from_slice(&0u32.to_le_bytes());
+}
+
+fn push_i32(out: &mut Vec<u8>, v: i32) {
+    out.extend_from_slice(&v.to_le_bytes());
+}
+
+fn push_padded(out: &mut Vec<u8>, w: &[i8]) {
+    out.extend(w.iter().map(|&v| v as u8));
+    out.extend(std::iter::repeat_n(0u8, (4 - w.len() % 4) % 4));
+}
+
+fn row_sum(w: &[i8], row: usize, cols: usize) -> i32 {
+    w[row * cols..(row + 1) * cols].iter().map(|&v| v as i32).sum()
+}
+
+fn round_i32(v: f64) -> i32 {
+    v.round().clamp(i32::MIN as f64, i32::MAX as f64) as i32
+}
+
+/// Symmetric per-row int8 weights and their scales.
+fn per_channel(w: &[f32], rows: usize, cols: usize) -> (Vec<i8>, Vec<f64>) {
+    let mut q = Vec::with_capacity(w.len());
+    let mut scales = Vec::with_capacity(rows);
+    for r in 0..rows {
+        let row = &w[r * cols..(r + 1) * cols];
+        let m = row.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
+        let s = if m > 0.0 { m / 127.0 } else { 1.0 };
+        q.extend(row.iter().map(|&v| (v as f64 / s).round().clamp(-127.0, 127.0) as i8));
+        scales.push(s);
+    }
+    (q, scales)
+}

@@ -1,0 +1,211 @@
+//! Integer kernels: int8 tensors with per-tensor activation scales and zero points, int8
+//! weights with per-output-channel scales, int32 accumulators, fixed-point requantisation
+//! (a Q31 multiplier and a right shift, rounding half away from zero as gemmlowp/TFLite do),
+//! and int16 lookup-table sigmoid and tanh for the LSTM gates.
+//!
+//! Fixed-point formats used by the LSTM cell:
+//! * gate pre-activations: int16 Q3.12 (range ±8, where the tables saturate);
+//! * gate outputs: int16 Q0.15 (sigmoid in [0, 1), tanh in (-1, 1));
+//! * cell state: int16 Q4.11 (range ±16);
+//! * hidden state: int8 with scale 1/128 and zero point 0.
+//!
+//! No allocation, no panics: every index is checked by construction (slices are sized by
+//! the caller and asserted once by the policy loader).
+
+pub mod lut;
+
+/// Q-format of gate pre-activations (fraction bits).
+pub const GATE_FRAC: u32 = 12;
+/// Q-format of the cell state (fraction bits).
+pub const CELL_FRAC: u32 = 11;
+/// Scale of the int8 hidden state.
+pub const HIDDEN_SCALE: f32 = 1.0 / 128.0;
+
+/// A real multiplier as Q31 mantissa and right shift: `real ≈ mult · 2^-31 · 2^-shift`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Multiplier {
+    /// Mantissa in [2^30, 2^31).
+    pub mult: i32,
+    /// Right shift (may be negative for a left shift).
+    pub shift: i32,
+}
+
+impl Multiplier {
+    /// Represent `real` (> 0, finite) as a fixed-point multiplier; `None` if out of range.
+    pub fn from_real(real: f64) -> Option<Self> {
+        if !(real.is_finite() && real > 0.0) {
+            return None;
+        }
+        let mut m = real;
+        let mut shift = 0i32;
+        while m < 0.5 {
+            m *= 2.0;
+            shift += 1;
+        }
+        while m >= 1.0 {
+            m /= 2.0;
+            shift -= 1;
+        }
+        let mut q = (m * (1i64 << 31) as f64 + 0.5) as i64;
+        if q == 1i64 << 31 {
+            q /= 2;
+            shift -= 1;
+        }
+        if !(-31..=62).contains(&shift) {
+            return None;
+        }
+        Some(Multiplier { mult: q as i32, shift })
+    }
+
+    /// The real value this multiplier stands for.
+    pub fn to_real(self) -> f64 {
+        let mut r = self.mult as f64 / (1u64 << 31) as f64;
+        for _ in 0..self.shift.unsigned_abs() {
+            r = if self.shift > 0 { r / 2.0 } else { r * 2.0 };
+        }
+        r
+    }
+
+    /// `round(x · real)`, saturating to i32.
+    pub fn apply(self, x: i32) -> i32 {
+        let prod = x as i64 * self.mult as i64;
+        let total = 31 + self.shift;
+        if total <= 0 {
+            return prod.saturating_mul(1i64 << (-total).min(62)).clamp(i32::MIN as i64, i32::MAX as i64) as i32;
+        }
+        let total = total.min(62) as u32;
+        let half = 1i64 << (total - 1);
+        // Round half away from zero.
+        let r = if prod >= 0 { (prod + half) >> total } else { -((-prod + half) >> total) };
+        r.clamp(i32::MIN as i64, i32::MAX as i64) as i32
+    }
+}
+
+/// Quantisation of an int8 activation tensor: `real = scale · (q - zero_point)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QParams {
+    /// Scale.
+    pub scale: f32,
+    /// Zero point in [-128, 127].
+    pub zero_point: i32,
+}
+
+impl QParams {
+    /// Quantise one value.
+    pub fn quantize(self, x: f32) -> i8 {
+        let q = if x.is_finite() { round_i32(x / self.scale).saturating_add(self.zero_point) } else { self.zero_point };
+        q.clamp(-128, 127) as i8
+    }
+
+    /// Dequantise one value.
+    pub fn dequantize(self, q: i8) -> f32 {
+        self.scale * (q as i32 - self.zero_point) as f32
+    }
+
+    /// Parameters covering `[min, max]` (widened to include 0).
+    pub fn from_range(min: f32, max: f32) -> Self {
+        let (lo, hi) = (min.min(0.0), max.max(0.0));
+        let scale = if hi > lo { (hi - lo) / 255.0 } else { 1.0 };
+        let zp = round_i32(-128.0 - lo / scale);
+        QParams { scale, zero_point: zp.clamp(-128, 127) }
+    }
+}
+
+/// Round half away from zero, saturating (core has no `f32::round` without std).
+pub fn round_i32(x: f32) -> i32 {
+    if x >= 0.0 { (x + 0.5) as i32 } else { (x - 0.5) as i32 }
+}
+
+/// Dot product of an int8 activation vector with an int8 weight row (`w` holds the
+/// weight bytes, two's complement). The activations' zero point is not subtracted here: the
+/// quantiser folds `-zero_point · Σ w` into each row's bias. |x·w| ≤ 2^14, so rows up to
+/// 2^17 long cannot overflow i32.
+#[inline]
+pub fn dot_i8(x: &[i8], w: &[u8]) -> i32 {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        #[allow(unsafe_code)]
+        return unsafe { dot_i8_avx2(x, w) };
+    }
+    dot_i8_portable(x, w)
+}
+
+/// [`dot_i8`] compiled for AVX2 (companion computers with x86 CPUs); same results.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn dot_i8_avx2(x: &[i8], w: &[u8]) -> i32 {
+    dot_i8_portable(x, w)
+}
+
+#[inline(always)]
+fn dot_i8_portable(x: &[i8], w: &[u8]) -> i32 {
+    const LANES: usize = 32;
+    let n = x.len().min(w.len());
+    let split = n - n % LANES;
+    // Independent lane accumulators let the compiler use packed multiply-add (pmaddwd on
+    // x86 SSE2, smlal on Arm).
+    let mut acc = [0i32; LANES];
+    for (a, b) in x[..split].chunks_exact(LANES).zip(w[..split].chunks_exact(LANES)) {
+        for k in 0..LANES {
+            acc[k] += a[k] as i16 as i32 * (b[k] as i8 as i16 as i32);
+        }
+    }
+    let mut total: i32 = acc.iter().sum();
+    for (&a, &b) in x[split..n].iter().zip(&w[split..n]) {
+        total += a as i32 * (b as i8 as i32);
+    }
+    total
+}
+
+/// A dense layer's output stage: requantise `acc` with `m` to the output zero point, clamp
+/// to int8 (and to the zero point from below if `relu`).
+#[inline]
+pub fn requantize_i8(acc: i32, m: Multiplier, out_zp: i32, relu: bool) -> i8 {
+    let lo = if relu { out_zp.max(-128) } else { -128 };
+    m.apply(acc).saturating_add(out_zp).clamp(lo, 127) as i8
+}
+
+/// Sigmoid of a Q3.12 value, in Q0.15, by linear interpolation in [`lut::SIGMOID_Q15`].
+#[inline]
+pub fn sigmoid_q15(x: i16) -> i16 {
+    interpolate(&lut::SIGMOID_Q15, x)
+}
+
+/// Tanh of a Q3.12 value, in Q0.15, by linear interpolation in [`lut::TANH_Q15`].
+#[inline]
+pub fn tanh_q15(x: i16) -> i16 {
+    interpolate(&lut::TANH_Q15, x)
+}
+
+fn interpolate(t: &[i16; 257], x: i16) -> i16 {
+    // x in Q3.12 covers [-8, 8): table step 1/16 = 256 units of Q3.12.
+    let u = x as i32 + 8 * 4096; // [0, 65535]
+    let i = (u >> 8) as usize; // 0..=255
+    let f = u & 0xFF;
+    let (a, b) = (t[i] as i32, t[(i + 1).min(256)] as i32);
+    (a + (((b - a) * f + 128) >> 8)) as i16
+}
+
+/// One LSTM cell update in fixed point. `gates` holds the four Q3.12 pre-activations per
+/// unit in ONNX order (input, output, forget, cell); `c` is the Q4.11 cell state (updated in
+/// place); the new hidden state goes to `h` as int8 with scale 1/128.
+pub fn lstm_cell(gates: &[i16], c: &mut [i16], h: &mut [i8]) {
+    let n = c.len().min(h.len()).min(gates.len() / 4);
+    for u in 0..n {
+        let i = sigmoid_q15(gates[u]) as i32;
+        let o = sigmoid_q15(gates[n + u]) as i32;
+        let f = sigmoid_q15(gates[2 * n + u]) as i32;
+        let g = tanh_q15(gates[3 * n + u]) as i32;
+        // f·c: Q0.15 · Q4.11 → Q4.26 → Q4.11; i·g: Q0.30 → Q4.11.
+        let fc = (f * c[u] as i32 + (1 << 14)) >> 15;
+        let ig = (i * g + (1 << 18)) >> 19;
+        let cn = (fc + ig).clamp(i16::MIN as i32, i16::MAX as i32);
+        c[u] = cn as i16;
+        // tanh(c): Q4.11 → Q3.12 (saturating).
+        let tc = tanh_q15((cn * 2).clamp(i16::MIN as i32, i16::MAX as i32) as i16) as i32;
+        // o·tanh(c): Q0.30 → int8 of scale 1/128: shift by 23.
+        let hv = (o * tc + (1 << 22)) >> 23;
+        h[u] = hv.clamp(-128, 127) as i8;
+    }
+}

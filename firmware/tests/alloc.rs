@@ -1,0 +1,82 @@
+//! The policy step loop allocates nothing: a counting global allocator around 200 steps of
+//! an lstm at D = 1280 (counted per thread, so other tests do not interfere).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use crossroom_firmware::policy::blob::Arch;
+use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::{CONTROLS, Policy};
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+#[allow(unsafe_code)]
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(p, l) }
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+#[test]
+fn step_loop_allocates_nothing() {
+    let (d, h) = (1280, 100);
+    let w = |n: usize, s: f32| {
+        (0..n).map(|i| ((i * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect::<Vec<f32>>()
+    };
+    let net = FloatPolicy {
+        arch: Arch::Lstm,
+        input_dim: d,
+        layers: vec![
+            FloatLayer::Lstm(FloatLstm {
+                inputs: d,
+                hidden: h,
+                wx: w(4 * h * d, 0.03),
+                wh: w(4 * h * h, 0.1),
+                b: w(4 * h, 0.1),
+            }),
+            FloatLayer::Lstm(FloatLstm {
+                inputs: h,
+                hidden: h,
+                wx: w(4 * h * h, 0.1),
+                wh: w(4 * h * h, 0.1),
+                b: w(4 * h, 0.1),
+            }),
+            FloatLayer::Dense(FloatDense {
+                inputs: h,
+                outputs: CONTROLS,
+                w: w(CONTROLS * h, 0.1),
+                b: vec![0.0; CONTROLS],
+                relu: false,
+            }),
+        ],
+    };
+    let frames: Vec<Vec<f32>> =
+        (0..20).map(|t| w(d, 1.0 + t as f32 * 0.01).iter().map(|v| v.abs()).collect()).collect();
+    let blob = net.quantize(std::slice::from_ref(&frames)).expect("quantize");
+    let mut policy = Box::new(Policy::load(&blob, d).expect("load"));
+    let mut out = [0.0; CONTROLS];
+    let before = ALLOCS.with(|c| c.get());
+    for k in 0..200 {
+        policy.step(&frames[k % frames.len()], &mut out).expect("step");
+        if k == 100 {
+            policy.reset();
+        }
+    }
+    let after = ALLOCS.with(|c| c.get());
+    assert_eq!(after - before, 0, "the step loop allocated");
+    assert!(out.iter().all(|v| v.is_finite()));
+}
