@@ -7,8 +7,10 @@
 #![cfg_attr(not(feature = "std"), no_std)]
 
 pub mod link;
+pub mod pilot;
 pub mod policy;
 pub mod quant;
+pub mod runner;
 
 #[cfg(feature = "std")]
 pub mod host;

@@ -267,14 +267,15 @@ impl Trajectory {
     }
 
     /// SHA-256 over every row's frame, position, attitude and control, little-endian: the
-    /// golden digest of a flight.
+    /// golden digest of a flight. Values are hashed as numbers (−0 as 0), so a control that
+    /// crossed the MAVLink sign conventions hashes like the in-process one.
     pub fn digest(&self) -> String {
         let mut h = Sha256::new();
         for r in &self.rows {
             h.update(r.frame.to_le_bytes());
             let p = &r.pose;
             for v in p.position.iter().chain(&[p.roll, p.pitch, p.yaw]).chain(&r.control.to_array()) {
-                h.update(v.to_le_bytes());
+                h.update((v + 0.0).to_le_bytes());
             }
         }
         h.finalize().iter().map(|b| format!("{b:02x}")).collect()

@@ -4,13 +4,10 @@
 
 use std::time::{Duration, Instant};
 
+use crossroom_firmware::host::StdClock;
 use crossroom_firmware::link::Link;
-use crossroom_firmware::link::camera::FrameAssembler;
-use crossroom_firmware::link::frame::{Endpoint, FrameParser, MAX_FRAME};
-use crossroom_firmware::link::messages::{self, BodyVelocity};
-use crossroom_firmware::mavlink::dialects::common::{
-    COMMAND_LONG_DATA, MavCmd, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState,
-};
+use crossroom_firmware::pilot::{PilotConfig, PilotState};
+use crossroom_firmware::runner::Runner;
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::room::{Room, Start};
 use crossroom_sitl::sim::{Sim, SimConfig, SimError, Trajectory, TrajectoryRow};
@@ -70,126 +67,48 @@ pub struct PilotReport {
     pub bad_frames: u32,
     /// Whether the autopilot ended the flight (disarmed after flying, or said so).
     pub flight_ended: bool,
-    /// Sum over answered frames of the time from the frame's last chunk parsed to its
-    /// setpoint handed to the link (µs).
+    /// Sum over answered frames of the time from the frame's last chunk parsed (the policy
+    /// call) to its setpoint handed to the link (µs).
     pub answer_us_sum: u64,
     /// Largest such time (µs).
     pub answer_us_max: u64,
 }
 
-/// Fly the SITL over `link` with [`scripted_control`]: wait for the autopilot's heartbeat,
-/// stream setpoints, arm, switch to OFFBOARD, then answer every camera frame with a
-/// setpoint stamped with the frame's time. Stops when the flight ends, after `max_frames`
-/// answers, or after `max_wall`.
+/// Fly the SITL over `link` with [`scripted_control`] through the firmware's main loop
+/// (`Runner`: link parsing, camera reassembly, the pilot's arming/offboard/failsafe state
+/// machine, setpoints stamped with the frame's time). The pilot's rate limit is opened up so
+/// setpoints carry the controller's output exactly. Stops when the pilot is done, after
+/// `max_frames` answers, or after `max_wall`.
 pub fn fly_over_link(link: &mut dyn Link, max_frames: u64, max_wall: Duration) -> PilotReport {
-    let mut me = Endpoint::new(1, messages::FIRMWARE_COMPONENT);
-    let mut parser = FrameParser::new();
-    let mut asm: Box<FrameAssembler<FRAME_CAP>> = Box::new(FrameAssembler::new());
-    let mut rx = vec![0u8; 65536];
-    let mut out = [0u8; MAX_FRAME];
+    let clock = StdClock::default();
+    let cfg = PilotConfig { max_step: 2.0, ..PilotConfig::default() };
+    let mut runner: Box<Runner<FRAME_CAP>> = Box::new(Runner::new(1, cfg));
     let mut report = PilotReport::default();
     let t0 = Instant::now();
-    let mut last_hb: Option<Instant> = None;
-    let mut last_idle_sp: Option<Instant> = None;
-    let mut autopilot_seen = false;
-    let mut armed = false;
-    let mut offboard = false;
-    let mut requested: Option<(MavCmd, Instant)> = None;
-    let mut stamp = 0u32;
-    let mut send = |link: &mut dyn Link, me: &mut Endpoint, m: &MavMessage| {
-        if let Ok(n) = me.encode(m, &mut out) {
-            let _ = link.send(&out[..n]);
-        }
-    };
-    while t0.elapsed() < max_wall && !report.flight_ended && (report.answers as u64) < max_frames {
-        let now = Instant::now();
-        if last_hb.is_none_or(|t| now - t >= Duration::from_secs(1)) {
-            send(link, &mut me, &messages::heartbeat_onboard(MavState::MAV_STATE_ACTIVE));
-            last_hb = Some(now);
-        }
-        if !offboard && last_idle_sp.is_none_or(|t| now - t >= Duration::from_millis(50)) {
-            // PX4 wants a setpoint stream before OFFBOARD; stamp 0 answers no frame.
-            send(link, &mut me, &messages::setpoint(0, BodyVelocity::default()));
-            last_idle_sp = Some(now);
-        }
-        if autopilot_seen && requested.is_none_or(|(_, at)| now - at > Duration::from_millis(500)) {
-            let cmd = if !armed {
-                Some(COMMAND_LONG_DATA { command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, param1: 1.0, ..cmd_base() })
-            } else if !offboard && t0.elapsed() > Duration::from_millis(300) {
-                Some(COMMAND_LONG_DATA { command: MavCmd::MAV_CMD_DO_SET_MODE, param1: 1.0, param2: 6.0, ..cmd_base() })
-            } else {
-                None
-            };
-            if let Some(c) = cmd {
-                requested = Some((c.command, now));
-                send(link, &mut me, &MavMessage::COMMAND_LONG(c));
-            }
-        }
-        let n = match link.recv(&mut rx) {
-            Ok(n) => n,
-            Err(_) => break,
-        };
-        let mut msgs = Vec::new();
-        parser.feed(&rx[..n], |r| {
-            if let Ok((h, m)) = r {
-                msgs.push((h, m));
-            }
+    let mut k = 0u64;
+    while t0.elapsed() < max_wall && runner.pilot().state() != PilotState::Done && k < max_frames {
+        let mut answered_at = None;
+        let r = runner.poll(link, &clock, |f| {
+            answered_at = Some(Instant::now());
+            let c = scripted_control(f.rgb, f.width as usize, k);
+            k += 1;
+            c.to_array()
         });
-        for (h, m) in msgs {
-            match m {
-                MavMessage::HEARTBEAT(hb) if h.component_id == messages::AUTOPILOT_COMPONENT => {
-                    autopilot_seen = true;
-                    let is_armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-                    if armed && offboard && !is_armed {
-                        report.flight_ended = true;
-                    }
-                }
-                MavMessage::COMMAND_ACK(ack) if ack.result == MavResult::MAV_RESULT_ACCEPTED => {
-                    match ack.command {
-                        MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => armed = true,
-                        MavCmd::MAV_CMD_DO_SET_MODE => offboard = true,
-                        _ => {}
-                    }
-                    requested = None;
-                }
-                MavMessage::STATUSTEXT(t) => {
-                    let text = messages::text_of(&t);
-                    if text.starts_with("goal reached") || text.starts_with("crash") || text.starts_with("time limit") {
-                        report.flight_ended = true;
-                    }
-                }
-                MavMessage::ATTITUDE(a) => stamp = a.time_boot_ms,
-                MavMessage::DATA_TRANSMISSION_HANDSHAKE(hs) => {
-                    let _ = asm.on_handshake(&hs);
-                }
-                MavMessage::ENCAPSULATED_DATA(chunk) => {
-                    let t_chunk = Instant::now();
-                    if let Ok(Some(frame)) = asm.on_chunk(&chunk) {
-                        report.frames += 1;
-                        if offboard {
-                            // Frame k of the flight is stamped BOOT_OFFSET + 100 k ms.
-                            let k = (stamp.saturating_sub(1000) / 100) as u64;
-                            let c = scripted_control(frame.rgb, frame.width as usize, k);
-                            let v = BodyVelocity { forward: c.vx, right: -c.vy, down: -c.vz, yaw_rate: -c.yaw_rate };
-                            send(link, &mut me, &messages::setpoint(stamp, v));
-                            report.answers += 1;
-                            let us = t_chunk.elapsed().as_micros() as u64;
-                            report.answer_us_sum += us;
-                            report.answer_us_max = report.answer_us_max.max(us);
-                        }
-                    }
-                }
-                _ => {}
-            }
+        if r.is_err() {
+            break;
+        }
+        if let Some(t) = answered_at {
+            let us = t.elapsed().as_micros() as u64;
+            report.answer_us_sum += us;
+            report.answer_us_max = report.answer_us_max.max(us);
         }
     }
-    send(link, &mut me, &messages::statustext(MavSeverity::MAV_SEVERITY_INFO, "scripted pilot: done"));
-    report.dropped = asm.counts().dropped();
-    let s = parser.stats();
+    let c = runner.camera_counts();
+    let s = runner.link_stats();
+    report.frames = c.completed;
+    report.dropped = c.dropped();
+    report.answers = k as u32;
     report.bad_frames = s.bad_crc + s.unknown_message + s.malformed + s.unsupported_flags;
+    report.flight_ended = runner.pilot().state() == PilotState::Done;
     report
-}
-
-fn cmd_base() -> COMMAND_LONG_DATA {
-    COMMAND_LONG_DATA { target_system: 1, target_component: 1, ..Default::default() }
 }

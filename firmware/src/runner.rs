@@ -1,0 +1,91 @@
+//! The firmware's main loop body, transport- and clock-agnostic: bytes in → MAVLink →
+//! pilot and camera-frame assembly → policy → setpoints out. `crossroom-fw` calls
+//! [`Runner::poll`] in a loop; tests drive it with a [`crate::link::MemoryLink`] and a fake
+//! [`Clock`].
+
+use crate::link::camera::{CameraFrame, FrameAssembler};
+use crate::link::frame::{Endpoint, FrameParser, LinkStats, MAX_FRAME};
+use crate::link::messages::FIRMWARE_COMPONENT;
+use crate::link::{Clock, IoError, Link};
+use crate::pilot::{Pilot, PilotConfig};
+
+/// Bytes read from the link per poll.
+pub const RX_CHUNK: usize = 2048;
+
+/// Parser, assembler, pilot and encoder, with fixed buffers; `CAP` bytes of camera frame.
+pub struct Runner<const CAP: usize> {
+    parser: FrameParser,
+    assembler: FrameAssembler<CAP>,
+    pilot: Pilot,
+    me: Endpoint,
+    rx: [u8; RX_CHUNK],
+    tx: [u8; MAX_FRAME],
+}
+
+impl<const CAP: usize> Runner<CAP> {
+    /// A runner for system `system_id` (component 191, onboard computer).
+    pub fn new(system_id: u8, cfg: PilotConfig) -> Self {
+        Runner {
+            parser: FrameParser::new(),
+            assembler: FrameAssembler::new(),
+            pilot: Pilot::new(cfg),
+            me: Endpoint::new(system_id, FIRMWARE_COMPONENT),
+            rx: [0; RX_CHUNK],
+            tx: [0; MAX_FRAME],
+        }
+    }
+
+    /// The pilot.
+    pub fn pilot(&self) -> &Pilot {
+        &self.pilot
+    }
+
+    /// Link statistics.
+    pub fn link_stats(&self) -> LinkStats {
+        self.parser.stats()
+    }
+
+    /// Camera drop counters.
+    pub fn camera_counts(&self) -> crate::link::camera::DropCounts {
+        self.assembler.counts()
+    }
+
+    /// Receive what is waiting, run `policy` on each completed frame the pilot wants
+    /// controlled, tick the pilot, and send what it queued.
+    pub fn poll(
+        &mut self,
+        link: &mut dyn Link,
+        clock: &dyn Clock,
+        mut policy: impl FnMut(&CameraFrame<'_>) -> [f32; 6],
+    ) -> Result<(), IoError> {
+        let n = link.recv(&mut self.rx)?;
+        let now = clock.now_ms();
+        let (parser, assembler, pilot) = (&mut self.parser, &mut self.assembler, &mut self.pilot);
+        parser.feed(&self.rx[..n], |r| {
+            let Ok((h, m)) = r else { return };
+            use mavlink::dialects::common::MavMessage as M;
+            match &m {
+                M::DATA_TRANSMISSION_HANDSHAKE(hs) => {
+                    let _ = assembler.on_handshake(hs);
+                }
+                M::ENCAPSULATED_DATA(chunk) => {
+                    if let Ok(Some(frame)) = assembler.on_chunk(chunk) {
+                        pilot.on_frame(now);
+                        if pilot.wants_control() {
+                            let c = policy(&frame);
+                            pilot.on_control(now, &c);
+                        }
+                    }
+                }
+                other => pilot.on_message(now, h.component_id, other),
+            }
+        });
+        self.pilot.tick(now);
+        for m in self.pilot.drain() {
+            if let Ok(k) = self.me.encode(&m, &mut self.tx) {
+                link.send(&self.tx[..k])?;
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,239 @@
+//! The pilot's state machine and failsafes, driven through the firmware's main loop
+//! ([`Runner`]) with an in-memory link and a fake clock.
+
+use std::cell::Cell;
+
+use crossroom_firmware::link::camera;
+use crossroom_firmware::link::frame::{Endpoint, FrameParser, MAX_FRAME};
+use crossroom_firmware::link::messages::{self, PX4_OFFBOARD_CUSTOM_MODE};
+use crossroom_firmware::link::{Clock, MemoryLink};
+use crossroom_firmware::mavlink::dialects::common::{
+    ATTITUDE_DATA, COMMAND_ACK_DATA, HEARTBEAT_DATA, MavCmd, MavMessage, MavModeFlag, MavResult,
+};
+use crossroom_firmware::pilot::{HoldReason, PilotConfig, PilotState};
+use crossroom_firmware::runner::Runner;
+
+struct FakeClock(Cell<u64>);
+impl Clock for FakeClock {
+    fn now_ms(&self) -> u64 {
+        self.0.get()
+    }
+}
+
+type Link = MemoryLink<65536>;
+
+struct Rig {
+    link: Link,
+    clock: FakeClock,
+    runner: Box<Runner<{ 16 * 12 * 3 }>>,
+    autopilot: Endpoint,
+    camera: Endpoint,
+    policy_out: [f32; 6],
+    policy_calls: u32,
+}
+
+impl Rig {
+    fn new() -> Self {
+        Rig {
+            link: Link::default(),
+            clock: FakeClock(Cell::new(0)),
+            runner: Box::new(Runner::new(1, PilotConfig::default())),
+            autopilot: Endpoint::new(1, 1),
+            camera: Endpoint::new(1, 100),
+            policy_out: [0.4, 0.0, 0.1, 0.0, 0.0, -0.2],
+            policy_calls: 0,
+        }
+    }
+    fn inject(&mut self, from_camera: bool, m: &MavMessage) {
+        let mut b = [0u8; MAX_FRAME];
+        let ep = if from_camera { &mut self.camera } else { &mut self.autopilot };
+        let n = ep.encode(m, &mut b).expect("encode");
+        for &x in &b[..n] {
+            self.link.incoming.push_back(x).expect("room in the fake link");
+        }
+    }
+    fn heartbeat(&mut self, armed: bool, offboard: bool) {
+        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+        if armed {
+            base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        let hb = HEARTBEAT_DATA {
+            custom_mode: if offboard { PX4_OFFBOARD_CUSTOM_MODE } else { 0 },
+            base_mode: base,
+            ..Default::default()
+        };
+        self.inject(false, &MavMessage::HEARTBEAT(hb));
+    }
+    fn ack(&mut self, command: MavCmd) {
+        self.inject(
+            false,
+            &MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command, result: MavResult::MAV_RESULT_ACCEPTED }),
+        );
+    }
+    fn frame(&mut self, stamp: u32) {
+        self.inject(false, &MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms: stamp, ..Default::default() }));
+        let rgb = vec![100u8; 16 * 12 * 3];
+        let hs = camera::handshake(16, 12);
+        self.inject(true, &MavMessage::DATA_TRANSMISSION_HANDSHAKE(hs.clone()));
+        for i in 0..hs.packets {
+            self.inject(true, &MavMessage::ENCAPSULATED_DATA(camera::chunk(&rgb, i)));
+        }
+    }
+    /// Advance the clock by `ms` in 10 ms polls; returns what the firmware sent.
+    fn run(&mut self, ms: u64) -> Vec<MavMessage> {
+        let mut sent = Vec::new();
+        let steps = (ms / 10).max(1);
+        for _ in 0..steps {
+            let out = self.policy_out;
+            let calls = &mut self.policy_calls;
+            self.runner
+                .poll(&mut self.link, &self.clock, |_f| {
+                    *calls += 1;
+                    out
+                })
+                .expect("poll");
+            self.clock.0.set(self.clock.0.get() + 10);
+        }
+        let mut p = FrameParser::new();
+        p.feed(&self.link.sent, |r| sent.extend(r.ok().map(|(_, m)| m)));
+        self.link.sent.clear();
+        sent
+    }
+    fn state(&self) -> PilotState {
+        self.runner.pilot().state()
+    }
+    /// Take the rig through arming and offboard into the crossing.
+    fn enter_crossing(&mut self) {
+        self.heartbeat(false, false);
+        let out = self.run(20);
+        assert!(commands(&out).contains(&MavCmd::MAV_CMD_COMPONENT_ARM_DISARM), "arms after the first heartbeat");
+        self.ack(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM);
+        let out = self.run(60);
+        assert!(commands(&out).contains(&MavCmd::MAV_CMD_DO_SET_MODE));
+        assert!(!setpoints(&out).is_empty(), "streams setpoints before asking for offboard");
+        self.ack(MavCmd::MAV_CMD_DO_SET_MODE);
+        self.heartbeat(true, true);
+        self.run(20);
+        assert_eq!(self.state(), PilotState::Crossing);
+    }
+}
+
+fn commands(out: &[MavMessage]) -> Vec<MavCmd> {
+    out.iter().filter_map(|m| if let MavMessage::COMMAND_LONG(c) = m { Some(c.command) } else { None }).collect()
+}
+
+fn setpoints(out: &[MavMessage]) -> Vec<(u32, f32, f32, f32)> {
+    out.iter()
+        .filter_map(|m| {
+            if let MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) = m {
+                Some((s.time_boot_ms, s.vx, s.vz, s.yaw_rate))
+            } else {
+                None
+            }
+        })
+        .collect()
+}
+
+fn texts(out: &[MavMessage]) -> Vec<String> {
+    out.iter()
+        .filter_map(|m| if let MavMessage::STATUSTEXT(t) = m { Some(messages::text_of(t).to_string()) } else { None })
+        .collect()
+}
+
+#[test]
+fn arms_switches_offboard_and_answers_frames_with_stamped_setpoints() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    r.frame(1300);
+    let out = r.run(10);
+    assert_eq!(r.policy_calls, 1);
+    let sp = setpoints(&out);
+    // Rate limit: 0 → 0.4 forward is within one step; NED: down = -vz, yaw clockwise = -yaw.
+    assert_eq!(sp.last().copied(), Some((1300, 0.4, -0.1, 0.2)), "{sp:?}");
+    assert!(texts(&out).is_empty());
+}
+
+#[test]
+fn controls_are_rate_limited_and_clamped() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    r.policy_out = [1.4, 0.0, -1.2, 0.0, 0.0, 0.0];
+    r.frame(1000);
+    let first = setpoints(&r.run(10));
+    r.frame(1100);
+    let second = setpoints(&r.run(10));
+    assert_eq!(first.last().map(|s| (s.1, s.2)), Some((0.5, 0.5)), "one step of 0.5 toward the clamped target");
+    assert_eq!(second.last().map(|s| (s.1, s.2)), Some((1.0, 1.0)), "then the clamp at ±1");
+}
+
+#[test]
+fn no_frames_holds_with_zero_velocity_and_recovers() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    r.frame(1000);
+    r.run(10);
+    r.heartbeat(true, true);
+    let out = r.run(600);
+    assert_eq!(r.state(), PilotState::Holding(HoldReason::NoFrames));
+    assert!(texts(&out).iter().any(|t| t == "pilot: hold, no camera frames"), "{:?}", texts(&out));
+    assert!(setpoints(&out).last().is_some_and(|s| s.1 == 0.0 && s.2 == 0.0 && s.3 == 0.0), "zero-velocity hold");
+    r.heartbeat(true, true);
+    let sp = setpoints(&r.run(300));
+    assert!(sp.len() >= 5, "keeps streaming (> 2 Hz) while holding: {sp:?}");
+    assert!(sp.iter().all(|s| s.1 == 0.0 && s.2 == 0.0 && s.3 == 0.0), "zero-velocity hold: {sp:?}");
+    r.frame(1700);
+    let out = r.run(10);
+    assert_eq!(r.state(), PilotState::Crossing);
+    assert!(texts(&out).iter().any(|t| t == "pilot: crossing"));
+}
+
+#[test]
+fn autopilot_heartbeat_lost_lands() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    let out = r.run(3500);
+    assert_eq!(r.state(), PilotState::Landing);
+    assert!(texts(&out).iter().any(|t| t == "pilot: autopilot lost, landing"));
+    assert!(commands(&out).contains(&MavCmd::MAV_CMD_NAV_LAND));
+    // LAND is retried until acknowledged.
+    let out = r.run(1100);
+    assert!(commands(&out).iter().filter(|&&c| c == MavCmd::MAV_CMD_NAV_LAND).count() >= 2);
+    r.ack(MavCmd::MAV_CMD_NAV_LAND);
+    r.run(10);
+    assert_eq!(r.state(), PilotState::Done);
+}
+
+#[test]
+fn non_finite_or_saturated_policy_output_holds_and_reports() {
+    for bad in [f32::NAN, f32::INFINITY, 3.0] {
+        let mut r = Rig::new();
+        r.enter_crossing();
+        r.policy_out = [0.4, 0.0, bad, 0.0, 0.0, 0.0];
+        r.frame(1000);
+        let out = r.run(10);
+        assert_eq!(r.state(), PilotState::Holding(HoldReason::BadPolicyOutput), "{bad}");
+        assert!(texts(&out).iter().any(|t| t == "pilot: hold, bad policy output"));
+        assert!(setpoints(&out).iter().all(|s| s.1.is_finite() && s.1 == 0.0), "never sends the bad output");
+        // The hold is final: later frames are not flown.
+        r.policy_out = [0.4, 0.0, 0.0, 0.0, 0.0, 0.0];
+        r.frame(1100);
+        r.run(10);
+        assert_eq!(r.policy_calls, 1);
+    }
+}
+
+#[test]
+fn goal_reached_ends_the_flight() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    r.inject(
+        false,
+        &messages::statustext(
+            crossroom_firmware::mavlink::dialects::common::MavSeverity::MAV_SEVERITY_INFO,
+            "goal reached: room crossed",
+        ),
+    );
+    let out = r.run(10);
+    assert_eq!(r.state(), PilotState::Done);
+    assert!(texts(&out).iter().any(|t| t == "pilot: done"));
+}
