@@ -13,6 +13,8 @@ pub mod quant;
 pub mod runner;
 
 #[cfg(feature = "std")]
+pub mod backbone;
+#[cfg(feature = "std")]
 pub mod host;
 
 pub use mavlink;

@@ -1,0 +1,169 @@
+//! (feature `std`) The pretrained backbone: MobileNetV2 features through tract-onnx, and the
+//! one preprocessing function shared by training (`crossroom features`) and flight
+//! (`crossroom-fw`).
+
+use std::fmt;
+use std::path::Path;
+
+use tract_onnx::prelude::*;
+
+/// Feature size of the backbone.
+pub const FEATURES: usize = 1280;
+/// ImageNet classes of the kept classifier.
+pub const CLASSES: usize = 1000;
+/// ImageNet channel means (RGB).
+pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet channel standard deviations (RGB).
+pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Backbone errors.
+#[derive(Debug)]
+pub enum BackboneError {
+    /// The model file is missing, corrupt or not the expected graph.
+    Model {
+        /// The file.
+        path: String,
+        /// tract's explanation.
+        message: String,
+    },
+    /// The image does not match its stated size.
+    BadImage {
+        /// Bytes given.
+        len: usize,
+        /// Width × height × 3.
+        expected: usize,
+    },
+    /// Inference failed.
+    Run(String),
+}
+
+impl fmt::Display for BackboneError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            BackboneError::Model { path, message } => write!(f, "cannot load backbone {path}: {message}"),
+            BackboneError::BadImage { len, expected } => {
+                write!(f, "image has {len} bytes, expected {expected} (width × height × 3 RGB)")
+            }
+            BackboneError::Run(m) => write!(f, "backbone inference failed: {m}"),
+        }
+    }
+}
+
+impl std::error::Error for BackboneError {}
+
+/// RGB8 (row-major, top row first) → the backbone's input: bilinear resize (half-pixel
+/// centres) to `out_w × out_h`, /255, ImageNet mean/std, NCHW. Training and flight both call
+/// this, so the policy always sees the same preprocessing.
+pub fn preprocess(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    out_w: usize,
+    out_h: usize,
+) -> Result<Vec<f32>, BackboneError> {
+    let expected = width * height * 3;
+    if rgb.len() != expected || width == 0 || height == 0 {
+        return Err(BackboneError::BadImage { len: rgb.len(), expected });
+    }
+    let mut out = vec![0.0f32; 3 * out_w * out_h];
+    let plane = out_w * out_h;
+    let coord = |i: usize, n_out: usize, n_in: usize| {
+        let v = ((i as f32 + 0.5) * n_in as f32 / n_out as f32 - 0.5).clamp(0.0, (n_in - 1) as f32);
+        let i0 = v.floor() as usize;
+        (i0, (i0 + 1).min(n_in - 1), v - i0 as f32)
+    };
+    for y in 0..out_h {
+        let (y0, y1, fy) = coord(y, out_h, height);
+        for x in 0..out_w {
+            let (x0, x1, fx) = coord(x, out_w, width);
+            for c in 0..3 {
+                let p = |yy: usize, xx: usize| rgb[(yy * width + xx) * 3 + c] as f32;
+                let top = p(y0, x0) * (1.0 - fx) + p(y0, x1) * fx;
+                let bot = p(y1, x0) * (1.0 - fx) + p(y1, x1) * fx;
+                let v = (top * (1.0 - fy) + bot * fy) / 255.0;
+                out[c * plane + y * out_w + x] = (v - MEAN[c]) / STD[c];
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Backbone outputs for one image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BackboneOutput {
+    /// The 1280 pooled features.
+    pub features: Vec<f32>,
+    /// The 1000 ImageNet logits.
+    pub logits: Vec<f32>,
+}
+
+/// MobileNetV2 on tract, optimised for one input size.
+pub struct Backbone {
+    plan: std::sync::Arc<TypedRunnableModel>,
+    width: usize,
+    height: usize,
+}
+
+impl Backbone {
+    /// Load the ONNX model and optimise it for `width × height` inputs (the size images are
+    /// resized to).
+    pub fn load(path: &Path, width: usize, height: usize) -> Result<Self, BackboneError> {
+        let err = |e: TractError| BackboneError::Model { path: path.display().to_string(), message: format!("{e:#}") };
+        if !path.exists() {
+            return Err(BackboneError::Model { path: path.display().to_string(), message: "no such file".into() });
+        }
+        let plan = tract_onnx::onnx()
+            .model_for_path(path)
+            .map_err(err)?
+            .with_input_fact(0, f32::fact([1, 3, height, width]).into())
+            .map_err(err)?
+            .into_optimized()
+            .map_err(err)?
+            .into_runnable()
+            .map_err(err)?;
+        let b = Backbone { plan, width, height };
+        // Check the graph is the expected one: two outputs of the right sizes.
+        let probe = b
+            .run_preprocessed(vec![0.0; 3 * width * height])
+            .map_err(|e| BackboneError::Model { path: path.display().to_string(), message: e.to_string() })?;
+        if probe.features.len() != FEATURES || probe.logits.len() != CLASSES {
+            return Err(BackboneError::Model {
+                path: path.display().to_string(),
+                message: format!(
+                    "outputs have {} and {} values, expected {FEATURES} and {CLASSES}",
+                    probe.features.len(),
+                    probe.logits.len()
+                ),
+            });
+        }
+        Ok(b)
+    }
+
+    /// The input size the model is optimised for.
+    pub fn input_size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// Features and logits of an RGB8 image of any size.
+    pub fn run(&self, rgb: &[u8], width: usize, height: usize) -> Result<BackboneOutput, BackboneError> {
+        let x = preprocess(rgb, width, height, self.width, self.height)?;
+        self.run_preprocessed(x)
+    }
+
+    fn run_preprocessed(&self, x: Vec<f32>) -> Result<BackboneOutput, BackboneError> {
+        let run = |e: TractError| BackboneError::Run(format!("{e:#}"));
+        let input = tract_ndarray::Array4::from_shape_vec((1, 3, self.height, self.width), x)
+            .map_err(|e| BackboneError::Run(e.to_string()))?;
+        let out = self.plan.run(tvec!(Tensor::from(input).into())).map_err(run)?;
+        let take = |i: usize| -> Result<Vec<f32>, BackboneError> {
+            let t = out.get(i).ok_or_else(|| BackboneError::Run(format!("missing output {i}")))?;
+            Ok(t.to_plain_array_view::<f32>().map_err(run)?.iter().copied().collect())
+        };
+        Ok(BackboneOutput { features: take(0)?, logits: take(1)? })
+    }
+}
+
+/// Index of the largest value.
+pub fn argmax(v: &[f32]) -> usize {
+    v.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(i, _)| i)
+}
