@@ -1,0 +1,107 @@
+//! The full stack across two processes: `crossroom-fw` (tract MobileNetV2 → int8 lstm →
+//! pilot) flies the SITL over MAVLink/UDP in lockstep. The policy here is a quantised
+//! untrained lstm calibrated on real backbone features of rendered frames: this checks the
+//! plumbing (frames in, features, policy, setpoints out, every frame answered), not skill.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use crossroom_firmware::backbone::{Backbone, FEATURES};
+use crossroom_firmware::policy::blob::Arch;
+use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_sitl::camera::CameraConfig;
+use crossroom_sitl::room::{RoomSet, Start};
+use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+use crossroom_sitl::sim::{Sim, SimConfig};
+use crossroom_sitl::vehicle::Control;
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn fw_binary() -> PathBuf {
+    let exe = std::env::current_exe().expect("test path");
+    let dir = exe.parent().and_then(Path::parent).expect("target dir");
+    let fw = dir.join("crossroom-fw");
+    assert!(fw.exists(), "{} not built: run the workspace tests (cargo test --workspace)", fw.display());
+    fw
+}
+
+fn weights(n: usize, scale: f32, seed: usize) -> Vec<f32> {
+    (0..n).map(|i| (((i + seed) * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * scale).collect()
+}
+
+#[test]
+fn crossroom_fw_flies_the_sitl_over_udp() {
+    let cam = CameraConfig::default();
+    // Calibration: backbone features of frames the drone sees along the room.
+    let backbone = Backbone::load(&workspace().join("models/mobilenet_v2_features.onnx"), 160, 120).expect("backbone");
+    let mut sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
+    let mut obs = sim.reset(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0).expect("reset");
+    let mut frames = Vec::new();
+    for _ in 0..12 {
+        let img = &obs.rgb[0];
+        frames.push(backbone.run(&img.data, img.width as usize, img.height as usize).expect("features").features);
+        obs = sim.step(Control { vx: 0.5, ..Control::default() }).expect("step");
+    }
+    let h = 32;
+    let net = FloatPolicy {
+        arch: Arch::Lstm,
+        input_dim: FEATURES,
+        layers: vec![
+            FloatLayer::Lstm(FloatLstm {
+                inputs: FEATURES,
+                hidden: h,
+                wx: weights(4 * h * FEATURES, 0.03, 1),
+                wh: weights(4 * h * h, 0.1, 2),
+                b: weights(4 * h, 0.1, 3),
+            }),
+            FloatLayer::Dense(FloatDense {
+                inputs: h,
+                outputs: 6,
+                w: weights(6 * h, 0.2, 4),
+                b: vec![0.3, 0.0, 0.0, 0.0, 0.0, 0.0],
+                relu: false,
+            }),
+        ],
+    };
+    let blob = net.quantize(&[frames]).expect("quantize");
+    let dir = std::env::temp_dir().join(format!("crossroom-fullstack-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let policy = dir.join("policy.q8");
+    std::fs::write(&policy, &blob).expect("write blob");
+
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("port");
+    let stop = Arc::new(AtomicBool::new(false));
+    let sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
+    let config = ServeConfig {
+        api: ([127, 0, 0, 1], port).into(),
+        gcs: None,
+        clock: ClockMode::Lockstep { timeout: Duration::from_secs(5) },
+        max_wall: Some(Duration::from_secs(120)),
+        stop: Some(stop.clone()),
+        ..ServeConfig::default()
+    };
+    let mut server = Server::bind(sim, config).expect("bind");
+    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0));
+    let out = Command::new(fw_binary())
+        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-frames", "25", "--max-wall-s", "100"])
+        .arg("--policy")
+        .arg(&policy)
+        .arg("--backbone")
+        .arg(workspace().join("models/mobilenet_v2_features.onnx"))
+        .output()
+        .expect("run crossroom-fw");
+    stop.store(true, Ordering::Relaxed);
+    let served = handle.join().expect("server").expect("served");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("answered 25") && stdout.contains("failures 0"), "{stdout}");
+    assert!(served.stats.answers >= 24 && served.stats.lockstep_timeouts == 0, "{:?}", served.stats);
+    assert!(served.trajectory.rows.len() >= 24);
+    // The policy's bias asks for forward flight: the vehicle moved down the room.
+    assert!(served.trajectory.max_y() > -15.9, "max y {}", served.trajectory.max_y());
+}
