@@ -381,13 +381,7 @@ impl Server {
         }
         self.flush_outbox(true)?;
         if rows.last().is_none_or(|r: &TrajectoryRow| r.frame != obs.frame) {
-            rows.push(TrajectoryRow {
-                frame: obs.frame,
-                time: obs.time,
-                pose: obs.pose,
-                control: Control::default(),
-                status: obs.status,
-            });
+            rows.push(TrajectoryRow::of(&obs, Control::default()));
         }
         Ok(ServeOutcome { trajectory: Trajectory { room: name, start, seed, rows }, stats: self.stats })
     }
@@ -406,7 +400,7 @@ impl Server {
             yaw_rate: sp.yaw_rate / v.max_yaw_rate,
             ..Control::default()
         };
-        rows.push(TrajectoryRow { frame: obs.frame, time: obs.time, pose: obs.pose, control, status: obs.status });
+        rows.push(TrajectoryRow::of(&obs, control));
         let next = self.sim.step_setpoint(sp)?;
         self.status = next.status;
         self.yaw = next.pose.yaw;

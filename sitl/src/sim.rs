@@ -242,6 +242,13 @@ pub struct TrajectoryRow {
     pub status: FlightStatus,
 }
 
+impl TrajectoryRow {
+    /// The row of `obs` with the control applied from it.
+    pub fn of(obs: &Observation, control: Control) -> Self {
+        TrajectoryRow { frame: obs.frame, time: obs.time, pose: obs.pose, control, status: obs.status }
+    }
+}
+
 /// A whole flight.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Trajectory {
@@ -333,7 +340,7 @@ pub fn fly_expert(
     let mut rows = Vec::new();
     loop {
         let control = sim.expert()?;
-        rows.push(TrajectoryRow { frame: obs.frame, time: obs.time, pose: obs.pose, control, status: obs.status });
+        rows.push(TrajectoryRow::of(&obs, control));
         if obs.status.is_over() || max_frames.is_some_and(|m| obs.frame >= m) {
             break;
         }

@@ -41,16 +41,10 @@ pub fn fly_in_process(room: Room, start: Start, camera: CameraConfig, max_frames
     while !obs.status.is_over() && obs.frame < max_frames {
         let img = &obs.rgb[0];
         let c = scripted_control(&img.data, img.width as usize, obs.frame);
-        rows.push(TrajectoryRow { frame: obs.frame, time: obs.time, pose: obs.pose, control: c, status: obs.status });
+        rows.push(TrajectoryRow::of(&obs, c));
         obs = sim.step(c)?;
     }
-    rows.push(TrajectoryRow {
-        frame: obs.frame,
-        time: obs.time,
-        pose: obs.pose,
-        control: Control::default(),
-        status: obs.status,
-    });
+    rows.push(TrajectoryRow::of(&obs, Control::default()));
     Ok(Trajectory { room: name, start, seed: 0, rows })
 }
 
