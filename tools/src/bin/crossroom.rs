@@ -1,0 +1,121 @@
+//! `crossroom`: record expert data sets and inspect them.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use crossroom_tools::dataset::{FLAG_COLLISION, FLAG_SUCCESS, Manifest, TrajectoryData};
+use crossroom_tools::record::{DatasetSpec, record};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Parser)]
+#[command(
+    name = "crossroom",
+    version,
+    about = "crossroom tools: data sets (training, eval and more arrive with their issues)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Fly the expert over a data-set spec and write the data set (resumable).
+    Record {
+        /// rc1 (108 trajectories) or rc2 (5 training rooms, one random start each).
+        #[arg(long)]
+        set: Option<String>,
+        /// A data-set spec file (TOML or JSON) instead of --set.
+        #[arg(long)]
+        spec: Option<PathBuf>,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
+    /// Data-set tools.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Verify a data set against its manifest and print counts and control histograms.
+    Inspect {
+        /// The data-set directory.
+        dir: PathBuf,
+    },
+}
+
+fn main() {
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Record { set, spec, seed, out, jobs } => {
+            let spec = match (set, spec) {
+                (Some(s), None) => DatasetSpec::set(&s, seed),
+                (None, Some(p)) => DatasetSpec::load(&p)?,
+                _ => bail!("pass exactly one of --set rc1|rc2 and --spec FILE"),
+            };
+            let n = crossroom_tools::record::plan(&spec)?.len();
+            let bar = ProgressBar::new(n as u64).with_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} trajectories {elapsed} eta {eta}")
+                    .unwrap_or(ProgressStyle::default_bar()),
+            );
+            let workers = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let m = record(&spec, &out, workers, &|d, _| bar.set_position(d as u64))
+                .with_context(|| format!("recording into {}", out.display()))?;
+            bar.finish_and_clear();
+            let crossed = m.trajectories.iter().filter(|e| e.outcome == "crossed").count();
+            println!(
+                "{} trajectories, {} frames, {crossed} crossed → {}",
+                m.trajectories.len(),
+                m.frames,
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Dataset { command: DatasetCommand::Inspect { dir } } => {
+            let m = Manifest::verify(&dir)?;
+            println!(
+                "{}: {} trajectories, {} frames, all checksums match",
+                dir.display(),
+                m.trajectories.len(),
+                m.frames
+            );
+            let mut hist = [[0usize; 10]; 3];
+            let (mut collisions, mut successes) = (0, 0);
+            for e in &m.trajectories {
+                let t = TrajectoryData::load(&dir.join(&e.file))?;
+                for (c, f) in t.control.iter().zip(&t.flags) {
+                    for (h, v) in hist.iter_mut().zip([c[0], c[2], c[5]]) {
+                        h[(((v + 1.0) / 2.0 * 10.0) as usize).min(9)] += 1;
+                    }
+                    collisions += (f & FLAG_COLLISION != 0) as usize;
+                    successes += (f & FLAG_SUCCESS != 0) as usize;
+                }
+            }
+            println!("success frames {successes}, collision frames {collisions}");
+            for (name, h) in ["vx", "vz", "yaw_rate"].iter().zip(hist) {
+                let total: usize = h.iter().sum::<usize>().max(1);
+                let bars: String =
+                    h.iter().map(|&n| [' ', '▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'][(n * 8 / total).min(8)]).collect();
+                println!("  {name:9} [-1 {bars} +1]  {h:?}");
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,303 @@
+//! `crossroom record`: fly the expert over a data-set spec and write the data set.
+
+use std::path::Path;
+use std::sync::Mutex;
+
+use crossroom_sitl::room::{RoomSet, Start, resolve_room};
+use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, fly_expert};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{
+    DatasetError, Entry, FLAG_COLLISION, FLAG_SUCCESS, FORMAT, Manifest, TrajectoryData, sha256_hex, write_atomic,
+};
+
+/// What to record (TOML or JSON). `set = "rc1"`: 18 rooms × z ∈ {1, 2} × x ∈ {-0.5, 0,
+/// 0.5} = 108 trajectories; `set = "rc2"`: the 5 training rooms, one random start each;
+/// otherwise `rooms` × `starts`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSpec {
+    /// `rc1`, `rc2`, or absent for a custom list.
+    #[serde(default)]
+    pub set: Option<String>,
+    /// Custom: room ids (rc1:N, rc2:N or spec files).
+    #[serde(default)]
+    pub rooms: Vec<String>,
+    /// Custom: starts as [x, z].
+    #[serde(default)]
+    pub starts: Vec<[f32; 2]>,
+    /// Seed of start yaw noise, RC2 starts and the expert's noise.
+    #[serde(default)]
+    pub seed: u64,
+    /// Uniform start-yaw noise half-width (degrees).
+    #[serde(default = "default_yaw_noise")]
+    pub yaw_noise_deg: f32,
+    /// Recovery cameras' yaw (degrees).
+    #[serde(default = "default_recovery_yaw")]
+    pub recovery_yaw_deg: f32,
+    /// Time the recovery label takes to turn back (s).
+    #[serde(default = "default_recovery_s")]
+    pub recovery_s: f32,
+}
+
+fn default_yaw_noise() -> f32 {
+    3.0
+}
+fn default_recovery_yaw() -> f32 {
+    30.0
+}
+fn default_recovery_s() -> f32 {
+    2.0
+}
+
+impl DatasetSpec {
+    /// The RC1 or RC2 data-set spec.
+    pub fn set(name: &str, seed: u64) -> Self {
+        DatasetSpec {
+            set: Some(name.into()),
+            rooms: vec![],
+            starts: vec![],
+            seed,
+            yaw_noise_deg: default_yaw_noise(),
+            recovery_yaw_deg: default_recovery_yaw(),
+            recovery_s: default_recovery_s(),
+        }
+    }
+
+    /// Load a spec file (`.json` or TOML).
+    pub fn load(path: &Path) -> Result<Self, DatasetError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| DatasetError::Io { path: path.display().to_string(), source })?;
+        let bad = |m: String| DatasetError::Manifest { path: path.display().to_string(), message: m };
+        if path.extension().is_some_and(|e| e == "json") {
+            serde_json::from_str(&text).map_err(|e| bad(e.to_string()))
+        } else {
+            toml::from_str(&text).map_err(|e| bad(e.to_string()))
+        }
+    }
+}
+
+/// One flight to record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Job {
+    /// Index in the data set.
+    pub index: usize,
+    /// Room id.
+    pub room: String,
+    /// Start.
+    pub start: Start,
+    /// Expert noise seed.
+    pub seed: u64,
+}
+
+/// Expand a spec into flights; an unknown room is an error naming it.
+pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
+    let bad = |m: String| DatasetError::Manifest { path: "spec".into(), message: m };
+    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    let noise = spec.yaw_noise_deg.to_radians();
+    let yaw = |rng: &mut ChaCha8Rng| if noise > 0.0 { (rng.random::<f32>() * 2.0 - 1.0) * noise } else { 0.0 };
+    let mut jobs = Vec::new();
+    let push = |room: String, start: Start, jobs: &mut Vec<Job>| {
+        let index = jobs.len();
+        jobs.push(Job { index, room, start, seed: spec.seed.wrapping_mul(1_000_003).wrapping_add(index as u64) });
+    };
+    match spec.set.as_deref() {
+        Some("rc1") => {
+            for r in 0..RoomSet::Rc1.len() {
+                for s in Start::rc1_training() {
+                    let y = yaw(&mut rng);
+                    push(format!("rc1:{r}"), Start { yaw_offset: y, ..s }, &mut jobs);
+                }
+            }
+        }
+        Some("rc2") => {
+            for r in crossroom_sitl::room::rc2_group::TRAINING {
+                let x = rng.random::<f32>() - 0.5;
+                let z = 1.0 + rng.random::<f32>();
+                let y = yaw(&mut rng);
+                push(format!("rc2:{r}"), Start { x, z, yaw_offset: y }, &mut jobs);
+            }
+        }
+        Some(other) => return Err(bad(format!("set `{other}`: expected rc1 or rc2, or omit it and list rooms"))),
+        None => {
+            if spec.rooms.is_empty() || spec.starts.is_empty() {
+                return Err(bad("a custom spec needs `rooms` and `starts`".into()));
+            }
+            for room in &spec.rooms {
+                resolve_room(room, spec.seed).map_err(|e| bad(format!("rooms: {e}")))?;
+                for &[x, z] in &spec.starts {
+                    let y = yaw(&mut rng);
+                    push(room.clone(), Start { x, z, yaw_offset: y }, &mut jobs);
+                }
+            }
+        }
+    }
+    Ok(jobs)
+}
+
+/// File name of trajectory `index`.
+pub fn file_name(index: usize) -> String {
+    format!("traj-{index:04}.safetensors")
+}
+
+/// Fly one job and build its data.
+pub fn record_one(sim: &mut Sim, job: &Job, spec: &DatasetSpec, spec_hash: &str) -> Result<TrajectoryData, String> {
+    let room = resolve_room(&job.room, spec.seed).map_err(|e| e.to_string())?;
+    let t = fly_expert(sim, room, job.start, job.seed, None).map_err(|e| e.to_string())?;
+    let max_yaw = sim.config().vehicle.max_yaw_rate;
+    // Turning back by the recovery yaw in recovery_s: the left camera looks left, so its
+    // label turns right (negative yaw rate), and vice versa.
+    let turn = spec.recovery_yaw_deg.to_radians() / spec.recovery_s.max(1e-3) / max_yaw;
+    let mut d = TrajectoryData {
+        pose: vec![],
+        control: vec![],
+        recovery_left: vec![],
+        recovery_right: vec![],
+        flags: vec![],
+        metadata: Default::default(),
+    };
+    for r in &t.rows {
+        let p = r.pose;
+        d.pose.push([p.position[0], p.position[1], p.position[2], p.roll, p.pitch, p.yaw]);
+        let c = r.control.to_array();
+        d.control.push(c);
+        let mut l = c;
+        l[5] = (c[5] - turn).clamp(-1.0, 1.0);
+        let mut rr = c;
+        rr[5] = (c[5] + turn).clamp(-1.0, 1.0);
+        d.recovery_left.push(l);
+        d.recovery_right.push(rr);
+        d.flags.push(match r.status {
+            FlightStatus::Crashed(_) => FLAG_COLLISION,
+            FlightStatus::Crossed => FLAG_SUCCESS,
+            _ => 0,
+        });
+    }
+    d.metadata.insert("room".into(), job.room.clone());
+    d.metadata.insert("start".into(), format!("{},{},{}", job.start.x, job.start.z, job.start.yaw_offset));
+    d.metadata.insert("seed".into(), job.seed.to_string());
+    d.metadata.insert("spec_hash".into(), spec_hash.into());
+    Ok(d)
+}
+
+/// Record `spec` into `out`, resuming: trajectory files already there (complete, since they
+/// are written atomically, and of this spec) are kept. `progress` is called after each file.
+pub fn record(
+    spec: &DatasetSpec,
+    out: &Path,
+    workers: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Manifest, DatasetError> {
+    let jobs = plan(spec)?;
+    std::fs::create_dir_all(out).map_err(|source| DatasetError::Io { path: out.display().to_string(), source })?;
+    let spec_json = serde_json::to_value(spec)
+        .map_err(|e| DatasetError::Manifest { path: "spec".into(), message: e.to_string() })?;
+    let spec_hash = sha256_hex(spec_json.to_string().as_bytes());
+    let results: Mutex<Vec<Option<Entry>>> = Mutex::new(vec![None; jobs.len()]);
+    let errors: Mutex<Vec<DatasetError>> = Mutex::new(vec![]);
+    let next = Mutex::new(0usize);
+    let done = Mutex::new(0usize);
+    std::thread::scope(|s| {
+        for _ in 0..workers.max(1) {
+            s.spawn(|| {
+                let mut sim = match Sim::new(SimConfig::default()) {
+                    Ok(sim) => sim,
+                    Err(e) => {
+                        errors
+                            .lock()
+                            .map(|mut v| v.push(DatasetError::Manifest { path: "sim".into(), message: e.to_string() }))
+                            .ok();
+                        return;
+                    }
+                };
+                loop {
+                    let i = {
+                        let Ok(mut n) = next.lock() else { return };
+                        let i = *n;
+                        *n += 1;
+                        i
+                    };
+                    let Some(job) = jobs.get(i) else { return };
+                    let path = out.join(file_name(job.index));
+                    let r = entry_for(&mut sim, job, spec, &spec_hash, &path);
+                    match r {
+                        Ok(e) => {
+                            if let Ok(mut v) = results.lock() {
+                                v[i] = Some(e);
+                            }
+                        }
+                        Err(e) => {
+                            if let Ok(mut v) = errors.lock() {
+                                v.push(e);
+                            }
+                            return;
+                        }
+                    }
+                    if let Ok(mut d) = done.lock() {
+                        *d += 1;
+                        progress(*d, jobs.len());
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = errors.into_inner().ok().and_then(|mut v| v.pop()) {
+        return Err(e);
+    }
+    let entries: Vec<Entry> = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
+    let frames = entries.iter().map(|e| e.frames).sum();
+    let mut versions = std::collections::BTreeMap::new();
+    versions.insert("crossroom-tools".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    let m = Manifest { format: FORMAT.into(), spec: spec_json, spec_hash, versions, trajectories: entries, frames };
+    let text = serde_json::to_string_pretty(&m)
+        .map_err(|e| DatasetError::Manifest { path: "manifest".into(), message: e.to_string() })?;
+    write_atomic(&Manifest::path(out), text.as_bytes())?;
+    Ok(m)
+}
+
+fn entry_for(
+    sim: &mut Sim,
+    job: &Job,
+    spec: &DatasetSpec,
+    spec_hash: &str,
+    path: &Path,
+) -> Result<Entry, DatasetError> {
+    let entry = |bytes: &[u8], d: &TrajectoryData| Entry {
+        file: file_name(job.index),
+        room: job.room.clone(),
+        start: [job.start.x, job.start.z, job.start.yaw_offset],
+        seed: job.seed,
+        frames: d.len(),
+        outcome: outcome(d).into(),
+        sha256: sha256_hex(bytes),
+    };
+    if path.exists() {
+        // Resume: keep a complete file of this spec.
+        let bytes =
+            std::fs::read(path).map_err(|source| DatasetError::Io { path: path.display().to_string(), source })?;
+        let d = TrajectoryData::from_bytes(&bytes, path)?;
+        if d.metadata.get("spec_hash").map(String::as_str) != Some(spec_hash) {
+            return Err(DatasetError::Manifest {
+                path: path.display().to_string(),
+                message: "belongs to a different data-set spec; record into an empty directory".into(),
+            });
+        }
+        return Ok(entry(&bytes, &d));
+    }
+    let d = record_one(sim, job, spec, spec_hash)
+        .map_err(|m| DatasetError::Manifest { path: job.room.clone(), message: m })?;
+    let bytes = d.to_bytes()?;
+    write_atomic(path, &bytes)?;
+    Ok(entry(&bytes, &d))
+}
+
+/// How a recorded flight ended, from its last frame's flags.
+pub fn outcome(d: &TrajectoryData) -> &'static str {
+    match d.flags.last() {
+        Some(&f) if f & FLAG_SUCCESS != 0 => "crossed",
+        Some(&f) if f & FLAG_COLLISION != 0 => "crashed",
+        _ => "timedout",
+    }
+}

@@ -1,0 +1,146 @@
+//! `crossroom record`: deterministic, resumable after a kill, readable by Python's
+//! safetensors, and clear errors for bad data sets and specs.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use crossroom_tools::dataset::{DatasetError, Manifest, TrajectoryData};
+use crossroom_tools::record::{DatasetSpec, plan, record};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("crossroom-rec-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn custom_spec(dir: &Path) -> PathBuf {
+    std::fs::create_dir_all(dir).expect("dir");
+    let p = dir.join("spec.toml");
+    std::fs::write(&p, "rooms = [\"rc1:0\", \"rc1:9\", \"rc2:11\"]\nstarts = [[0.0, 1.5], [0.5, 1.0]]\nseed = 4\n")
+        .expect("spec");
+    p
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .expect("dir")
+        .map(|e| e.expect("entry").path())
+        .filter(|p| p.file_name().is_some_and(|n| n != "spec.toml"))
+        .map(|p| (p.file_name().expect("name").to_string_lossy().into_owned(), std::fs::read(&p).expect("read")))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn recording_is_deterministic_and_verifiable() {
+    let (a, b) = (tmp("det-a"), tmp("det-b"));
+    let spec = DatasetSpec::set("rc2", 3);
+    let ma = record(&spec, &a, 2, &|_, _| {}).expect("record a");
+    let mb = record(&spec, &b, 1, &|_, _| {}).expect("record b");
+    assert_eq!(ma, mb);
+    assert_eq!(files(&a), files(&b), "same spec and seed, byte-identical files");
+    assert_eq!(ma.trajectories.len(), 5);
+    assert!(ma.trajectories.iter().all(|e| e.outcome == "crossed"));
+    let m = Manifest::verify(&a).expect("verify");
+    let t = TrajectoryData::load(&a.join(&m.trajectories[0].file)).expect("load");
+    assert_eq!(t.len(), m.trajectories[0].frames);
+    // Recovery labels turn back toward the heading: left camera → turn right.
+    assert!(t.recovery_left.iter().zip(&t.control).all(|(l, c)| l[5] <= c[5]));
+    assert!(t.recovery_right.iter().zip(&t.control).all(|(r, c)| r[5] >= c[5]));
+}
+
+#[test]
+fn killing_record_part_way_and_rerunning_gives_the_uninterrupted_data_set() {
+    let work = tmp("kill");
+    let spec = custom_spec(&work);
+    let (killed, clean) = (work.join("killed"), work.join("clean"));
+    let exe = env!("CARGO_BIN_EXE_crossroom");
+    let args = |out: &Path| {
+        vec![
+            "record".to_string(),
+            "--spec".into(),
+            spec.display().to_string(),
+            "--out".into(),
+            out.display().to_string(),
+            "--jobs".into(),
+            "1".into(),
+        ]
+    };
+    let mut child = Command::new(exe).args(args(&killed)).spawn().expect("start record");
+    let t0 = Instant::now();
+    loop {
+        let n = std::fs::read_dir(&killed)
+            .map(|d| {
+                d.filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "safetensors"))).count()
+            })
+            .unwrap_or(0);
+        if n >= 2 || t0.elapsed() > Duration::from_secs(60) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().expect("kill");
+    let _ = child.wait();
+    assert!(!Manifest::path(&killed).exists(), "killed before the manifest was written");
+    let st = Command::new(exe).args(args(&killed)).status().expect("rerun");
+    assert!(st.success());
+    let st = Command::new(exe).args(args(&clean)).status().expect("clean run");
+    assert!(st.success());
+    let strip = |v: Vec<(String, Vec<u8>)>| v.into_iter().filter(|(n, _)| !n.ends_with(".tmp")).collect::<Vec<_>>();
+    assert_eq!(strip(files(&killed)), strip(files(&clean)));
+    Manifest::verify(&killed).expect("resumed data set verifies");
+}
+
+#[test]
+fn bad_data_sets_and_specs_are_clear_errors() {
+    let d = tmp("bad");
+    record(&DatasetSpec::set("rc2", 1), &d, 2, &|_, _| {}).expect("record");
+    let m = Manifest::verify(&d).expect("verify");
+    let f = d.join(&m.trajectories[1].file);
+    let bytes = std::fs::read(&f).expect("read");
+    // A flipped byte: checksum mismatch naming the file.
+    let mut flipped = bytes.clone();
+    let last = flipped.len() - 1;
+    flipped[last] ^= 1;
+    std::fs::write(&f, &flipped).expect("write");
+    let e = Manifest::verify(&d).expect_err("checksum");
+    assert!(matches!(e, DatasetError::Checksum { .. }) && e.to_string().contains(&m.trajectories[1].file), "{e}");
+    // A truncated file: not a valid trajectory, naming the file.
+    std::fs::write(&f, &bytes[..bytes.len() / 2]).expect("write");
+    let e = TrajectoryData::load(&f).expect_err("truncated");
+    assert!(e.to_string().contains(&m.trajectories[1].file) && e.to_string().contains("not a valid trajectory"), "{e}");
+    // A spec naming a room that does not exist.
+    let spec =
+        DatasetSpec { set: None, rooms: vec!["rc1:42".into()], starts: vec![[0.0, 1.5]], ..DatasetSpec::set("rc1", 0) };
+    let e = plan(&spec).expect_err("unknown room");
+    assert!(e.to_string().contains("rc1:42"), "{e}");
+    let e = plan(&DatasetSpec::set("rc9", 0)).expect_err("unknown set");
+    assert!(e.to_string().contains("rc9"), "{e}");
+    // A directory of another spec is not silently mixed in.
+    let e = record(&DatasetSpec::set("rc2", 2), &d, 1, &|_, _| {}).expect_err("other spec");
+    assert!(e.to_string().contains("different data-set spec"), "{e}");
+}
+
+#[test]
+fn python_safetensors_reads_the_files() {
+    let py = std::env::var_os("CROSSROOM_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"));
+    assert!(py.exists(), "no Python with safetensors: run ./run test (creates .venv) or set CROSSROOM_PYTHON");
+    let d = tmp("py");
+    let m = record(&DatasetSpec::set("rc2", 5), &d, 2, &|_, _| {}).expect("record");
+    let f = d.join(&m.trajectories[0].file);
+    let code = "import sys\nfrom safetensors.numpy import load_file\nt = load_file(sys.argv[1])\nprint(','.join(f'{k}:{t[k].shape[0]}x{t[k].shape[1] if t[k].ndim > 1 else 1}:{t[k].dtype}' for k in sorted(t)))\n";
+    let out = Command::new(py).arg("-c").arg(code).arg(&f).output().expect("python");
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{s}{}", String::from_utf8_lossy(&out.stderr));
+    let n = m.trajectories[0].frames;
+    assert_eq!(
+        s.trim(),
+        format!(
+            "control:{n}x6:float32,flags:{n}x1:uint8,pose:{n}x6:float32,recovery_left:{n}x6:float32,recovery_right:{n}x6:float32"
+        )
+    );
+}
