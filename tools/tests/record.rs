@@ -144,3 +144,40 @@ fn python_safetensors_reads_the_files() {
         )
     );
 }
+
+#[test]
+fn features_are_rendered_deterministically_and_resume() {
+    use crossroom_tools::features::{FeatureOptions, feature_file, featurise};
+    let (a, b) = (tmp("feat-a"), tmp("feat-b"));
+    for d in [&a, &b] {
+        record(&DatasetSpec::set("rc2", 9), d, 2, &|_, _| {}).expect("record");
+    }
+    let opts = FeatureOptions {
+        backbone: Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx"),
+        camera: crossroom_sitl::camera::CameraConfig::default(),
+        recovery: true,
+        limit_frames: Some(4),
+        workers: 2,
+    };
+    featurise(&a, &opts, &|_| {}).expect("features a");
+    featurise(&b, &FeatureOptions { workers: 1, ..opts.clone() }, &|_| {}).expect("features b");
+    let m = Manifest::verify(&a).expect("manifest");
+    let f0 = feature_file(&m.trajectories[0].file);
+    let bytes = std::fs::read(a.join(&f0)).expect("feature file");
+    assert_eq!(bytes, std::fs::read(b.join(&f0)).expect("feature file b"), "same frames, same features");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    for (name, shape) in
+        [("center", vec![4, 1280]), ("left", vec![4, 1280]), ("right", vec![4, 1280]), ("depth", vec![4, 24, 32])]
+    {
+        assert_eq!(st.tensor(name).expect(name).shape(), &shape[..], "{name}");
+    }
+    assert_ne!(
+        st.tensor("center").expect("c").data(),
+        st.tensor("left").expect("l").data(),
+        "recovery cameras see other images"
+    );
+    // Resume: existing feature files are kept as they are.
+    let before = std::fs::metadata(a.join(&f0)).and_then(|m| m.modified()).expect("mtime");
+    featurise(&a, &opts, &|_| {}).expect("rerun");
+    assert_eq!(std::fs::metadata(a.join(&f0)).and_then(|m| m.modified()).expect("mtime"), before);
+}

@@ -222,21 +222,8 @@ struct BenchArgs {
     camera: CameraArgs,
 }
 
-/// Mesa's Vulkan WSI prints `error: XDG_RUNTIME_DIR is invalid` at instance creation when
-/// the variable is unset (headless machines, CI); give it a private directory instead.
-#[allow(unsafe_code)]
-fn quiet_headless_vulkan() {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let dir = std::env::temp_dir().join("crossroom-xdg");
-        if std::fs::create_dir_all(&dir).is_ok() {
-            // SAFETY: called first thing in main, before any other thread exists.
-            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
-        }
-    }
-}
-
 fn main() {
-    quiet_headless_vulkan();
+    crossroom_sitl::camera::render::quiet_headless_vulkan();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
         std::process::exit(1);

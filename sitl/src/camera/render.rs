@@ -502,3 +502,17 @@ impl Renderer {
         Ok(out)
     }
 }
+
+/// Mesa's Vulkan WSI prints `error: XDG_RUNTIME_DIR is invalid` at instance creation when
+/// the variable is unset (headless machines, CI); point it at a private directory instead.
+/// Call it first thing in `main`, before any other thread exists.
+#[allow(unsafe_code)]
+pub fn quiet_headless_vulkan() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let dir = std::env::temp_dir().join("crossroom-xdg");
+        if std::fs::create_dir_all(&dir).is_ok() {
+            // SAFETY: documented to be called at the start of main, before other threads.
+            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+        }
+    }
+}

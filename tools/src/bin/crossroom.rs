@@ -39,6 +39,23 @@ enum Command {
         #[arg(long)]
         jobs: Option<usize>,
     },
+    /// Render every frame of a data set, run the backbone, write features (resumable).
+    Features {
+        /// The data-set directory (from `crossroom record`).
+        dir: PathBuf,
+        /// Backbone ONNX.
+        #[arg(long, default_value = "models/mobilenet_v2_features.onnx")]
+        backbone: PathBuf,
+        /// Also the left/right recovery cameras.
+        #[arg(long)]
+        recovery: bool,
+        /// Only the first N frames of each trajectory (quick checks).
+        #[arg(long)]
+        limit_frames: Option<usize>,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
     /// Data-set tools.
     Dataset {
         #[command(subcommand)]
@@ -56,6 +73,7 @@ enum DatasetCommand {
 }
 
 fn main() {
+    crossroom_sitl::camera::render::quiet_headless_vulkan();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
@@ -85,6 +103,35 @@ fn run(cli: Cli) -> Result<()> {
                 m.trajectories.len(),
                 m.frames,
                 out.display()
+            );
+            Ok(())
+        }
+        Command::Features { dir, backbone, recovery, limit_frames, jobs } => {
+            let m = Manifest::verify(&dir)?;
+            let total =
+                m.trajectories.iter().map(|e| limit_frames.map_or(e.frames, |l| l.min(e.frames))).sum::<usize>();
+            let bar = ProgressBar::new(m.frames as u64).with_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec} {elapsed} eta {eta}")
+                    .unwrap_or(ProgressStyle::default_bar()),
+            );
+            let opts = crossroom_tools::features::FeatureOptions {
+                backbone,
+                camera: crossroom_sitl::camera::CameraConfig::default(),
+                recovery,
+                limit_frames,
+                workers: jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+            };
+            let t0 = std::time::Instant::now();
+            crossroom_tools::features::featurise(&dir, &opts, &|d| bar.set_position(d as u64))
+                .with_context(|| format!("featurising {}", dir.display()))?;
+            bar.finish_and_clear();
+            let cams = if recovery { 3 } else { 1 };
+            let secs = t0.elapsed().as_secs_f64();
+            println!(
+                "{} frames × {cams} camera(s) featurised in {secs:.1} s ({:.1} images/s) → {}",
+                total,
+                (total * cams) as f64 / secs.max(1e-9),
+                dir.join("features.json").display()
             );
             Ok(())
         }

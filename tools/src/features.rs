@@ -1,0 +1,181 @@
+//! `crossroom features`: render every recorded frame (centre and, if asked, the recovery
+//! cameras), run the backbone, and write per trajectory `feat-NNNN.safetensors`:
+//! * `center` f32 [T, 1280] (and `left`, `right` with recovery cameras): backbone features;
+//! * `depth` f32 [T, 24, 32]: the expert's clean depth image (range 4), downscaled.
+//!
+//! Images are a deterministic function of (room, pose, camera), so they are not stored.
+//! Files are written atomically; a rerun skips trajectories whose feature file exists.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use crossroom_firmware::backbone::{Backbone, FEATURES};
+use crossroom_sitl::camera::CameraConfig;
+use crossroom_sitl::camera::depth::{DepthCamera, DepthConfig};
+use crossroom_sitl::camera::render::Renderer;
+use crossroom_sitl::room::resolve_room;
+use crossroom_sitl::sim::SimConfig;
+use crossroom_sitl::vehicle::Physics;
+use nalgebra::UnitQuaternion;
+use safetensors::tensor::{Dtype, TensorView};
+
+use crate::dataset::{DatasetError, Manifest, TrajectoryData, sha256_hex, write_atomic};
+use crate::record::DatasetSpec;
+
+/// Options of a featurisation run.
+#[derive(Debug, Clone)]
+pub struct FeatureOptions {
+    /// Backbone ONNX.
+    pub backbone: PathBuf,
+    /// Camera (its recovery yaw is taken from the data set's spec when `recovery`).
+    pub camera: CameraConfig,
+    /// Also featurise the recovery cameras.
+    pub recovery: bool,
+    /// Only the first N frames of each trajectory (quick checks).
+    pub limit_frames: Option<usize>,
+    /// Worker threads.
+    pub workers: usize,
+}
+
+/// Feature file name of trajectory file `traj`.
+pub fn feature_file(traj: &str) -> String {
+    traj.replace("traj-", "feat-")
+}
+
+fn err(path: &Path, m: impl ToString) -> DatasetError {
+    DatasetError::Corrupt { path: path.display().to_string(), message: m.to_string() }
+}
+
+/// Featurise the data set in `dir`; `progress(done_frames)` after each trajectory.
+pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + Sync)) -> Result<usize, DatasetError> {
+    let m = Manifest::verify(dir)?;
+    let spec: DatasetSpec = serde_json::from_value(m.spec.clone()).map_err(|e| DatasetError::Manifest {
+        path: Manifest::path(dir).display().to_string(),
+        message: e.to_string(),
+    })?;
+    let mut camera = opts.camera;
+    camera.recovery_yaw_deg = if opts.recovery { Some(spec.recovery_yaw_deg) } else { None };
+    let next = Mutex::new(0usize);
+    let done = Mutex::new(0usize);
+    let errors: Mutex<Vec<DatasetError>> = Mutex::new(vec![]);
+    std::thread::scope(|s| {
+        for _ in 0..opts.workers.max(1) {
+            s.spawn(|| {
+                let fail = |e: DatasetError| {
+                    if let Ok(mut v) = errors.lock() {
+                        v.push(e);
+                    }
+                };
+                let (cw, ch) = (camera.width as usize, camera.height as usize);
+                let backbone = match Backbone::load(&opts.backbone, cw, ch) {
+                    Ok(b) => b,
+                    Err(e) => return fail(err(&opts.backbone, e)),
+                };
+                let mut renderer = match Renderer::new(camera) {
+                    Ok(r) => r,
+                    Err(e) => return fail(err(Path::new("renderer"), e)),
+                };
+                loop {
+                    let i = match next.lock() {
+                        Ok(mut n) => {
+                            *n += 1;
+                            *n - 1
+                        }
+                        Err(_) => return,
+                    };
+                    let Some(entry) = m.trajectories.get(i) else { return };
+                    let out = dir.join(feature_file(&entry.file));
+                    if out.exists() {
+                        if let Ok(mut d) = done.lock() {
+                            *d += entry.frames;
+                            progress(*d);
+                        }
+                        continue;
+                    }
+                    match one(dir, &entry.file, &entry.room, spec.seed, &backbone, &mut renderer, opts.limit_frames) {
+                        Ok(bytes) => {
+                            if let Err(e) = write_atomic(&out, &bytes) {
+                                return fail(e);
+                            }
+                        }
+                        Err(e) => return fail(e),
+                    }
+                    if let Ok(mut d) = done.lock() {
+                        *d += entry.frames;
+                        progress(*d);
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = errors.into_inner().ok().and_then(|mut v| v.pop()) {
+        return Err(e);
+    }
+    // An index of the feature files with their checksums.
+    let mut index = serde_json::Map::new();
+    for e in &m.trajectories {
+        let f = feature_file(&e.file);
+        let p = dir.join(&f);
+        let bytes = std::fs::read(&p).map_err(|source| DatasetError::Io { path: p.display().to_string(), source })?;
+        index.insert(f, serde_json::Value::String(sha256_hex(&bytes)));
+    }
+    let backbone_sha = std::fs::read(&opts.backbone).map(|b| sha256_hex(&b)).unwrap_or_default();
+    let doc = serde_json::json!({
+        "backbone": opts.backbone.display().to_string(),
+        "backbone_sha256": backbone_sha,
+        "camera": camera,
+        "features": FEATURES,
+        "files": index,
+    });
+    write_atomic(&dir.join("features.json"), doc.to_string().as_bytes())?;
+    Ok(m.frames)
+}
+
+fn one(
+    dir: &Path,
+    file: &str,
+    room_id: &str,
+    seed: u64,
+    backbone: &Backbone,
+    renderer: &mut Renderer,
+    limit: Option<usize>,
+) -> Result<Vec<u8>, DatasetError> {
+    let path = dir.join(file);
+    let t = TrajectoryData::load(&path)?;
+    let room = resolve_room(room_id, seed).map_err(|e| err(&path, e))?;
+    renderer.set_room(&room).map_err(|e| err(&path, e))?;
+    let cfg = SimConfig::default();
+    let physics = Physics::new(&room, cfg.vehicle, cfg.physics_hz as f32, [0.0, room.start_y, 1.0], 0.0);
+    let depth_cam = DepthCamera::new(DepthConfig::default());
+    let n = limit.map_or(t.len(), |l| l.min(t.len()));
+    let cams = renderer.config().yaw_offsets().len();
+    let mut feats: Vec<Vec<f32>> = vec![Vec::with_capacity(n * FEATURES); cams];
+    let mut depth = Vec::with_capacity(n * 32 * 24);
+    for p in &t.pose[..n] {
+        // The body rotation as the simulator composes it (pitch positive nose up).
+        let rot = UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]);
+        let eye = [p[0], p[1], p[2]];
+        let images = renderer.render(eye, &rot).map_err(|e| err(&path, e))?;
+        for (k, img) in images.iter().enumerate() {
+            let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(|e| err(&path, e))?;
+            feats[k].extend_from_slice(&f.features);
+        }
+        depth.extend(depth_cam.capture(&physics, eye, &rot).data);
+    }
+    let bytes_of = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let names = ["center", "left", "right"];
+    let bufs: Vec<(String, Vec<u8>, Vec<usize>)> = feats
+        .iter()
+        .enumerate()
+        .map(|(k, f)| (names[k].to_string(), bytes_of(f), vec![n, FEATURES]))
+        .chain(std::iter::once(("depth".to_string(), bytes_of(&depth), vec![n, 24, 32])))
+        .collect();
+    let mut views = Vec::new();
+    for (name, b, shape) in &bufs {
+        views.push((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b).map_err(|e| err(&path, e))?));
+    }
+    let meta: HashMap<String, String> =
+        HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);
+    safetensors::serialize(views, Some(meta)).map_err(|e| err(&path, e))
+}
