@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::depth::{DepthCamera, DepthImage};
 use crate::room::{ObstacleKind, Room};
-use crate::vehicle::{Control, Pose, VehicleParams};
+use crate::vehicle::{Control, Pose, VehicleParams, wrap_angle as wrap};
 
 /// Ornstein–Uhlenbeck noise on the expert's yaw-rate command.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -109,11 +109,6 @@ pub struct Avoidance {
     pub vz: f32,
     /// Yaw push, normalised, positive left.
     pub yaw: f32,
-}
-
-fn wrap(a: f32) -> f32 {
-    let t = std::f32::consts::TAU;
-    (a + std::f32::consts::PI).rem_euclid(t) - std::f32::consts::PI
 }
 
 impl Expert {

@@ -39,7 +39,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::room::{Room, Start};
 use crate::sim::{FlightStatus, Observation, Sim, SimError, Trajectory, TrajectoryRow};
-use crate::vehicle::{Control, Setpoint};
+use crate::vehicle::{Control, Setpoint, wrap_angle as wrap};
 
 /// `time_boot_ms` of frame 0: the flight starts one second after the autopilot booted, so
 /// setpoints a pilot sends before its first frame (stamped 0) never answer a frame.
@@ -785,7 +785,7 @@ impl Server {
         #[allow(deprecated)]
         if sp.coordinate_frame == MavFrame::MAV_FRAME_LOCAL_NED {
             // World NED velocity (north = +y, east = +x) → body forward/left by the yaw.
-            let yaw = self.current_yaw();
+            let yaw = self.yaw;
             let (vx_w, vy_w) = (sp.vy, sp.vx);
             let (s, c) = yaw.sin_cos();
             forward = c * vx_w + s * vy_w;
@@ -796,12 +796,4 @@ impl Server {
         self.last_setpoint = Some((Instant::now(), sp.time_boot_ms, v));
         Ok(())
     }
-
-    fn current_yaw(&self) -> f32 {
-        self.yaw
-    }
-}
-
-fn wrap(a: f32) -> f32 {
-    (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
 }

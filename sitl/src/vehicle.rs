@@ -45,6 +45,11 @@ impl Control {
     }
 }
 
+/// An angle wrapped into [-π, π).
+pub fn wrap_angle(a: f32) -> f32 {
+    (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
+}
+
 /// A physical velocity setpoint in the body frame (what MAVLink's BODY_NED velocity carries,
 /// in this crate's FLU convention): metres/second and radians/second.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]

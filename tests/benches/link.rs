@@ -15,7 +15,7 @@ use crossroom_sitl::sim::{Sim, SimConfig};
 
 fn main() {
     let frames: u64 = std::env::var("LINK_BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(500);
-    let port = std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("port");
+    let port = crossroom_tests::free_udp_port();
     let cam = CameraConfig::default();
     let stop = Arc::new(AtomicBool::new(false));
     let sim = Sim::new(SimConfig { camera: Some(cam), time_limit_s: 1e6, ..SimConfig::default() }).expect("sim");

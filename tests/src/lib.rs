@@ -13,6 +13,11 @@ use crossroom_sitl::room::{Room, Start};
 use crossroom_sitl::sim::{Sim, SimConfig, SimError, Trajectory, TrajectoryRow};
 use crossroom_sitl::vehicle::Control;
 
+/// A UDP port on loopback that was free a moment ago (for test servers).
+pub fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("a free UDP port")
+}
+
 /// Largest camera frame the pilot accepts (the default 160 × 120 RGB).
 pub const FRAME_CAP: usize = 160 * 120 * 3;
 

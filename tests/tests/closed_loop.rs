@@ -10,10 +10,6 @@ use crossroom_sitl::room::{RoomSet, Start};
 use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
 use crossroom_sitl::sim::{Sim, SimConfig};
 
-fn free_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("a free UDP port")
-}
-
 fn pilot(port: u16, extra: &[&str]) -> std::process::Child {
     Command::new(env!("CARGO_BIN_EXE_scripted-pilot"))
         .args(["--link", &format!("udp:127.0.0.1:{port}")])
@@ -30,7 +26,7 @@ fn lockstep_over_udp_equals_in_process() {
     let reference = crossroom_tests::fly_in_process(room.clone(), Start::TEST, cam, 10_000).expect("in-process flight");
     assert!(reference.rows.len() > 100, "the scripted flight should last a while");
 
-    let port = free_port();
+    let port = crossroom_tests::free_udp_port();
     let sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim with camera");
     let config = ServeConfig {
         api: ([127, 0, 0, 1], port).into(),

@@ -10,13 +10,9 @@ use crossroom_sitl::room::{RoomSet, Start};
 use crossroom_sitl::server::{ClockMode, ServeConfig, ServeOutcome, Server};
 use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig};
 
-fn free_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("free port")
-}
-
 /// Serve for `serve_s` while the scripted pilot flies for `pilot_s`, then stops.
 fn session(latency_ms: u64, loss: f32, pilot_s: f32, serve_s: u64) -> (ServeOutcome, String) {
-    let port = free_port();
+    let port = crossroom_tests::free_udp_port();
     let sim = Sim::new(SimConfig { camera: Some(CameraConfig::default()), ..SimConfig::default() }).expect("sim");
     let config = ServeConfig {
         api: ([127, 0, 0, 1], port).into(),

@@ -74,7 +74,7 @@ fn crossroom_fw_flies_the_sitl_over_udp() {
     let policy = dir.join("policy.q8");
     std::fs::write(&policy, &blob).expect("write blob");
 
-    let port = std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("port");
+    let port = crossroom_tests::free_udp_port();
     let stop = Arc::new(AtomicBool::new(false));
     let sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
     let config = ServeConfig {

@@ -31,14 +31,10 @@ fn python() -> PathBuf {
     venv
 }
 
-fn free_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("free port")
-}
-
 #[test]
 fn pymavlink_ground_station_flies_the_sitl() {
     let py = python();
-    let (api, gcs) = (free_port(), free_port());
+    let (api, gcs) = (crossroom_tests::free_udp_port(), crossroom_tests::free_udp_port());
     let stop = Arc::new(AtomicBool::new(false));
     let sim = Sim::new(SimConfig { camera: Some(CameraConfig::default()), ..SimConfig::default() }).expect("sim");
     let config = ServeConfig {
