@@ -87,6 +87,29 @@ impl Default for PilotConfig {
     }
 }
 
+/// The pilot's shaping of a policy output: refuse non-finite or saturated outputs (beyond
+/// `saturation`), else clamp (vx, vz, yaw rate) to ±1 and move `current` toward them by at
+/// most `max_step` per frame. In-process evaluation applies the same function, so a flight
+/// in one process matches the firmware's flight over MAVLink.
+pub fn shape_control(
+    current: &mut [f32; 3],
+    control: &[f32; 6],
+    max_step: f32,
+    saturation: f32,
+) -> Result<(), HoldReason> {
+    if control.iter().any(|v| !v.is_finite() || v.abs() > saturation) {
+        return Err(HoldReason::BadPolicyOutput);
+    }
+    let want = [control[0], control[2], control[5]];
+    for (c, w) in current.iter_mut().zip(want) {
+        let w = w.clamp(-1.0, 1.0);
+        let d = w - *c;
+        // Within the limit the target is taken exactly (no rounding from c + (w - c)).
+        *c = if d.abs() <= max_step { w } else { *c + d.clamp(-max_step, max_step) };
+    }
+    Ok(())
+}
+
 /// Messages queued for the link.
 pub const OUTBOX: usize = 8;
 
@@ -267,16 +290,9 @@ impl Pilot {
         if self.state != PilotState::Crossing {
             return;
         }
-        if control.iter().any(|v| !v.is_finite() || v.abs() > self.cfg.saturation) {
-            self.enter(PilotState::Holding(HoldReason::BadPolicyOutput), now_ms);
+        if let Err(reason) = shape_control(&mut self.control, control, self.cfg.max_step, self.cfg.saturation) {
+            self.enter(PilotState::Holding(reason), now_ms);
             return;
-        }
-        let want = [control[0], control[2], control[5]];
-        for (c, w) in self.control.iter_mut().zip(want) {
-            let w = w.clamp(-1.0, 1.0);
-            let d = w - *c;
-            // Within the limit the target is taken exactly (no rounding from c + (w - c)).
-            *c = if d.abs() <= self.cfg.max_step { w } else { *c + d.clamp(-self.cfg.max_step, self.cfg.max_step) };
         }
         let stamp = self.stamp;
         self.send_setpoint(now_ms, stamp);

@@ -1,4 +1,5 @@
-//! Top (x–y) and side (y–z) views of a room, its obstacles and flights, as PNG.
+//! Top (x–y) and side (y–z) views of a room, its obstacles and flights; grids of rooms as
+//! in the paper's figures; line charts (loss curves). All PNG.
 
 use std::path::Path;
 use std::sync::Once;
@@ -113,6 +114,123 @@ pub fn plot_room(room: &Room, flights: &[FlightPlot<'_>], path: &Path) -> std::i
             let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[2]));
             s.draw_series(LineSeries::new(pts, f.color.stroke_width(2))).map_err(err)?;
         }
+        root.present().map_err(err)?;
+    }
+    std::fs::rename(&tmp, path)
+}
+
+/// One room of a grid figure: the room and the flights in it.
+pub struct RoomPanel<'a> {
+    /// The room.
+    pub room: &'a Room,
+    /// Its flights.
+    pub flights: Vec<FlightPlot<'a>>,
+}
+
+/// Top views of many rooms in a grid of `cols` columns, one PNG (as the paper's figures):
+/// each panel shows the obstacles and every flight, crashes marked with a red cross. The
+/// legend of the first panel names the colours. Written atomically.
+pub fn plot_room_grid(title: &str, panels: &[RoomPanel<'_>], cols: usize, path: &Path) -> std::io::Result<()> {
+    register_font();
+    let cols = cols.clamp(1, panels.len().max(1));
+    let rows = panels.len().div_ceil(cols).max(1);
+    let (pw, ph) = (420u32, 250u32);
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (pw * cols as u32, ph * rows as u32 + 40)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let (head, body) = root.split_vertically(40);
+        head.draw_text(title, &("sans-serif", 24).into_text_style(&head), (12, 8)).map_err(err)?;
+        let areas = body.split_evenly((rows, cols));
+        for (panel, area) in panels.iter().zip(areas) {
+            let room = panel.room;
+            let (hw, hl) = (room.width / 2.0, room.length / 2.0);
+            let mut t = ChartBuilder::on(&area)
+                .caption(&room.name, ("sans-serif", 16))
+                .margin(6)
+                .x_label_area_size(18)
+                .y_label_area_size(28)
+                .build_cartesian_2d(-hl..hl, -hw..hw)
+                .map_err(err)?;
+            t.configure_mesh().light_line_style(WHITE.mix(0.0)).label_style(("sans-serif", 11)).draw().map_err(err)?;
+            for o in &room.obstacles {
+                let b = o.aabb;
+                let (color, alpha) = match o.kind {
+                    ObstacleKind::Block => (RGBColor(200, 90, 60), 0.35),
+                    ObstacleKind::Wall => (RGBColor(60, 60, 70), 0.9),
+                    ObstacleKind::Overhang => (RGBColor(70, 120, 200), 0.25),
+                };
+                t.draw_series([Rectangle::new([(b.min[1], b.min[0]), (b.max[1], b.max[0])], color.mix(alpha).filled())])
+                    .map_err(err)?;
+            }
+            for f in &panel.flights {
+                let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[0]));
+                t.draw_series(LineSeries::new(pts, f.color.stroke_width(2)))
+                    .map_err(err)?
+                    .label(f.label.clone())
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 14, y)], f.color.stroke_width(2)));
+                if let Some(last) = f.trajectory.rows.last()
+                    && matches!(last.status, crate::sim::FlightStatus::Crashed(_))
+                {
+                    let p = (last.pose.position[1], last.pose.position[0]);
+                    t.draw_series([Cross::new(p, 5, RED.stroke_width(2))]).map_err(err)?;
+                }
+            }
+            if std::ptr::eq(panel, &panels[0]) && !panel.flights.is_empty() {
+                t.configure_series_labels()
+                    .background_style(WHITE.mix(0.8))
+                    .border_style(BLACK.mix(0.3))
+                    .label_font(("sans-serif", 11))
+                    .draw()
+                    .map_err(err)?;
+            }
+        }
+        root.present().map_err(err)?;
+    }
+    std::fs::rename(&tmp, path)
+}
+
+/// A line chart (loss curves): each series is a label, a colour and (x, y) points; `log_y`
+/// draws y on a log scale. Written atomically.
+pub fn plot_lines(
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[(String, RGBColor, Vec<(f32, f32)>)],
+    path: &Path,
+) -> std::io::Result<()> {
+    register_font();
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (800, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let pts = series.iter().flat_map(|s| s.2.iter()).filter(|p| p.1.is_finite());
+        let (mut x1, mut y0, mut y1) = (1.0f32, f32::INFINITY, 0.0f32);
+        for &(x, y) in pts {
+            x1 = x1.max(x);
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+        }
+        if !y0.is_finite() || y0 <= 0.0 {
+            y0 = 1e-3;
+        }
+        let y1 = y1.max(y0 * 1.5);
+        let mut c = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0f32..x1, (y0 * 0.9..y1 * 1.1).log_scale())
+            .map_err(err)?;
+        c.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(err)?;
+        for (label, color, p) in series {
+            let color = *color;
+            c.draw_series(LineSeries::new(p.iter().copied().filter(|p| p.1.is_finite()), color.stroke_width(2)))
+                .map_err(err)?
+                .label(label.clone())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2)));
+        }
+        c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK.mix(0.3)).draw().map_err(err)?;
         root.present().map_err(err)?;
     }
     std::fs::rename(&tmp, path)

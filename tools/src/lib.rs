@@ -1,7 +1,9 @@
-//! crossroom-tools: the offline side of crossroom. Today: recording expert data sets
-//! ([`record`]) in the data-set format ([`dataset`]) and featurising them ([`features`]). Features, training, export, quantize,
-//! eval and DAgger arrive with their issues.
+//! crossroom tools: record expert data sets, featurise them, train and export the control
+//! networks, quantise them for the firmware, and evaluate them in flight.
 
 pub mod dataset;
+pub mod eval;
 pub mod features;
+pub mod quantize;
 pub mod record;
+pub mod training;

@@ -1,4 +1,4 @@
-//! `crossroom`: record expert data sets and inspect them.
+//! `crossroom`: record expert data sets, featurise, train, export, quantise, evaluate.
 
 use std::path::PathBuf;
 
@@ -8,11 +8,13 @@ use crossroom_tools::dataset::{FLAG_COLLISION, FLAG_SUCCESS, Manifest, Trajector
 use crossroom_tools::record::{DatasetSpec, record};
 use indicatif::{ProgressBar, ProgressStyle};
 
+mod cmd;
+
 #[derive(Parser)]
 #[command(
     name = "crossroom",
     version,
-    about = "crossroom tools: data sets (training, eval and more arrive with their issues)"
+    about = "crossroom tools: record expert data, featurise, train, export, quantize, eval"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -61,6 +63,14 @@ enum Command {
         #[command(subcommand)]
         command: DatasetCommand,
     },
+    /// Train a control network on featurised data sets (resumable with --resume).
+    Train(cmd::TrainArgs),
+    /// Copy a training checkpoint to an ONNX policy with its model card.
+    Export(cmd::ExportArgs),
+    /// Quantise an ONNX policy to the firmware's int8 blob and report its error.
+    Quantize(cmd::QuantizeArgs),
+    /// Fly policies through rooms and report success, imitation loss and max y.
+    Eval(cmd::EvalArgs),
 }
 
 #[derive(Subcommand)]
@@ -82,6 +92,10 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Train(a) => cmd::train(a),
+        Command::Export(a) => cmd::export(a),
+        Command::Quantize(a) => cmd::quantize(a),
+        Command::Eval(a) => cmd::eval(a).map(|_| ()),
         Command::Record { set, spec, seed, out, jobs } => {
             let spec = match (set, spec) {
                 (Some(s), None) => DatasetSpec::set(&s, seed),

@@ -1,0 +1,504 @@
+//! The training, export, quantisation and evaluation commands.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use crossroom_sitl::plot::{FlightPlot, RoomPanel, plot_lines, plot_room_grid, ramp};
+use crossroom_sitl::room::{RoomSet, Start, resolve_room};
+use crossroom_sitl::sim::{Sim, SimConfig, fly_expert};
+use crossroom_tools::dataset::sha256_hex;
+use crossroom_tools::eval::{EvalOptions, FlightEval, StudentModel, eval_full_stack, eval_in_process, metrics_table};
+use crossroom_tools::training::{InputKind, load_sequences};
+use crossroom_train::net::{NetConfig, NetKind};
+use crossroom_train::{Checkpoints, Scheme, SequenceSet, TrainConfig, onnx, write_atomic};
+use indicatif::{ProgressBar, ProgressStyle};
+use plotters::style::RGBColor;
+
+fn bar(len: usize, what: &str) -> ProgressBar {
+    ProgressBar::new(len as u64).with_style(
+        ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} {{elapsed}} eta {{eta}}"))
+            .unwrap_or(ProgressStyle::default_bar()),
+    )
+}
+
+/// `crossroom train`.
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Featurised data-set directories (several are aggregated, as DAgger does).
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Network: fc, fc5 or lstm.
+    #[arg(long, default_value = "lstm")]
+    net: NetKind,
+    /// LSTM scheme: f-bptt, s-tbptt or ww-tbptt.
+    #[arg(long, default_value = "ww-tbptt")]
+    scheme: Scheme,
+    /// Window size of the truncated schemes (5, 10, 20, 40 in the paper).
+    #[arg(long, default_value_t = 20)]
+    window: usize,
+    /// Input: backbone features or the clean depth image.
+    #[arg(long, default_value = "features")]
+    input: InputKind,
+    /// Add the recovery cameras' views and labels.
+    #[arg(long)]
+    recovery: bool,
+    /// Most epochs.
+    #[arg(long, default_value_t = 30)]
+    epochs: usize,
+    /// Batch size (frames for fc/fc5, windows for the lstm).
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Initial learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Learning-rate factor per epoch.
+    #[arg(long, default_value_t = 0.9)]
+    lr_decay: f64,
+    /// Gradient clipping (L2 norm).
+    #[arg(long, default_value_t = 5.0)]
+    clip: f32,
+    /// Stop after this many epochs without a better validation loss.
+    #[arg(long, default_value_t = 5)]
+    patience: usize,
+    /// Hidden width (default: the paper's, 400 for fc, 100 otherwise).
+    #[arg(long)]
+    hidden: Option<usize>,
+    /// Fraction of trajectories held out for validation.
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Start from this ONNX policy (fine-tuning).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Continue from the checkpoints in OUT.
+    #[arg(long)]
+    resume: bool,
+    /// Output directory: model.onnx, model.json, loss.png, history.csv, checkpoints/.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn load_all(dirs: &[PathBuf], input: InputKind, recovery: bool) -> Result<SequenceSet> {
+    let mut all = SequenceSet::default();
+    for d in dirs {
+        let s = load_sequences(d, input, recovery, 0)
+            .with_context(|| format!("loading {}", d.display()))?;
+        if all.dim != 0 && s.dim != all.dim {
+            bail!("{} has {} features per frame, the other data sets {}", d.display(), s.dim, all.dim);
+        }
+        all.dim = s.dim;
+        // Keep trajectory ids distinct across data sets.
+        let base = all.seqs.iter().map(|q| q.source + 1).max().unwrap_or(0);
+        all.seqs.extend(s.seqs.into_iter().map(|mut q| {
+            q.source += base;
+            q
+        }));
+    }
+    Ok(all)
+}
+
+fn data_summary(dirs: &[PathBuf]) -> Vec<serde_json::Value> {
+    dirs.iter()
+        .map(|d| {
+            let m = std::fs::read(d.join("manifest.json")).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());
+            serde_json::json!({
+                "dir": d.display().to_string(),
+                "spec_sha256": m.as_ref().and_then(|m| m.get("spec_sha256")).cloned(),
+                "trajectories": m.as_ref().and_then(|m| m.get("trajectories")).and_then(|t| t.as_array()).map(|a| a.len()),
+            })
+        })
+        .collect()
+}
+
+fn machine() -> String {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{} {}, {cores} cores", std::env::consts::OS, std::env::consts::ARCH)
+}
+
+/// `crossroom train`.
+pub fn train(a: TrainArgs) -> Result<()> {
+    if !(0.0..1.0).contains(&a.val_fraction) {
+        bail!("--val-fraction must be in [0, 1), got {}", a.val_fraction);
+    }
+    let t0 = Instant::now();
+    let all = load_all(&a.data, a.input, a.recovery)?;
+    let (train_set, val) = all.split(a.val_fraction, a.seed);
+    let mut net = NetConfig::paper(a.net, all.dim);
+    if let Some(h) = a.hidden {
+        net.hidden = h;
+    }
+    let cfg = TrainConfig {
+        net,
+        scheme: a.scheme,
+        window: a.window,
+        batch: a.batch,
+        epochs: a.epochs,
+        lr: a.lr,
+        lr_decay: a.lr_decay,
+        clip: a.clip,
+        patience: a.patience,
+        seed: a.seed,
+    };
+    let init = match &a.init {
+        Some(p) => Some(
+            onnx::import(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)
+                .with_context(|| format!("--init {}", p.display()))?,
+        ),
+        None => None,
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    eprintln!(
+        "training {} ({}) on {} sequences / {} frames, validating on {} / {} frames",
+        cfg.net.kind,
+        if cfg.net.kind == NetKind::Lstm { cfg.scheme.to_string() } else { "frames".into() },
+        train_set.seqs.len(),
+        train_set.frames(),
+        val.seqs.len(),
+        val.frames()
+    );
+    let ck = Checkpoints { dir: Some(a.out.join("checkpoints")), resume: a.resume };
+    let report = crossroom_train::train(&cfg, &train_set, &val, init.as_ref(), &ck, &Device::flex())?;
+    let wall = t0.elapsed().as_secs_f64();
+    // Loss curves and history.
+    let curve = |f: fn(&crossroom_train::EpochStats) -> f64| {
+        report.history.iter().map(|e| (e.epoch as f32 + 1.0, f(e) as f32)).collect::<Vec<_>>()
+    };
+    let mut series = vec![("train".to_string(), RGBColor(30, 90, 220), curve(|e| e.train_loss))];
+    if !val.seqs.is_empty() {
+        series.push(("validation".into(), RGBColor(220, 60, 40), curve(|e| e.val_loss)));
+        let b = report.baseline_val as f32;
+        series.push((
+            "predict the mean".into(),
+            RGBColor(120, 120, 120),
+            vec![(0.0, b), (report.history.len() as f32, b)],
+        ));
+    }
+    let title = format!("{} {} — loss (mean ‖target − prediction‖)", cfg.net.kind, cfg.scheme);
+    plot_lines(&title, "epoch", "loss", &series, &a.out.join("loss.png")).context("writing loss.png")?;
+    let mut csv = String::from("epoch,train_loss,val_loss,lr,samples_per_s,replay_s,seconds\n");
+    for e in &report.history {
+        csv += &format!(
+            "{},{:.6},{:.6},{:.3e},{:.1},{:.2},{:.2}\n",
+            e.epoch, e.train_loss, e.val_loss, e.lr, e.samples_per_s, e.replay_s, e.seconds
+        );
+    }
+    write_atomic(&a.out.join("history.csv"), csv.as_bytes())?;
+    let card = serde_json::json!({
+        "architecture": cfg.net,
+        "input": a.input,
+        "recovery_cameras": a.recovery,
+        "training": {
+            "config": cfg,
+            "data": data_summary(&a.data),
+            "train_sequences": train_set.seqs.len(),
+            "train_frames": train_set.frames(),
+            "val_sequences": val.seqs.len(),
+            "val_frames": val.frames(),
+            "init": a.init.as_ref().map(|p| p.display().to_string()),
+            "epochs_run": report.history.len(),
+            "stopped_early": report.stopped_early,
+            "wall_s": wall,
+            "machine": machine(),
+        },
+        "metrics": {
+            "best_epoch": report.best_epoch,
+            "val_loss": report.best_val,
+            "val_loss_predict_mean": report.baseline_val,
+        },
+    });
+    write_model(&a.out.join("model.onnx"), &report.policy, card)?;
+    let last = report.history.last();
+    println!(
+        "{}: best validation loss {:.4} (epoch {}, predict-the-mean {:.4}); {} epochs in {:.0} s, {:.0} samples/s → {}",
+        cfg.net.kind,
+        report.best_val,
+        report.best_epoch,
+        report.baseline_val,
+        report.history.len(),
+        wall,
+        last.map_or(0.0, |e| e.samples_per_s),
+        a.out.join("model.onnx").display()
+    );
+    Ok(())
+}
+
+/// Write a policy and its model card (`NAME.json` beside `NAME.onnx`), the card carrying the
+/// file's sha256 and the summary also stored in the ONNX metadata.
+fn write_model(
+    path: &Path,
+    policy: &crossroom_firmware::policy::float::FloatPolicy,
+    mut card: serde_json::Value,
+) -> Result<()> {
+    let mut meta = BTreeMap::new();
+    meta.insert("crossroom.card".to_string(), card.to_string());
+    let bytes = onnx::export(policy, &meta)?;
+    write_atomic(path, &bytes)?;
+    card["onnx"] = serde_json::json!({
+        "file": path.file_name().map(|f| f.to_string_lossy().to_string()),
+        "sha256": sha256_hex(&bytes),
+        "bytes": bytes.len(),
+        "opset": onnx::OPSET,
+    });
+    write_atomic(&path.with_extension("json"), serde_json::to_string_pretty(&card)?.as_bytes())?;
+    Ok(())
+}
+
+/// `crossroom export`.
+#[derive(clap::Args)]
+pub struct ExportArgs {
+    /// A training output directory (from `crossroom train --out`).
+    run: PathBuf,
+    /// Which weights: best (lowest validation loss) or last.
+    #[arg(long, default_value = "best")]
+    checkpoint: String,
+    /// Destination ONNX (its model card goes beside it as .json).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// `crossroom export`.
+pub fn export(a: ExportArgs) -> Result<()> {
+    let ck = match a.checkpoint.as_str() {
+        "best" | "last" => a.run.join("checkpoints").join(format!("{}.onnx", a.checkpoint)),
+        other => bail!("--checkpoint must be best or last, got `{other}`"),
+    };
+    let bytes = std::fs::read(&ck).with_context(|| format!("reading {}", ck.display()))?;
+    let policy = onnx::import(&bytes).with_context(|| ck.display().to_string())?;
+    let card_path = a.run.join("model.json");
+    let mut card: serde_json::Value = match std::fs::read(&card_path) {
+        Ok(b) => serde_json::from_slice(&b).with_context(|| card_path.display().to_string())?,
+        Err(_) => serde_json::json!({}),
+    };
+    card["exported_from"] = serde_json::json!({ "run": a.run.display().to_string(), "checkpoint": a.checkpoint });
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    write_model(&a.out, &policy, card)?;
+    println!("{} → {} (+ {})", ck.display(), a.out.display(), a.out.with_extension("json").display());
+    Ok(())
+}
+
+/// `crossroom quantize`.
+#[derive(clap::Args)]
+pub struct QuantizeArgs {
+    /// The ONNX policy.
+    #[arg(long)]
+    model: PathBuf,
+    /// A featurised data set: calibration and held-out frames come from it.
+    #[arg(long)]
+    data: PathBuf,
+    /// Trajectories used for calibration (the rest, up to --holdout, are held out).
+    #[arg(long, default_value_t = 16)]
+    calibration: usize,
+    /// Held-out trajectories for the error report.
+    #[arg(long, default_value_t = 8)]
+    holdout: usize,
+    /// Output blob (default: the model's path with .q8).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// `crossroom quantize`.
+pub fn quantize(a: QuantizeArgs) -> Result<()> {
+    let onnx_bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
+    let all = load_sequences(&a.data, InputKind::Features, false, 0)?;
+    // Spread both sets over the data set: every other trajectory, up to the counts asked.
+    let (mut cal, mut hold) = (SequenceSet { dim: all.dim, seqs: vec![] }, SequenceSet { dim: all.dim, seqs: vec![] });
+    for (i, s) in all.seqs.iter().enumerate() {
+        if i % 2 == 0 && cal.seqs.len() < a.calibration {
+            cal.seqs.push(s.clone());
+        } else if i % 2 == 1 && hold.seqs.len() < a.holdout {
+            hold.seqs.push(s.clone());
+        }
+    }
+    if cal.seqs.is_empty() {
+        bail!("{} has no trajectories to calibrate on", a.data.display());
+    }
+    let blob = crossroom_tools::quantize::quantize(&onnx_bytes, &cal)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("quantising {}", a.model.display()))?;
+    let out = a.out.clone().unwrap_or_else(|| a.model.with_extension("q8"));
+    write_atomic(&out, &blob)?;
+    let report = if hold.seqs.is_empty() {
+        None
+    } else {
+        Some(crossroom_tools::quantize::compare(&blob, &onnx_bytes, &hold).map_err(anyhow::Error::msg)?)
+    };
+    let card_path = a.model.with_extension("json");
+    if let Ok(b) = std::fs::read(&card_path) {
+        let mut card: serde_json::Value = serde_json::from_slice(&b).with_context(|| card_path.display().to_string())?;
+        card["int8"] = serde_json::json!({
+            "file": out.file_name().map(|f| f.to_string_lossy().to_string()),
+            "sha256": sha256_hex(&blob),
+            "bytes": blob.len(),
+            "calibration_trajectories": cal.seqs.len(),
+            "calibration_frames": cal.frames(),
+            "vs_float": report,
+        });
+        write_atomic(&card_path, serde_json::to_string_pretty(&card)?.as_bytes())?;
+    }
+    match report {
+        Some(r) => println!(
+            "{} bytes → {}; int8 vs float on {} held-out frames: RMS {:.4}, max |Δ| {:.4} (float output RMS {:.3})",
+            blob.len(),
+            out.display(),
+            r.frames,
+            r.rms,
+            r.max_abs,
+            r.float_rms
+        ),
+        None => println!("{} bytes → {} (no held-out trajectories for an error report)", blob.len(), out.display()),
+    }
+    Ok(())
+}
+
+/// `crossroom eval`.
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Policies to fly (.q8 int8 blobs or .onnx); each gets its colour in the figure.
+    #[arg(long, required = true)]
+    pub policy: Vec<PathBuf>,
+    /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, or a comma list of ids (rc1:4,rc2:12,FILE).
+    #[arg(long, default_value = "rc1")]
+    pub rooms: String,
+    /// Start as X,Z (default: the test start 0,1.5).
+    #[arg(long)]
+    pub start: Option<String>,
+    /// Backbone ONNX.
+    #[arg(long, default_value = "models/mobilenet_v2_features.onnx")]
+    pub backbone: PathBuf,
+    /// Fly through the full stack: the SITL server and a crossroom-fw process over MAVLink/UDP
+    /// (needs .q8 policies).
+    #[arg(long)]
+    pub full_stack: bool,
+    /// The crossroom-fw binary for --full-stack (default: beside this one).
+    #[arg(long)]
+    pub fw: Option<PathBuf>,
+    /// Worker threads for the in-process path.
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Output directory: metrics.md, trajectories.png, flights/.
+    #[arg(long, default_value = "out/eval")]
+    pub out: PathBuf,
+}
+
+/// Expand a room list.
+pub fn room_list(s: &str) -> Result<Vec<String>> {
+    use crossroom_sitl::room::rc2_group;
+    let ids: Vec<String> = match s {
+        "rc1" => (0..RoomSet::Rc1.len()).map(|i| format!("rc1:{i}")).collect(),
+        "rc2" => (0..RoomSet::Rc2.len()).map(|i| format!("rc2:{i}")).collect(),
+        "rc2-known" => rc2_group::TRAINING.map(|i| format!("rc2:{i}")).collect(),
+        "rc2-dagger" => rc2_group::DAGGER.map(|i| format!("rc2:{i}")).collect(),
+        "rc2-unknown" => rc2_group::UNKNOWN.map(|i| format!("rc2:{i}")).collect(),
+        list => list.split(',').map(|x| x.trim().to_string()).filter(|x| !x.is_empty()).collect(),
+    };
+    if ids.is_empty() {
+        bail!("--rooms names no room");
+    }
+    for id in &ids {
+        resolve_room(id, 0).with_context(|| format!("--rooms: {id}"))?;
+    }
+    Ok(ids)
+}
+
+fn parse_start(s: &Option<String>) -> Result<Start> {
+    match s {
+        None => Ok(Start::TEST),
+        Some(s) => {
+            let v: Vec<f32> = s.split(',').map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>()
+                .with_context(|| format!("--start `{s}`: expected X,Z"))?;
+            match v[..] {
+                [x, z] if x.is_finite() && z.is_finite() => Ok(Start { x, z, yaw_offset: 0.0 }),
+                _ => bail!("--start `{s}`: expected X,Z"),
+            }
+        }
+    }
+}
+
+/// `crossroom eval`; returns each policy's flights.
+pub fn eval(a: EvalArgs) -> Result<Vec<(String, Vec<FlightEval>)>> {
+    let rooms = room_list(&a.rooms)?;
+    let mut opts = EvalOptions::new(rooms.clone(), a.backbone.clone());
+    opts.start = parse_start(&a.start)?;
+    if let Some(j) = a.jobs {
+        opts.workers = j.max(1);
+    }
+    let mut all = Vec::new();
+    let mut md = String::new();
+    for p in &a.policy {
+        let name = p.file_name().map_or_else(|| p.display().to_string(), |f| f.to_string_lossy().to_string());
+        let t0 = Instant::now();
+        let pb = bar(rooms.len(), "rooms");
+        let flights = if a.full_stack {
+            if p.extension().is_none_or(|e| e != "q8") {
+                bail!("--full-stack flies the firmware, which takes int8 blobs (.q8); {} is not one", p.display());
+            }
+            StudentModel::load(p)?;
+            let fw = match &a.fw {
+                Some(f) => f.clone(),
+                None => std::env::current_exe()?.with_file_name("crossroom-fw"),
+            };
+            if !fw.exists() {
+                bail!("{} not found: build it (cargo build --release -p crossroom-firmware --features std) or pass --fw", fw.display());
+            }
+            eval_full_stack(&fw, p, &opts, &|d| pb.set_position(d as u64))?
+        } else {
+            let model = StudentModel::load(p)?;
+            eval_in_process(&model, &opts, &|d| pb.set_position(d as u64))?
+        };
+        pb.finish_and_clear();
+        let secs = t0.elapsed().as_secs_f64();
+        let path = if a.full_stack { "full stack" } else { "in process" };
+        let table = metrics_table(&name, &flights);
+        println!("{name} ({path}, {} rooms in {secs:.1} s):\n{table}", rooms.len());
+        md += &format!("## {name} ({path})\n\n{table}\nwall time {secs:.1} s on {}\n\n", machine());
+        crossroom_tools::eval::write_flights(&a.out.join("flights").join(name.replace('.', "_")), &flights)?;
+        all.push((name, flights));
+    }
+    std::fs::create_dir_all(&a.out)?;
+    write_atomic(&a.out.join("metrics.md"), md.as_bytes())?;
+    let fig = a.out.join("trajectories.png");
+    plot_flights(&format!("{} from x={}, z={}", a.rooms, opts.start.x, opts.start.z), &rooms, opts.start, &all, &fig)?;
+    println!("metrics: {}\ntrajectories: {}", a.out.join("metrics.md").display(), fig.display());
+    Ok(all)
+}
+
+/// Top views of every room: the expert's flight from the same start in black, then each
+/// policy in its colour (blue → red).
+pub fn plot_flights(
+    title: &str,
+    rooms: &[String],
+    start: Start,
+    policies: &[(String, Vec<FlightEval>)],
+    path: &Path,
+) -> Result<()> {
+    let mut sim = Sim::new(SimConfig::default())?;
+    let resolved: Vec<_> = rooms.iter().map(|id| resolve_room(id, 0)).collect::<Result<_, _>>()?;
+    let experts = resolved
+        .iter()
+        .map(|r| fly_expert(&mut sim, r.clone(), start, 0, None))
+        .collect::<Result<Vec<_>, _>>()?;
+    let n = policies.len();
+    let panels: Vec<RoomPanel<'_>> = resolved
+        .iter()
+        .enumerate()
+        .map(|(i, room)| {
+            let mut flights = vec![FlightPlot { trajectory: &experts[i], color: RGBColor(0, 0, 0), label: "expert".into() }];
+            for (k, (name, fl)) in policies.iter().enumerate() {
+                if let Some(f) = fl.get(i) {
+                    let t = if n > 1 { k as f32 / (n - 1) as f32 } else { 0.0 };
+                    flights.push(FlightPlot { trajectory: &f.trajectory, color: ramp(t), label: name.clone() });
+                }
+            }
+            RoomPanel { room, flights }
+        })
+        .collect();
+    plot_room_grid(title, &panels, 3, path)?;
+    Ok(())
+}

@@ -1,0 +1,372 @@
+//! The control networks of the paper in burn: `fc` (2 × 400), `fc5` (five frames' features
+//! concatenated, 2 × 100) and `lstm` (2 × 100 LSTM layers), each ending in a linear layer to
+//! the 6 controls.
+//!
+//! Layers keep their weights in the layout the ONNX file uses, so export is a copy: dense
+//! weights `[inputs, outputs]`, LSTM gates fused and in ONNX order (input, output, forget,
+//! cell). One fused matmul per step instead of eight small ones is also what makes the LSTM
+//! fast on a CPU.
+
+use burn::module::{Module, Param, ParamId};
+use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::{Device, Tensor, TensorData};
+use crossroom_firmware::policy::CONTROLS;
+use crossroom_firmware::policy::blob::Arch;
+use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::fmt;
+use std::str::FromStr;
+
+use crate::TrainError;
+
+/// Frames an `fc5` network sees at once.
+pub const FC5_FRAMES: usize = 5;
+
+/// Which control network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NetKind {
+    /// Two dense layers of 400 on one frame.
+    Fc,
+    /// Two dense layers of 100 on five consecutive frames.
+    Fc5,
+    /// Two LSTM layers of 100.
+    Lstm,
+}
+
+impl NetKind {
+    /// The firmware blob's architecture byte.
+    pub fn arch(self) -> Arch {
+        match self {
+            NetKind::Fc => Arch::Fc,
+            NetKind::Fc5 => Arch::Fc5,
+            NetKind::Lstm => Arch::Lstm,
+        }
+    }
+
+    /// From the firmware's architecture.
+    pub fn from_arch(arch: Arch) -> Self {
+        match arch {
+            Arch::Fc => NetKind::Fc,
+            Arch::Fc5 => NetKind::Fc5,
+            Arch::Lstm => NetKind::Lstm,
+        }
+    }
+
+    /// Hidden width of the paper's network.
+    pub fn default_hidden(self) -> usize {
+        match self {
+            NetKind::Fc => 400,
+            NetKind::Fc5 | NetKind::Lstm => 100,
+        }
+    }
+
+    /// Frames concatenated at the input.
+    pub fn frames(self) -> usize {
+        if self == NetKind::Fc5 { FC5_FRAMES } else { 1 }
+    }
+}
+
+impl fmt::Display for NetKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            NetKind::Fc => "fc",
+            NetKind::Fc5 => "fc5",
+            NetKind::Lstm => "lstm",
+        })
+    }
+}
+
+impl FromStr for NetKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fc" => Ok(NetKind::Fc),
+            "fc5" => Ok(NetKind::Fc5),
+            "lstm" => Ok(NetKind::Lstm),
+            _ => Err(format!("unknown network `{s}` (expected fc, fc5 or lstm)")),
+        }
+    }
+}
+
+/// The shape of a control network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct NetConfig {
+    /// Which network.
+    pub kind: NetKind,
+    /// Features per frame (1280 for the backbone, 768 for 32×24 depth).
+    pub input_dim: usize,
+    /// Hidden width.
+    pub hidden: usize,
+    /// Hidden layers (dense or LSTM).
+    pub layers: usize,
+}
+
+impl NetConfig {
+    /// The paper's network of `kind` on `input_dim` features.
+    pub fn paper(kind: NetKind, input_dim: usize) -> Self {
+        NetConfig { kind, input_dim, hidden: kind.default_hidden(), layers: 2 }
+    }
+}
+
+/// A dense layer, `y = x·W + b`, `W` `[inputs, outputs]`.
+#[derive(Module, Debug)]
+pub struct Dense {
+    /// Weights `[inputs, outputs]`.
+    pub weight: Param<Tensor<2>>,
+    /// Bias `[outputs]`.
+    pub bias: Param<Tensor<1>>,
+}
+
+impl Dense {
+    fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        burn::tensor::module::linear(x, self.weight.val(), Some(self.bias.val()))
+    }
+}
+
+/// An LSTM layer with fused gates in ONNX order (i, o, f, c).
+#[derive(Module, Debug)]
+pub struct LstmLayer {
+    /// Input weights `[inputs, 4H]`.
+    pub wx: Param<Tensor<2>>,
+    /// Recurrent weights `[H, 4H]`.
+    pub wh: Param<Tensor<2>>,
+    /// Bias `[4H]`.
+    pub bias: Param<Tensor<1>>,
+}
+
+/// The recurrent state of one LSTM layer for a batch: `h`, `c` `[N, H]`.
+#[derive(Debug, Clone)]
+pub struct LayerState {
+    /// Hidden state.
+    pub h: Tensor<2>,
+    /// Cell state.
+    pub c: Tensor<2>,
+}
+
+impl LstmLayer {
+    fn hidden(&self) -> usize {
+        self.wh.val().dims()[0]
+    }
+
+    /// Run `x` `[S, N, inputs]` from `state`; returns `[S, N, H]` and the final state.
+    fn forward(&self, x: Tensor<3>, state: LayerState) -> (Tensor<3>, LayerState) {
+        let [s, n, d] = x.dims();
+        let h4 = 4 * self.hidden();
+        // The input projection of the whole window at once: one large matmul.
+        let gx = burn::tensor::module::linear(x.reshape([s * n, d]), self.wx.val(), Some(self.bias.val()))
+            .reshape([s, n, h4]);
+        let wh = self.wh.val();
+        let LayerState { mut h, mut c } = state;
+        let mut ys = Vec::with_capacity(s);
+        for t in 0..s {
+            let g = gx.clone().narrow(0, t, 1).reshape([n, h4]) + h.matmul(wh.clone());
+            let [i, o, f, cc]: [Tensor<2>; 4] = g.chunk(4, 1).try_into().expect("four gates");
+            c = sigmoid(f) * c + sigmoid(i) * cc.tanh();
+            h = sigmoid(o) * c.clone().tanh();
+            ys.push(h.clone());
+        }
+        (Tensor::stack(ys, 0), LayerState { h, c })
+    }
+}
+
+/// A control network: LSTM layers (for `lstm`), then dense layers, the last one linear to
+/// the 6 controls.
+#[derive(Module, Debug)]
+pub struct ControlNet {
+    /// LSTM layers (empty for `fc` and `fc5`).
+    pub lstm: Vec<LstmLayer>,
+    /// Dense layers; ReLU after each but the last.
+    pub dense: Vec<Dense>,
+}
+
+/// The recurrent state of a whole network (one entry per LSTM layer).
+pub type NetState = Vec<LayerState>;
+
+fn uniform(rng: &mut ChaCha8Rng, n: usize, bound: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+}
+
+/// A trainable parameter with an id fixed by its place in the network, so that optimiser
+/// state saved with one instance (a checkpoint) applies to a network rebuilt from its weights.
+fn param<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device, id: u64) -> Param<Tensor<D>> {
+    let mut p = Param::from_tensor(Tensor::from_data(TensorData::new(v, shape), device));
+    p.id = ParamId::from(id);
+    p
+}
+
+fn lstm_id(layer: usize, k: u64) -> u64 {
+    1000 + 10 * layer as u64 + k
+}
+
+fn dense_id(layer: usize, k: u64) -> u64 {
+    2000 + 10 * layer as u64 + k
+}
+
+/// LSTM forget-gate bias at initialisation (the authors' 0.9).
+pub const FORGET_BIAS: f32 = 0.9;
+
+impl ControlNet {
+    /// A freshly initialised network (uniform ±1/√fan-in, forget bias [`FORGET_BIAS`]),
+    /// deterministic in `seed`.
+    pub fn init(cfg: &NetConfig, seed: u64, device: &Device) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut lstm = Vec::new();
+        let mut dense = Vec::new();
+        let mut width = cfg.input_dim * cfg.kind.frames();
+        let h = cfg.hidden;
+        for _ in 0..cfg.layers {
+            if cfg.kind == NetKind::Lstm {
+                let bound = 1.0 / (h as f32).sqrt();
+                let mut b = uniform(&mut rng, 4 * h, bound);
+                b[2 * h..3 * h].iter_mut().for_each(|v| *v = FORGET_BIAS);
+                let k = lstm.len();
+                lstm.push(LstmLayer {
+                    wx: param(uniform(&mut rng, width * 4 * h, bound), [width, 4 * h], device, lstm_id(k, 0)),
+                    wh: param(uniform(&mut rng, h * 4 * h, bound), [h, 4 * h], device, lstm_id(k, 1)),
+                    bias: param(b, [4 * h], device, lstm_id(k, 2)),
+                });
+            } else {
+                let bound = (6.0 / width as f32).sqrt() / 2.0;
+                let k = dense.len();
+                dense.push(Dense {
+                    weight: param(uniform(&mut rng, width * h, bound), [width, h], device, dense_id(k, 0)),
+                    bias: param(vec![0.0; h], [h], device, dense_id(k, 1)),
+                });
+            }
+            width = h;
+        }
+        let bound = 1.0 / (width as f32).sqrt();
+        let k = dense.len();
+        dense.push(Dense {
+            weight: param(uniform(&mut rng, width * CONTROLS, bound), [width, CONTROLS], device, dense_id(k, 0)),
+            bias: param(vec![0.0; CONTROLS], [CONTROLS], device, dense_id(k, 1)),
+        });
+        ControlNet { lstm, dense }
+    }
+
+    /// A zero recurrent state for a batch of `n`.
+    pub fn zero_state(&self, n: usize, device: &Device) -> NetState {
+        self.lstm
+            .iter()
+            .map(|l| LayerState { h: Tensor::zeros([n, l.hidden()], device), c: Tensor::zeros([n, l.hidden()], device) })
+            .collect()
+    }
+
+    fn head<const D: usize>(&self, mut x: Tensor<D>) -> Tensor<D> {
+        let last = self.dense.len() - 1;
+        for (i, d) in self.dense.iter().enumerate() {
+            x = d.forward(x);
+            if i < last {
+                x = relu(x);
+            }
+        }
+        x
+    }
+
+    /// Frame-wise networks: `x` `[N, frames·D]` → `[N, 6]`.
+    pub fn forward_frames(&self, x: Tensor<2>) -> Tensor<2> {
+        self.head(x)
+    }
+
+    /// The recurrent network on a window: `x` `[S, N, D]` from `state` → `[S, N, 6]` and
+    /// the state after the window.
+    pub fn forward_seq(&self, x: Tensor<3>, state: NetState) -> (Tensor<3>, NetState) {
+        let mut x = x;
+        let mut out = Vec::with_capacity(state.len());
+        for (l, s) in self.lstm.iter().zip(state) {
+            let (y, s) = l.forward(x, s);
+            x = y;
+            out.push(s);
+        }
+        (self.head(x), out)
+    }
+
+    /// The weights as the firmware's float reference (what export writes and quantize reads).
+    pub fn to_float(&self, cfg: &NetConfig) -> FloatPolicy {
+        let mut layers = Vec::new();
+        for l in &self.lstm {
+            let wx = values(&l.wx.val());
+            let wh = values(&l.wh.val());
+            let [inputs, g] = l.wx.val().dims();
+            let h = g / 4;
+            layers.push(FloatLayer::Lstm(FloatLstm {
+                inputs,
+                hidden: h,
+                wx: transpose(&wx, inputs, g),
+                wh: transpose(&wh, h, g),
+                b: values(&l.bias.val()),
+            }));
+        }
+        let last = self.dense.len() - 1;
+        for (i, d) in self.dense.iter().enumerate() {
+            let [inputs, outputs] = d.weight.val().dims();
+            layers.push(FloatLayer::Dense(FloatDense {
+                inputs,
+                outputs,
+                w: transpose(&values(&d.weight.val()), inputs, outputs),
+                b: values(&d.bias.val()),
+                relu: i < last,
+            }));
+        }
+        FloatPolicy { arch: cfg.kind.arch(), input_dim: cfg.input_dim, layers }
+    }
+
+    /// A network holding `policy`'s weights (fine-tuning, `--init`), and its shape.
+    pub fn from_float(policy: &FloatPolicy, device: &Device) -> Result<(NetConfig, Self), TrainError> {
+        policy.validate().map_err(TrainError::Model)?;
+        let kind = NetKind::from_arch(policy.arch);
+        let mut lstm = Vec::new();
+        let mut dense = Vec::new();
+        let mut hidden = 0;
+        for l in &policy.layers {
+            match l {
+                FloatLayer::Lstm(l) => {
+                    if kind != NetKind::Lstm {
+                        return Err(TrainError::Model(format!("{kind} network with an LSTM layer")));
+                    }
+                    let g = 4 * l.hidden;
+                    hidden = l.hidden;
+                    let k = lstm.len();
+                    lstm.push(LstmLayer {
+                        wx: param(transpose(&l.wx, g, l.inputs), [l.inputs, g], device, lstm_id(k, 0)),
+                        wh: param(transpose(&l.wh, g, l.hidden), [l.hidden, g], device, lstm_id(k, 1)),
+                        bias: param(l.b.clone(), [g], device, lstm_id(k, 2)),
+                    });
+                }
+                FloatLayer::Dense(d) => {
+                    if dense.is_empty() && kind != NetKind::Lstm {
+                        hidden = d.outputs;
+                    }
+                    let k = dense.len();
+                    dense.push(Dense {
+                        weight: param(transpose(&d.w, d.outputs, d.inputs), [d.inputs, d.outputs], device, dense_id(k, 0)),
+                        bias: param(d.b.clone(), [d.outputs], device, dense_id(k, 1)),
+                    });
+                }
+            }
+        }
+        let layers = if kind == NetKind::Lstm { lstm.len() } else { dense.len() - 1 };
+        if kind == NetKind::Lstm && dense.len() != 1 {
+            return Err(TrainError::Model("an lstm network must end in exactly one dense layer".into()));
+        }
+        Ok((NetConfig { kind, input_dim: policy.input_dim, hidden, layers }, ControlNet { lstm, dense }))
+    }
+}
+
+/// A tensor's values, row-major.
+pub fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.to_data().convert::<f32>().as_slice::<f32>().map(|s| s.to_vec()).unwrap_or_default()
+}
+
+/// Transpose a row-major `[rows, cols]` matrix.
+pub fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut out = vec![0.0; m.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            out[c * rows + r] = m[r * cols + c];
+        }
+    }
+    out
+}

@@ -1,0 +1,97 @@
+//! Running an exported policy on tract-onnx: the parity reference for export, the float
+//! baseline the int8 firmware is timed against, and a float policy for evaluation flights.
+
+use tract_onnx::prelude::*;
+
+use crate::TrainError;
+use crate::net::NetKind;
+use crate::onnx;
+
+type Plan = std::sync::Arc<TypedRunnableModel>;
+
+/// An exported policy, optimised by tract for one window length `S` and batch `N`.
+#[derive(Debug)]
+pub struct OnnxPolicy {
+    plan: Plan,
+    /// Which network.
+    pub kind: NetKind,
+    /// Features per frame.
+    pub input_dim: usize,
+    /// Window length the plan takes (1 for the frame-wise networks).
+    pub steps: usize,
+    /// Batch.
+    pub batch: usize,
+    /// LSTM layers and width (0 for the frame-wise networks).
+    pub layers: usize,
+    /// LSTM width.
+    pub hidden: usize,
+}
+
+/// One run's outputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OnnxOutput {
+    /// Controls, `[S, N, 6]` (or `[N, 6]`).
+    pub y: Vec<f32>,
+    /// Final hidden state `[layers, N, H]` (empty for the frame-wise networks).
+    pub hn: Vec<f32>,
+    /// Final cell state.
+    pub cn: Vec<f32>,
+}
+
+fn err(e: TractError) -> TrainError {
+    TrainError::Onnx(format!("{e:#}"))
+}
+
+impl OnnxPolicy {
+    /// Load `bytes` for windows of `steps` frames and batches of `batch`.
+    pub fn load(bytes: &[u8], steps: usize, batch: usize) -> Result<Self, TrainError> {
+        let policy = onnx::import(bytes)?;
+        let kind = NetKind::from_arch(policy.arch);
+        let (layers, hidden) = policy
+            .layers
+            .iter()
+            .filter_map(|l| if let crossroom_firmware::policy::float::FloatLayer::Lstm(l) = l { Some(l.hidden) } else { None })
+            .fold((0, 0), |(n, _), h| (n + 1, h));
+        let d = policy.input_dim;
+        let mut model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).map_err(err)?;
+        if kind == NetKind::Lstm {
+            model = model
+                .with_input_fact(0, f32::fact([steps, batch, d]).into())
+                .map_err(err)?
+                .with_input_fact(1, f32::fact([layers, batch, hidden]).into())
+                .map_err(err)?
+                .with_input_fact(2, f32::fact([layers, batch, hidden]).into())
+                .map_err(err)?;
+        } else {
+            model = model.with_input_fact(0, f32::fact([batch, d * kind.frames()]).into()).map_err(err)?;
+        }
+        let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
+        let steps = if kind == NetKind::Lstm { steps } else { 1 };
+        Ok(OnnxPolicy { plan, kind, input_dim: d, steps, batch, layers, hidden })
+    }
+
+    /// Run: `x` `[S, N, D]` (LSTM) or `[N, frames·D]`; `h0`/`c0` `[layers, N, H]` for the LSTM.
+    pub fn run(&self, x: &[f32], h0: &[f32], c0: &[f32]) -> Result<OnnxOutput, TrainError> {
+        let t = |shape: &[usize], v: &[f32]| -> Result<TValue, TrainError> {
+            if v.len() != shape.iter().product::<usize>() {
+                return Err(TrainError::Data(format!("input of {} values for shape {shape:?}", v.len())));
+            }
+            Ok(Tensor::from_shape(shape, v).map_err(err)?.into())
+        };
+        let out = if self.kind == NetKind::Lstm {
+            let st = [self.layers, self.batch, self.hidden];
+            self.plan
+                .run(tvec!(t(&[self.steps, self.batch, self.input_dim], x)?, t(&st, h0)?, t(&st, c0)?))
+                .map_err(err)?
+        } else {
+            self.plan.run(tvec!(t(&[self.batch, self.input_dim * self.kind.frames()], x)?)).map_err(err)?
+        };
+        let take = |i: usize| -> Result<Vec<f32>, TrainError> {
+            match out.get(i) {
+                Some(v) => Ok(v.to_plain_array_view::<f32>().map_err(err)?.iter().copied().collect()),
+                None => Ok(Vec::new()),
+            }
+        };
+        Ok(OnnxOutput { y: take(0)?, hn: take(1)?, cn: take(2)? })
+    }
+}

@@ -1,0 +1,701 @@
+//! Training: Adam with learning-rate decay and gradient clipping on the paper's loss (the
+//! 2-norm of target − prediction, averaged over time and batch), a validation split by
+//! trajectory, early stopping, resumable checkpoints, and the three LSTM schemes.
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::grad_clipping::GradientClippingConfig;
+use burn::tensor::{Device, Tensor, TensorData};
+use crossroom_firmware::policy::CONTROLS;
+use crossroom_firmware::policy::float::FloatPolicy;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Instant;
+
+use crate::net::{ControlNet, LayerState, NetConfig, NetKind, NetState};
+use crate::{TrainError, onnx, write_atomic};
+
+/// One trajectory's inputs and targets.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sequence {
+    /// `[T][D]` inputs, row-major.
+    pub x: Vec<f32>,
+    /// `[T][6]` target controls, row-major.
+    pub y: Vec<f32>,
+    /// Which recorded trajectory it comes from (recovery views share their trajectory's id),
+    /// so the validation split never leaks a trajectory.
+    pub source: usize,
+}
+
+impl Sequence {
+    /// Frames.
+    pub fn len(&self) -> usize {
+        self.y.len() / CONTROLS
+    }
+    /// No frames.
+    pub fn is_empty(&self) -> bool {
+        self.y.is_empty()
+    }
+}
+
+/// A training or validation set.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SequenceSet {
+    /// Features per frame.
+    pub dim: usize,
+    /// Sequences.
+    pub seqs: Vec<Sequence>,
+}
+
+impl SequenceSet {
+    /// Frames in all sequences.
+    pub fn frames(&self) -> usize {
+        self.seqs.iter().map(Sequence::len).sum()
+    }
+
+    /// Check shapes: every sequence has `dim` features per frame and 6 targets.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        if self.seqs.is_empty() || self.frames() == 0 {
+            return Err(TrainError::Data("the data set is empty".into()));
+        }
+        for (i, s) in self.seqs.iter().enumerate() {
+            if s.y.len() % CONTROLS != 0 || s.x.len() != s.len() * self.dim {
+                return Err(TrainError::Data(format!(
+                    "sequence {i}: {} inputs and {} targets do not make frames of {} features and {CONTROLS} controls",
+                    s.x.len(),
+                    s.y.len(),
+                    self.dim
+                )));
+            }
+            if s.x.iter().chain(&s.y).any(|v| !v.is_finite()) {
+                return Err(TrainError::Data(format!("sequence {i} holds a non-finite value")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Split by source trajectory: about `fraction` of the trajectories (at least one, when
+    /// there are two or more) go to validation, chosen by `seed`.
+    pub fn split(&self, fraction: f64, seed: u64) -> (SequenceSet, SequenceSet) {
+        let mut sources: Vec<usize> = self.seqs.iter().map(|s| s.source).collect();
+        sources.sort_unstable();
+        sources.dedup();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5b17);
+        sources.shuffle(&mut rng);
+        let mut n_val = (sources.len() as f64 * fraction).round() as usize;
+        if fraction > 0.0 && n_val == 0 && sources.len() > 1 {
+            n_val = 1;
+        }
+        let val: std::collections::BTreeSet<usize> = sources.into_iter().take(n_val).collect();
+        let (v, t): (Vec<_>, Vec<_>) = self.seqs.iter().cloned().partition(|s| val.contains(&s.source));
+        (SequenceSet { dim: self.dim, seqs: t }, SequenceSet { dim: self.dim, seqs: v })
+    }
+
+    /// The mean target (the predict-the-mean baseline).
+    pub fn mean_target(&self) -> [f32; CONTROLS] {
+        let mut m = [0.0f64; CONTROLS];
+        let n = self.frames().max(1) as f64;
+        for s in &self.seqs {
+            for row in s.y.chunks_exact(CONTROLS) {
+                for k in 0..CONTROLS {
+                    m[k] += row[k] as f64;
+                }
+            }
+        }
+        m.map(|v| (v / n) as f32)
+    }
+
+    /// The loss of predicting `c` for every frame.
+    pub fn constant_loss(&self, c: &[f32; CONTROLS]) -> f64 {
+        let mut sum = 0.0f64;
+        for s in &self.seqs {
+            for row in s.y.chunks_exact(CONTROLS) {
+                sum += row.iter().zip(c).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+            }
+        }
+        sum / self.frames().max(1) as f64
+    }
+}
+
+/// How the LSTM sees its trajectories.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Scheme {
+    /// Full back-propagation through time: a whole trajectory per sample.
+    #[serde(rename = "f-bptt")]
+    FBptt,
+    /// Sequential truncated BPTT: windows of `w` in order, the state carried over.
+    #[serde(rename = "s-tbptt")]
+    STbptt,
+    /// Window-wise truncated BPTT: windows of random length at random positions, each
+    /// starting from the state the network reaches by replaying its trajectory up to there
+    /// (without gradient; cached, refreshed every epoch).
+    #[serde(rename = "ww-tbptt")]
+    WwTbptt,
+}
+
+impl fmt::Display for Scheme {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Scheme::FBptt => "f-bptt",
+            Scheme::STbptt => "s-tbptt",
+            Scheme::WwTbptt => "ww-tbptt",
+        })
+    }
+}
+
+impl FromStr for Scheme {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f-bptt" => Ok(Scheme::FBptt),
+            "s-tbptt" => Ok(Scheme::STbptt),
+            "ww-tbptt" => Ok(Scheme::WwTbptt),
+            _ => Err(format!("unknown scheme `{s}` (expected f-bptt, s-tbptt or ww-tbptt)")),
+        }
+    }
+}
+
+/// Everything that shapes a training run.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainConfig {
+    /// The network.
+    pub net: NetConfig,
+    /// LSTM scheme (ignored by `fc` and `fc5`).
+    pub scheme: Scheme,
+    /// Window size for the truncated schemes (the longest window for `ww-tbptt`).
+    pub window: usize,
+    /// Samples (frames, or windows/trajectories for the LSTM) per step.
+    pub batch: usize,
+    /// Most epochs.
+    pub epochs: usize,
+    /// Initial learning rate.
+    pub lr: f64,
+    /// Learning-rate factor per epoch.
+    pub lr_decay: f64,
+    /// Gradient clipping (L2 norm per parameter tensor).
+    pub clip: f32,
+    /// Stop after this many epochs without a better validation loss.
+    pub patience: usize,
+    /// Seed for initialisation and sampling.
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    /// Defaults for `net`: the authors' Adam settings with a larger learning rate, which
+    /// converges in far fewer epochs on this data (lr 1e-3, decay 0.9 per epoch, clip 5),
+    /// window 20, batch 32.
+    pub fn new(net: NetConfig) -> Self {
+        TrainConfig {
+            net,
+            scheme: Scheme::WwTbptt,
+            window: 20,
+            batch: 32,
+            epochs: 30,
+            lr: 1e-3,
+            lr_decay: 0.9,
+            clip: 5.0,
+            patience: 5,
+            seed: 0,
+        }
+    }
+
+    fn check(&self, data: &SequenceSet) -> Result<(), TrainError> {
+        if data.dim != self.net.input_dim {
+            return Err(TrainError::Data(format!(
+                "the data set has {} features per frame, the {} network takes {}",
+                data.dim, self.net.kind, self.net.input_dim
+            )));
+        }
+        if self.batch == 0 || self.window == 0 || self.epochs == 0 {
+            return Err(TrainError::Config("batch, window and epochs must be at least 1".into()));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite() && self.lr_decay > 0.0 && self.clip > 0.0) {
+            return Err(TrainError::Config("lr, lr decay and clip must be positive".into()));
+        }
+        Ok(())
+    }
+}
+
+/// One epoch's figures.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpochStats {
+    /// Epoch number, from 0.
+    pub epoch: usize,
+    /// Mean training loss over the epoch's steps.
+    pub train_loss: f64,
+    /// Validation loss (NaN without a validation set).
+    pub val_loss: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Samples (frames for fc/fc5, windows for the LSTM) per second.
+    pub samples_per_s: f64,
+    /// Seconds spent replaying trajectories for the `ww-tbptt` state cache.
+    pub replay_s: f64,
+    /// Seconds for the epoch.
+    pub seconds: f64,
+}
+
+/// The result of a run.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    /// Per epoch.
+    pub history: Vec<EpochStats>,
+    /// Epoch whose weights were kept (lowest validation loss).
+    pub best_epoch: usize,
+    /// Its validation loss.
+    pub best_val: f64,
+    /// Validation loss of predicting the training mean.
+    pub baseline_val: f64,
+    /// The kept weights.
+    pub policy: FloatPolicy,
+    /// Training stopped early.
+    pub stopped_early: bool,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct CheckpointState {
+    config: TrainConfig,
+    history: Vec<EpochStats>,
+    best_epoch: usize,
+    best_val: f64,
+}
+
+/// Where checkpoints go and whether to pick up from them.
+#[derive(Debug, Clone, Default)]
+pub struct Checkpoints {
+    /// Directory (created); `None` for no checkpoints.
+    pub dir: Option<PathBuf>,
+    /// Continue from the last checkpoint in `dir` if there is one.
+    pub resume: bool,
+}
+
+const LAST: &str = "last.onnx";
+const BEST: &str = "best.onnx";
+const OPTIM: &str = "optimizer.bin";
+const STATE: &str = "state.json";
+
+fn ckpt_err(p: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
+    move |e| TrainError::Io(format!("{}: {e}", p.display()))
+}
+
+/// Train a network on `train`, keep the weights with the best loss on `val`.
+///
+/// `init` starts from given weights (fine-tuning); it must match `cfg.net`.
+pub fn train(
+    cfg: &TrainConfig,
+    train: &SequenceSet,
+    val: &SequenceSet,
+    init: Option<&FloatPolicy>,
+    ckpt: &Checkpoints,
+    device: &Device,
+) -> Result<TrainReport, TrainError> {
+    train.validate()?;
+    cfg.check(train)?;
+    if !val.seqs.is_empty() {
+        val.validate()?;
+        cfg.check(val)?;
+    }
+    let ad = Device::autodiff(device.clone());
+    let mut net = match init {
+        Some(p) => {
+            let (c, n) = ControlNet::from_float(p, &ad)?;
+            if c != cfg.net {
+                return Err(TrainError::Model(format!(
+                    "the initial network is {} ({} inputs, {}×{}), the run trains {} ({} inputs, {}×{})",
+                    c.kind, c.input_dim, c.layers, c.hidden, cfg.net.kind, cfg.net.input_dim, cfg.net.layers, cfg.net.hidden
+                )));
+            }
+            n
+        }
+        None => ControlNet::init(&cfg.net, cfg.seed, &ad),
+    };
+    let mut optim: ModuleOptimizer =
+        AdamConfig::new().with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.clip))).init();
+    let mut history = Vec::new();
+    let mut best_epoch = 0;
+    let mut best_val = f64::INFINITY;
+    let mut best: Option<FloatPolicy> = None;
+    if let (Some(dir), true) = (&ckpt.dir, ckpt.resume) {
+        let state_path = dir.join(STATE);
+        if state_path.exists() {
+            let s: CheckpointState = serde_json::from_slice(&std::fs::read(&state_path).map_err(ckpt_err(&state_path))?)
+                .map_err(|e| TrainError::Io(format!("{}: {e}", state_path.display())))?;
+            // More epochs may be asked for on resume; everything else must match.
+            if (TrainConfig { epochs: cfg.epochs, ..s.config.clone() }) != *cfg {
+                return Err(TrainError::Config(format!(
+                    "{} was written by a run with other settings; use a new checkpoint directory or the same settings",
+                    state_path.display()
+                )));
+            }
+            let last = std::fs::read(dir.join(LAST)).map_err(ckpt_err(&dir.join(LAST)))?;
+            net = ControlNet::from_float(&onnx::import(&last)?, &ad)?.1;
+            let ob = std::fs::read(dir.join(OPTIM)).map_err(ckpt_err(&dir.join(OPTIM)))?;
+            optim = optim.from_bytes(burn::tensor::Bytes::from_bytes_vec(ob)).map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
+            if dir.join(BEST).exists() {
+                best = Some(onnx::import(&std::fs::read(dir.join(BEST)).map_err(ckpt_err(&dir.join(BEST)))?)?);
+            }
+            history = s.history;
+            best_epoch = s.best_epoch;
+            best_val = s.best_val;
+        }
+    }
+    let baseline_val = if val.seqs.is_empty() { f64::NAN } else { val.constant_loss(&train.mean_target()) };
+    let mut stopped_early = false;
+    let start_epoch = history.len();
+    for epoch in start_epoch..cfg.epochs {
+        if epoch > best_epoch + cfg.patience && best.is_some() {
+            stopped_early = true;
+            break;
+        }
+        let lr = cfg.lr * cfg.lr_decay.powi(epoch as i32);
+        let t0 = Instant::now();
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(0x9e37_79b9).wrapping_add(epoch as u64));
+        let (train_loss, samples, replay_s) = run_epoch(cfg, &mut net, &mut optim, train, lr, &mut rng, device, &ad)?;
+        let val_loss = if val.seqs.is_empty() { f64::NAN } else { evaluate(cfg, &net.valid(), val, device) };
+        let seconds = t0.elapsed().as_secs_f64();
+        if !train_loss.is_finite() {
+            return Err(TrainError::Diverged(epoch));
+        }
+        let score = if val.seqs.is_empty() { train_loss } else { val_loss };
+        if score < best_val || best.is_none() {
+            best_val = score;
+            best_epoch = epoch;
+            best = Some(net.valid().to_float(&cfg.net));
+        }
+        history.push(EpochStats {
+            epoch,
+            train_loss,
+            val_loss,
+            lr,
+            samples_per_s: samples as f64 / (seconds - replay_s).max(1e-9),
+            replay_s,
+            seconds,
+        });
+        if let Some(dir) = &ckpt.dir {
+            std::fs::create_dir_all(dir).map_err(ckpt_err(dir))?;
+            let meta = Default::default();
+            write_atomic(&dir.join(LAST), &onnx::export(&net.valid().to_float(&cfg.net), &meta)?)?;
+            if best_epoch == epoch {
+                if let Some(b) = &best {
+                    write_atomic(&dir.join(BEST), &onnx::export(b, &meta)?)?;
+                }
+            }
+            let ob = optim.clone().into_bytes().map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
+            write_atomic(&dir.join(OPTIM), &ob[..])?;
+            let state = CheckpointState { config: cfg.clone(), history: history.clone(), best_epoch, best_val };
+            write_atomic(&dir.join(STATE), &serde_json::to_vec_pretty(&state).map_err(|e| TrainError::Io(e.to_string()))?)?;
+        }
+    }
+    let policy = best.ok_or_else(|| TrainError::Config("no epoch was run".into()))?;
+    Ok(TrainReport { history, best_epoch, best_val, baseline_val, policy, stopped_early })
+}
+
+fn bar(len: usize, epoch: usize) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template("epoch {prefix:>3} {bar:30} {pos}/{len} {msg} ({eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb.set_prefix(epoch.to_string());
+    pb
+}
+
+fn tensor2(v: Vec<f32>, shape: [usize; 2], d: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v, shape), d)
+}
+
+fn tensor3(v: Vec<f32>, shape: [usize; 3], d: &Device) -> Tensor<3> {
+    Tensor::from_data(TensorData::new(v, shape), d)
+}
+
+/// The paper's loss: mean over frames of ‖target − prediction‖₂, frames weighted by `mask`.
+fn loss_2norm<const D: usize>(pred: Tensor<D>, target: Tensor<D>, mask: Option<Tensor<D>>) -> Tensor<1> {
+    let sq = (pred - target).powi_scalar(2).sum_dim(D - 1);
+    // The epsilon keeps the gradient of the square root finite at a perfect prediction.
+    let norm = (sq + 1e-8).sqrt();
+    match mask {
+        Some(m) => {
+            let total = m.clone().sum();
+            (norm * m).sum() / total
+        }
+        None => norm.mean(),
+    }
+}
+
+/// The frame-wise input of sample `t` of `s`: one frame, or five ending at `t` (earlier
+/// frames clamped to the first, as the firmware's ring starts full of the first frame).
+fn frame_input(s: &Sequence, t: usize, dim: usize, frames: usize, out: &mut Vec<f32>) {
+    for j in 0..frames {
+        let k = (t + j + 1).saturating_sub(frames);
+        out.extend_from_slice(&s.x[k * dim..(k + 1) * dim]);
+    }
+}
+
+/// A batch of windows: `(sequence, start, length)`.
+type Window = (usize, usize, usize);
+
+/// Build `[W, B, D]` inputs, targets `[W, B, 6]` and mask `[W, B, 1]` for windows.
+fn window_batch(data: &SequenceSet, windows: &[Window], d: &Device) -> (Tensor<3>, Tensor<3>, Tensor<3>) {
+    let w = windows.iter().map(|w| w.2).max().unwrap_or(1);
+    let b = windows.len();
+    let dim = data.dim;
+    let mut x = vec![0.0f32; w * b * dim];
+    let mut y = vec![0.0f32; w * b * CONTROLS];
+    let mut m = vec![0.0f32; w * b];
+    for (n, &(si, start, len)) in windows.iter().enumerate() {
+        let s = &data.seqs[si];
+        for t in 0..len {
+            let f = start + t;
+            x[(t * b + n) * dim..(t * b + n + 1) * dim].copy_from_slice(&s.x[f * dim..(f + 1) * dim]);
+            y[(t * b + n) * CONTROLS..(t * b + n + 1) * CONTROLS].copy_from_slice(&s.y[f * CONTROLS..(f + 1) * CONTROLS]);
+            m[t * b + n] = 1.0;
+        }
+    }
+    (tensor3(x, [w, b, dim], d), tensor3(y, [w, b, CONTROLS], d), tensor3(m, [w, b, 1], d))
+}
+
+/// Per sequence, per frame, per layer: the state *before* that frame (h then c, each H).
+struct StateCache {
+    layers: usize,
+    hidden: usize,
+    states: Vec<Vec<f32>>,
+}
+
+impl StateCache {
+    fn build(net: &ControlNet, data: &SequenceSet, device: &Device) -> Self {
+        let layers = net.lstm.len();
+        let hidden = net.lstm.first().map(|l| l.wh.val().dims()[0]).unwrap_or(0);
+        let per = layers * 2 * hidden;
+        let mut states: Vec<Vec<f32>> = data.seqs.iter().map(|s| vec![0.0; s.len() * per]).collect();
+        // Replay all sequences side by side, a chunk of frames at a time.
+        const CHUNK: usize = 64;
+        let order: Vec<usize> = (0..data.seqs.len()).collect();
+        for group in order.chunks(64) {
+            let maxlen = group.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);
+            let mut state = net.zero_state(group.len(), device);
+            let mut t0 = 0;
+            while t0 < maxlen {
+                let len = CHUNK.min(maxlen - t0);
+                let windows: Vec<Window> =
+                    group.iter().map(|&i| (i, t0.min(data.seqs[i].len()), len.min(data.seqs[i].len().saturating_sub(t0)))).collect();
+                let (x, _, _) = window_batch(data, &windows, device);
+                let steps = x.dims()[0];
+                for t in 0..steps {
+                    // State before frame t0 + t.
+                    for (k, s) in state.iter().enumerate() {
+                        let h = crate::net::values(&s.h);
+                        let c = crate::net::values(&s.c);
+                        for (n, &i) in group.iter().enumerate() {
+                            let f = t0 + t;
+                            if f < data.seqs[i].len() {
+                                let base = f * per + k * 2 * hidden;
+                                states[i][base..base + hidden].copy_from_slice(&h[n * hidden..(n + 1) * hidden]);
+                                states[i][base + hidden..base + 2 * hidden]
+                                    .copy_from_slice(&c[n * hidden..(n + 1) * hidden]);
+                            }
+                        }
+                    }
+                    let xt = x.clone().narrow(0, t, 1);
+                    state = net.forward_seq(xt, state).1;
+                }
+                t0 += len;
+            }
+        }
+        StateCache { layers, hidden, states }
+    }
+
+    fn initial(&self, windows: &[Window], device: &Device) -> NetState {
+        let b = windows.len();
+        let per = self.layers * 2 * self.hidden;
+        (0..self.layers)
+            .map(|k| {
+                let mut h = Vec::with_capacity(b * self.hidden);
+                let mut c = Vec::with_capacity(b * self.hidden);
+                for &(si, start, _) in windows {
+                    let base = start * per + k * 2 * self.hidden;
+                    h.extend_from_slice(&self.states[si][base..base + self.hidden]);
+                    c.extend_from_slice(&self.states[si][base + self.hidden..base + 2 * self.hidden]);
+                }
+                LayerState { h: tensor2(h, [b, self.hidden], device), c: tensor2(c, [b, self.hidden], device) }
+            })
+            .collect()
+    }
+}
+
+fn detach(state: NetState) -> NetState {
+    state.into_iter().map(|s| LayerState { h: s.h.detach(), c: s.c.detach() }).collect()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_epoch(
+    cfg: &TrainConfig,
+    net: &mut ControlNet,
+    optim: &mut ModuleOptimizer,
+    data: &SequenceSet,
+    lr: f64,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+    ad: &Device,
+) -> Result<(f64, usize, f64), TrainError> {
+    let mut losses = 0.0f64;
+    let mut steps = 0usize;
+    let mut samples = 0usize;
+    let mut replay_s = 0.0;
+    let mut step = |net: &mut ControlNet, loss: Tensor<1>, n: usize| -> f64 {
+        let v = loss.clone().into_scalar::<f32>() as f64;
+        let grads = GradientsParams::from_grads(loss.backward(), &*net);
+        let taken = std::mem::replace(net, ControlNet { lstm: Vec::new(), dense: Vec::new() });
+        *net = optim.step(lr, taken, grads);
+        losses += v;
+        steps += 1;
+        samples += n;
+        v
+    };
+    let dim = data.dim;
+    match cfg.net.kind {
+        NetKind::Fc | NetKind::Fc5 => {
+            let frames = cfg.net.kind.frames();
+            let mut idx: Vec<(usize, usize)> =
+                data.seqs.iter().enumerate().flat_map(|(i, s)| (0..s.len()).map(move |t| (i, t))).collect();
+            idx.shuffle(rng);
+            let pb = bar(idx.len().div_ceil(cfg.batch), 0);
+            for chunk in idx.chunks(cfg.batch) {
+                let mut x = Vec::with_capacity(chunk.len() * dim * frames);
+                let mut y = Vec::with_capacity(chunk.len() * CONTROLS);
+                for &(i, t) in chunk {
+                    frame_input(&data.seqs[i], t, dim, frames, &mut x);
+                    y.extend_from_slice(&data.seqs[i].y[t * CONTROLS..(t + 1) * CONTROLS]);
+                }
+                let pred = net.forward_frames(tensor2(x, [chunk.len(), dim * frames], ad));
+                let l = loss_2norm(pred, tensor2(y, [chunk.len(), CONTROLS], ad), None);
+                let v = step(net, l, chunk.len());
+                pb.inc(1);
+                pb.set_message(format!("loss {v:.4}"));
+            }
+            pb.finish_and_clear();
+        }
+        NetKind::Lstm => match cfg.scheme {
+            Scheme::FBptt => {
+                let mut order: Vec<usize> = (0..data.seqs.len()).collect();
+                order.shuffle(rng);
+                let b = cfg.batch.min(8).max(1);
+                let pb = bar(order.len().div_ceil(b), 0);
+                for group in order.chunks(b) {
+                    let windows: Vec<Window> = group.iter().map(|&i| (i, 0, data.seqs[i].len())).collect();
+                    let (x, y, m) = window_batch(data, &windows, ad);
+                    let (pred, _) = net.forward_seq(x, net.zero_state(windows.len(), ad));
+                    let v = step(net, loss_2norm(pred, y, Some(m)), windows.len());
+                    pb.inc(1);
+                    pb.set_message(format!("loss {v:.4}"));
+                }
+                pb.finish_and_clear();
+            }
+            Scheme::STbptt => {
+                let mut order: Vec<usize> = (0..data.seqs.len()).collect();
+                order.shuffle(rng);
+                let w = cfg.window;
+                let total: usize = order.chunks(cfg.batch).map(|g| g.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0).div_ceil(w)).sum();
+                let pb = bar(total, 0);
+                for group in order.chunks(cfg.batch) {
+                    let maxlen = group.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);
+                    let mut state = net.zero_state(group.len(), ad);
+                    let mut t0 = 0;
+                    while t0 < maxlen {
+                        let windows: Vec<Window> = group
+                            .iter()
+                            .map(|&i| {
+                                let len = data.seqs[i].len();
+                                (i, t0.min(len), w.min(len.saturating_sub(t0)))
+                            })
+                            .collect();
+                        let (x, y, m) = window_batch(data, &windows, ad);
+                        let (pred, next) = net.forward_seq(x, state);
+                        let live = windows.iter().filter(|w| w.2 > 0).count();
+                        let v = step(net, loss_2norm(pred, y, Some(m)), live);
+                        state = detach(next);
+                        t0 += w;
+                        pb.inc(1);
+                        pb.set_message(format!("loss {v:.4}"));
+                    }
+                }
+                pb.finish_and_clear();
+            }
+            Scheme::WwTbptt => {
+                let t = Instant::now();
+                let cache = StateCache::build(&net.valid(), data, device);
+                replay_s = t.elapsed().as_secs_f64();
+                let w = cfg.window;
+                let n_windows = data.frames().div_ceil(w).max(1);
+                let total: usize = data.frames();
+                let mut windows: Vec<Window> = Vec::with_capacity(n_windows);
+                for _ in 0..n_windows {
+                    // A random frame, then a random length in [w/2, w] that fits the sequence.
+                    let mut f = rng.random_range(0..total);
+                    let mut si = 0;
+                    while f >= data.seqs[si].len() {
+                        f -= data.seqs[si].len();
+                        si += 1;
+                    }
+                    let len_max = w.min(data.seqs[si].len() - f);
+                    let len = rng.random_range((w / 2).clamp(1, len_max)..=len_max);
+                    windows.push((si, f, len));
+                }
+                let pb = bar(windows.len().div_ceil(cfg.batch), 0);
+                for group in windows.chunks(cfg.batch) {
+                    let (x, y, m) = window_batch(data, group, ad);
+                    let init = cache.initial(group, ad);
+                    let (pred, _) = net.forward_seq(x, init);
+                    let v = step(net, loss_2norm(pred, y, Some(m)), group.len());
+                    pb.inc(1);
+                    pb.set_message(format!("loss {v:.4}"));
+                }
+                pb.finish_and_clear();
+            }
+        },
+    }
+    Ok((losses / steps.max(1) as f64, samples, replay_s))
+}
+
+/// Validation loss of `net` (on a plain device) over `data`: frame-wise networks on every
+/// frame, the LSTM on whole sequences from a zero state (as it flies).
+pub fn evaluate(cfg: &TrainConfig, net: &ControlNet, data: &SequenceSet, device: &Device) -> f64 {
+    let dim = data.dim;
+    let mut sum = 0.0f64;
+    let mut frames = 0usize;
+    match cfg.net.kind {
+        NetKind::Fc | NetKind::Fc5 => {
+            let fr = cfg.net.kind.frames();
+            let idx: Vec<(usize, usize)> =
+                data.seqs.iter().enumerate().flat_map(|(i, s)| (0..s.len()).map(move |t| (i, t))).collect();
+            for chunk in idx.chunks(1024) {
+                let mut x = Vec::with_capacity(chunk.len() * dim * fr);
+                let mut y = Vec::with_capacity(chunk.len() * CONTROLS);
+                for &(i, t) in chunk {
+                    frame_input(&data.seqs[i], t, dim, fr, &mut x);
+                    y.extend_from_slice(&data.seqs[i].y[t * CONTROLS..(t + 1) * CONTROLS]);
+                }
+                let pred = net.forward_frames(tensor2(x, [chunk.len(), dim * fr], device));
+                let l = loss_2norm(pred, tensor2(y, [chunk.len(), CONTROLS], device), None);
+                sum += l.into_scalar::<f32>() as f64 * chunk.len() as f64;
+                frames += chunk.len();
+            }
+        }
+        NetKind::Lstm => {
+            let order: Vec<usize> = (0..data.seqs.len()).collect();
+            for group in order.chunks(16) {
+                let windows: Vec<Window> = group.iter().map(|&i| (i, 0, data.seqs[i].len())).collect();
+                let (x, y, m) = window_batch(data, &windows, device);
+                let n: usize = windows.iter().map(|w| w.2).sum();
+                let (pred, _) = net.forward_seq(x, net.zero_state(windows.len(), device));
+                sum += loss_2norm(pred, y, Some(m)).into_scalar::<f32>() as f64 * n as f64;
+                frames += n;
+            }
+        }
+    }
+    sum / frames.max(1) as f64
+}

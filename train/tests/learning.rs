@@ -1,0 +1,148 @@
+//! Learning works, and bad input is refused: on a synthetic task whose target is a sum over
+//! the last ten frames, the lstm beats fc5, which beats fc; a data set of the wrong width,
+//! an empty one, and a checkpoint of another architecture are clear errors.
+
+use burn::tensor::Device;
+use crossroom_train::net::{ControlNet, NetConfig, NetKind};
+use crossroom_train::{Checkpoints, Scheme, Sequence, SequenceSet, TrainConfig, TrainError, train};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Frames the target sums over: more than fc5's five, so only memory solves it.
+const HISTORY: usize = 10;
+const DIM: usize = 8;
+
+fn synthetic(seqs: usize, len: usize, seed: u64) -> SequenceSet {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let seqs = (0..seqs)
+        .map(|i| {
+            let mut x = Vec::with_capacity(len * DIM);
+            let mut y = Vec::with_capacity(len * 6);
+            let mut signal = Vec::with_capacity(len);
+            for t in 0..len {
+                let s = if rng.random_bool(0.5) { 1.0f32 } else { -1.0 };
+                signal.push(s);
+                x.push(s);
+                x.extend((1..DIM).map(|_| rng.random_range(-0.2f32..0.2)));
+                let sum: f32 = signal[t.saturating_sub(HISTORY - 1)..=t].iter().sum();
+                y.extend([sum / HISTORY as f32, 0.0, 0.0, 0.0, 0.0, 0.0]);
+            }
+            Sequence { x, y, source: i }
+        })
+        .collect();
+    SequenceSet { dim: DIM, seqs }
+}
+
+fn config(kind: NetKind) -> TrainConfig {
+    let mut c = TrainConfig::new(NetConfig { kind, input_dim: DIM, hidden: 32, layers: 2 });
+    c.epochs = 25;
+    c.lr = 5e-3;
+    c.lr_decay = 0.95;
+    c.patience = 25;
+    c.seed = 3;
+    c.scheme = Scheme::WwTbptt;
+    c
+}
+
+/// How much better the lstm must be than fc5 (validation loss ratio).
+const LSTM_OVER_FC5: f64 = 0.7;
+
+#[test]
+fn lstm_beats_fc5_beats_fc_when_the_target_needs_memory() {
+    let train_set = synthetic(48, 120, 1);
+    let val = synthetic(8, 120, 2);
+    let dev = Device::flex();
+    let mut losses = Vec::new();
+    for kind in [NetKind::Fc, NetKind::Fc5, NetKind::Lstm] {
+        let r = train(&config(kind), &train_set, &val, None, &Checkpoints::default(), &dev).expect("train");
+        losses.push(r.best_val);
+        assert!(r.best_val < r.baseline_val, "{kind}: {} is not below the mean baseline {}", r.best_val, r.baseline_val);
+    }
+    let (fc, fc5, lstm) = (losses[0], losses[1], losses[2]);
+    eprintln!("validation loss: fc {fc:.4}, fc5 {fc5:.4}, lstm {lstm:.4}");
+    assert!(fc5 < fc, "fc5 ({fc5:.4}) should beat fc ({fc:.4})");
+    assert!(lstm < LSTM_OVER_FC5 * fc5, "lstm ({lstm:.4}) should beat fc5 ({fc5:.4}) by a factor {LSTM_OVER_FC5}");
+}
+
+#[test]
+fn every_lstm_scheme_learns() {
+    let train_set = synthetic(24, 80, 4);
+    let val = synthetic(4, 80, 5);
+    for scheme in [Scheme::FBptt, Scheme::STbptt, Scheme::WwTbptt] {
+        let mut c = config(NetKind::Lstm);
+        c.scheme = scheme;
+        c.epochs = 6;
+        let r = train(&c, &train_set, &val, None, &Checkpoints::default(), &Device::flex()).expect("train");
+        assert!(r.best_val < r.baseline_val, "{scheme}: {} not below the baseline {}", r.best_val, r.baseline_val);
+        assert!(r.history.iter().all(|e| e.train_loss.is_finite()));
+    }
+}
+
+#[test]
+fn bad_input_is_refused_clearly() {
+    let dev = Device::flex();
+    let data = synthetic(4, 20, 6);
+    // Feature size that does not match the network.
+    let mut wrong = config(NetKind::Fc);
+    wrong.net.input_dim = 1280;
+    let e = train(&wrong, &data, &SequenceSet::default(), None, &Checkpoints::default(), &dev).unwrap_err();
+    assert!(matches!(e, TrainError::Data(_)) && e.to_string().contains("1280"), "{e}");
+    // Empty data set.
+    let empty = SequenceSet { dim: DIM, seqs: vec![] };
+    let e = train(&config(NetKind::Fc), &empty, &empty, None, &Checkpoints::default(), &dev).unwrap_err();
+    assert!(e.to_string().contains("empty"), "{e}");
+    // A checkpoint of another architecture.
+    let fc = ControlNet::init(&config(NetKind::Fc).net, 0, &dev).to_float(&config(NetKind::Fc).net);
+    let e = train(&config(NetKind::Lstm), &data, &SequenceSet::default(), Some(&fc), &Checkpoints::default(), &dev)
+        .unwrap_err();
+    assert!(matches!(e, TrainError::Model(_)) && e.to_string().contains("fc"), "{e}");
+    // A corrupt ONNX file.
+    let e = crossroom_train::onnx::import(b"not onnx at all").unwrap_err();
+    assert!(e.to_string().contains("ONNX"), "{e}");
+}
+
+#[test]
+fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
+    let data = synthetic(8, 40, 7);
+    let val = synthetic(2, 40, 8);
+    let mut c = config(NetKind::Lstm);
+    c.epochs = 4;
+    let dev = Device::flex();
+    let whole = train(&c, &data, &val, None, &Checkpoints::default(), &dev).expect("train");
+    let dir = std::env::temp_dir().join(format!("crossroom-resume-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let ck = Checkpoints { dir: Some(dir.clone()), resume: true };
+    let mut first = c.clone();
+    first.epochs = 2;
+    // The first half writes checkpoints; a run with other settings refuses them.
+    train(&first, &data, &val, None, &ck, &dev).expect("first half");
+    let e = train(&first.clone(), &data, &val, None, &ck, &dev);
+    assert!(e.is_ok(), "same settings resume (nothing left to do)");
+    let mut other = c.clone();
+    other.lr = 1e-2;
+    assert!(matches!(train(&other, &data, &val, None, &ck, &dev), Err(TrainError::Config(_))));
+    // Resuming with the full epoch count finishes the run with the same result.
+    let mut second = c.clone();
+    second.epochs = 4;
+    let e = train(&second, &data, &val, None, &Checkpoints { dir: Some(dir.clone()), resume: true }, &dev);
+    let resumed = e.expect("resume");
+    assert_eq!(resumed.history.len(), 4);
+    let diff = (resumed.best_val - whole.best_val).abs();
+    assert!(diff < 1e-6, "resumed best {} vs uninterrupted {}", resumed.best_val, whole.best_val);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_same_seed_trains_the_same_network() {
+    let data = synthetic(8, 40, 9);
+    let val = synthetic(2, 40, 10);
+    let mut c = config(NetKind::Lstm);
+    c.epochs = 3;
+    let dev = Device::flex();
+    let a = train(&c, &data, &val, None, &Checkpoints::default(), &dev).expect("train");
+    let b = train(&c, &data, &val, None, &Checkpoints::default(), &dev).expect("train");
+    assert_eq!(a.policy, b.policy, "same seed, same weights");
+    c.seed += 1;
+    let d = train(&c, &data, &val, None, &Checkpoints::default(), &dev).expect("train");
+    assert_ne!(a.policy, d.policy, "another seed, other weights");
+}
