@@ -160,8 +160,11 @@ pub fn plot_room_grid(title: &str, panels: &[RoomPanel<'_>], cols: usize, path: 
                     ObstacleKind::Wall => (RGBColor(60, 60, 70), 0.9),
                     ObstacleKind::Overhang => (RGBColor(70, 120, 200), 0.25),
                 };
-                t.draw_series([Rectangle::new([(b.min[1], b.min[0]), (b.max[1], b.max[0])], color.mix(alpha).filled())])
-                    .map_err(err)?;
+                t.draw_series([Rectangle::new(
+                    [(b.min[1], b.min[0]), (b.max[1], b.max[0])],
+                    color.mix(alpha).filled(),
+                )])
+                .map_err(err)?;
             }
             for f in &panel.flights {
                 let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[0]));
@@ -190,13 +193,16 @@ pub fn plot_room_grid(title: &str, panels: &[RoomPanel<'_>], cols: usize, path: 
     std::fs::rename(&tmp, path)
 }
 
+/// One line of a chart: label, colour, (x, y) points.
+pub type Series = (String, RGBColor, Vec<(f32, f32)>);
+
 /// A line chart (loss curves): each series is a label, a colour and (x, y) points; `log_y`
 /// draws y on a log scale. Written atomically.
 pub fn plot_lines(
     title: &str,
     x_desc: &str,
     y_desc: &str,
-    series: &[(String, RGBColor, Vec<(f32, f32)>)],
+    series: &[Series],
     path: &Path,
 ) -> std::io::Result<()> {
     register_font();
@@ -230,7 +236,11 @@ pub fn plot_lines(
                 .label(label.clone())
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2)));
         }
-        c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK.mix(0.3)).draw().map_err(err)?;
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK.mix(0.3))
+            .draw()
+            .map_err(err)?;
         root.present().map_err(err)?;
     }
     std::fs::rename(&tmp, path)

@@ -79,14 +79,20 @@ impl StudentModel {
             StudentModel::Int8(bytes)
         } else {
             let p = OnnxPolicy::load(&bytes, 1, 1).map_err(|e| perr(e.to_string()))?;
-            if p.input_dim != FEATURES {
-                return Err(perr(format!("takes {} features per frame, the backbone gives {FEATURES}", p.input_dim)));
+            if p.input_dim != FEATURES && p.input_dim != DEPTH_DIM {
+                return Err(perr(format!(
+                    "takes {} inputs per frame; flights provide backbone features ({FEATURES}) or the depth image ({DEPTH_DIM})",
+                    p.input_dim
+                )));
             }
             StudentModel::Onnx(bytes)
         };
         Ok(m)
     }
 }
+
+/// Inputs of a depth network: the expert's clean 32 × 24 depth image.
+pub const DEPTH_DIM: usize = 32 * 24;
 
 /// A student ready to fly one flight at a time.
 enum Student<'a> {
@@ -104,6 +110,13 @@ impl<'a> Student<'a> {
                 Student::Onnx { plan, h: vec![0.0; n], c: vec![0.0; n], ring: Vec::new() }
             }
         })
+    }
+
+    fn input_dim(&self) -> usize {
+        match self {
+            Student::Int8(p) => p.input_dim(),
+            Student::Onnx { plan, .. } => plan.input_dim,
+        }
     }
 
     fn reset(&mut self) {
@@ -149,6 +162,8 @@ pub struct EvalOptions {
     pub rooms: Vec<String>,
     /// Start of every flight.
     pub start: Start,
+    /// Per-room starts instead (DAgger's random starts); empty: `start` everywhere.
+    pub starts: Vec<Start>,
     /// The backbone ONNX.
     pub backbone: PathBuf,
     /// The camera the policy was trained with.
@@ -165,6 +180,7 @@ impl EvalOptions {
         EvalOptions {
             rooms,
             start: Start::TEST,
+            starts: Vec::new(),
             backbone,
             camera: CameraConfig::default(),
             pilot: PilotConfig::default(),
@@ -220,16 +236,18 @@ fn sim_err(e: impl std::fmt::Display) -> EvalError {
 }
 
 /// Fly `student` through `room` in process (lockstep), the expert annotating each frame.
+#[allow(clippy::too_many_arguments)]
 fn fly_one(
     sim: &mut Sim,
     backbone: &Backbone,
     student: &mut Student<'_>,
     id: &str,
     room: Room,
+    start: Start,
     opts: &EvalOptions,
 ) -> Result<FlightEval, EvalError> {
     student.reset();
-    let mut obs = sim.reset(room, opts.start, 0).map_err(sim_err)?;
+    let mut obs = sim.reset(room, start, 0).map_err(sim_err)?;
     let mut rows = Vec::new();
     let (mut expert, mut outputs) = (Vec::new(), Vec::new());
     let mut current = [0.0f32; 3];
@@ -240,9 +258,15 @@ fn fly_one(
             rows.push(TrajectoryRow::of(&obs, Control::default()));
             break;
         }
-        let img = &obs.rgb[0];
-        let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(sim_err)?;
-        let out = student.step(&f.features).map_err(|m| EvalError::Policy { path: id.into(), message: m })?;
+        let out = if student.input_dim() == obs.depth.data.len() {
+            // A depth network sees the clean depth image (the paper's depth baselines).
+            student.step(&obs.depth.data)
+        } else {
+            let img = &obs.rgb[0];
+            let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(sim_err)?;
+            student.step(&f.features)
+        }
+        .map_err(|m| EvalError::Policy { path: id.into(), message: m })?;
         expert.push(e.to_array());
         outputs.push(out);
         // The firmware's pilot: a bad output holds (zero velocity) for the rest of the flight.
@@ -259,7 +283,7 @@ fn fly_one(
     }
     Ok(FlightEval {
         room: id.into(),
-        trajectory: Trajectory { room: id.into(), start: opts.start, seed: 0, rows },
+        trajectory: Trajectory { room: id.into(), start, seed: 0, rows },
         expert,
         student: outputs,
     })
@@ -278,7 +302,8 @@ pub fn eval_in_process(
         .map(|id| resolve_room(id, 0).map(|r| (id.clone(), r)).map_err(sim_err))
         .collect::<Result<_, _>>()?;
     let next = Mutex::new(0usize);
-    let results: Mutex<Vec<Option<Result<FlightEval, EvalError>>>> = Mutex::new((0..rooms.len()).map(|_| None).collect());
+    let results: Mutex<Vec<Option<Result<FlightEval, EvalError>>>> =
+        Mutex::new((0..rooms.len()).map(|_| None).collect());
     let done = Mutex::new(0usize);
     std::thread::scope(|s| {
         for _ in 0..opts.workers.clamp(1, rooms.len().max(1)) {
@@ -289,11 +314,16 @@ pub fn eval_in_process(
                     }
                 };
                 let setup = || -> Result<(Sim, Backbone, Student<'_>), EvalError> {
-                    let sim = Sim::new(SimConfig { camera: Some(opts.camera), ..SimConfig::default() }).map_err(sim_err)?;
+                    let sim =
+                        Sim::new(SimConfig { camera: Some(opts.camera), ..SimConfig::default() }).map_err(sim_err)?;
                     let backbone =
                         Backbone::load(&opts.backbone, opts.camera.width as usize, opts.camera.height as usize)
-                            .map_err(|e| EvalError::File { path: opts.backbone.display().to_string(), message: e.to_string() })?;
-                    let student = Student::new(model).map_err(|m| EvalError::Policy { path: "student".into(), message: m })?;
+                            .map_err(|e| EvalError::File {
+                                path: opts.backbone.display().to_string(),
+                                message: e.to_string(),
+                            })?;
+                    let student =
+                        Student::new(model).map_err(|m| EvalError::Policy { path: "student".into(), message: m })?;
                     Ok((sim, backbone, student))
                 };
                 let mut ctx = None;
@@ -313,7 +343,8 @@ pub fn eval_in_process(
                         }
                     }
                     let Some((sim, backbone, student)) = ctx.as_mut() else { return };
-                    put(i, fly_one(sim, backbone, student, id, room.clone(), opts));
+                    let start = opts.starts.get(i).copied().unwrap_or(opts.start);
+                    put(i, fly_one(sim, backbone, student, id, room.clone(), start, opts));
                     if let Ok(mut d) = done.lock() {
                         *d += 1;
                         progress(*d);
@@ -386,7 +417,7 @@ pub fn eval_full_stack(
             .stderr(Stdio::piped())
             .spawn()
             .map_err(|e| stack(format!("cannot start {}: {e}", fw.display())))?;
-        let served = server.run(room.clone(), opts.start, 0);
+        let served = server.run(room.clone(), opts.starts.get(k).copied().unwrap_or(opts.start), 0);
         let fw_out = child.wait_with_output().map_err(|e| stack(e.to_string()))?;
         let served = served.map_err(|e| {
             stack(format!("{e}; crossroom-fw said: {}", String::from_utf8_lossy(&fw_out.stderr).trim()))
@@ -433,7 +464,8 @@ pub fn metrics_table(name: &str, flights: &[FlightEval]) -> String {
 /// Write flights as one CSV per room into `dir` (the student's trajectory with the expert's
 /// control beside it).
 pub fn write_flights(dir: &Path, flights: &[FlightEval]) -> Result<(), EvalError> {
-    std::fs::create_dir_all(dir).map_err(|e| EvalError::File { path: dir.display().to_string(), message: e.to_string() })?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| EvalError::File { path: dir.display().to_string(), message: e.to_string() })?;
     for f in flights {
         let name = f.room.replace([':', '/', '\\'], "_");
         let p = dir.join(format!("{name}.csv"));

@@ -4,7 +4,7 @@ use std::path::Path;
 use std::sync::Mutex;
 
 use crossroom_sitl::room::{RoomSet, Start, resolve_room};
-use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, fly_expert};
+use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, TrajectoryRow, fly_expert};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -142,14 +142,39 @@ pub fn file_name(index: usize) -> String {
     format!("traj-{index:04}.safetensors")
 }
 
+/// The normalised yaw rate that turns back by the recovery cameras' yaw in `recovery_s`.
+pub fn recovery_turn(spec: &DatasetSpec, max_yaw_rate: f32) -> f32 {
+    spec.recovery_yaw_deg.to_radians() / spec.recovery_s.max(1e-3) / max_yaw_rate
+}
+
+impl TrajectoryData {
+    /// Append a frame flown as `row`, labelled with `label` (the expert's control), its
+    /// recovery labels turning back by `turn`: the left camera looks left, so its label turns
+    /// right (negative yaw rate), and vice versa.
+    pub fn push(&mut self, row: &TrajectoryRow, label: [f32; 6], turn: f32) {
+        let p = row.pose;
+        self.pose.push([p.position[0], p.position[1], p.position[2], p.roll, p.pitch, p.yaw]);
+        self.control.push(label);
+        let mut l = label;
+        l[5] = (label[5] - turn).clamp(-1.0, 1.0);
+        let mut r = label;
+        r[5] = (label[5] + turn).clamp(-1.0, 1.0);
+        self.recovery_left.push(l);
+        self.recovery_right.push(r);
+        self.flags.push(match row.status {
+            FlightStatus::Crashed(_) => FLAG_COLLISION,
+            FlightStatus::Crossed => FLAG_SUCCESS,
+            _ => 0,
+        });
+    }
+}
+
 /// Fly one job and build its data.
 pub fn record_one(sim: &mut Sim, job: &Job, spec: &DatasetSpec, spec_hash: &str) -> Result<TrajectoryData, String> {
     let room = resolve_room(&job.room, spec.seed).map_err(|e| e.to_string())?;
     let t = fly_expert(sim, room, job.start, job.seed, None).map_err(|e| e.to_string())?;
     let max_yaw = sim.config().vehicle.max_yaw_rate;
-    // Turning back by the recovery yaw in recovery_s: the left camera looks left, so its
-    // label turns right (negative yaw rate), and vice versa.
-    let turn = spec.recovery_yaw_deg.to_radians() / spec.recovery_s.max(1e-3) / max_yaw;
+    let turn = recovery_turn(spec, max_yaw);
     let mut d = TrajectoryData {
         pose: vec![],
         control: vec![],
@@ -159,21 +184,7 @@ pub fn record_one(sim: &mut Sim, job: &Job, spec: &DatasetSpec, spec_hash: &str)
         metadata: Default::default(),
     };
     for r in &t.rows {
-        let p = r.pose;
-        d.pose.push([p.position[0], p.position[1], p.position[2], p.roll, p.pitch, p.yaw]);
-        let c = r.control.to_array();
-        d.control.push(c);
-        let mut l = c;
-        l[5] = (c[5] - turn).clamp(-1.0, 1.0);
-        let mut rr = c;
-        rr[5] = (c[5] + turn).clamp(-1.0, 1.0);
-        d.recovery_left.push(l);
-        d.recovery_right.push(rr);
-        d.flags.push(match r.status {
-            FlightStatus::Crashed(_) => FLAG_COLLISION,
-            FlightStatus::Crossed => FLAG_SUCCESS,
-            _ => 0,
-        });
+        d.push(r, r.control.to_array(), turn);
     }
     d.metadata.insert("room".into(), job.room.clone());
     d.metadata.insert("start".into(), format!("{},{},{}", job.start.x, job.start.z, job.start.yaw_offset));

@@ -250,7 +250,10 @@ impl ControlNet {
     pub fn zero_state(&self, n: usize, device: &Device) -> NetState {
         self.lstm
             .iter()
-            .map(|l| LayerState { h: Tensor::zeros([n, l.hidden()], device), c: Tensor::zeros([n, l.hidden()], device) })
+            .map(|l| LayerState {
+                h: Tensor::zeros([n, l.hidden()], device),
+                c: Tensor::zeros([n, l.hidden()], device),
+            })
             .collect()
     }
 
@@ -341,7 +344,12 @@ impl ControlNet {
                     }
                     let k = dense.len();
                     dense.push(Dense {
-                        weight: param(transpose(&d.w, d.outputs, d.inputs), [d.inputs, d.outputs], device, dense_id(k, 0)),
+                        weight: param(
+                            transpose(&d.w, d.outputs, d.inputs),
+                            [d.inputs, d.outputs],
+                            device,
+                            dense_id(k, 0),
+                        ),
                         bias: param(d.b.clone(), [d.outputs], device, dense_id(k, 1)),
                     });
                 }

@@ -222,7 +222,7 @@ fn floats(t: &pb::TensorProto) -> Result<Vec<f32>, TrainError> {
     if !t.float_data.is_empty() {
         return Ok(t.float_data.clone());
     }
-    if t.raw_data.len() % 4 != 0 {
+    if !t.raw_data.len().is_multiple_of(4) {
         return Err(TrainError::Onnx(format!("initializer `{}` has {} raw bytes", t.name, t.raw_data.len())));
     }
     Ok(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
@@ -285,7 +285,9 @@ pub fn import(bytes: &[u8]) -> Result<FloatPolicy, TrainError> {
         i += 1;
     }
     if i == 0 || relus + 1 != i {
-        return Err(TrainError::Onnx(format!("expected a dense head with a ReLU between layers; found {i} dense layers and {relus} ReLUs")));
+        return Err(TrainError::Onnx(format!(
+            "expected a dense head with a ReLU between layers; found {i} dense layers and {relus} ReLUs"
+        )));
     }
     let policy = FloatPolicy { arch: kind.arch(), input_dim, layers };
     policy.validate().map_err(|e| TrainError::Onnx(format!("inconsistent network: {e}")))?;

@@ -50,7 +50,9 @@ impl OnnxPolicy {
         let (layers, hidden) = policy
             .layers
             .iter()
-            .filter_map(|l| if let crossroom_firmware::policy::float::FloatLayer::Lstm(l) = l { Some(l.hidden) } else { None })
+            .filter_map(|l| {
+                if let crossroom_firmware::policy::float::FloatLayer::Lstm(l) = l { Some(l.hidden) } else { None }
+            })
             .fold((0, 0), |(n, _), h| (n + 1, h));
         let d = policy.input_dim;
         let mut model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).map_err(err)?;

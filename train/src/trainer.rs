@@ -2,9 +2,9 @@
 //! 2-norm of target − prediction, averaged over time and batch), a validation split by
 //! trajectory, early stopping, resumable checkpoints, and the three LSTM schemes.
 
+use burn::grad_clipping::GradientClippingConfig;
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::grad_clipping::GradientClippingConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 use crossroom_firmware::policy::CONTROLS;
 use crossroom_firmware::policy::float::FloatPolicy;
@@ -294,6 +294,7 @@ pub fn train(
     ckpt: &Checkpoints,
     device: &Device,
 ) -> Result<TrainReport, TrainError> {
+    crate::init_compute_threads();
     train.validate()?;
     cfg.check(train)?;
     if !val.seqs.is_empty() {
@@ -307,7 +308,14 @@ pub fn train(
             if c != cfg.net {
                 return Err(TrainError::Model(format!(
                     "the initial network is {} ({} inputs, {}×{}), the run trains {} ({} inputs, {}×{})",
-                    c.kind, c.input_dim, c.layers, c.hidden, cfg.net.kind, cfg.net.input_dim, cfg.net.layers, cfg.net.hidden
+                    c.kind,
+                    c.input_dim,
+                    c.layers,
+                    c.hidden,
+                    cfg.net.kind,
+                    cfg.net.input_dim,
+                    cfg.net.layers,
+                    cfg.net.hidden
                 )));
             }
             n
@@ -323,8 +331,9 @@ pub fn train(
     if let (Some(dir), true) = (&ckpt.dir, ckpt.resume) {
         let state_path = dir.join(STATE);
         if state_path.exists() {
-            let s: CheckpointState = serde_json::from_slice(&std::fs::read(&state_path).map_err(ckpt_err(&state_path))?)
-                .map_err(|e| TrainError::Io(format!("{}: {e}", state_path.display())))?;
+            let s: CheckpointState =
+                serde_json::from_slice(&std::fs::read(&state_path).map_err(ckpt_err(&state_path))?)
+                    .map_err(|e| TrainError::Io(format!("{}: {e}", state_path.display())))?;
             // More epochs may be asked for on resume; everything else must match.
             if (TrainConfig { epochs: cfg.epochs, ..s.config.clone() }) != *cfg {
                 return Err(TrainError::Config(format!(
@@ -335,7 +344,9 @@ pub fn train(
             let last = std::fs::read(dir.join(LAST)).map_err(ckpt_err(&dir.join(LAST)))?;
             net = ControlNet::from_float(&onnx::import(&last)?, &ad)?.1;
             let ob = std::fs::read(dir.join(OPTIM)).map_err(ckpt_err(&dir.join(OPTIM)))?;
-            optim = optim.from_bytes(burn::tensor::Bytes::from_bytes_vec(ob)).map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
+            optim = optim
+                .from_bytes(burn::tensor::Bytes::from_bytes_vec(ob))
+                .map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
             if dir.join(BEST).exists() {
                 best = Some(onnx::import(&std::fs::read(dir.join(BEST)).map_err(ckpt_err(&dir.join(BEST)))?)?);
             }
@@ -380,15 +391,16 @@ pub fn train(
             std::fs::create_dir_all(dir).map_err(ckpt_err(dir))?;
             let meta = Default::default();
             write_atomic(&dir.join(LAST), &onnx::export(&net.valid().to_float(&cfg.net), &meta)?)?;
-            if best_epoch == epoch {
-                if let Some(b) = &best {
-                    write_atomic(&dir.join(BEST), &onnx::export(b, &meta)?)?;
-                }
+            if let (true, Some(b)) = (best_epoch == epoch, &best) {
+                write_atomic(&dir.join(BEST), &onnx::export(b, &meta)?)?;
             }
             let ob = optim.clone().into_bytes().map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
             write_atomic(&dir.join(OPTIM), &ob[..])?;
             let state = CheckpointState { config: cfg.clone(), history: history.clone(), best_epoch, best_val };
-            write_atomic(&dir.join(STATE), &serde_json::to_vec_pretty(&state).map_err(|e| TrainError::Io(e.to_string()))?)?;
+            write_atomic(
+                &dir.join(STATE),
+                &serde_json::to_vec_pretty(&state).map_err(|e| TrainError::Io(e.to_string()))?,
+            )?;
         }
     }
     let policy = best.ok_or_else(|| TrainError::Config("no epoch was run".into()))?;
@@ -452,7 +464,8 @@ fn window_batch(data: &SequenceSet, windows: &[Window], d: &Device) -> (Tensor<3
         for t in 0..len {
             let f = start + t;
             x[(t * b + n) * dim..(t * b + n + 1) * dim].copy_from_slice(&s.x[f * dim..(f + 1) * dim]);
-            y[(t * b + n) * CONTROLS..(t * b + n + 1) * CONTROLS].copy_from_slice(&s.y[f * CONTROLS..(f + 1) * CONTROLS]);
+            y[(t * b + n) * CONTROLS..(t * b + n + 1) * CONTROLS]
+                .copy_from_slice(&s.y[f * CONTROLS..(f + 1) * CONTROLS]);
             m[t * b + n] = 1.0;
         }
     }
@@ -481,8 +494,10 @@ impl StateCache {
             let mut t0 = 0;
             while t0 < maxlen {
                 let len = CHUNK.min(maxlen - t0);
-                let windows: Vec<Window> =
-                    group.iter().map(|&i| (i, t0.min(data.seqs[i].len()), len.min(data.seqs[i].len().saturating_sub(t0)))).collect();
+                let windows: Vec<Window> = group
+                    .iter()
+                    .map(|&i| (i, t0.min(data.seqs[i].len()), len.min(data.seqs[i].len().saturating_sub(t0))))
+                    .collect();
                 let (x, _, _) = window_batch(data, &windows, device);
                 let steps = x.dims()[0];
                 for t in 0..steps {
@@ -583,7 +598,7 @@ fn run_epoch(
             Scheme::FBptt => {
                 let mut order: Vec<usize> = (0..data.seqs.len()).collect();
                 order.shuffle(rng);
-                let b = cfg.batch.min(8).max(1);
+                let b = cfg.batch.clamp(1, 8);
                 let pb = bar(order.len().div_ceil(b), 0);
                 for group in order.chunks(b) {
                     let windows: Vec<Window> = group.iter().map(|&i| (i, 0, data.seqs[i].len())).collect();
@@ -599,7 +614,10 @@ fn run_epoch(
                 let mut order: Vec<usize> = (0..data.seqs.len()).collect();
                 order.shuffle(rng);
                 let w = cfg.window;
-                let total: usize = order.chunks(cfg.batch).map(|g| g.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0).div_ceil(w)).sum();
+                let total: usize = order
+                    .chunks(cfg.batch)
+                    .map(|g| g.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0).div_ceil(w))
+                    .sum();
                 let pb = bar(total, 0);
                 for group in order.chunks(cfg.batch) {
                     let maxlen = group.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);

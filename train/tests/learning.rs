@@ -56,7 +56,12 @@ fn lstm_beats_fc5_beats_fc_when_the_target_needs_memory() {
     for kind in [NetKind::Fc, NetKind::Fc5, NetKind::Lstm] {
         let r = train(&config(kind), &train_set, &val, None, &Checkpoints::default(), &dev).expect("train");
         losses.push(r.best_val);
-        assert!(r.best_val < r.baseline_val, "{kind}: {} is not below the mean baseline {}", r.best_val, r.baseline_val);
+        assert!(
+            r.best_val < r.baseline_val,
+            "{kind}: {} is not below the mean baseline {}",
+            r.best_val,
+            r.baseline_val
+        );
     }
     let (fc, fc5, lstm) = (losses[0], losses[1], losses[2]);
     eprintln!("validation loss: fc {fc:.4}, fc5 {fc5:.4}, lstm {lstm:.4}");
@@ -85,19 +90,19 @@ fn bad_input_is_refused_clearly() {
     // Feature size that does not match the network.
     let mut wrong = config(NetKind::Fc);
     wrong.net.input_dim = 1280;
-    let e = train(&wrong, &data, &SequenceSet::default(), None, &Checkpoints::default(), &dev).unwrap_err();
+    let e = train(&wrong, &data, &SequenceSet::default(), None, &Checkpoints::default(), &dev).expect_err("wrong width");
     assert!(matches!(e, TrainError::Data(_)) && e.to_string().contains("1280"), "{e}");
     // Empty data set.
     let empty = SequenceSet { dim: DIM, seqs: vec![] };
-    let e = train(&config(NetKind::Fc), &empty, &empty, None, &Checkpoints::default(), &dev).unwrap_err();
+    let e = train(&config(NetKind::Fc), &empty, &empty, None, &Checkpoints::default(), &dev).expect_err("empty");
     assert!(e.to_string().contains("empty"), "{e}");
     // A checkpoint of another architecture.
     let fc = ControlNet::init(&config(NetKind::Fc).net, 0, &dev).to_float(&config(NetKind::Fc).net);
     let e = train(&config(NetKind::Lstm), &data, &SequenceSet::default(), Some(&fc), &Checkpoints::default(), &dev)
-        .unwrap_err();
+        .expect_err("other architecture");
     assert!(matches!(e, TrainError::Model(_)) && e.to_string().contains("fc"), "{e}");
     // A corrupt ONNX file.
-    let e = crossroom_train::onnx::import(b"not onnx at all").unwrap_err();
+    let e = crossroom_train::onnx::import(b"not onnx at all").expect_err("corrupt");
     assert!(e.to_string().contains("ONNX"), "{e}");
 }
 

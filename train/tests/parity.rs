@@ -165,7 +165,10 @@ fn onnxruntime_gives_the_same_outputs() {
         .iter()
         .map(|(k, shape, v)| {
             let bytes: &[u8] = bytemuck_cast(v);
-            (k.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes).expect("view"))
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes).expect("view"),
+            )
         })
         .collect();
     let inp = dir.join("in.safetensors");

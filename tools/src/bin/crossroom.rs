@@ -8,6 +8,7 @@ use crossroom_tools::dataset::{FLAG_COLLISION, FLAG_SUCCESS, Manifest, Trajector
 use crossroom_tools::record::{DatasetSpec, record};
 use indicatif::{ProgressBar, ProgressStyle};
 
+#[path = "crossroom/cmd.rs"]
 mod cmd;
 
 #[derive(Parser)]
@@ -71,6 +72,10 @@ enum Command {
     Quantize(cmd::QuantizeArgs),
     /// Fly policies through rooms and report success, imitation loss and max y.
     Eval(cmd::EvalArgs),
+    /// Freeze a model's outputs on recorded frames as a golden test set.
+    Golden(cmd::GoldenArgs),
+    /// DAgger: fly the student in new rooms with the expert annotating, aggregate, retrain.
+    Dagger(cmd::DaggerArgs),
 }
 
 #[derive(Subcommand)]
@@ -96,6 +101,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Export(a) => cmd::export(a),
         Command::Quantize(a) => cmd::quantize(a),
         Command::Eval(a) => cmd::eval(a).map(|_| ()),
+        Command::Golden(a) => cmd::golden(a),
+        Command::Dagger(a) => cmd::dagger(a).map(|_| ()),
         Command::Record { set, spec, seed, out, jobs } => {
             let spec = match (set, spec) {
                 (Some(s), None) => DatasetSpec::set(&s, seed),

@@ -86,8 +86,7 @@ pub struct TrainArgs {
 fn load_all(dirs: &[PathBuf], input: InputKind, recovery: bool) -> Result<SequenceSet> {
     let mut all = SequenceSet::default();
     for d in dirs {
-        let s = load_sequences(d, input, recovery, 0)
-            .with_context(|| format!("loading {}", d.display()))?;
+        let s = load_sequences(d, input, recovery, 0).with_context(|| format!("loading {}", d.display()))?;
         if all.dim != 0 && s.dim != all.dim {
             bail!("{} has {} features per frame, the other data sets {}", d.display(), s.dim, all.dim);
         }
@@ -331,7 +330,8 @@ pub fn quantize(a: QuantizeArgs) -> Result<()> {
     };
     let card_path = a.model.with_extension("json");
     if let Ok(b) = std::fs::read(&card_path) {
-        let mut card: serde_json::Value = serde_json::from_slice(&b).with_context(|| card_path.display().to_string())?;
+        let mut card: serde_json::Value =
+            serde_json::from_slice(&b).with_context(|| card_path.display().to_string())?;
         card["int8"] = serde_json::json!({
             "file": out.file_name().map(|f| f.to_string_lossy().to_string()),
             "sha256": sha256_hex(&blob),
@@ -411,7 +411,10 @@ fn parse_start(s: &Option<String>) -> Result<Start> {
     match s {
         None => Ok(Start::TEST),
         Some(s) => {
-            let v: Vec<f32> = s.split(',').map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>()
+            let v: Vec<f32> = s
+                .split(',')
+                .map(|p| p.trim().parse::<f32>())
+                .collect::<Result<_, _>>()
                 .with_context(|| format!("--start `{s}`: expected X,Z"))?;
             match v[..] {
                 [x, z] if x.is_finite() && z.is_finite() => Ok(Start { x, z, yaw_offset: 0.0 }),
@@ -445,7 +448,10 @@ pub fn eval(a: EvalArgs) -> Result<Vec<(String, Vec<FlightEval>)>> {
                 None => std::env::current_exe()?.with_file_name("crossroom-fw"),
             };
             if !fw.exists() {
-                bail!("{} not found: build it (cargo build --release -p crossroom-firmware --features std) or pass --fw", fw.display());
+                bail!(
+                    "{} not found: build it (cargo build --release -p crossroom-firmware --features std) or pass --fw",
+                    fw.display()
+                );
             }
             eval_full_stack(&fw, p, &opts, &|d| pb.set_position(d as u64))?
         } else {
@@ -480,16 +486,15 @@ pub fn plot_flights(
 ) -> Result<()> {
     let mut sim = Sim::new(SimConfig::default())?;
     let resolved: Vec<_> = rooms.iter().map(|id| resolve_room(id, 0)).collect::<Result<_, _>>()?;
-    let experts = resolved
-        .iter()
-        .map(|r| fly_expert(&mut sim, r.clone(), start, 0, None))
-        .collect::<Result<Vec<_>, _>>()?;
+    let experts =
+        resolved.iter().map(|r| fly_expert(&mut sim, r.clone(), start, 0, None)).collect::<Result<Vec<_>, _>>()?;
     let n = policies.len();
     let panels: Vec<RoomPanel<'_>> = resolved
         .iter()
         .enumerate()
         .map(|(i, room)| {
-            let mut flights = vec![FlightPlot { trajectory: &experts[i], color: RGBColor(0, 0, 0), label: "expert".into() }];
+            let mut flights =
+                vec![FlightPlot { trajectory: &experts[i], color: RGBColor(0, 0, 0), label: "expert".into() }];
             for (k, (name, fl)) in policies.iter().enumerate() {
                 if let Some(f) = fl.get(i) {
                     let t = if n > 1 { k as f32 / (n - 1) as f32 } else { 0.0 };
@@ -501,4 +506,215 @@ pub fn plot_flights(
         .collect();
     plot_room_grid(title, &panels, 3, path)?;
     Ok(())
+}
+
+/// `crossroom golden`.
+#[derive(clap::Args)]
+pub struct GoldenArgs {
+    /// The ONNX policy (its int8 blob is the same path with .q8).
+    #[arg(long)]
+    model: PathBuf,
+    /// A featurised data set to take the input frames from.
+    #[arg(long)]
+    data: PathBuf,
+    /// Trajectory index in the data set.
+    #[arg(long, default_value_t = 0)]
+    trajectory: usize,
+    /// Frames.
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Output (default: models/testdata/NAME.golden.safetensors).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// `crossroom golden`: freeze a model's behaviour on recorded frames as a test set.
+pub fn golden(a: GoldenArgs) -> Result<()> {
+    let onnx_bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
+    let q8 = a.model.with_extension("q8");
+    let blob =
+        std::fs::read(&q8).with_context(|| format!("reading {} (run crossroom quantize first)", q8.display()))?;
+    let all = load_sequences(&a.data, InputKind::Features, false, 0)?;
+    let s = all.seqs.get(a.trajectory).with_context(|| format!("the data set has no trajectory {}", a.trajectory))?;
+    let n = a.frames.min(s.len());
+    let set = SequenceSet {
+        dim: all.dim,
+        seqs: vec![crossroom_train::Sequence { x: s.x[..n * all.dim].to_vec(), y: s.y[..n * 6].to_vec(), source: 0 }],
+    };
+    let g = crossroom_tools::quantize::golden(&blob, &onnx_bytes, &set).map_err(anyhow::Error::msg)?;
+    let name = a.model.file_stem().map_or("policy".into(), |s| s.to_string_lossy().to_string());
+    let out = a.out.unwrap_or_else(|| PathBuf::from("models/testdata").join(format!("{name}.golden.safetensors")));
+    if let Some(d) = out.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    write_atomic(&out, &g)?;
+    println!("{n} frames of {} → {}", a.data.display(), out.display());
+    Ok(())
+}
+
+/// `crossroom dagger`.
+#[derive(clap::Args, Clone)]
+pub struct DaggerArgs {
+    /// The initial featurised data set (e.g. RC2's 5 training rooms).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Network: fc, fc5 or lstm.
+    #[arg(long, default_value = "lstm")]
+    pub net: NetKind,
+    /// LSTM scheme.
+    #[arg(long, default_value = "ww-tbptt")]
+    pub scheme: Scheme,
+    /// Train with the recovery cameras (every data set is featurised with them).
+    #[arg(long)]
+    pub recovery: bool,
+    /// DAgger iterations.
+    #[arg(long, default_value_t = 3)]
+    pub iterations: usize,
+    /// New rooms flown per iteration, taken in order from --rooms.
+    #[arg(long, default_value_t = 2)]
+    pub rooms_per_iteration: usize,
+    /// Rooms the student flies for annotation.
+    #[arg(long, default_value = "rc2-dagger")]
+    pub rooms: String,
+    /// Fine-tune from the previous iteration's network instead of training from scratch.
+    #[arg(long)]
+    pub finetune: bool,
+    /// Epochs per training.
+    #[arg(long, default_value_t = 30)]
+    pub epochs: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Rooms each iteration is evaluated on (known) …
+    #[arg(long, default_value = "rc2-known")]
+    pub known: String,
+    /// … and never trained on (unknown).
+    #[arg(long, default_value = "rc2-unknown")]
+    pub unknown: String,
+    /// Backbone ONNX.
+    #[arg(long, default_value = "models/mobilenet_v2_features.onnx")]
+    pub backbone: PathBuf,
+    /// Output directory (resumable: finished iterations are kept).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Success count, mean imitation loss and mean max y of flights.
+pub fn summary(f: &[FlightEval]) -> (usize, usize, f64, f64) {
+    let n = f.len().max(1) as f64;
+    (
+        f.iter().filter(|x| x.success()).count(),
+        f.len(),
+        f.iter().map(FlightEval::imitation_loss).filter(|v| v.is_finite()).sum::<f64>() / n,
+        f.iter().map(|x| x.max_y() as f64).sum::<f64>() / n,
+    )
+}
+
+fn train_args(a: &DaggerArgs, data: Vec<PathBuf>, init: Option<PathBuf>, out: PathBuf) -> TrainArgs {
+    TrainArgs {
+        data,
+        net: a.net,
+        scheme: a.scheme,
+        window: 20,
+        input: InputKind::Features,
+        recovery: a.recovery,
+        epochs: a.epochs,
+        batch: 32,
+        lr: 1e-3,
+        lr_decay: 0.9,
+        clip: 5.0,
+        patience: 5,
+        hidden: None,
+        // Five rooms are too few to hold one out: train on all, keep the lowest training loss.
+        val_fraction: 0.0,
+        seed: a.seed,
+        init,
+        resume: true,
+        out,
+    }
+}
+
+fn featurise(dir: &Path, backbone: &Path, recovery: bool) -> Result<()> {
+    let opts = crossroom_tools::features::FeatureOptions {
+        backbone: backbone.to_path_buf(),
+        camera: crossroom_sitl::camera::CameraConfig::default(),
+        recovery,
+        limit_frames: None,
+        workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    crossroom_tools::features::featurise(dir, &opts, &|_| {})
+        .with_context(|| format!("featurising {}", dir.display()))?;
+    Ok(())
+}
+
+/// Evaluate a model in process on a room list (test start).
+pub fn eval_rooms(model: &Path, rooms: &str, backbone: &Path) -> Result<Vec<FlightEval>> {
+    let opts = EvalOptions::new(room_list(rooms)?, backbone.to_path_buf());
+    Ok(eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?)
+}
+
+/// `crossroom dagger`: returns per iteration (known flights, unknown flights).
+pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> {
+    let pool = room_list(&a.rooms)?;
+    if pool.len() < a.iterations * a.rooms_per_iteration {
+        bail!("--rooms has {} rooms, {} iterations × {} need more", pool.len(), a.iterations, a.rooms_per_iteration);
+    }
+    std::fs::create_dir_all(&a.out)?;
+    let mut data = vec![a.data.clone()];
+    let mut results = Vec::new();
+    let mut md = format!(
+        "# DAgger: {} {}{}, {}\n\n| iteration | known | unknown | imitation loss known | unknown | max y known | unknown |\n|---|---|---|---|---|---|---|\n",
+        a.net,
+        a.scheme,
+        if a.recovery { " + recovery" } else { "" },
+        if a.finetune { "fine-tuned" } else { "retrained from scratch" }
+    );
+    let mut prev: Option<PathBuf> = None;
+    for it in 0..=a.iterations {
+        let pb = ProgressBar::new_spinner();
+        pb.set_message(format!("DAgger iteration {it}"));
+        if it > 0 {
+            // Fly the last student in new rooms, the expert annotating, and aggregate.
+            let dir = a.out.join(format!("data-{it}"));
+            let rooms: Vec<String> = pool[(it - 1) * a.rooms_per_iteration..it * a.rooms_per_iteration].to_vec();
+            if !dir.join("features.json").exists() {
+                let Some(model) = &prev else { bail!("no student to fly") };
+                let mut opts = EvalOptions::new(rooms.clone(), a.backbone.clone());
+                opts.starts = crossroom_tools::dagger::random_starts(rooms.len(), a.seed + it as u64);
+                let flights = eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?;
+                crossroom_tools::dagger::write_annotated(&dir, &flights, &opts.starts)?;
+                featurise(&dir, &a.backbone, a.recovery)?;
+            }
+            data.push(dir);
+        }
+        let run = a.out.join(format!("iter-{it}"));
+        let model = run.join("model.onnx");
+        if !model.exists() {
+            let init = if a.finetune { prev.clone() } else { None };
+            train(train_args(&a, data.clone(), init, run.clone()))?;
+        }
+        let known = eval_rooms(&model, &a.known, &a.backbone)?;
+        let unknown = eval_rooms(&model, &a.unknown, &a.backbone)?;
+        let (k, kn, kl, ky) = summary(&known);
+        let (u, un, ul, uy) = summary(&unknown);
+        md += &format!("| {it} | {k}/{kn} | {u}/{un} | {kl:.3} | {ul:.3} | {ky:.1} | {uy:.1} |\n");
+        pb.finish_and_clear();
+        println!("iteration {it}: known {k}/{kn}, unknown {u}/{un}");
+        results.push((known, unknown));
+        prev = Some(model);
+    }
+    write_atomic(&a.out.join("dagger.md"), md.as_bytes())?;
+    // Figures: every iteration's flights, blue (first) → red (last).
+    for (group, idx) in [(&a.known, 0usize), (&a.unknown, 1)] {
+        let rooms = room_list(group)?;
+        let policies: Vec<(String, Vec<FlightEval>)> = results
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (format!("DAgger {i}"), if idx == 0 { r.0.clone() } else { r.1.clone() }))
+            .collect();
+        let path = a.out.join(format!("dagger-{}.png", group.replace([':', ','], "_")));
+        plot_flights(&format!("DAgger iterations, {group}"), &rooms, Start::TEST, &policies, &path)?;
+    }
+    print!("{md}");
+    Ok(results)
 }

@@ -1,0 +1,61 @@
+//! Training throughput at the paper's sizes: D = 1280 features, batch 32, window 20.
+//! Windows per second for the LSTM schemes, samples (frames) per second for fc and fc5, and
+//! the `ww-tbptt` replay cost (rebuilding the state cache once per epoch).
+//!
+//! `cargo bench -p crossroom-train --bench train`
+
+use burn::tensor::Device;
+use crossroom_train::net::{NetConfig, NetKind};
+use crossroom_train::{Checkpoints, Scheme, Sequence, SequenceSet, TrainConfig, train};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn data(seqs: usize, len: usize, dim: usize) -> SequenceSet {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    SequenceSet {
+        dim,
+        seqs: (0..seqs)
+            .map(|i| Sequence {
+                x: (0..len * dim).map(|_| rng.random_range(0.0f32..1.0)).collect(),
+                y: (0..len * 6).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+                source: i,
+            })
+            .collect(),
+    }
+}
+
+fn main() {
+    let d = 1280;
+    let set = data(16, 200, d);
+    let empty = SequenceSet::default();
+    let dev = Device::flex();
+    // `cargo bench --bench train -- lstm` runs only the networks whose name contains `lstm`.
+    let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    println!("training throughput, D = {d}, batch 32, window 20, {} frames per epoch", set.frames());
+    for (kind, scheme) in [
+        (NetKind::Fc, Scheme::WwTbptt),
+        (NetKind::Fc5, Scheme::WwTbptt),
+        (NetKind::Lstm, Scheme::WwTbptt),
+        (NetKind::Lstm, Scheme::STbptt),
+        (NetKind::Lstm, Scheme::FBptt),
+    ] {
+        let what = if kind == NetKind::Lstm { format!("{kind} {scheme}") } else { kind.to_string() };
+        if filter.as_ref().is_some_and(|f| !what.contains(f.as_str())) {
+            continue;
+        }
+        let mut cfg = TrainConfig::new(NetConfig::paper(kind, d));
+        cfg.scheme = scheme;
+        cfg.epochs = 2;
+        let r = train(&cfg, &set, &empty, None, &Checkpoints::default(), &dev).expect("train");
+        let e = r.history.last().expect("an epoch");
+        let unit = match (kind, scheme) {
+            (NetKind::Lstm, Scheme::FBptt) => "trajectories/s",
+            (NetKind::Lstm, _) => "windows/s",
+            _ => "samples/s",
+        };
+        println!(
+            "{what:16} {:9.1} {unit:15} epoch {:.2} s (replay for the state cache {:.2} s)",
+            e.samples_per_s, e.seconds, e.replay_s
+        );
+    }
+}
