@@ -198,13 +198,7 @@ pub type Series = (String, RGBColor, Vec<(f32, f32)>);
 
 /// A line chart (loss curves): each series is a label, a colour and (x, y) points; `log_y`
 /// draws y on a log scale. Written atomically.
-pub fn plot_lines(
-    title: &str,
-    x_desc: &str,
-    y_desc: &str,
-    series: &[Series],
-    path: &Path,
-) -> std::io::Result<()> {
+pub fn plot_lines(title: &str, x_desc: &str, y_desc: &str, series: &[Series], path: &Path) -> std::io::Result<()> {
     register_font();
     let tmp = path.with_extension("tmp.png");
     {
@@ -244,4 +238,43 @@ pub fn plot_lines(
         root.present().map_err(err)?;
     }
     std::fs::rename(&tmp, path)
+}
+
+/// A montage of camera frames with a caption under each (for checking data by eye): `cols`
+/// frames per row, every frame the size of the first. Written atomically as PNG.
+pub fn montage(frames: &[(crate::camera::render::RgbImage, String)], cols: usize, path: &Path) -> std::io::Result<()> {
+    register_font();
+    let Some((first, _)) = frames.first() else { return Err(std::io::Error::other("no frames for the montage")) };
+    let (fw, fh) = (first.width as usize, first.height as usize);
+    let caption = 34;
+    let cols = cols.clamp(1, frames.len());
+    let rows = frames.len().div_ceil(cols);
+    let (w, h) = (cols * (fw + 4), rows * (fh + caption));
+    let mut buf = vec![255u8; w * h * 3];
+    for (k, (img, _)) in frames.iter().enumerate() {
+        if img.width as usize != fw || img.height as usize != fh {
+            return Err(std::io::Error::other("montage frames differ in size"));
+        }
+        let (x0, y0) = ((k % cols) * (fw + 4), (k / cols) * (fh + caption));
+        for y in 0..fh {
+            let dst = ((y0 + y) * w + x0) * 3;
+            buf[dst..dst + fw * 3].copy_from_slice(&img.data[y * fw * 3..(y + 1) * fw * 3]);
+        }
+    }
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w as u32, h as u32)).into_drawing_area();
+        for (k, (_, text)) in frames.iter().enumerate() {
+            let (x0, y0) = ((k % cols) * (fw + 4), (k / cols) * (fh + caption) + fh);
+            for (i, line) in text.lines().take(2).enumerate() {
+                root.draw_text(
+                    line,
+                    &("sans-serif", 12).into_text_style(&root),
+                    (x0 as i32 + 2, (y0 + 2 + 15 * i) as i32),
+                )
+                .map_err(err)?;
+            }
+        }
+        root.present().map_err(err)?;
+    }
+    crate::camera::render::RgbImage { width: w as u32, height: h as u32, data: buf }.save_png(path)
 }

@@ -20,7 +20,7 @@ fn fw_binary() -> PathBuf {
 }
 
 /// The room flown (the shipped lstm crosses it in the in-process evaluation).
-const ROOM: &str = "rc1:0";
+const ROOM: &str = "rc1:1";
 
 #[test]
 fn the_shipped_lstm_crosses_a_room_through_the_full_stack_as_in_process() {

@@ -179,3 +179,44 @@ fn one(
         HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);
     safetensors::serialize(views, Some(meta)).map_err(|e| err(&path, e))
 }
+
+/// A PNG montage of `count` frames spread over the data set, each captioned with its
+/// trajectory, frame and the expert's label (vx, vz, yaw rate), rendered as `crossroom
+/// features` renders them.
+pub fn montage(dir: &Path, count: usize, out: &Path) -> Result<usize, DatasetError> {
+    let m = Manifest::verify(dir)?;
+    let spec: DatasetSpec = serde_json::from_value(m.spec.clone()).map_err(|e| DatasetError::Manifest {
+        path: Manifest::path(dir).display().to_string(),
+        message: e.to_string(),
+    })?;
+    let mut renderer = Renderer::new(CameraConfig::default()).map_err(|e| err(Path::new("renderer"), e))?;
+    let mut frames = Vec::new();
+    let n = m.trajectories.len();
+    for k in 0..count.max(1) {
+        let e = &m.trajectories[(k * n / count.max(1)).min(n - 1)];
+        let path = dir.join(&e.file);
+        let t = TrajectoryData::load(&path)?;
+        if t.is_empty() {
+            continue;
+        }
+        // Spread over the flight: a different phase for each picture.
+        let f = ((k * 7 + 3) * t.len() / (count.max(1) * 7 + 3)).min(t.len() - 1);
+        let room = resolve_room(&e.room, spec.seed).map_err(|x| err(&path, x))?;
+        renderer.set_room(&room).map_err(|x| err(&path, x))?;
+        let p = t.pose[f];
+        let rot = UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]);
+        let mut images = renderer.render([p[0], p[1], p[2]], &rot).map_err(|x| err(&path, x))?;
+        let c = t.control[f];
+        let caption = format!(
+            "{} #{f} {}\nvx {:+.2} vz {:+.2} yaw {:+.2}",
+            e.file.replace(".safetensors", ""),
+            e.room,
+            c[0],
+            c[2],
+            c[5]
+        );
+        frames.push((images.swap_remove(0), caption));
+    }
+    crossroom_sitl::plot::montage(&frames, 4, out).map_err(|x| err(out, x))?;
+    Ok(frames.len())
+}

@@ -40,6 +40,14 @@ pub struct DatasetSpec {
     /// Time the recovery label takes to turn back (s).
     #[serde(default = "default_recovery_s")]
     pub recovery_s: f32,
+    /// The expert's Ornstein–Uhlenbeck exploration noise (on by default, as in the paper;
+    /// off gives labels that are a function of the state alone).
+    #[serde(default = "default_expert_noise")]
+    pub expert_noise: bool,
+}
+
+fn default_expert_noise() -> bool {
+    true
 }
 
 fn default_yaw_noise() -> f32 {
@@ -63,6 +71,7 @@ impl DatasetSpec {
             yaw_noise_deg: default_yaw_noise(),
             recovery_yaw_deg: default_recovery_yaw(),
             recovery_s: default_recovery_s(),
+            expert_noise: true,
         }
     }
 
@@ -213,7 +222,11 @@ pub fn record(
     std::thread::scope(|s| {
         for _ in 0..workers.max(1) {
             s.spawn(|| {
-                let mut sim = match Sim::new(SimConfig::default()) {
+                let mut config = SimConfig::default();
+                if !spec.expert_noise {
+                    config.expert.noise = None;
+                }
+                let mut sim = match Sim::new(config) {
                     Ok(sim) => sim,
                     Err(e) => {
                         errors

@@ -180,4 +180,71 @@ fn features_are_rendered_deterministically_and_resume() {
     let before = std::fs::metadata(a.join(&f0)).and_then(|m| m.modified()).expect("mtime");
     featurise(&a, &opts, &|_| {}).expect("rerun");
     assert_eq!(std::fs::metadata(a.join(&f0)).and_then(|m| m.modified()).expect("mtime"), before);
+    // The training loader: one sequence per view, recovery views labelled with their turn.
+    let set = crossroom_tools::training::load_sequences(&a, crossroom_tools::training::InputKind::Features, true, 0)
+        .expect("sequences");
+    assert_eq!(set.dim, 1280);
+    assert_eq!(set.seqs.len(), 3 * m.trajectories.len());
+    assert!(set.seqs.iter().all(|q| q.len() == 4));
+    assert_ne!(set.seqs[1].y, set.seqs[0].y, "the left view's label turns back");
+    // A montage of frames with labels, for the eye.
+    let png = a.join("montage.png");
+    let n = crossroom_tools::features::montage(&a, 6, &png).expect("montage");
+    assert_eq!(n, 6);
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png).expect("png")));
+    let info = decoder.read_info().expect("png header").info().clone();
+    assert_eq!((info.width, info.height), (4 * (160 + 4), 2 * (120 + 34)));
 }
+
+#[test]
+fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
+    use crossroom_tools::features::{FeatureOptions, featurise};
+    use crossroom_tools::training::{InputKind, load_sequences};
+    let d = tmp("learn");
+    std::fs::create_dir_all(&d).expect("dir");
+    let spec = d.join("spec.toml");
+    std::fs::write(&spec, "rooms = [\"rc1:1\", \"rc1:8\", \"rc1:15\"]\nstarts = [[0.0, 1.5], [-0.5, 1.0], [0.5, 2.0]]\nseed = 2\nexpert_noise = false\n")
+        .expect("spec");
+    record(&DatasetSpec::load(&spec).expect("spec"), &d, 2, &|_, _| {}).expect("record");
+    let opts = FeatureOptions {
+        backbone: Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx"),
+        camera: crossroom_sitl::camera::CameraConfig::default(),
+        recovery: false,
+        limit_frames: Some(FRAMES),
+        workers: 2,
+    };
+    featurise(&d, &opts, &|_| {}).expect("features");
+    let all = load_sequences(&d, InputKind::Features, false, 0).expect("sequences");
+    // Validate on the third start of every room, train on the other two.
+    let (v, t): (Vec<_>, Vec<_>) = all.seqs.iter().cloned().partition(|q| q.source % 3 == 2);
+    let (train, val) = (
+        crossroom_train::SequenceSet { dim: all.dim, seqs: t },
+        crossroom_train::SequenceSet { dim: all.dim, seqs: v },
+    );
+    assert_eq!((train.seqs.len(), val.seqs.len()), (6, 3));
+    let mut cfg =
+        crossroom_train::TrainConfig::new(crossroom_train::NetConfig::paper(crossroom_train::NetKind::Fc, 1280));
+    cfg.epochs = 10;
+    cfg.seed = 1;
+    let r = crossroom_train::train(
+        &cfg,
+        &train,
+        &val,
+        None,
+        &crossroom_train::Checkpoints::default(),
+        &burn::tensor::Device::flex(),
+    )
+    .expect("train");
+    eprintln!("validation loss {:.4}, predict-the-mean {:.4}", r.best_val, r.baseline_val);
+    assert!(
+        r.best_val < BELOW_MEAN * r.baseline_val,
+        "validation loss {} is not well below the predict-the-mean baseline {}",
+        r.best_val,
+        r.baseline_val
+    );
+}
+
+/// Frames per trajectory of the small subset (the first 45 s of each flight: the block and the turn for the wall).
+const FRAMES: usize = 450;
+/// "Well below": the trained fc's validation loss must be under this fraction of the baseline.
+const BELOW_MEAN: f64 = 0.8;

@@ -90,7 +90,8 @@ fn bad_input_is_refused_clearly() {
     // Feature size that does not match the network.
     let mut wrong = config(NetKind::Fc);
     wrong.net.input_dim = 1280;
-    let e = train(&wrong, &data, &SequenceSet::default(), None, &Checkpoints::default(), &dev).expect_err("wrong width");
+    let e =
+        train(&wrong, &data, &SequenceSet::default(), None, &Checkpoints::default(), &dev).expect_err("wrong width");
     assert!(matches!(e, TrainError::Data(_)) && e.to_string().contains("1280"), "{e}");
     // Empty data set.
     let empty = SequenceSet { dim: DIM, seqs: vec![] };

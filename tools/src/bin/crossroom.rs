@@ -84,6 +84,12 @@ enum DatasetCommand {
     Inspect {
         /// The data-set directory.
         dir: PathBuf,
+        /// Also write a PNG montage of this many frames with their labels.
+        #[arg(long, default_value_t = 16)]
+        montage: usize,
+        /// Where the montage goes (default: DIR/montage.png).
+        #[arg(long)]
+        montage_out: Option<PathBuf>,
     },
 }
 
@@ -156,7 +162,7 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Dataset { command: DatasetCommand::Inspect { dir } } => {
+        Command::Dataset { command: DatasetCommand::Inspect { dir, montage, montage_out } } => {
             let m = Manifest::verify(&dir)?;
             println!(
                 "{}: {} trajectories, {} frames, all checksums match",
@@ -182,6 +188,11 @@ fn run(cli: Cli) -> Result<()> {
                 let bars: String =
                     h.iter().map(|&n| [' ', '▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'][(n * 8 / total).min(8)]).collect();
                 println!("  {name:9} [-1 {bars} +1]  {h:?}");
+            }
+            if montage > 0 {
+                let out = montage_out.unwrap_or_else(|| dir.join("montage.png"));
+                let n = crossroom_tools::features::montage(&dir, montage, &out)?;
+                println!("montage of {n} frames with their labels: {}", out.display());
             }
             Ok(())
         }

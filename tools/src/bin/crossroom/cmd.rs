@@ -107,7 +107,9 @@ fn data_summary(dirs: &[PathBuf]) -> Vec<serde_json::Value> {
             let m = std::fs::read(d.join("manifest.json")).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());
             serde_json::json!({
                 "dir": d.display().to_string(),
-                "spec_sha256": m.as_ref().and_then(|m| m.get("spec_sha256")).cloned(),
+                "spec": m.as_ref().and_then(|m| m.get("spec")).cloned(),
+                "spec_hash": m.as_ref().and_then(|m| m.get("spec_hash")).cloned(),
+                "frames": m.as_ref().and_then(|m| m.get("frames")).cloned(),
                 "trajectories": m.as_ref().and_then(|m| m.get("trajectories")).and_then(|t| t.as_array()).map(|a| a.len()),
             })
         })
@@ -213,8 +215,9 @@ pub fn train(a: TrainArgs) -> Result<()> {
     write_model(&a.out.join("model.onnx"), &report.policy, card)?;
     let last = report.history.last();
     println!(
-        "{}: best validation loss {:.4} (epoch {}, predict-the-mean {:.4}); {} epochs in {:.0} s, {:.0} samples/s → {}",
+        "{}: best {} loss {:.4} (epoch {}, predict-the-mean {:.4}); {} epochs in {:.0} s, {:.0} samples/s → {}",
         cfg.net.kind,
+        if val.seqs.is_empty() { "training" } else { "validation" },
         report.best_val,
         report.best_epoch,
         report.baseline_val,
@@ -385,6 +388,9 @@ pub struct EvalArgs {
     /// Output directory: metrics.md, trajectories.png, flights/.
     #[arg(long, default_value = "out/eval")]
     pub out: PathBuf,
+    /// Record the results in each policy's model card (NAME.json beside it).
+    #[arg(long)]
+    pub update_card: bool,
 }
 
 /// Expand a room list.
@@ -465,6 +471,25 @@ pub fn eval(a: EvalArgs) -> Result<Vec<(String, Vec<FlightEval>)>> {
         println!("{name} ({path}, {} rooms in {secs:.1} s):\n{table}", rooms.len());
         md += &format!("## {name} ({path})\n\n{table}\nwall time {secs:.1} s on {}\n\n", machine());
         crossroom_tools::eval::write_flights(&a.out.join("flights").join(name.replace('.', "_")), &flights)?;
+        if a.update_card {
+            let card_path = p.with_extension("json");
+            let mut card: serde_json::Value = serde_json::from_slice(
+                &std::fs::read(&card_path)
+                    .with_context(|| format!("--update-card: reading {}", card_path.display()))?,
+            )
+            .with_context(|| card_path.display().to_string())?;
+            let (ok, n, loss, max_y) = summary(&flights);
+            let kind = if p.extension().is_some_and(|e| e == "q8") { "int8" } else { "float" };
+            card["metrics"]["flights"][format!("{} {kind} {path}", a.rooms)] = serde_json::json!({
+                "success": format!("{ok}/{n}"),
+                "imitation_loss": loss,
+                "max_y": max_y,
+                "start": [opts.start.x, opts.start.z],
+                "wall_s": secs,
+                "machine": machine(),
+            });
+            write_atomic(&card_path, serde_json::to_string_pretty(&card)?.as_bytes())?;
+        }
         all.push((name, flights));
     }
     std::fs::create_dir_all(&a.out)?;
