@@ -37,6 +37,50 @@ pub fn ramp(t: f32) -> RGBColor {
     RGBColor((30.0 + 215.0 * t) as u8, (60.0 + 40.0 * (1.0 - (2.0 * t - 1.0).abs())) as u8, (235.0 - 205.0 * t) as u8)
 }
 
+/// Colour and opacity of an obstacle in the top view (`top`) or the side view.
+fn obstacle_style(kind: ObstacleKind, top: bool) -> (RGBColor, f64) {
+    match (kind, top) {
+        (ObstacleKind::Block, true) => (RGBColor(200, 90, 60), 0.35),
+        (ObstacleKind::Wall, true) => (RGBColor(60, 60, 70), 0.9),
+        (ObstacleKind::Overhang, true) => (RGBColor(70, 120, 200), 0.25),
+        (ObstacleKind::Block, false) => (RGBColor(200, 90, 60), 0.7),
+        (ObstacleKind::Wall, false) => (RGBColor(60, 60, 70), 0.2),
+        (ObstacleKind::Overhang, false) => (RGBColor(70, 120, 200), 0.7),
+    }
+}
+
+type TopChart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf32, plotters::coord::types::RangedCoordf32>,
+>;
+
+/// The top view's obstacles, then each flight (crashes marked with a red cross), with legend
+/// entries; `stroke` is the line width.
+fn draw_top(t: &mut TopChart<'_, '_>, room: &Room, flights: &[FlightPlot<'_>], stroke: u32) -> std::io::Result<()> {
+    for o in &room.obstacles {
+        let b = o.aabb;
+        let (color, alpha) = obstacle_style(o.kind, true);
+        t.draw_series([Rectangle::new([(b.min[1], b.min[0]), (b.max[1], b.max[0])], color.mix(alpha).filled())])
+            .map_err(err)?;
+    }
+    for f in flights {
+        let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[0]));
+        let color = f.color;
+        t.draw_series(LineSeries::new(pts, color.stroke_width(stroke)))
+            .map_err(err)?
+            .label(f.label.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(stroke)));
+        if let Some(last) = f.trajectory.rows.last()
+            && matches!(last.status, crate::sim::FlightStatus::Crashed(_))
+        {
+            let p = (last.pose.position[1], last.pose.position[0]);
+            t.draw_series([Cross::new(p, 6, RED.stroke_width(2))]).map_err(err)?;
+        }
+    }
+    Ok(())
+}
+
 fn err(e: impl std::fmt::Display) -> std::io::Error {
     std::io::Error::other(e.to_string())
 }
@@ -58,32 +102,10 @@ pub fn plot_room(room: &Room, flights: &[FlightPlot<'_>], path: &Path) -> std::i
             .build_cartesian_2d(-hl..hl, -hw..hw)
             .map_err(err)?;
         t.configure_mesh().x_desc("y (m)").y_desc("x (m)").light_line_style(WHITE.mix(0.0)).draw().map_err(err)?;
-        for o in &room.obstacles {
-            let b = o.aabb;
-            let (color, alpha) = match o.kind {
-                ObstacleKind::Block => (RGBColor(200, 90, 60), 0.35),
-                ObstacleKind::Wall => (RGBColor(60, 60, 70), 0.9),
-                ObstacleKind::Overhang => (RGBColor(70, 120, 200), 0.25),
-            };
-            t.draw_series([Rectangle::new([(b.min[1], b.min[0]), (b.max[1], b.max[0])], color.mix(alpha).filled())])
-                .map_err(err)?;
-        }
         for line in [room.start_y, room.goal_y] {
             t.draw_series(LineSeries::new([(line, -hw), (line, hw)], BLACK.mix(0.3))).map_err(err)?;
         }
-        for f in flights {
-            let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[0]));
-            t.draw_series(LineSeries::new(pts, f.color.stroke_width(2)))
-                .map_err(err)?
-                .label(f.label.clone())
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], f.color.stroke_width(2)));
-            if let Some(last) = f.trajectory.rows.last()
-                && matches!(last.status, crate::sim::FlightStatus::Crashed(_))
-            {
-                let p = (last.pose.position[1], last.pose.position[0]);
-                t.draw_series([Cross::new(p, 6, RED.stroke_width(2))]).map_err(err)?;
-            }
-        }
+        draw_top(&mut t, room, flights, 2)?;
         if !flights.is_empty() && flights.len() <= 12 {
             t.configure_series_labels()
                 .background_style(WHITE.mix(0.8))
@@ -102,11 +124,7 @@ pub fn plot_room(room: &Room, flights: &[FlightPlot<'_>], path: &Path) -> std::i
         s.configure_mesh().x_desc("y (m)").y_desc("z (m)").light_line_style(WHITE.mix(0.0)).draw().map_err(err)?;
         for o in &room.obstacles {
             let b = o.aabb;
-            let (color, alpha) = match o.kind {
-                ObstacleKind::Block => (RGBColor(200, 90, 60), 0.7),
-                ObstacleKind::Wall => (RGBColor(60, 60, 70), 0.2),
-                ObstacleKind::Overhang => (RGBColor(70, 120, 200), 0.7),
-            };
+            let (color, alpha) = obstacle_style(o.kind, false);
             s.draw_series([Rectangle::new([(b.min[1], b.min[2]), (b.max[1], b.max[2])], color.mix(alpha).filled())])
                 .map_err(err)?;
         }
@@ -153,32 +171,7 @@ pub fn plot_room_grid(title: &str, panels: &[RoomPanel<'_>], cols: usize, path: 
                 .build_cartesian_2d(-hl..hl, -hw..hw)
                 .map_err(err)?;
             t.configure_mesh().light_line_style(WHITE.mix(0.0)).label_style(("sans-serif", 11)).draw().map_err(err)?;
-            for o in &room.obstacles {
-                let b = o.aabb;
-                let (color, alpha) = match o.kind {
-                    ObstacleKind::Block => (RGBColor(200, 90, 60), 0.35),
-                    ObstacleKind::Wall => (RGBColor(60, 60, 70), 0.9),
-                    ObstacleKind::Overhang => (RGBColor(70, 120, 200), 0.25),
-                };
-                t.draw_series([Rectangle::new(
-                    [(b.min[1], b.min[0]), (b.max[1], b.max[0])],
-                    color.mix(alpha).filled(),
-                )])
-                .map_err(err)?;
-            }
-            for f in &panel.flights {
-                let pts = f.trajectory.rows.iter().map(|r| (r.pose.position[1], r.pose.position[0]));
-                t.draw_series(LineSeries::new(pts, f.color.stroke_width(2)))
-                    .map_err(err)?
-                    .label(f.label.clone())
-                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 14, y)], f.color.stroke_width(2)));
-                if let Some(last) = f.trajectory.rows.last()
-                    && matches!(last.status, crate::sim::FlightStatus::Crashed(_))
-                {
-                    let p = (last.pose.position[1], last.pose.position[0]);
-                    t.draw_series([Cross::new(p, 5, RED.stroke_width(2))]).map_err(err)?;
-                }
-            }
+            draw_top(&mut t, room, &panel.flights, 2)?;
             if std::ptr::eq(panel, &panels[0]) && !panel.flights.is_empty() {
                 t.configure_series_labels()
                     .background_style(WHITE.mix(0.8))

@@ -13,6 +13,20 @@ use crossroom_sitl::room::{Room, Start};
 use crossroom_sitl::sim::{Sim, SimConfig, SimError, Trajectory, TrajectoryRow};
 use crossroom_sitl::vehicle::Control;
 
+/// The workspace root (for `models/`).
+pub fn workspace() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The `crossroom-fw` binary built beside the running test (by `cargo test --workspace`).
+pub fn fw_binary() -> std::path::PathBuf {
+    let exe = std::env::current_exe().expect("test path");
+    let dir = exe.parent().and_then(std::path::Path::parent).expect("target dir");
+    let fw = dir.join("crossroom-fw");
+    assert!(fw.exists(), "{} not built: run the workspace tests (cargo test --workspace)", fw.display());
+    fw
+}
+
 /// A UDP port on loopback that was free a moment ago (for test servers).
 pub fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("a free UDP port")

@@ -3,7 +3,6 @@
 //! untrained lstm calibrated on real backbone features of rendered frames: this checks the
 //! plumbing (frames in, features, policy, setpoints out, every frame answered), not skill.
 
-use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,18 +17,6 @@ use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
 use crossroom_sitl::sim::{Sim, SimConfig};
 use crossroom_sitl::vehicle::Control;
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn fw_binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test path");
-    let dir = exe.parent().and_then(Path::parent).expect("target dir");
-    let fw = dir.join("crossroom-fw");
-    assert!(fw.exists(), "{} not built: run the workspace tests (cargo test --workspace)", fw.display());
-    fw
-}
-
 fn weights(n: usize, scale: f32, seed: usize) -> Vec<f32> {
     (0..n).map(|i| (((i + seed) * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * scale).collect()
 }
@@ -38,7 +25,8 @@ fn weights(n: usize, scale: f32, seed: usize) -> Vec<f32> {
 fn crossroom_fw_flies_the_sitl_over_udp() {
     let cam = CameraConfig::default();
     // Calibration: backbone features of frames the drone sees along the room.
-    let backbone = Backbone::load(&workspace().join("models/mobilenet_v2_features.onnx"), 160, 120).expect("backbone");
+    let backbone = Backbone::load(&crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx"), 160, 120)
+        .expect("backbone");
     let mut sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
     let mut obs = sim.reset(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0).expect("reset");
     let mut frames = Vec::new();
@@ -87,12 +75,12 @@ fn crossroom_fw_flies_the_sitl_over_udp() {
     };
     let mut server = Server::bind(sim, config).expect("bind");
     let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0));
-    let out = Command::new(fw_binary())
+    let out = Command::new(crossroom_tests::fw_binary())
         .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-frames", "25", "--max-wall-s", "100"])
         .arg("--policy")
         .arg(&policy)
         .arg("--backbone")
-        .arg(workspace().join("models/mobilenet_v2_features.onnx"))
+        .arg(crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx"))
         .output()
         .expect("run crossroom-fw");
     stop.store(true, Ordering::Relaxed);

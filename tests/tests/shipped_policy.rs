@@ -1,34 +1,21 @@
 //! The shipped int8 lstm flies: through the full stack (the SITL server and a `crossroom-fw`
 //! process over MAVLink/UDP, lockstep) it crosses an RC1 room, and the in-process
-//! evaluation of the same blob gives the same trajectory frame for frame.
-
-use std::path::{Path, PathBuf};
+//! evaluation of the same blob gives the same trajectory frame for frame; the float ONNX
+//! policy the blob was quantised from ends the flight the same way.
 
 use crossroom_sitl::sim::FlightStatus;
 use crossroom_tools::eval::{EvalOptions, StudentModel, eval_full_stack, eval_in_process};
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn fw_binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test path");
-    let dir = exe.parent().and_then(Path::parent).expect("target dir");
-    let fw = dir.join("crossroom-fw");
-    assert!(fw.exists(), "{} not built: run the workspace tests (cargo test --workspace)", fw.display());
-    fw
-}
 
 /// The room flown (the shipped lstm crosses it in the in-process evaluation).
 const ROOM: &str = "rc1:1";
 
 #[test]
 fn the_shipped_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
-    let policy = workspace().join("models/policy_lstm.q8");
-    let backbone = workspace().join("models/mobilenet_v2_features.onnx");
+    let policy = crossroom_tests::workspace().join("models/policy_lstm.q8");
+    let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
     let mut opts = EvalOptions::new(vec![ROOM.to_string()], backbone);
     opts.workers = 1;
-    let stack = eval_full_stack(&fw_binary(), &policy, &opts, &|_| {}).expect("full-stack flight");
+    let stack = eval_full_stack(&crossroom_tests::fw_binary(), &policy, &opts, &|_| {}).expect("full-stack flight");
     let f = &stack[0];
     assert_eq!(f.outcome(), FlightStatus::Crossed, "the shipped lstm should cross {ROOM}; max y {}", f.max_y());
     assert!(f.imitation_loss().is_finite());
@@ -42,4 +29,22 @@ fn the_shipped_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
         assert_eq!(a.control, b.control, "frame {} control differs", a.frame);
     }
     assert_eq!(l.trajectory.digest(), f.trajectory.digest());
+}
+
+#[test]
+fn the_float_policy_ends_the_flight_as_the_int8_one_does() {
+    let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
+    let mut opts = EvalOptions::new(vec![ROOM.to_string()], backbone);
+    opts.workers = 1;
+    let fly = |file: &str| {
+        let model = StudentModel::load(&crossroom_tests::workspace().join("models").join(file)).expect("model");
+        eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0)
+    };
+    let (int8, float) = (fly("policy_lstm.q8"), fly("policy_lstm.onnx"));
+    assert_eq!(int8.outcome(), float.outcome(), "int8 and float end {ROOM} differently");
+    assert_eq!(int8.outcome(), FlightStatus::Crossed);
+    // Not the same numbers: the two flights take their own lines across the room.
+    let end =
+        |f: &crossroom_tools::eval::FlightEval| f.trajectory.rows.last().map(|r| r.pose.position).unwrap_or_default();
+    eprintln!("int8 and float flights end {:.2} m apart across the room", (end(&int8)[0] - end(&float)[0]).abs());
 }

@@ -9,7 +9,7 @@ use crossroom_sitl::sim::SimConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::dataset::{DatasetError, Entry, FORMAT, Manifest, TrajectoryData, sha256_hex, write_atomic};
+use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex, write_atomic};
 use crate::eval::FlightEval;
 use crate::record::{DatasetSpec, file_name, outcome, recovery_turn};
 
@@ -69,12 +69,5 @@ pub fn write_annotated(dir: &Path, flights: &[FlightEval], starts: &[Start]) -> 
             sha256: sha256_hex(&bytes),
         });
     }
-    let frames = entries.iter().map(|e| e.frames).sum();
-    let mut versions = std::collections::BTreeMap::new();
-    versions.insert("crossroom-tools".to_string(), env!("CARGO_PKG_VERSION").to_string());
-    let m = Manifest { format: FORMAT.into(), spec: spec_json, spec_hash, versions, trajectories: entries, frames };
-    let text = serde_json::to_string_pretty(&m)
-        .map_err(|e| DatasetError::Manifest { path: "manifest".into(), message: e.to_string() })?;
-    write_atomic(&Manifest::path(dir), text.as_bytes())?;
-    Ok(m)
+    Manifest::write(dir, spec_json, spec_hash, entries)
 }

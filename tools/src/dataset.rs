@@ -235,6 +235,24 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// The manifest of `entries` recorded from `spec` (its JSON and hash), written atomically
+    /// into `dir`.
+    pub fn write(
+        dir: &Path,
+        spec: serde_json::Value,
+        spec_hash: String,
+        entries: Vec<Entry>,
+    ) -> Result<Manifest, DatasetError> {
+        let frames = entries.iter().map(|e| e.frames).sum();
+        let mut versions = std::collections::BTreeMap::new();
+        versions.insert("crossroom-tools".to_string(), env!("CARGO_PKG_VERSION").to_string());
+        let m = Manifest { format: FORMAT.into(), spec, spec_hash, versions, trajectories: entries, frames };
+        let text = serde_json::to_string_pretty(&m)
+            .map_err(|e| DatasetError::Manifest { path: "manifest".into(), message: e.to_string() })?;
+        write_atomic(&Manifest::path(dir), text.as_bytes())?;
+        Ok(m)
+    }
+
     /// Path of the manifest in `dir`.
     pub fn path(dir: &Path) -> PathBuf {
         dir.join("manifest.json")

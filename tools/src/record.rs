@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::{
-    DatasetError, Entry, FLAG_COLLISION, FLAG_SUCCESS, FORMAT, Manifest, TrajectoryData, sha256_hex, write_atomic,
+    DatasetError, Entry, FLAG_COLLISION, FLAG_SUCCESS, Manifest, TrajectoryData, sha256_hex, write_atomic,
 };
 
 /// What to record (TOML or JSON). `set = "rc1"`: 18 rooms × z ∈ {1, 2} × x ∈ {-0.5, 0,
@@ -271,14 +271,7 @@ pub fn record(
         return Err(e);
     }
     let entries: Vec<Entry> = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
-    let frames = entries.iter().map(|e| e.frames).sum();
-    let mut versions = std::collections::BTreeMap::new();
-    versions.insert("crossroom-tools".to_string(), env!("CARGO_PKG_VERSION").to_string());
-    let m = Manifest { format: FORMAT.into(), spec: spec_json, spec_hash, versions, trajectories: entries, frames };
-    let text = serde_json::to_string_pretty(&m)
-        .map_err(|e| DatasetError::Manifest { path: "manifest".into(), message: e.to_string() })?;
-    write_atomic(&Manifest::path(out), text.as_bytes())?;
-    Ok(m)
+    Manifest::write(out, spec_json, spec_hash, entries)
 }
 
 fn entry_for(

@@ -26,7 +26,7 @@ fn data(seqs: usize, len: usize, dim: usize) -> SequenceSet {
 
 fn main() {
     let d = 1280;
-    let set = data(16, 200, d);
+    let set = data(32, 400, d);
     let empty = SequenceSet::default();
     let dev = Device::flex();
     // `cargo bench --bench train -- lstm` runs only the networks whose name contains `lstm`.

@@ -76,6 +76,8 @@ enum Command {
     Golden(cmd::GoldenArgs),
     /// DAgger: fly the student in new rooms with the expert annotating, aggregate, retrain.
     Dagger(cmd::DaggerArgs),
+    /// The paper's experiments, from recording to markdown tables and figures (resumable).
+    Reproduce(cmd::ReproduceArgs),
 }
 
 #[derive(Subcommand)]
@@ -109,6 +111,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(a) => cmd::eval(a).map(|_| ()),
         Command::Golden(a) => cmd::golden(a),
         Command::Dagger(a) => cmd::dagger(a).map(|_| ()),
+        Command::Reproduce(a) => cmd::reproduce(a),
         Command::Record { set, spec, seed, out, jobs } => {
             let spec = match (set, spec) {
                 (Some(s), None) => DatasetSpec::set(&s, seed),

@@ -743,3 +743,210 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
     print!("{md}");
     Ok(results)
 }
+
+/// `crossroom reproduce`.
+#[derive(clap::Args)]
+pub struct ReproduceArgs {
+    /// Which of the paper's tables: 1 (RC1) or 2 (RC2).
+    #[arg(long)]
+    pub table: u8,
+    /// Where data sets, runs, tables and figures go (resumable: finished steps are kept).
+    #[arg(long, default_value = "out/reproduce")]
+    pub out: PathBuf,
+    /// Epochs per training (the runs stop early on a flat validation loss).
+    #[arg(long, default_value_t = 30)]
+    pub epochs: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Backbone ONNX.
+    #[arg(long, default_value = "models/mobilenet_v2_features.onnx")]
+    pub backbone: PathBuf,
+}
+
+fn ensure_data(set: &str, dir: &Path, recovery: bool, seed: u64, backbone: &Path) -> Result<()> {
+    if !dir.join("manifest.json").exists() {
+        eprintln!("recording {set} into {}", dir.display());
+        crossroom_tools::record::record(
+            &crossroom_tools::record::DatasetSpec::set(set, seed),
+            dir,
+            std::thread::available_parallelism().map_or(1, |n| n.get()),
+            &|_, _| {},
+        )?;
+    }
+    if !dir.join("features.json").exists() {
+        eprintln!("featurising {}", dir.display());
+        featurise(dir, backbone, recovery)?;
+    }
+    Ok(())
+}
+
+/// One trained variant of a table.
+struct Variant {
+    name: String,
+    net: NetKind,
+    scheme: Scheme,
+    window: usize,
+    input: InputKind,
+    recovery: bool,
+    paper: &'static str,
+}
+
+fn variant(
+    name: &str,
+    net: NetKind,
+    scheme: Scheme,
+    window: usize,
+    input: InputKind,
+    recovery: bool,
+    paper: &'static str,
+) -> Variant {
+    Variant { name: name.into(), net, scheme, window, input, recovery, paper }
+}
+
+fn train_variant(
+    v: &Variant,
+    data: &Path,
+    out: &Path,
+    epochs: usize,
+    seed: u64,
+    val_fraction: f64,
+) -> Result<(PathBuf, f64)> {
+    let run = out.join(&v.name);
+    let model = run.join("model.onnx");
+    if !model.exists() {
+        train(TrainArgs {
+            data: vec![data.to_path_buf()],
+            net: v.net,
+            scheme: v.scheme,
+            window: v.window,
+            input: v.input,
+            recovery: v.recovery,
+            epochs,
+            batch: 32,
+            lr: 1e-3,
+            lr_decay: 0.9,
+            clip: 5.0,
+            patience: 5,
+            hidden: None,
+            val_fraction,
+            seed,
+            init: None,
+            resume: true,
+            out: run.clone(),
+        })?;
+    }
+    let card: serde_json::Value = serde_json::from_slice(&std::fs::read(model.with_extension("json"))?)?;
+    Ok((model, card["metrics"]["val_loss"].as_f64().unwrap_or(f64::NAN)))
+}
+
+/// `crossroom reproduce`: the paper's experiments from recording to markdown tables and
+/// figures (the end-to-end network is not built and is left out of Table 1).
+pub fn reproduce(a: ReproduceArgs) -> Result<()> {
+    use InputKind::{Depth, Features};
+    use NetKind::{Fc, Fc5, Lstm};
+    use Scheme::{FBptt, STbptt, WwTbptt};
+    std::fs::create_dir_all(&a.out)?;
+    let t0 = Instant::now();
+    match a.table {
+        1 => {
+            let data = a.out.join("data-rc1");
+            ensure_data("rc1", &data, false, a.seed, &a.backbone)?;
+            let variants = vec![
+                variant("fc-features", Fc, WwTbptt, 20, Features, false, "inception FC 18/18"),
+                variant("fc-depth", Fc, WwTbptt, 20, Depth, false, "depth FC"),
+                variant("lstm-depth-ww20", Lstm, WwTbptt, 20, Depth, false, "depth LSTM"),
+                variant("lstm-fbptt", Lstm, FBptt, 20, Features, false, "LSTM F-BPTT"),
+                variant("lstm-stbptt20", Lstm, STbptt, 20, Features, false, "LSTM S-TBPTT"),
+                variant("lstm-ww5", Lstm, WwTbptt, 5, Features, false, "WW-TBPTT w=5"),
+                variant("lstm-ww10", Lstm, WwTbptt, 10, Features, false, "WW-TBPTT w=10"),
+                variant("lstm-ww20", Lstm, WwTbptt, 20, Features, false, "WW-TBPTT w=20: 18/18"),
+                variant("lstm-ww40", Lstm, WwTbptt, 40, Features, false, "WW-TBPTT w=40"),
+            ];
+            let mut md = String::from(
+                "# Table 1 — RC1, 18 rooms from x = 0, z = 1.5 (float ONNX in process)\n\n| network | validation loss | success | imitation loss | max y | paper |\n|---|---|---|---|---|---|\n",
+            );
+            let mut all = Vec::new();
+            for v in &variants {
+                let (model, val) = train_variant(v, &data, &a.out, a.epochs, a.seed, 0.1)?;
+                let flights = eval_rooms(&model, "rc1", &a.backbone)?;
+                let (k, n, l, y) = summary(&flights);
+                md += &format!("| {} | {val:.4} | {k}/{n} | {l:.3} | {y:.1} | {} |\n", v.name, v.paper);
+                write_atomic(&a.out.join("table1.md"), md.as_bytes())?;
+                all.push((v.name.clone(), flights));
+            }
+            md += &format!(
+                "\nThe end-to-end network is not built. Wall time {:.0} s on {}.\n",
+                t0.elapsed().as_secs_f64(),
+                machine()
+            );
+            write_atomic(&a.out.join("table1.md"), md.as_bytes())?;
+            plot_flights("Table 1 networks on RC1", &room_list("rc1")?, Start::TEST, &all, &a.out.join("table1.png"))?;
+            print!("{md}");
+        }
+        2 => {
+            let data = a.out.join("data-rc2");
+            ensure_data("rc2", &data, true, a.seed, &a.backbone)?;
+            let mut variants = Vec::new();
+            for recovery in [false, true] {
+                let r = if recovery { "-recovery" } else { "" };
+                variants.push(variant(&format!("fc{r}"), Fc, WwTbptt, 20, Features, recovery, "—"));
+                variants.push(variant(&format!("fc5{r}"), Fc5, WwTbptt, 20, Features, recovery, "—"));
+                variants.push(variant(&format!("lstm-stbptt{r}"), Lstm, STbptt, 20, Features, recovery, "—"));
+                variants.push(variant(
+                    &format!("lstm-ww{r}"),
+                    Lstm,
+                    WwTbptt,
+                    20,
+                    Features,
+                    recovery,
+                    if recovery { "best LSTM with recovery 2/5 (2/4)" } else { "—" },
+                ));
+            }
+            let mut md = String::from(
+                "# Table 2 — RC2, known (5) and unknown (4) rooms from x = 0, z = 1.5 (float ONNX in process)\n\n| network | known | unknown | imitation loss known | unknown | paper known (unknown) |\n|---|---|---|---|---|---|\n",
+            );
+            for v in &variants {
+                // Five training rooms: no room is held out; the lowest training loss is kept.
+                let (model, _) = train_variant(v, &data, &a.out, a.epochs, a.seed, 0.0)?;
+                let (k, kn, kl, _) = summary(&eval_rooms(&model, "rc2-known", &a.backbone)?);
+                let (u, un, ul, _) = summary(&eval_rooms(&model, "rc2-unknown", &a.backbone)?);
+                md += &format!("| {} | {k}/{kn} | {u}/{un} | {kl:.3} | {ul:.3} | {} |\n", v.name, v.paper);
+                write_atomic(&a.out.join("table2.md"), md.as_bytes())?;
+            }
+            for finetune in [false, true] {
+                let name = if finetune { "dagger-finetune" } else { "dagger-scratch" };
+                let results = dagger(DaggerArgs {
+                    data: data.clone(),
+                    net: Lstm,
+                    scheme: WwTbptt,
+                    recovery: true,
+                    iterations: 3,
+                    rooms_per_iteration: 2,
+                    rooms: "rc2-dagger".into(),
+                    finetune,
+                    epochs: a.epochs,
+                    seed: a.seed,
+                    known: "rc2-known".into(),
+                    unknown: "rc2-unknown".into(),
+                    backbone: a.backbone.clone(),
+                    out: a.out.join(name),
+                })?;
+                for (i, (known, unknown)) in results.iter().enumerate().skip(1) {
+                    let (k, kn, kl, _) = summary(known);
+                    let (u, un, ul, _) = summary(unknown);
+                    let paper = if i == 2 && !finetune { "LSTM DAgger 2: 4/5 (0/4)" } else { "—" };
+                    md += &format!(
+                        "| lstm-ww-recovery DAgger {i} ({name}) | {k}/{kn} | {u}/{un} | {kl:.3} | {ul:.3} | {paper} |\n"
+                    );
+                }
+                write_atomic(&a.out.join("table2.md"), md.as_bytes())?;
+            }
+            md += &format!("\nWall time {:.0} s on {}.\n", t0.elapsed().as_secs_f64(), machine());
+            write_atomic(&a.out.join("table2.md"), md.as_bytes())?;
+            print!("{md}");
+        }
+        t => bail!("--table must be 1 or 2, got {t}"),
+    }
+    Ok(())
+}
