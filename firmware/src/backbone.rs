@@ -51,22 +51,20 @@ impl fmt::Display for BackboneError {
 
 impl std::error::Error for BackboneError {}
 
-/// RGB8 (row-major, top row first) → the backbone's input: bilinear resize (half-pixel
-/// centres) to `out_w × out_h`, /255, ImageNet mean/std, NCHW. Training and flight both call
-/// this, so the policy always sees the same preprocessing.
-pub fn preprocess(
+/// Bilinear resize (half-pixel centres) of an RGB8 image, row-major and top row first:
+/// `put(x, y, channel, value 0..=255)` for every output sample.
+fn bilinear(
     rgb: &[u8],
     width: usize,
     height: usize,
     out_w: usize,
     out_h: usize,
-) -> Result<Vec<f32>, BackboneError> {
+    mut put: impl FnMut(usize, usize, usize, f32),
+) -> Result<(), BackboneError> {
     let expected = width * height * 3;
     if rgb.len() != expected || width == 0 || height == 0 {
         return Err(BackboneError::BadImage { len: rgb.len(), expected });
     }
-    let mut out = vec![0.0f32; 3 * out_w * out_h];
-    let plane = out_w * out_h;
     let coord = |i: usize, n_out: usize, n_in: usize| {
         let v = ((i as f32 + 0.5) * n_in as f32 / n_out as f32 - 0.5).clamp(0.0, (n_in - 1) as f32);
         let i0 = v.floor() as usize;
@@ -80,11 +78,44 @@ pub fn preprocess(
                 let p = |yy: usize, xx: usize| rgb[(yy * width + xx) * 3 + c] as f32;
                 let top = p(y0, x0) * (1.0 - fx) + p(y0, x1) * fx;
                 let bot = p(y1, x0) * (1.0 - fx) + p(y1, x1) * fx;
-                let v = (top * (1.0 - fy) + bot * fy) / 255.0;
-                out[c * plane + y * out_w + x] = (v - MEAN[c]) / STD[c];
+                put(x, y, c, top * (1.0 - fy) + bot * fy);
             }
         }
     }
+    Ok(())
+}
+
+/// RGB8 (row-major, top row first) → the backbone's input: bilinear resize (half-pixel
+/// centres) to `out_w × out_h`, /255, ImageNet mean/std, NCHW. Training and flight both call
+/// this, so the policy always sees the same preprocessing.
+pub fn preprocess(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    out_w: usize,
+    out_h: usize,
+) -> Result<Vec<f32>, BackboneError> {
+    let mut out = vec![0.0f32; 3 * out_w * out_h];
+    let plane = out_w * out_h;
+    bilinear(rgb, width, height, out_w, out_h, |x, y, c, v| {
+        out[c * plane + y * out_w + x] = (v / 255.0 - MEAN[c]) / STD[c];
+    })?;
+    Ok(out)
+}
+
+/// RGB8 resized the same way to `out_w × out_h` RGB8 (the end-to-end network's raw input,
+/// 128 × 72 in the paper).
+pub fn resize_rgb(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    out_w: usize,
+    out_h: usize,
+) -> Result<Vec<u8>, BackboneError> {
+    let mut out = vec![0u8; 3 * out_w * out_h];
+    bilinear(rgb, width, height, out_w, out_h, |x, y, c, v| {
+        out[(y * out_w + x) * 3 + c] = v.round().clamp(0.0, 255.0) as u8;
+    })?;
     Ok(out)
 }
 

@@ -1,7 +1,8 @@
 //! `crossroom features`: render every recorded frame (centre and, if asked, the recovery
 //! cameras), run the backbone, and write per trajectory `feat-NNNN.safetensors`:
 //! * `center` f32 [T, 1280] (and `left`, `right` with recovery cameras): backbone features;
-//! * `depth` f32 [T, 24, 32]: the expert's clean depth image (range 4), downscaled.
+//! * `depth` f32 [T, 24, 32]: the expert's clean depth image (range 4), downscaled;
+//! * with `raw_rgb`, `rgb` u8 [T, H, W, 3]: the centre image resized (e.g. 128 × 72).
 //!
 //! Images are a deterministic function of (room, pose, camera), so they are not stored.
 //! Files are written atomically; a rerun skips trajectories whose feature file exists.
@@ -34,6 +35,9 @@ pub struct FeatureOptions {
     pub recovery: bool,
     /// Only the first N frames of each trajectory (quick checks).
     pub limit_frames: Option<usize>,
+    /// Also store the centre image resized to this `(width, height)` as RGB8 (`rgb`
+    /// [T, H, W, 3], u8): the end-to-end network's raw input (128 × 72 in the paper).
+    pub raw_rgb: Option<(usize, usize)>,
     /// Worker threads.
     pub workers: usize,
 }
@@ -93,7 +97,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                         }
                         continue;
                     }
-                    match one(dir, &entry.file, &entry.room, spec.seed, &backbone, &mut renderer, opts.limit_frames) {
+                    match one(dir, &entry.file, &entry.room, spec.seed, &backbone, &mut renderer, opts) {
                         Ok(bytes) => {
                             if let Err(e) = write_atomic(&out, &bytes) {
                                 return fail(e);
@@ -139,8 +143,9 @@ fn one(
     seed: u64,
     backbone: &Backbone,
     renderer: &mut Renderer,
-    limit: Option<usize>,
+    opts: &FeatureOptions,
 ) -> Result<Vec<u8>, DatasetError> {
+    let limit = opts.limit_frames;
     let path = dir.join(file);
     let t = TrajectoryData::load(&path)?;
     let room = resolve_room(room_id, seed).map_err(|e| err(&path, e))?;
@@ -152,6 +157,7 @@ fn one(
     let cams = renderer.config().yaw_offsets().len();
     let mut feats: Vec<Vec<f32>> = vec![Vec::with_capacity(n * FEATURES); cams];
     let mut depth = Vec::with_capacity(n * 32 * 24);
+    let mut raw = Vec::new();
     for p in &t.pose[..n] {
         // The body rotation as the simulator composes it (pitch positive nose up).
         let rot = UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]);
@@ -160,6 +166,13 @@ fn one(
         for (k, img) in images.iter().enumerate() {
             let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(|e| err(&path, e))?;
             feats[k].extend_from_slice(&f.features);
+        }
+        if let Some((w, h)) = opts.raw_rgb {
+            let img = &images[0];
+            raw.extend(
+                crossroom_firmware::backbone::resize_rgb(&img.data, img.width as usize, img.height as usize, w, h)
+                    .map_err(|e| err(&path, e))?,
+            );
         }
         depth.extend(depth_cam.capture(&physics, eye, &rot).data);
     }
@@ -174,6 +187,9 @@ fn one(
     let mut views = Vec::new();
     for (name, b, shape) in &bufs {
         views.push((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b).map_err(|e| err(&path, e))?));
+    }
+    if let Some((w, h)) = opts.raw_rgb {
+        views.push(("rgb".to_string(), TensorView::new(Dtype::U8, vec![n, h, w, 3], &raw).map_err(|e| err(&path, e))?));
     }
     let meta: HashMap<String, String> =
         HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);

@@ -157,6 +157,7 @@ fn features_are_rendered_deterministically_and_resume() {
         camera: crossroom_sitl::camera::CameraConfig::default(),
         recovery: true,
         limit_frames: Some(4),
+        raw_rgb: Some((128, 72)),
         workers: 2,
     };
     featurise(&a, &opts, &|_| {}).expect("features a");
@@ -171,6 +172,10 @@ fn features_are_rendered_deterministically_and_resume() {
     {
         assert_eq!(st.tensor(name).expect(name).shape(), &shape[..], "{name}");
     }
+    // The end-to-end network's raw input: the centre image at 128 × 72, RGB8.
+    let rgb = st.tensor("rgb").expect("rgb");
+    assert_eq!((rgb.dtype(), rgb.shape()), (safetensors::Dtype::U8, &[4usize, 72, 128, 3][..]));
+    assert!(rgb.data().iter().any(|&v| v != rgb.data()[0]), "a real image, not a constant");
     assert_ne!(
         st.tensor("center").expect("c").data(),
         st.tensor("left").expect("l").data(),
@@ -211,6 +216,7 @@ fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
         camera: crossroom_sitl::camera::CameraConfig::default(),
         recovery: false,
         limit_frames: Some(FRAMES),
+        raw_rgb: None,
         workers: 2,
     };
     featurise(&d, &opts, &|_| {}).expect("features");

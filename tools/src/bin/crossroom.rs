@@ -55,6 +55,10 @@ enum Command {
         /// Only the first N frames of each trajectory (quick checks).
         #[arg(long)]
         limit_frames: Option<usize>,
+        /// Also store the centre image resized to WxH RGB8 (`rgb`), e.g. 128x72 for the
+        /// end-to-end network.
+        #[arg(long)]
+        raw_rgb: Option<String>,
         /// Worker threads (default: all cores).
         #[arg(long)]
         jobs: Option<usize>,
@@ -136,7 +140,14 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Features { dir, backbone, recovery, limit_frames, jobs } => {
+        Command::Features { dir, backbone, recovery, limit_frames, raw_rgb, jobs } => {
+            let raw_rgb = match raw_rgb {
+                None => None,
+                Some(s) => match s.split_once('x').map(|(w, h)| (w.parse::<usize>(), h.parse::<usize>())) {
+                    Some((Ok(w), Ok(h))) if (1..=1024).contains(&w) && (1..=1024).contains(&h) => Some((w, h)),
+                    _ => bail!("--raw-rgb `{s}`: expected WxH, e.g. 128x72"),
+                },
+            };
             let m = Manifest::verify(&dir)?;
             let total =
                 m.trajectories.iter().map(|e| limit_frames.map_or(e.frames, |l| l.min(e.frames))).sum::<usize>();
@@ -149,6 +160,7 @@ fn run(cli: Cli) -> Result<()> {
                 camera: crossroom_sitl::camera::CameraConfig::default(),
                 recovery,
                 limit_frames,
+                raw_rgb,
                 workers: jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
             };
             let t0 = std::time::Instant::now();

@@ -665,6 +665,7 @@ fn featurise(dir: &Path, backbone: &Path, recovery: bool) -> Result<()> {
         camera: crossroom_sitl::camera::CameraConfig::default(),
         recovery,
         limit_frames: None,
+        raw_rgb: None,
         workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
     crossroom_tools::features::featurise(dir, &opts, &|_| {})
