@@ -40,14 +40,7 @@ pub fn write_annotated(dir: &Path, flights: &[FlightEval], starts: &[Start]) -> 
     let turn = recovery_turn(&spec, SimConfig::default().vehicle.max_yaw_rate);
     let mut entries = Vec::new();
     for (i, (f, start)) in flights.iter().zip(starts).enumerate() {
-        let mut d = TrajectoryData {
-            pose: vec![],
-            control: vec![],
-            recovery_left: vec![],
-            recovery_right: vec![],
-            flags: vec![],
-            metadata: Default::default(),
-        };
+        let mut d = TrajectoryData::default();
         // Frames the expert annotated (the last row, the end of the flight, has none).
         for (row, label) in f.trajectory.rows.iter().zip(&f.expert) {
             d.push(row, *label, turn);

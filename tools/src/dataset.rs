@@ -83,7 +83,7 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 /// One recorded trajectory.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct TrajectoryData {
     /// `[T][6]` poses.
     pub pose: Vec<[f32; 6]>,

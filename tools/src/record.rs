@@ -184,14 +184,7 @@ pub fn record_one(sim: &mut Sim, job: &Job, spec: &DatasetSpec, spec_hash: &str)
     let t = fly_expert(sim, room, job.start, job.seed, None).map_err(|e| e.to_string())?;
     let max_yaw = sim.config().vehicle.max_yaw_rate;
     let turn = recovery_turn(spec, max_yaw);
-    let mut d = TrajectoryData {
-        pose: vec![],
-        control: vec![],
-        recovery_left: vec![],
-        recovery_right: vec![],
-        flags: vec![],
-        metadata: Default::default(),
-    };
+    let mut d = TrajectoryData::default();
     for r in &t.rows {
         d.push(r, r.control.to_array(), turn);
     }

@@ -448,6 +448,23 @@ fn frame_input(s: &Sequence, t: usize, dim: usize, frames: usize, out: &mut Vec<
     }
 }
 
+/// Every `(sequence, frame)` of `data`, in order.
+fn frame_index(data: &SequenceSet) -> Vec<(usize, usize)> {
+    data.seqs.iter().enumerate().flat_map(|(i, s)| (0..s.len()).map(move |t| (i, t))).collect()
+}
+
+/// Inputs `[B, frames·D]` and targets `[B, 6]` of frame-wise samples.
+fn frame_batch(data: &SequenceSet, chunk: &[(usize, usize)], frames: usize, d: &Device) -> (Tensor<2>, Tensor<2>) {
+    let dim = data.dim;
+    let mut x = Vec::with_capacity(chunk.len() * dim * frames);
+    let mut y = Vec::with_capacity(chunk.len() * CONTROLS);
+    for &(i, t) in chunk {
+        frame_input(&data.seqs[i], t, dim, frames, &mut x);
+        y.extend_from_slice(&data.seqs[i].y[t * CONTROLS..(t + 1) * CONTROLS]);
+    }
+    (tensor2(x, [chunk.len(), dim * frames], d), tensor2(y, [chunk.len(), CONTROLS], d))
+}
+
 /// A batch of windows: `(sequence, start, length)`.
 type Window = (usize, usize, usize);
 
@@ -571,23 +588,15 @@ fn run_epoch(
         samples += n;
         v
     };
-    let dim = data.dim;
     match cfg.net.kind {
         NetKind::Fc | NetKind::Fc5 => {
             let frames = cfg.net.kind.frames();
-            let mut idx: Vec<(usize, usize)> =
-                data.seqs.iter().enumerate().flat_map(|(i, s)| (0..s.len()).map(move |t| (i, t))).collect();
+            let mut idx = frame_index(data);
             idx.shuffle(rng);
             let pb = bar(idx.len().div_ceil(cfg.batch), 0);
             for chunk in idx.chunks(cfg.batch) {
-                let mut x = Vec::with_capacity(chunk.len() * dim * frames);
-                let mut y = Vec::with_capacity(chunk.len() * CONTROLS);
-                for &(i, t) in chunk {
-                    frame_input(&data.seqs[i], t, dim, frames, &mut x);
-                    y.extend_from_slice(&data.seqs[i].y[t * CONTROLS..(t + 1) * CONTROLS]);
-                }
-                let pred = net.forward_frames(tensor2(x, [chunk.len(), dim * frames], ad));
-                let l = loss_2norm(pred, tensor2(y, [chunk.len(), CONTROLS], ad), None);
+                let (x, y) = frame_batch(data, chunk, frames, ad);
+                let l = loss_2norm(net.forward_frames(x), y, None);
                 let v = step(net, l, chunk.len());
                 pb.inc(1);
                 pb.set_message(format!("loss {v:.4}"));
@@ -682,23 +691,13 @@ fn run_epoch(
 /// Validation loss of `net` (on a plain device) over `data`: frame-wise networks on every
 /// frame, the LSTM on whole sequences from a zero state (as it flies).
 pub fn evaluate(cfg: &TrainConfig, net: &ControlNet, data: &SequenceSet, device: &Device) -> f64 {
-    let dim = data.dim;
     let mut sum = 0.0f64;
     let mut frames = 0usize;
     match cfg.net.kind {
         NetKind::Fc | NetKind::Fc5 => {
-            let fr = cfg.net.kind.frames();
-            let idx: Vec<(usize, usize)> =
-                data.seqs.iter().enumerate().flat_map(|(i, s)| (0..s.len()).map(move |t| (i, t))).collect();
-            for chunk in idx.chunks(1024) {
-                let mut x = Vec::with_capacity(chunk.len() * dim * fr);
-                let mut y = Vec::with_capacity(chunk.len() * CONTROLS);
-                for &(i, t) in chunk {
-                    frame_input(&data.seqs[i], t, dim, fr, &mut x);
-                    y.extend_from_slice(&data.seqs[i].y[t * CONTROLS..(t + 1) * CONTROLS]);
-                }
-                let pred = net.forward_frames(tensor2(x, [chunk.len(), dim * fr], device));
-                let l = loss_2norm(pred, tensor2(y, [chunk.len(), CONTROLS], device), None);
+            for chunk in frame_index(data).chunks(1024) {
+                let (x, y) = frame_batch(data, chunk, cfg.net.kind.frames(), device);
+                let l = loss_2norm(net.forward_frames(x), y, None);
                 sum += l.into_scalar::<f32>() as f64 * chunk.len() as f64;
                 frames += chunk.len();
             }
