@@ -635,27 +635,37 @@ pub fn summary(f: &[FlightEval]) -> (usize, usize, f64, f64) {
     )
 }
 
+/// `crossroom train`'s arguments alone, to read its defaults.
+#[derive(clap::Parser)]
+struct TrainOnly {
+    #[command(flatten)]
+    args: TrainArgs,
+}
+
+impl TrainArgs {
+    /// `crossroom train --data DATA --out OUT` with every other setting at the command line's
+    /// default (one place holds the defaults: the `#[arg]` attributes), resuming.
+    fn defaults(data: Vec<PathBuf>, out: PathBuf) -> Self {
+        use clap::Parser;
+        let mut a = TrainOnly::parse_from(["train", "--data", "-", "--out", "-"]).args;
+        a.data = data;
+        a.out = out;
+        a.resume = true;
+        a
+    }
+}
+
 fn train_args(a: &DaggerArgs, data: Vec<PathBuf>, init: Option<PathBuf>, out: PathBuf) -> TrainArgs {
     TrainArgs {
-        data,
         net: a.net,
         scheme: a.scheme,
-        window: 20,
-        input: InputKind::Features,
         recovery: a.recovery,
         epochs: a.epochs,
-        batch: 32,
-        lr: 1e-3,
-        lr_decay: 0.9,
-        clip: 5.0,
-        patience: 5,
-        hidden: None,
         // Five rooms are too few to hold one out: train on all, keep the lowest training loss.
         val_fraction: 0.0,
         seed: a.seed,
         init,
-        resume: true,
-        out,
+        ..TrainArgs::defaults(data, out)
     }
 }
 
@@ -817,24 +827,15 @@ fn train_variant(
     let model = run.join("model.onnx");
     if !model.exists() {
         train(TrainArgs {
-            data: vec![data.to_path_buf()],
             net: v.net,
             scheme: v.scheme,
             window: v.window,
             input: v.input,
             recovery: v.recovery,
             epochs,
-            batch: 32,
-            lr: 1e-3,
-            lr_decay: 0.9,
-            clip: 5.0,
-            patience: 5,
-            hidden: None,
             val_fraction,
             seed,
-            init: None,
-            resume: true,
-            out: run.clone(),
+            ..TrainArgs::defaults(vec![data.to_path_buf()], run.clone())
         })?;
     }
     let card: serde_json::Value = serde_json::from_slice(&std::fs::read(model.with_extension("json"))?)?;
@@ -950,4 +951,21 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         t => bail!("--table must be 1 or 2, got {t}"),
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn programmatic_training_takes_the_command_lines_defaults() {
+        let a = TrainArgs::defaults(vec![PathBuf::from("d")], PathBuf::from("o"));
+        assert_eq!((a.data, a.out), (vec![PathBuf::from("d")], PathBuf::from("o")));
+        assert_eq!(
+            (a.net, a.scheme, a.window, a.batch, a.epochs, a.patience),
+            (NetKind::Lstm, Scheme::WwTbptt, 20, 32, 30, 5)
+        );
+        assert_eq!((a.lr, a.lr_decay, a.clip, a.val_fraction), (1e-3, 0.9, 5.0, 0.1));
+        assert!(a.resume && a.init.is_none() && a.hidden.is_none() && !a.recovery);
+    }
 }
