@@ -53,6 +53,7 @@ fn main() {
             FloatPolicy {
                 arch: Arch::Lstm,
                 input_dim: d,
+                encoder: None,
                 layers: vec![lstm(d, 100, 1), lstm(100, 100, 2), dense(100, CONTROLS, false, 3)],
             },
         ),
@@ -61,6 +62,7 @@ fn main() {
             FloatPolicy {
                 arch: Arch::Fc,
                 input_dim: d,
+                encoder: None,
                 layers: vec![dense(d, 400, true, 4), dense(400, 400, true, 5), dense(400, CONTROLS, false, 6)],
             },
         ),
@@ -69,6 +71,7 @@ fn main() {
             FloatPolicy {
                 arch: Arch::Fc5,
                 input_dim: d,
+                encoder: None,
                 layers: vec![dense(5 * d, 100, true, 7), dense(100, 100, true, 8), dense(100, CONTROLS, false, 9)],
             },
         ),

@@ -1,12 +1,13 @@
 //! The policy step loop allocates nothing: a counting global allocator around 200 steps of
-//! an lstm at D = 1280 (counted per thread, so other tests do not interfere).
+//! an lstm at D = 1280 and 50 steps of an end-to-end lstm on 128×72 images (counted per
+//! thread, so other tests do not interfere).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use crossroom_firmware::policy::blob::Arch;
-use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
-use crossroom_firmware::policy::{CONTROLS, Policy};
+use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 
 struct Counting;
 
@@ -40,6 +41,7 @@ fn step_loop_allocates_nothing() {
     let net = FloatPolicy {
         arch: Arch::Lstm,
         input_dim: d,
+        encoder: None,
         layers: vec![
             FloatLayer::Lstm(FloatLstm {
                 inputs: d,
@@ -78,5 +80,62 @@ fn step_loop_allocates_nothing() {
     }
     let after = ALLOCS.with(|c| c.get());
     assert_eq!(after - before, 0, "the step loop allocated");
+    assert!(out.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn end_to_end_step_allocates_nothing() {
+    let (iw, ih) = (128, 72);
+    let w = |n: usize, s: f32| {
+        (0..n).map(|i| ((i * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect::<Vec<f32>>()
+    };
+    let conv = |i: usize, o: usize, k: usize| FloatConv {
+        in_channels: i,
+        out_channels: o,
+        kernel: k,
+        w: w(o * i * k * k, 1.0 / ((i * k * k) as f32).sqrt()),
+        b: vec![0.01; o],
+    };
+    let encoder = FloatEncoder {
+        width: iw,
+        height: ih,
+        convs: vec![conv(3, 12, 5), conv(12, 24, 5), conv(24, 48, 5), conv(48, 64, 3)],
+    };
+    let f = encoder.output_len();
+    let h = 32;
+    let net = FloatPolicy {
+        arch: Arch::Lstm,
+        input_dim: encoder.input_len(),
+        encoder: Some(encoder),
+        layers: vec![
+            FloatLayer::Lstm(FloatLstm {
+                inputs: f,
+                hidden: h,
+                wx: w(4 * h * f, 0.03),
+                wh: w(4 * h * h, 0.1),
+                b: w(4 * h, 0.1),
+            }),
+            FloatLayer::Dense(FloatDense {
+                inputs: h,
+                outputs: CONTROLS,
+                w: w(CONTROLS * h, 0.1),
+                b: vec![0.0; CONTROLS],
+                relu: false,
+            }),
+        ],
+    };
+    let images: Vec<Vec<u8>> =
+        (0..3).map(|t| (0..iw * ih * 3).map(|i| ((i * 7 + t * 31) % 251) as u8).collect()).collect();
+    let cal: Vec<Vec<f32>> = images.iter().map(|im| FloatEncoder::image_input(im, iw, ih)).collect();
+    let blob = net.quantize(std::slice::from_ref(&cal)).expect("quantize");
+    let mut policy = Box::new(Policy::load(&blob, 0).expect("load"));
+    let mut scratch = Box::new(ConvScratch::new());
+    let mut out = [0.0; CONTROLS];
+    let before = ALLOCS.with(|c| c.get());
+    for k in 0..50 {
+        policy.step_image(&images[k % images.len()], iw, ih, &mut scratch, &mut out).expect("step");
+    }
+    let after = ALLOCS.with(|c| c.get());
+    assert_eq!(after - before, 0, "the end-to-end step loop allocated");
     assert!(out.iter().all(|v| v.is_finite()));
 }

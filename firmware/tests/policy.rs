@@ -1,13 +1,16 @@
 //! The int8 policy against its float reference, and the blob's validation.
 
 use crossroom_firmware::policy::blob::{Arch, BlobError, BlobView, crc32};
-use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
-use crossroom_firmware::policy::{CONTROLS, Policy, PolicyError};
+use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyError};
 use proptest::prelude::*;
 
 /// RMS control error of the int8 policy relative to the float policy's RMS output, over a
 /// sequence of frames from the calibration distribution.
 const POLICY_REL_RMS_TOL: f32 = 0.05;
+/// End-to-end policies: RMS control error relative to the RMS frame-to-frame variation of
+/// the float controls (the encoder's requantised convolutions add error).
+const E2E_REL_RMS_TOL: f32 = 0.1;
 
 struct Rng(u64);
 impl Rng {
@@ -50,7 +53,7 @@ fn network(arch: Arch, d: usize, seed: u64) -> FloatPolicy {
         }
         Arch::Lstm => vec![lstm(&mut r, d, 24), lstm(&mut r, 24, 24), dense(&mut r, 24, CONTROLS, false)],
     };
-    FloatPolicy { arch, input_dim: d, layers }
+    FloatPolicy { arch, input_dim: d, encoder: None, layers }
 }
 
 /// Smoothly varying, stationary feature sequences, like consecutive frames' features
@@ -148,14 +151,14 @@ fn bad_blobs_get_clear_errors() {
     let e = Policy::load(&bad, 32).err().expect("crc");
     assert!(matches!(e, BlobError::BadCrc { .. }) && e.to_string().contains("CRC mismatch"), "{e}");
 
-    let mut v2 = blob.clone();
-    v2[4] = 2;
-    let n = v2.len() - 4;
-    let crc = crc32(&v2[..n]);
-    v2[n..].copy_from_slice(&crc.to_le_bytes());
-    let e = Policy::load(&v2, 32).err().expect("version");
-    assert_eq!(e, BlobError::UnsupportedVersion(2));
-    assert!(e.to_string().contains("version 2"));
+    let mut v3 = blob.clone();
+    v3[4] = 3;
+    let n = v3.len() - 4;
+    let crc = crc32(&v3[..n]);
+    v3[n..].copy_from_slice(&crc.to_le_bytes());
+    let e = Policy::load(&v3, 32).err().expect("version");
+    assert_eq!(e, BlobError::UnsupportedVersion(3));
+    assert!(e.to_string().contains("version 3"));
 
     let e = Policy::load(&blob[..blob.len() / 3], 32).err().expect("truncated");
     assert!(matches!(e, BlobError::BadCrc { .. } | BlobError::Truncated { .. }), "{e}");
@@ -173,4 +176,128 @@ fn bad_blobs_get_clear_errors() {
     let mut p = Policy::load(&blob, 32).expect("load");
     let mut out = [0.0; CONTROLS];
     assert_eq!(p.step(&[0.0; 31], &mut out), Err(PolicyError::InputMismatch { expected: 32, got: 31 }));
+}
+
+/// A small end-to-end network: two convolutions on a `w`×`h` image, then `arch`'s head.
+fn e2e_network(arch: Arch, w: usize, h: usize, seed: u64) -> FloatPolicy {
+    let mut r = Rng(seed | 1);
+    let mut conv = |i: usize, o: usize, k: usize| {
+        let s = 2.0 / ((i * k * k) as f32).sqrt();
+        let b = r.vec(o, 0.05).iter().map(|v| v + 0.1).collect();
+        FloatConv { in_channels: i, out_channels: o, kernel: k, w: r.vec(o * i * k * k, s), b }
+    };
+    let encoder = FloatEncoder { width: w, height: h, convs: vec![conv(3, 4, 5), conv(4, 8, 3)] };
+    let f = encoder.output_len();
+    let layers = match arch {
+        Arch::Lstm => vec![lstm(&mut r, f, 16), dense(&mut r, 16, CONTROLS, false)],
+        _ => vec![dense(&mut r, f, 32, true), dense(&mut r, 32, CONTROLS, false)],
+    };
+    FloatPolicy { arch, input_dim: encoder.input_len(), encoder: Some(encoder), layers }
+}
+
+/// Moving RGB8 scenes: coloured blobs drifting over a gradient, as a camera sees walls and
+/// obstacles slide by.
+fn images(w: usize, h: usize, n: usize, seed: u64) -> Vec<Vec<u8>> {
+    let mut r = Rng(seed | 1);
+    let blobs: Vec<[f32; 6]> =
+        (0..4).map(|_| [r.f() * w as f32, r.f() * h as f32, (r.f() - 0.5) * 3.0, r.f(), r.f(), r.f()]).collect();
+    (0..n)
+        .map(|t| {
+            let mut img = vec![0u8; w * h * 3];
+            for y in 0..h {
+                for x in 0..w {
+                    for c in 0..3 {
+                        let mut v = 30.0 * c as f32 + 60.0 * y as f32 / h as f32;
+                        for b in &blobs {
+                            let (dx, dy) = (x as f32 - b[0] - b[2] * t as f32, y as f32 - b[1]);
+                            v += 220.0 * b[3 + c] * (-(dx * dx + dy * dy) / 12.0).exp();
+                        }
+                        img[(y * w + x) * 3 + c] = v.clamp(0.0, 255.0) as u8;
+                    }
+                }
+            }
+            img
+        })
+        .collect()
+}
+
+#[test]
+fn end_to_end_int8_policies_track_their_float_reference() {
+    let (w, h) = (24, 16);
+    for arch in [Arch::Fc, Arch::Lstm] {
+        let net = e2e_network(arch, w, h, 11);
+        net.validate().expect("valid");
+        let frames = images(w, h, 60, 3);
+        let x: Vec<Vec<f32>> = frames.iter().map(|f| FloatEncoder::image_input(f, w, h)).collect();
+        let blob = net.quantize(&[x[..40].to_vec()]).expect("quantize");
+        let mut p = Policy::load(&blob, 0).expect("load");
+        assert_eq!(p.image_size(), Some((w, h)));
+        let mut scratch = Box::new(ConvScratch::new());
+        let mut st = net.new_state();
+        let (mut got_all, mut want_all) = (vec![], vec![]);
+        for (img, xi) in frames.iter().zip(&x) {
+            want_all.push(net.step(&mut st, xi));
+            let mut got = [0.0; CONTROLS];
+            p.step_image(img, w, h, &mut scratch, &mut got).expect("step");
+            got_all.push(got);
+        }
+        // Error relative to how much the float controls vary from frame to frame (the
+        // signal), not to their mean, which a dead encoder would also reproduce.
+        let (mut err, mut var) = (0.0f32, 0.0f32);
+        for k in 0..CONTROLS {
+            let mean = want_all.iter().map(|v| v[k]).sum::<f32>() / want_all.len() as f32;
+            for (g, wv) in got_all.iter().zip(&want_all) {
+                err += (g[k] - wv[k]).powi(2);
+                var += (wv[k] - mean).powi(2);
+            }
+        }
+        let rel = (err / var.max(1e-12)).sqrt();
+        eprintln!("{arch:?}: error / signal RMS {rel} (signal RMS {})", (var / (60.0 * 6.0)).sqrt());
+        assert!(var / (60.0 * 6.0) > 1e-6, "{arch:?}: the float controls do not depend on the image");
+        assert!(rel < E2E_REL_RMS_TOL, "{arch:?}: relative RMS error {rel}");
+        // A control: a different image gives a different control.
+        let mut a = [0.0; CONTROLS];
+        let mut b = [0.0; CONTROLS];
+        p.reset();
+        p.step_image(&frames[0], w, h, &mut scratch, &mut a).expect("step");
+        p.reset();
+        p.step_image(&images(w, h, 1, 99)[0], w, h, &mut scratch, &mut b).expect("step");
+        assert_ne!(a, b);
+    }
+}
+
+#[test]
+fn end_to_end_input_errors_are_clear() {
+    let (w, h) = (24, 16);
+    let net = e2e_network(Arch::Fc, w, h, 5);
+    let x: Vec<Vec<f32>> = images(w, h, 4, 1).iter().map(|f| FloatEncoder::image_input(f, w, h)).collect();
+    let blob = net.quantize(&[x]).expect("quantize");
+    let mut p = Policy::load(&blob, 1280).expect("the backbone size does not apply to an image policy");
+    let mut out = [0.0; CONTROLS];
+    let mut scratch = Box::new(ConvScratch::new());
+    let e = p.step(&[0.0; 1280], &mut out).expect_err("features");
+    assert_eq!(e, PolicyError::WrongInputKind { takes_images: true });
+    assert!(e.to_string().contains("camera images"));
+    let e = p.step_image(&[0; 20 * 16 * 3], 20, 16, &mut scratch, &mut out).expect_err("size");
+    assert_eq!(e, PolicyError::ImageMismatch { expected: (w, h), got: (20, 16) });
+    assert!(e.to_string().contains("24x16"), "{e}");
+    let e = p.step_image(&[0; 10], w, h, &mut scratch, &mut out).expect_err("short buffer");
+    assert!(matches!(e, PolicyError::ImageMismatch { .. }));
+
+    let feat = network(Arch::Fc, 32, 5);
+    let fblob = feat.quantize(&sequences(32, 2, 10, 2)).expect("quantize");
+    let mut fp = Policy::load(&fblob, 32).expect("load");
+    let e = fp.step_image(&[0; 24 * 16 * 3], w, h, &mut scratch, &mut out).expect_err("no encoder");
+    assert_eq!(e, PolicyError::WrongInputKind { takes_images: false });
+
+    // Every single-byte corruption of an image blob is refused.
+    for i in (0..blob.len()).step_by(7) {
+        let mut bad = blob.clone();
+        bad[i] ^= 0x5a;
+        assert!(BlobView::parse(&bad).is_err(), "byte {i}");
+    }
+    // A float model that is inconsistent is refused before quantising.
+    let mut broken = net.clone();
+    broken.input_dim += 1;
+    assert!(broken.quantize(&[]).expect_err("shape").contains("encoder"));
 }

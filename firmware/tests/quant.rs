@@ -1,6 +1,6 @@
 //! Property tests of the int8 kernels against f32/f64 references, with named tolerances.
 
-use crossroom_firmware::quant::{self, CELL_FRAC, GATE_FRAC, Multiplier, QParams};
+use crossroom_firmware::quant::{self, CELL_FRAC, ConvShape, GATE_FRAC, Multiplier, QParams};
 use proptest::prelude::*;
 
 /// Relative error of a Q31 multiplier.
@@ -12,10 +12,68 @@ const DENSE_TOL_LSB: f32 = 1.0;
 const LUT_TOL: f64 = 1e-3;
 /// LSTM cell state after one update (cell steps of 2^-11 plus table error).
 const CELL_TOL: f32 = 4.0 / (1 << CELL_FRAC) as f32 + 2.0 * LUT_TOL as f32;
+/// A requantised convolution output (after ReLU and max-pool) may differ from the exact
+/// reference by this many output steps (one rounding).
+const CONV_TOL_LSB: f64 = 1.0;
 /// LSTM hidden state after one update (one int8 step of 1/128 plus table error).
 const HIDDEN_TOL: f32 = 1.0 / 128.0 + 3.0 * LUT_TOL as f32;
 
 proptest! {
+    #[test]
+    fn conv_relu_pool_matches_real_convolution(
+        in_c in 1usize..4,
+        out_c in 1usize..4,
+        k_i in 0usize..3,
+        h in 2usize..11,
+        w in 2usize..11,
+        zp in -128i32..0,
+        seed in any::<u64>(),
+    ) {
+        let k = [1, 3, 5][k_i];
+        let s = ConvShape { in_channels: in_c, out_channels: out_c, kernel: k, height: h, width: w };
+        let mut st = seed | 1;
+        let mut rnd = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; (st >> 33) as i64 };
+        let xq: Vec<i8> = (0..s.input_len()).map(|_| (rnd() % 256 - 128) as i8).collect();
+        let wq: Vec<u8> = (0..s.weight_len()).map(|_| (rnd() % 255 - 127) as i8 as u8).collect();
+        let bias: Vec<i32> = (0..out_c).map(|_| (rnd() % 20_001 - 10_000) as i32).collect();
+        let (sx, sw) = (0.02f64, 0.01f64);
+        let out_q = QParams::from_range(0.0, 60.0 * sx as f32 * sw as f32 * (in_c * k * k) as f32);
+        let m = Multiplier::from_real(sx * sw / out_q.scale as f64).expect("range");
+        let centred: Vec<i16> = xq.iter().map(|&v| v as i16 - zp as i16).collect();
+        let mut acc = vec![0i32; h * w];
+        let mut y = vec![0i8; s.output_len()];
+        quant::conv_relu_pool(s, &centred, &wq, |o| bias[o], |_| m, out_q.zero_point, &mut acc, &mut y).expect("fits");
+        let (oh, ow, p) = (h / 2, w / 2, (k / 2) as i64);
+        for o in 0..out_c {
+            for py in 0..oh {
+                for px in 0..ow {
+                    let mut best = f64::NEG_INFINITY;
+                    for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                        let (yy, xx) = ((2 * py + dy) as i64, (2 * px + dx) as i64);
+                        let mut v = bias[o] as f64 * sx * sw;
+                        for c in 0..in_c {
+                            for ky in 0..k as i64 {
+                                for kx in 0..k as i64 {
+                                    let (sy, sxp) = (yy + ky - p, xx + kx - p);
+                                    if sy < 0 || sxp < 0 || sy >= h as i64 || sxp >= w as i64 { continue; }
+                                    let xv = (xq[c * h * w + sy as usize * w + sxp as usize] as i32 - zp) as f64 * sx;
+                                    let wv = wq[((o * in_c + c) * k + ky as usize) * k + kx as usize] as i8 as f64 * sw;
+                                    v += xv * wv;
+                                }
+                            }
+                        }
+                        best = best.max(v);
+                    }
+                    let want = (best.max(0.0) / out_q.scale as f64).min(127.0 - out_q.zero_point as f64);
+                    let got = (y[o * oh * ow + py * ow + px] as i32 - out_q.zero_point) as f64;
+                    prop_assert!((got - want).abs() <= CONV_TOL_LSB + 1e-6, "o {o} ({py},{px}): got {got} want {want}");
+                }
+            }
+        }
+        // Buffers too small are refused, not indexed out of bounds.
+        prop_assert!(quant::conv_relu_pool(s, &centred[..s.input_len() - 1], &wq, |o| bias[o], |_| m, 0, &mut acc, &mut y).is_err());
+    }
+
     #[test]
     fn multipliers_represent_reals(real in 1e-9f64..1e3) {
         let m = Multiplier::from_real(real).expect("in range");

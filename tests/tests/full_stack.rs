@@ -39,6 +39,7 @@ fn crossroom_fw_flies_the_sitl_over_udp() {
     let net = FloatPolicy {
         arch: Arch::Lstm,
         input_dim: FEATURES,
+        encoder: None,
         layers: vec![
             FloatLayer::Lstm(FloatLstm {
                 inputs: FEATURES,

@@ -1,6 +1,8 @@
 //! The control networks of the paper in burn: `fc` (2 × 400), `fc5` (five frames' features
 //! concatenated, 2 × 100) and `lstm` (2 × 100 LSTM layers), each ending in a linear layer to
-//! the 6 controls.
+//! the 6 controls; and the end-to-end networks, whose input is the camera image (128 × 72
+//! RGB) through a convolution encoder ([`E2E_CONVS`]: each a `same`-padded convolution,
+//! ReLU and 2 × 2 max-pool) in front of an `fc` or `lstm` head.
 //!
 //! Layers keep their weights in the layout the ONNX file uses, so export is a copy: dense
 //! weights `[inputs, outputs]`, LSTM gates fused and in ONNX order (input, output, forget,
@@ -9,10 +11,12 @@
 
 use burn::module::{Module, Param, ParamId};
 use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::module::{conv2d, max_pool2d};
+use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use crossroom_firmware::policy::CONTROLS;
 use crossroom_firmware::policy::blob::Arch;
-use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::fmt;
@@ -22,6 +26,12 @@ use crate::TrainError;
 
 /// Frames an `fc5` network sees at once.
 pub const FC5_FRAMES: usize = 5;
+
+/// The end-to-end encoder of the paper's figure, as (output channels, kernel side): 5×5×12,
+/// 5×5×24, 5×5×48, 3×3×64; on 128 × 72 it leaves 64 × 4 × 8 = 2048 features.
+pub const E2E_CONVS: [(usize, usize); 4] = [(12, 5), (24, 5), (48, 5), (64, 3)];
+/// The end-to-end networks' image size (width, height).
+pub const E2E_IMAGE: (usize, usize) = (128, 72);
 
 /// Which control network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -101,12 +111,63 @@ pub struct NetConfig {
     pub hidden: usize,
     /// Hidden layers (dense or LSTM).
     pub layers: usize,
+    /// End-to-end: the RGB image (width, height) the [`E2E_CONVS`] encoder takes;
+    /// `input_dim` is then 3 · width · height.
+    #[serde(default)]
+    pub image: Option<(usize, usize)>,
 }
 
 impl NetConfig {
     /// The paper's network of `kind` on `input_dim` features.
     pub fn paper(kind: NetKind, input_dim: usize) -> Self {
-        NetConfig { kind, input_dim, hidden: kind.default_hidden(), layers: 2 }
+        NetConfig { kind, input_dim, hidden: kind.default_hidden(), layers: 2, image: None }
+    }
+
+    /// The paper's end-to-end network: the [`E2E_CONVS`] encoder on a `width` × `height`
+    /// RGB image, then the `kind` head (fc or lstm).
+    pub fn end_to_end(kind: NetKind, width: usize, height: usize) -> Result<Self, TrainError> {
+        if kind == NetKind::Fc5 {
+            return Err(TrainError::Model("end-to-end networks are fc or lstm, not fc5".into()));
+        }
+        if width >> E2E_CONVS.len() == 0 || height >> E2E_CONVS.len() == 0 {
+            return Err(TrainError::Model(format!(
+                "a {width}x{height} image is too small for {} 2x2 poolings",
+                E2E_CONVS.len()
+            )));
+        }
+        Ok(NetConfig { image: Some((width, height)), ..NetConfig::paper(kind, 3 * width * height) })
+    }
+
+    /// Features the control layers see per frame (the encoder's output for end-to-end).
+    pub fn feature_dim(&self) -> usize {
+        match self.image {
+            Some((w, h)) => {
+                let (mut w, mut h) = (w, h);
+                for _ in E2E_CONVS {
+                    (w, h) = (w / 2, h / 2);
+                }
+                E2E_CONVS[E2E_CONVS.len() - 1].0 * w * h
+            }
+            None => self.input_dim,
+        }
+    }
+}
+
+/// A convolution with `same` padding, then ReLU and 2 × 2 max-pool.
+#[derive(Module, Debug)]
+pub struct ConvLayer {
+    /// Weights `[out, in, k, k]` (ONNX's layout).
+    pub weight: Param<Tensor<4>>,
+    /// Bias `[out]`.
+    pub bias: Param<Tensor<1>>,
+}
+
+impl ConvLayer {
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let k = self.weight.val().dims()[2];
+        let y =
+            conv2d(x, self.weight.val(), Some(self.bias.val()), ConvOptions::new([1, 1], [k / 2, k / 2], [1, 1], 1));
+        max_pool2d(relu(y), MaxPoolOptions::new([2, 2]))
     }
 }
 
@@ -175,6 +236,11 @@ impl LstmLayer {
 /// the 6 controls.
 #[derive(Module, Debug)]
 pub struct ControlNet {
+    /// The end-to-end encoder's convolutions (empty on features).
+    pub conv: Vec<ConvLayer>,
+    /// The image (width, height) the encoder takes; not a parameter.
+    #[module(skip)]
+    pub image: Option<(usize, usize)>,
     /// LSTM layers (empty for `fc` and `fc5`).
     pub lstm: Vec<LstmLayer>,
     /// Dense layers; ReLU after each but the last.
@@ -204,6 +270,10 @@ fn dense_id(layer: usize, k: u64) -> u64 {
     2000 + 10 * layer as u64 + k
 }
 
+fn conv_id(layer: usize, k: u64) -> u64 {
+    3000 + 10 * layer as u64 + k
+}
+
 /// LSTM forget-gate bias at initialisation (the authors' 0.9).
 pub const FORGET_BIAS: f32 = 0.9;
 
@@ -212,9 +282,22 @@ impl ControlNet {
     /// deterministic in `seed`.
     pub fn init(cfg: &NetConfig, seed: u64, device: &Device) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut conv = Vec::new();
+        if cfg.image.is_some() {
+            let mut c = 3;
+            for (k, &(o, ks)) in E2E_CONVS.iter().enumerate() {
+                // He-uniform for ReLU layers.
+                let bound = (6.0 / (c * ks * ks) as f32).sqrt();
+                conv.push(ConvLayer {
+                    weight: param(uniform(&mut rng, o * c * ks * ks, bound), [o, c, ks, ks], device, conv_id(k, 0)),
+                    bias: param(vec![0.0; o], [o], device, conv_id(k, 1)),
+                });
+                c = o;
+            }
+        }
         let mut lstm = Vec::new();
         let mut dense = Vec::new();
-        let mut width = cfg.input_dim * cfg.kind.frames();
+        let mut width = cfg.feature_dim() * cfg.kind.frames();
         let h = cfg.hidden;
         for _ in 0..cfg.layers {
             if cfg.kind == NetKind::Lstm {
@@ -243,7 +326,20 @@ impl ControlNet {
             weight: param(uniform(&mut rng, width * CONTROLS, bound), [width, CONTROLS], device, dense_id(k, 0)),
             bias: param(vec![0.0; CONTROLS], [CONTROLS], device, dense_id(k, 1)),
         });
-        ControlNet { lstm, dense }
+        ControlNet { conv, image: cfg.image, lstm, dense }
+    }
+
+    /// The encoder on `x` `[N, 3·H·W]` (channel-major images) → `[N, features]`; the
+    /// identity for feature networks.
+    fn encode(&self, x: Tensor<2>) -> Tensor<2> {
+        let Some((w, h)) = self.image else { return x };
+        let n = x.dims()[0];
+        let mut y = x.reshape([n, 3, h, w]);
+        for c in &self.conv {
+            y = c.forward(y);
+        }
+        let [_, c, hh, ww] = y.dims();
+        y.reshape([n, c * hh * ww])
     }
 
     /// A zero recurrent state for a batch of `n`.
@@ -270,13 +366,19 @@ impl ControlNet {
 
     /// Frame-wise networks: `x` `[N, frames·D]` → `[N, 6]`.
     pub fn forward_frames(&self, x: Tensor<2>) -> Tensor<2> {
-        self.head(x)
+        self.head(self.encode(x))
     }
 
     /// The recurrent network on a window: `x` `[S, N, D]` from `state` → `[S, N, 6]` and
     /// the state after the window.
     pub fn forward_seq(&self, x: Tensor<3>, state: NetState) -> (Tensor<3>, NetState) {
         let mut x = x;
+        if self.image.is_some() {
+            let [s, n, d] = x.dims();
+            let f = self.encode(x.reshape([s * n, d]));
+            let fd = f.dims()[1];
+            x = f.reshape([s, n, fd]);
+        }
         let mut out = Vec::with_capacity(state.len());
         for (l, s) in self.lstm.iter().zip(state) {
             let (y, s) = l.forward(x, s);
@@ -288,6 +390,24 @@ impl ControlNet {
 
     /// The weights as the firmware's float reference (what export writes and quantize reads).
     pub fn to_float(&self, cfg: &NetConfig) -> FloatPolicy {
+        let encoder = cfg.image.map(|(width, height)| FloatEncoder {
+            width,
+            height,
+            convs: self
+                .conv
+                .iter()
+                .map(|c| {
+                    let [o, i, k, _] = c.weight.val().dims();
+                    FloatConv {
+                        in_channels: i,
+                        out_channels: o,
+                        kernel: k,
+                        w: values(&c.weight.val()),
+                        b: values(&c.bias.val()),
+                    }
+                })
+                .collect(),
+        });
         let mut layers = Vec::new();
         for l in &self.lstm {
             let wx = values(&l.wx.val());
@@ -313,13 +433,33 @@ impl ControlNet {
                 relu: i < last,
             }));
         }
-        FloatPolicy { arch: cfg.kind.arch(), input_dim: cfg.input_dim, layers }
+        FloatPolicy { arch: cfg.kind.arch(), input_dim: cfg.input_dim, encoder, layers }
     }
 
     /// A network holding `policy`'s weights (fine-tuning, `--init`), and its shape.
     pub fn from_float(policy: &FloatPolicy, device: &Device) -> Result<(NetConfig, Self), TrainError> {
         policy.validate().map_err(TrainError::Model)?;
         let kind = NetKind::from_arch(policy.arch);
+        let mut conv = Vec::new();
+        let image = policy.encoder.as_ref().map(|e| (e.width, e.height));
+        if let Some(e) = &policy.encoder {
+            let expect = NetConfig::end_to_end(kind, e.width, e.height)?;
+            if e.convs.len() != E2E_CONVS.len()
+                || e.convs.iter().zip(E2E_CONVS).any(|(c, (o, k))| c.out_channels != o || c.kernel != k)
+            {
+                return Err(TrainError::Model(format!(
+                    "the encoder is not the paper's {E2E_CONVS:?} (channels, kernel); expected {} features",
+                    expect.feature_dim()
+                )));
+            }
+            for (k, c) in e.convs.iter().enumerate() {
+                let shape = [c.out_channels, c.in_channels, c.kernel, c.kernel];
+                conv.push(ConvLayer {
+                    weight: param(c.w.clone(), shape, device, conv_id(k, 0)),
+                    bias: param(c.b.clone(), [c.out_channels], device, conv_id(k, 1)),
+                });
+            }
+        }
         let mut lstm = Vec::new();
         let mut dense = Vec::new();
         let mut hidden = 0;
@@ -359,7 +499,10 @@ impl ControlNet {
         if kind == NetKind::Lstm && dense.len() != 1 {
             return Err(TrainError::Model("an lstm network must end in exactly one dense layer".into()));
         }
-        Ok((NetConfig { kind, input_dim: policy.input_dim, hidden, layers }, ControlNet { lstm, dense }))
+        Ok((
+            NetConfig { kind, input_dim: policy.input_dim, hidden, layers, image },
+            ControlNet { conv, image, lstm, dense },
+        ))
     }
 }
 

@@ -8,11 +8,17 @@
 //!   `y` `[S, N, 6]`, `hn`, `cn` `[layers, N, H]`. The same file runs a whole window or one
 //!   step at a time.
 //!
-//! Metadata (`metadata_props`) names the architecture and the per-frame feature size, so
-//! [`import`] can rebuild the [`FloatPolicy`] that `crossroom quantize` and `--init` need.
+//! - end-to-end (`fc` or `lstm` on the image): `x` is the channel-major RGB image in [0, 1],
+//!   flattened (`[N, 3·H·W]` or `[S, N, 3·H·W]`, like a feature vector, so one runtime serves
+//!   both kinds); Reshape to `[·, 3, H, W]` → (Conv `same` → Relu → MaxPool 2×2) per encoder
+//!   layer → Reshape to `[N, F]` or (Shape/Slice/Concat) `[S, N, F]` → the head above.
+//!
+//! Metadata (`metadata_props`) names the architecture and the per-frame input size (and the
+//! image size of an end-to-end network), so [`import`] can rebuild the [`FloatPolicy`] that
+//! `crossroom quantize` and `--init` need.
 
 use crossroom_firmware::policy::CONTROLS;
-use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
 use prost::Message;
 use std::collections::BTreeMap;
 use tract_onnx::pb;
@@ -28,6 +34,8 @@ pub const IR_VERSION: i64 = 8;
 pub const META_ARCH: &str = "crossroom.arch";
 /// Metadata key: features per frame.
 pub const META_INPUT_DIM: &str = "crossroom.input_dim";
+/// Metadata key: `WxH` of an end-to-end network's image.
+pub const META_IMAGE: &str = "crossroom.image";
 
 const FLOAT: i32 = pb::tensor_proto::DataType::Float as i32;
 const INT64: i32 = pb::tensor_proto::DataType::Int64 as i32;
@@ -70,6 +78,50 @@ fn attr_int(name: &str, i: i64) -> pb::AttributeProto {
         i,
         ..Default::default()
     }
+}
+
+fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::Ints as i32,
+        ints: v.to_vec(),
+        ..Default::default()
+    }
+}
+
+/// The encoder's nodes from `x` (flattened images, `[rows, 3·H·W]` after `flat`) to
+/// `[rows, F]` named `enc.out`.
+fn encoder_nodes(e: &FloatEncoder, flat: &str, nodes: &mut Vec<pb::NodeProto>, inits: &mut Vec<pb::TensorProto>) {
+    inits.push(i64_tensor("enc.image_shape", &[-1, 3, e.height as i64, e.width as i64]));
+    inits.push(i64_tensor("enc.flat_shape", &[-1, e.output_len() as i64]));
+    nodes.push(node("Reshape", "enc.reshape_in", &[flat, "enc.image_shape"], &["enc.in"], vec![]));
+    let mut cur = "enc.in".to_string();
+    for (k, c) in e.convs.iter().enumerate() {
+        let p = format!("conv{k}");
+        let (w, b) = (format!("{p}.weight"), format!("{p}.bias"));
+        inits.push(f32_tensor(&w, &[c.out_channels, c.in_channels, c.kernel, c.kernel], &c.w));
+        inits.push(f32_tensor(&b, &[c.out_channels], &c.b));
+        let pad = (c.kernel / 2) as i64;
+        let k2 = c.kernel as i64;
+        let (pre, act, out) = (format!("{p}.pre"), format!("{p}.act"), format!("{p}.out"));
+        nodes.push(node(
+            "Conv",
+            &p,
+            &[&cur, &w, &b],
+            &[&pre],
+            vec![attr_ints("kernel_shape", &[k2, k2]), attr_ints("pads", &[pad; 4]), attr_ints("strides", &[1, 1])],
+        ));
+        nodes.push(node("Relu", &format!("{p}.relu"), &[&pre], &[&act], vec![]));
+        nodes.push(node(
+            "MaxPool",
+            &format!("{p}.pool"),
+            &[&act],
+            &[&out],
+            vec![attr_ints("kernel_shape", &[2, 2]), attr_ints("strides", &[2, 2])],
+        ));
+        cur = out;
+    }
+    nodes.push(node("Reshape", "enc.reshape_out", &[&cur, "enc.flat_shape"], &["enc.out"], vec![]));
 }
 
 fn value_info(name: &str, dims: &[Dim]) -> pb::ValueInfoProto {
@@ -115,6 +167,27 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
     let denses: Vec<&FloatDense> =
         policy.layers.iter().filter_map(|l| if let FloatLayer::Dense(d) = l { Some(d) } else { None }).collect();
     let mut cur = "x".to_string();
+    if let Some(e) = &policy.encoder {
+        encoder_nodes(e, "x", &mut nodes, &mut inits);
+        cur = "enc.out".into();
+        if kind == NetKind::Lstm {
+            // Back to [S, N, F]: S and N from x's shape.
+            inits.push(i64_tensor("enc.sn_start", &[0]));
+            inits.push(i64_tensor("enc.sn_end", &[2]));
+            inits.push(i64_tensor("enc.features", &[e.output_len() as i64]));
+            nodes.push(node("Shape", "enc.shape", &["x"], &["enc.x_shape"], vec![]));
+            nodes.push(node("Slice", "enc.sn", &["enc.x_shape", "enc.sn_start", "enc.sn_end"], &["enc.sn"], vec![]));
+            nodes.push(node(
+                "Concat",
+                "enc.seq_shape",
+                &["enc.sn", "enc.features"],
+                &["enc.seq_shape"],
+                vec![attr_int("axis", 0)],
+            ));
+            nodes.push(node("Reshape", "enc.reshape_seq", &["enc.out", "enc.seq_shape"], &["enc.seq"], vec![]));
+            cur = "enc.seq".into();
+        }
+    }
     if kind == NetKind::Lstm {
         let h = lstms[0].hidden;
         if lstms.iter().any(|l| l.hidden != h) {
@@ -189,6 +262,9 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
         pb::StringStringEntryProto { key: META_ARCH.into(), value: kind.to_string() },
         pb::StringStringEntryProto { key: META_INPUT_DIM.into(), value: policy.input_dim.to_string() },
     ];
+    if let Some(e) = &policy.encoder {
+        props.push(pb::StringStringEntryProto { key: META_IMAGE.into(), value: format!("{}x{}", e.width, e.height) });
+    }
     props.extend(meta.iter().map(|(k, v)| pb::StringStringEntryProto { key: k.clone(), value: v.clone() }));
     let model = pb::ModelProto {
         ir_version: IR_VERSION,
@@ -252,6 +328,29 @@ pub fn import(bytes: &[u8]) -> Result<FloatPolicy, TrainError> {
         }
         Ok((shape, v))
     };
+    let encoder = match meta.get(META_IMAGE) {
+        None => None,
+        Some(v) => {
+            let (w, h) = v
+                .split_once('x')
+                .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+                .ok_or_else(|| TrainError::Onnx(format!("metadata `{META_IMAGE}` is `{v}`, expected WxH")))?;
+            let mut convs = Vec::new();
+            let mut c = 0;
+            while inits.contains_key(format!("conv{c}.weight").as_str()) {
+                let (ws, w) = get(&format!("conv{c}.weight"), None)?;
+                if ws.len() != 4 || ws[2] != ws[3] {
+                    return Err(TrainError::Onnx(format!(
+                        "`conv{c}.weight` has shape {ws:?}, expected [out, in, k, k]"
+                    )));
+                }
+                let (_, b) = get(&format!("conv{c}.bias"), Some(&[ws[0]]))?;
+                convs.push(FloatConv { in_channels: ws[1], out_channels: ws[0], kernel: ws[2], w, b });
+                c += 1;
+            }
+            Some(FloatEncoder { width: w, height: h, convs })
+        }
+    };
     let mut layers = Vec::new();
     let mut k = 0;
     while inits.contains_key(format!("lstm{k}.W").as_str()) {
@@ -267,7 +366,7 @@ pub fn import(bytes: &[u8]) -> Result<FloatPolicy, TrainError> {
         layers.push(FloatLayer::Lstm(FloatLstm { inputs, hidden: h, wx, wh, b }));
         k += 1;
     }
-    let relus = graph.node.iter().filter(|n| n.op_type == "Relu").count();
+    let relus = graph.node.iter().filter(|n| n.op_type == "Relu" && n.name.starts_with("dense")).count();
     let mut i = 0;
     while inits.contains_key(format!("dense{i}.weight").as_str()) {
         let (ws, w) = get(&format!("dense{i}.weight"), None)?;
@@ -289,7 +388,7 @@ pub fn import(bytes: &[u8]) -> Result<FloatPolicy, TrainError> {
             "expected a dense head with a ReLU between layers; found {i} dense layers and {relus} ReLUs"
         )));
     }
-    let policy = FloatPolicy { arch: kind.arch(), input_dim, layers };
+    let policy = FloatPolicy { arch: kind.arch(), input_dim, encoder, layers };
     policy.validate().map_err(|e| TrainError::Onnx(format!("inconsistent network: {e}")))?;
     if (kind == NetKind::Lstm) != (k > 0) {
         return Err(TrainError::Onnx(format!("a {kind} network with {k} LSTM layers")));

@@ -581,7 +581,8 @@ fn run_epoch(
     let mut step = |net: &mut ControlNet, loss: Tensor<1>, n: usize| -> f64 {
         let v = loss.clone().into_scalar::<f32>() as f64;
         let grads = GradientsParams::from_grads(loss.backward(), &*net);
-        let taken = std::mem::replace(net, ControlNet { lstm: Vec::new(), dense: Vec::new() });
+        let taken =
+            std::mem::replace(net, ControlNet { conv: Vec::new(), image: None, lstm: Vec::new(), dense: Vec::new() });
         *net = optim.step(lr, taken, grads);
         losses += v;
         steps += 1;

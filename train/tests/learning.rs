@@ -34,7 +34,7 @@ fn synthetic(seqs: usize, len: usize, seed: u64) -> SequenceSet {
 }
 
 fn config(kind: NetKind) -> TrainConfig {
-    let mut c = TrainConfig::new(NetConfig { kind, input_dim: DIM, hidden: 32, layers: 2 });
+    let mut c = TrainConfig::new(NetConfig { kind, input_dim: DIM, hidden: 32, layers: 2, image: None });
     c.epochs = 25;
     c.lr = 5e-3;
     c.lr_decay = 0.95;

@@ -31,6 +31,22 @@ fn net(kind: NetKind, d: usize, seed: u64) -> (NetConfig, ControlNet, Vec<u8>) {
     (cfg, n, bytes)
 }
 
+/// The small image the end-to-end parity tests use (the paper's encoder, fewer pixels).
+const E2E_TEST_IMAGE: (usize, usize) = (32, 16);
+
+fn e2e_net(kind: NetKind, seed: u64) -> (NetConfig, ControlNet, Vec<u8>) {
+    let (w, h) = E2E_TEST_IMAGE;
+    let cfg = NetConfig::end_to_end(kind, w, h).expect("config");
+    let n = ControlNet::init(&cfg, seed, &Device::flex());
+    let bytes = onnx::export(&n.to_float(&cfg), &BTreeMap::new()).expect("export");
+    (cfg, n, bytes)
+}
+
+/// Images in [0, 1], as the encoder sees them.
+fn rand_image(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(0.0f32..1.0)).collect()
+}
+
 fn t2(v: Vec<f32>, s: [usize; 2]) -> Tensor<2> {
     Tensor::from_data(TensorData::new(v, s), &Device::flex())
 }
@@ -121,6 +137,52 @@ fn lstm_matches_tract_whole_window_and_step_by_step() {
     }
 }
 
+#[test]
+fn end_to_end_networks_match_tract_and_the_float_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    // fc: a batch of frames.
+    let (cfg, n, bytes) = e2e_net(NetKind::Fc, 21);
+    let d = cfg.input_dim;
+    assert_eq!(cfg.feature_dim(), 64 * 2);
+    let b = 3;
+    let x = rand_image(&mut rng, b * d);
+    let burn_y = values(&n.forward_frames(t2(x.clone(), [b, d])));
+    let y = OnnxPolicy::load(&bytes, 1, b).expect("tract loads the end-to-end fc").run(&x, &[], &[]).expect("run").y;
+    let diff = max_diff(&burn_y, &y);
+    assert!(diff < PARITY_TOL, "e2e fc: tract differs from burn by {diff}");
+    let fp = onnx::import(&bytes).expect("import");
+    assert_eq!(fp, n.to_float(&cfg), "e2e fc import round trip");
+    let fy = fp.step(&mut fp.new_state(), &x[..d]);
+    assert!(max_diff(&fy, &burn_y[..6]) < PARITY_TOL, "float reference differs from burn");
+
+    // lstm: a window from a non-zero state, then step by step.
+    let (cfg, n, bytes) = e2e_net(NetKind::Lstm, 22);
+    let (s, b, h, layers) = (4, 2, cfg.hidden, cfg.layers);
+    let x = rand_image(&mut rng, s * b * d);
+    let h0: Vec<f32> = rand_vec(&mut rng, layers * b * h).iter().map(|v| v * 0.5).collect();
+    let c0 = rand_vec(&mut rng, layers * b * h);
+    let (burn_y, st) = n.forward_seq(t3(x.clone(), [s, b, d]), state(&h0, &c0, layers, b, h));
+    let (burn_y, (burn_hn, burn_cn)) = (values(&burn_y), flat(&st));
+    let out = OnnxPolicy::load(&bytes, s, b).expect("tract loads the end-to-end lstm").run(&x, &h0, &c0).expect("run");
+    let diff = max_diff(&out.y, &burn_y).max(max_diff(&out.hn, &burn_hn)).max(max_diff(&out.cn, &burn_cn));
+    assert!(diff < PARITY_TOL, "e2e lstm window: tract differs from burn by {diff}");
+    let step = OnnxPolicy::load(&bytes, 1, b).expect("one-step plan");
+    let (mut hs, mut cs, mut ys) = (h0.clone(), c0.clone(), Vec::new());
+    for t in 0..s {
+        let o = step.run(&x[t * b * d..(t + 1) * b * d], &hs, &cs).expect("step");
+        ys.extend(o.y);
+        (hs, cs) = (o.hn, o.cn);
+    }
+    assert!(max_diff(&ys, &burn_y) < PARITY_TOL, "e2e lstm step by step differs from burn");
+    let zero = OnnxPolicy::load(&bytes, s, b).expect("plan").run(&x, &vec![0.0; h0.len()], &vec![0.0; c0.len()]);
+    assert!(max_diff(&zero.expect("zero").y, &burn_y) > 1e-4, "a zero initial state should change the output");
+    assert_eq!(onnx::import(&bytes).expect("import"), n.to_float(&cfg), "e2e lstm import round trip");
+
+    // fc5 cannot be end to end; a too-small image is refused.
+    assert!(NetConfig::end_to_end(NetKind::Fc5, 32, 16).is_err());
+    assert!(NetConfig::end_to_end(NetKind::Fc, 8, 8).expect_err("small").to_string().contains("too small"));
+}
+
 fn python() -> PathBuf {
     std::env::var_os("CROSSROOM_PYTHON")
         .map(PathBuf::from)
@@ -159,6 +221,32 @@ fn onnxruntime_gives_the_same_outputs() {
             let x = rand_vec(&mut rng, b * d * kind.frames());
             expected.push((format!("{i}/y"), values(&n.forward_frames(t2(x.clone(), [b, d * kind.frames()])))));
             inputs.push((format!("{i}/x"), vec![b, d * kind.frames()], x));
+        }
+    }
+    // The end-to-end networks (images in [0, 1]).
+    for (j, kind) in [NetKind::Fc, NetKind::Lstm].into_iter().enumerate() {
+        let i = 3 + j;
+        let (cfg, n, bytes) = e2e_net(kind, 30 + i as u64);
+        let d = cfg.input_dim;
+        let p = dir.join(format!("e2e-{kind}.onnx"));
+        std::fs::write(&p, &bytes).expect("write");
+        paths.push(p);
+        if kind == NetKind::Lstm {
+            let (s, b, h) = (3, 2, cfg.hidden);
+            let x = rand_image(&mut rng, s * b * d);
+            let h0 = rand_vec(&mut rng, 2 * b * h);
+            let c0 = rand_vec(&mut rng, 2 * b * h);
+            let (y, st) = n.forward_seq(t3(x.clone(), [s, b, d]), state(&h0, &c0, 2, b, h));
+            let (hn, cn) = flat(&st);
+            expected.extend([(format!("{i}/y"), values(&y)), (format!("{i}/hn"), hn), (format!("{i}/cn"), cn)]);
+            inputs.push((format!("{i}/x"), vec![s, b, d], x));
+            inputs.push((format!("{i}/h0"), vec![2, b, h], h0));
+            inputs.push((format!("{i}/c0"), vec![2, b, h], c0));
+        } else {
+            let b = 2;
+            let x = rand_image(&mut rng, b * d);
+            expected.push((format!("{i}/y"), values(&n.forward_frames(t2(x.clone(), [b, d])))));
+            inputs.push((format!("{i}/x"), vec![b, d], x));
         }
     }
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = inputs

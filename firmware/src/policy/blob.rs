@@ -7,7 +7,7 @@
 //! 8   input_dim u32          12  frames u32 (1, or 5 for fc5)
 //! 16  input scale f32        20  input zero point i32
 //! 24  layer count u32        28  layers…             end-4  CRC-32 (IEEE) of all bytes before
-//! layer header (16 B): kind u8 (1 dense, 2 lstm), relu u8, float_out u8, 0, in u32, out u32, 0 u32
+//! layer header (16 B): kind u8 (1 dense, 2 lstm, 3 conv), relu u8, float_out u8, pool u8 (conv: 2), in u32, out u32, 0 u32
 //! dense:  weights i8[out·in] (padded to 4), bias i32[out] (with −zp_in·Σw folded in), then
 //!         int8 out: mult i32[out], shift i32[out], out scale f32, out zero point i32
 //!         float out: scale f32[out]   (y = scale · acc)
@@ -15,21 +15,42 @@
 //!         Wx i8[4H·in] (pad 4), Wh i8[4H·H] (pad 4), bias i32[4H] (Wx accumulator units, −zp·Σw folded),
 //!         mult_x i32[4H], shift_x i32[4H], mult_h i32[4H], shift_h i32[4H]  (→ Q3.12)
 //! ```
+//!
+//! Version 2 adds the end-to-end networks' image input: header byte 7 is 1, `input_dim` is
+//! 3·H·W (an RGB8 image, scale 1/255, zero point −128) and the first layers are
+//! convolutions (kind 3; `in`/`out` are the flattened sizes before and after the layer):
+//!
+//! ```text
+//! conv (16 B more header): in_channels u32, height u32, width u32, kernel u32; stride 1,
+//!         `same` padding, ReLU, 2×2 max-pool. weights i8[out_c·in_c·k·k] (pad 4),
+//!         bias i32[out_c] (accumulator units; the kernel subtracts the input zero point),
+//!         mult i32[out_c], shift i32[out_c], out scale f32, out zero point i32
+//! ```
+//!
+//! Version 1 blobs (no image input) are still read.
 
 use core::fmt;
 
-use crate::quant::{Multiplier, QParams};
+use crate::quant::{ConvShape, MAX_CONV_TERMS, Multiplier, QParams};
 
 /// Magic bytes.
 pub const MAGIC: [u8; 4] = *b"CRQ8";
-/// Format version.
+/// Format version written for feature-input policies (read: 1 and 2).
 pub const VERSION: u16 = 1;
+/// Format version written for image-input (end-to-end) policies.
+pub const VERSION_IMAGE: u16 = 2;
 /// Header length before the layers.
 pub const HEADER_LEN: usize = 28;
 /// Layer header length.
 pub const LAYER_HEADER_LEN: usize = 16;
 /// Most layers a blob may have.
-pub const MAX_LAYERS: usize = 6;
+pub const MAX_LAYERS: usize = 8;
+/// Extra header bytes of a convolution layer.
+pub const CONV_HEADER_LEN: usize = 16;
+/// Largest activation (values) an encoder layer may read or write: [`ConvScratch`](super::ConvScratch) size.
+pub const ENC_MAX_ACT: usize = 32_768;
+/// Largest pre-pool plane (height × width) of an encoder layer.
+pub const ENC_MAX_PLANE: usize = 16_384;
 
 /// Network architecture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -193,9 +214,28 @@ pub struct LstmView<'a> {
     pub shift_h: Le32<'a>,
 }
 
+/// A convolution layer's tables (ReLU and 2×2 max-pool included).
+#[derive(Debug, Clone, Copy)]
+pub struct ConvView<'a> {
+    /// Geometry.
+    pub shape: ConvShape,
+    /// int8 weights `[out][in][k][k]`.
+    pub weights: &'a [u8],
+    /// Bias per output channel, in accumulator units.
+    pub bias: Le32<'a>,
+    /// Q31 mantissas per output channel.
+    pub mult: Le32<'a>,
+    /// Shifts per output channel.
+    pub shift: Le32<'a>,
+    /// Output quantisation.
+    pub q: QParams,
+}
+
 /// One layer.
 #[derive(Debug, Clone, Copy)]
 pub enum LayerView<'a> {
+    /// Convolution + ReLU + max-pool (image-input policies only, before all other layers).
+    Conv(ConvView<'a>),
     /// Dense.
     Dense(DenseView<'a>),
     /// LSTM.
@@ -213,6 +253,8 @@ pub struct BlobView<'a> {
     pub frames: usize,
     /// Input quantisation.
     pub input_q: QParams,
+    /// The image an end-to-end policy takes (width, height; RGB8), `None` for features.
+    pub image: Option<(usize, usize)>,
     layers: [Option<LayerView<'a>>; MAX_LAYERS],
     n_layers: usize,
 }
@@ -258,7 +300,7 @@ impl<'a> BlobView<'a> {
             return Err(BlobError::BadMagic);
         }
         let version = u16::from_le_bytes([bytes[4], bytes[5]]);
-        if version != VERSION {
+        if version != VERSION && version != VERSION_IMAGE {
             return Err(BlobError::UnsupportedVersion(version));
         }
         let (body, tail) = bytes.split_at(bytes.len() - 4);
@@ -282,16 +324,28 @@ impl<'a> BlobView<'a> {
         if !valid_q(scale, zp) {
             return Err(BlobError::BadQuant(usize::MAX));
         }
+        let image_input = match body[7] {
+            0 => false,
+            1 if version == VERSION_IMAGE && arch != Arch::Fc5 => true,
+            _ => return Err(BlobError::BadArch(body[7])),
+        };
         let expect_frames = if arch == Arch::Fc5 { 5 } else { 1 };
-        if frames != expect_frames || input_dim == 0 || input_dim.saturating_mul(frames) > MAX_WIDTH {
+        let max_input = if image_input { ENC_MAX_ACT } else { MAX_WIDTH };
+        if frames != expect_frames || input_dim == 0 || input_dim.saturating_mul(frames) > max_input {
             return Err(BlobError::TooLarge(0));
         }
+        // The image input is exactly the camera's bytes: q = v − 128.
+        if image_input && (zp != -128 || (scale - 1.0 / 255.0).abs() > 1e-9) {
+            return Err(BlobError::BadQuant(usize::MAX));
+        }
+        let mut image = None;
         let n_layers = r.u32()? as usize;
         if n_layers == 0 || n_layers > MAX_LAYERS {
             return Err(BlobError::BadLayer(0));
         }
         let mut layers = [None; MAX_LAYERS];
         let mut width = input_dim * frames;
+        let mut prev_conv = false;
         for (i, slot) in layers.iter_mut().enumerate().take(n_layers) {
             let h = r.take(LAYER_HEADER_LEN)?;
             let (kind, relu, float_out) = (h[0], h[1] != 0, h[2] != 0);
@@ -301,7 +355,59 @@ impl<'a> BlobView<'a> {
                 return Err(BlobError::BadLayer(i));
             }
             let last = i + 1 == n_layers;
+            // Convolutions only on an image input, all before the other layers; an image
+            // input starts with one.
+            let after_convs = i == 0 || prev_conv;
+            prev_conv = kind == 3;
+            if (kind == 3 && !(image_input && after_convs)) || (image_input && i == 0 && kind != 3) {
+                return Err(BlobError::BadLayer(i));
+            }
+            if kind != 3 && inputs > MAX_WIDTH {
+                return Err(BlobError::TooLarge(i));
+            }
             let layer = match kind {
+                3 => {
+                    let g = r.take(CONV_HEADER_LEN)?;
+                    let word =
+                        |k: usize| u32::from_le_bytes([g[4 * k], g[4 * k + 1], g[4 * k + 2], g[4 * k + 3]]) as usize;
+                    let (in_c, height, width, kernel) = (word(0), word(1), word(2), word(3));
+                    let plane = height.saturating_mul(width);
+                    let pooled = (height / 2).saturating_mul(width / 2);
+                    if !relu || h[3] != 2 || float_out || last || kernel % 2 == 0 || pooled == 0 {
+                        return Err(BlobError::BadLayer(i));
+                    }
+                    if in_c.saturating_mul(plane) != inputs || !outputs.is_multiple_of(pooled) || (i == 0 && in_c != 3)
+                    {
+                        return Err(BlobError::BadLayer(i));
+                    }
+                    if plane > ENC_MAX_PLANE
+                        || outputs > ENC_MAX_ACT
+                        || in_c.saturating_mul(kernel).saturating_mul(kernel) > MAX_CONV_TERMS
+                    {
+                        return Err(BlobError::TooLarge(i));
+                    }
+                    let shape = ConvShape { in_channels: in_c, out_channels: outputs / pooled, kernel, height, width };
+                    if i == 0 {
+                        image = Some((width, height));
+                    }
+                    let weights = r.padded(shape.weight_len())?;
+                    let oc = shape.out_channels;
+                    let (bias, mult, shift) = (r.le32(oc)?, r.le32(oc)?, r.le32(oc)?);
+                    let scale = f32::from_bits(r.u32()?);
+                    let zp = r.u32()? as i32;
+                    if !valid_q(scale, zp) {
+                        return Err(BlobError::BadQuant(i));
+                    }
+                    check_multipliers(mult, shift, i)?;
+                    LayerView::Conv(ConvView {
+                        shape,
+                        weights,
+                        bias,
+                        mult,
+                        shift,
+                        q: QParams { scale, zero_point: zp },
+                    })
+                }
                 1 => {
                     if outputs > MAX_WIDTH || float_out != last {
                         return Err(if outputs > MAX_WIDTH { BlobError::TooLarge(i) } else { BlobError::BadLayer(i) });
@@ -356,7 +462,7 @@ impl<'a> BlobView<'a> {
         if r.at != body.len() {
             return Err(BlobError::TrailingBytes(body.len() - r.at));
         }
-        Ok(BlobView { arch, input_dim, frames, input_q, layers, n_layers })
+        Ok(BlobView { arch, input_dim, frames, input_q, image, layers, n_layers })
     }
 
     /// The layers in order.

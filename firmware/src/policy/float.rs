@@ -7,8 +7,120 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::CONTROLS;
-use super::blob::{self, Arch, MAGIC, VERSION};
-use crate::quant::{GATE_FRAC, HIDDEN_SCALE, Multiplier, QParams};
+use super::blob::{self, Arch, MAGIC, VERSION, VERSION_IMAGE};
+use crate::quant::{ConvShape, GATE_FRAC, HIDDEN_SCALE, Multiplier, QParams};
+
+/// A convolution of the end-to-end encoder: stride 1, `same` padding, ReLU, 2×2 max-pool.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatConv {
+    /// Input channels.
+    pub in_channels: usize,
+    /// Output channels.
+    pub out_channels: usize,
+    /// Square kernel side (odd).
+    pub kernel: usize,
+    /// Weights `[out][in][k][k]`.
+    pub w: Vec<f32>,
+    /// Bias `[out]`.
+    pub b: Vec<f32>,
+}
+
+/// The end-to-end networks' convolution encoder on an RGB image (values in [0, 1],
+/// channel-major `[3][height][width]`); its flattened output feeds the control layers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatEncoder {
+    /// Image width.
+    pub width: usize,
+    /// Image height.
+    pub height: usize,
+    /// The convolutions in order.
+    pub convs: Vec<FloatConv>,
+}
+
+impl FloatEncoder {
+    /// Each convolution's geometry, in order.
+    pub fn shapes(&self) -> Vec<ConvShape> {
+        let (mut h, mut w, mut c) = (self.height, self.width, 3);
+        self.convs
+            .iter()
+            .map(|l| {
+                let s =
+                    ConvShape { in_channels: c, out_channels: l.out_channels, kernel: l.kernel, height: h, width: w };
+                (h, w, c) = (h / 2, w / 2, l.out_channels);
+                s
+            })
+            .collect()
+    }
+
+    /// Values per input image (3 · height · width).
+    pub fn input_len(&self) -> usize {
+        3 * self.width * self.height
+    }
+
+    /// Features the encoder outputs.
+    pub fn output_len(&self) -> usize {
+        self.shapes().last().map_or(self.input_len(), |s| s.output_len())
+    }
+
+    /// An RGB8 image (row-major, 3 bytes a pixel) as the encoder's float input.
+    pub fn image_input(rgb: &[u8], width: usize, height: usize) -> Vec<f32> {
+        let plane = width * height;
+        let mut x = vec![0.0; 3 * plane];
+        for (p, px) in rgb.chunks_exact(3).take(plane).enumerate() {
+            for (c, &v) in px.iter().enumerate() {
+                x[c * plane + p] = v as f32 / 255.0;
+            }
+        }
+        x
+    }
+
+    /// Run on `x` (`[3][h][w]`); `trace` sees each convolution's pooled output.
+    pub fn forward_traced(&self, x: &[f32], mut trace: impl FnMut(usize, &[f32])) -> Vec<f32> {
+        let mut cur = x.to_vec();
+        for (i, (l, s)) in self.convs.iter().zip(self.shapes()).enumerate() {
+            cur = conv_relu_pool(l, s, &cur);
+            trace(i, &cur);
+        }
+        cur
+    }
+}
+
+fn conv_relu_pool(l: &FloatConv, s: ConvShape, x: &[f32]) -> Vec<f32> {
+    let (h, w, k) = (s.height, s.width, s.kernel);
+    let p = k / 2;
+    let plane = h * w;
+    let (oh, ow) = (s.out_height(), s.out_width());
+    let mut y = vec![0.0; s.output_len()];
+    let mut acc = vec![0.0f32; plane];
+    for o in 0..s.out_channels {
+        acc.fill(l.b[o]);
+        for c in 0..s.in_channels {
+            let src = &x[c * plane..(c + 1) * plane];
+            for ky in 0..k {
+                for kx in 0..k {
+                    let wv = l.w[((o * s.in_channels + c) * k + ky) * k + kx];
+                    for yy in p.saturating_sub(ky)..(h + p).saturating_sub(ky).min(h) {
+                        let sy = yy + ky - p;
+                        let (x0, x1) = (p.saturating_sub(kx), (w + p).saturating_sub(kx).min(w));
+                        for xx in x0..x1 {
+                            acc[yy * w + xx] += wv * src[sy * w + xx + kx - p];
+                        }
+                    }
+                }
+            }
+        }
+        for py in 0..oh {
+            for px in 0..ow {
+                let a = [(0, 0), (0, 1), (1, 0), (1, 1)]
+                    .iter()
+                    .map(|&(dy, dx)| acc[(2 * py + dy) * w + 2 * px + dx])
+                    .fold(f32::NEG_INFINITY, f32::max);
+                y[o * oh * ow + py * ow + px] = a.max(0.0);
+            }
+        }
+    }
+    y
+}
 
 /// A dense layer, row-major weights `[outputs][inputs]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,8 +166,10 @@ pub enum FloatLayer {
 pub struct FloatPolicy {
     /// Architecture.
     pub arch: Arch,
-    /// Features per frame.
+    /// Inputs per frame: backbone features, or 3 · height · width for an image.
     pub input_dim: usize,
+    /// The convolution encoder of an end-to-end network (`None`: the input is features).
+    pub encoder: Option<FloatEncoder>,
     /// Layers; the last is dense with 6 outputs.
     pub layers: Vec<FloatLayer>,
 }
@@ -94,13 +208,33 @@ impl FloatPolicy {
         s
     }
 
-    /// One frame; `trace` sees every layer's output (for calibration).
+    /// Number of encoder convolutions (0 for feature policies).
+    pub fn conv_count(&self) -> usize {
+        self.encoder.as_ref().map_or(0, |e| e.convs.len())
+    }
+
+    /// Width of the control layers' input per frame: the encoder's output or `input_dim`.
+    pub fn feature_dim(&self) -> usize {
+        self.encoder.as_ref().map_or(self.input_dim, |e| e.output_len())
+    }
+
+    /// One frame; `trace` sees every layer's output (for calibration): the encoder's
+    /// convolutions first (indices `0..conv_count`), then the control layers.
     pub fn step_traced(
         &self,
         state: &mut FloatState,
         x: &[f32],
         mut trace: impl FnMut(usize, &[f32]),
     ) -> [f32; CONTROLS] {
+        let nc = self.conv_count();
+        let encoded;
+        let x = match &self.encoder {
+            Some(e) => {
+                encoded = e.forward_traced(x, &mut trace);
+                &encoded[..]
+            }
+            None => x,
+        };
         let mut cur: Vec<f32> = match self.arch {
             Arch::Fc5 => {
                 if state.ring.is_empty() {
@@ -138,7 +272,7 @@ impl FloatPolicy {
                     h.clone()
                 }
             };
-            trace(i, &cur);
+            trace(nc + i, &cur);
         }
         let mut out = [0.0; CONTROLS];
         out.copy_from_slice(&cur[..CONTROLS]);
@@ -152,9 +286,34 @@ impl FloatPolicy {
 
     /// Check the structure: sizes chain and the output is 6 controls.
     pub fn validate(&self) -> Result<(), String> {
-        let mut width = self.input_dim * if self.arch == Arch::Fc5 { 5 } else { 1 };
+        let mut width = self.feature_dim() * if self.arch == Arch::Fc5 { 5 } else { 1 };
         if self.layers.is_empty() {
             return Err("policy has no layers".into());
+        }
+        if let Some(e) = &self.encoder {
+            if self.arch == Arch::Fc5 {
+                return Err("an fc5 network cannot take images (end-to-end networks are fc or lstm)".into());
+            }
+            if self.input_dim != e.input_len() || e.convs.is_empty() {
+                return Err(format!(
+                    "the encoder takes {}x{} RGB ({} values) but the policy's input is {}",
+                    e.width,
+                    e.height,
+                    e.input_len(),
+                    self.input_dim
+                ));
+            }
+            for (i, (l, s)) in e.convs.iter().zip(e.shapes()).enumerate() {
+                if l.in_channels != s.in_channels
+                    || l.kernel % 2 == 0
+                    || l.w.len() != s.weight_len()
+                    || l.b.len() != l.out_channels
+                    || s.out_height() == 0
+                    || s.out_width() == 0
+                {
+                    return Err(format!("convolution {i}: shape mismatch"));
+                }
+            }
         }
         for (i, l) in self.layers.iter().enumerate() {
             let (inputs, outputs, ok) = match l {
@@ -184,8 +343,9 @@ impl FloatPolicy {
     /// sequence run from a fresh state), which set the activation ranges.
     pub fn quantize(&self, calibration: &[Vec<Vec<f32>>]) -> Result<Vec<u8>, String> {
         self.validate()?;
+        let nc = self.conv_count();
         let n = self.layers.len();
-        let mut ranges = vec![(0.0f32, 0.0f32); n];
+        let mut ranges = vec![(0.0f32, 0.0f32); nc + n];
         let mut input = (0.0f32, 0.0f32);
         let mut frames = 0;
         for seq in calibration {
@@ -212,23 +372,52 @@ impl FloatPolicy {
         if frames == 0 {
             return Err("no calibration frames".into());
         }
-        let in_q = QParams::from_range(input.0, input.1);
+        // An image input is the camera's bytes exactly: q = v − 128 for v/255.
+        let in_q = if self.encoder.is_some() {
+            QParams { scale: 1.0 / 255.0, zero_point: -128 }
+        } else {
+            QParams::from_range(input.0, input.1)
+        };
         let mut out = Vec::new();
         out.extend_from_slice(&MAGIC);
-        out.extend_from_slice(&VERSION.to_le_bytes());
+        out.extend_from_slice(&(if self.encoder.is_some() { VERSION_IMAGE } else { VERSION }).to_le_bytes());
         out.push(self.arch as u8);
-        out.push(0);
+        out.push(self.encoder.is_some() as u8);
         out.extend_from_slice(&(self.input_dim as u32).to_le_bytes());
         out.extend_from_slice(&(if self.arch == Arch::Fc5 { 5u32 } else { 1 }).to_le_bytes());
         out.extend_from_slice(&in_q.scale.to_le_bytes());
         out.extend_from_slice(&in_q.zero_point.to_le_bytes());
-        out.extend_from_slice(&(n as u32).to_le_bytes());
+        out.extend_from_slice(&((nc + n) as u32).to_le_bytes());
         let mut q = in_q;
-        for (i, l) in self.layers.iter().enumerate() {
-            let last = i + 1 == n;
+        if let Some(e) = &self.encoder {
+            for (i, (l, s)) in e.convs.iter().zip(e.shapes()).enumerate() {
+                header(&mut out, [3, 1, 0, 2], s.input_len(), s.output_len()); // ReLU, 2×2 max-pool
+                for v in [s.in_channels, s.height, s.width, s.kernel] {
+                    out.extend_from_slice(&(v as u32).to_le_bytes());
+                }
+                let per = s.in_channels * s.kernel * s.kernel;
+                let (wq, sw) = per_channel(&l.w, l.out_channels, per);
+                push_padded(&mut out, &wq);
+                for o in 0..l.out_channels {
+                    push_i32(&mut out, round_i32(l.b[o] as f64 / (q.scale as f64 * sw[o])));
+                }
+                let oq = QParams::from_range(ranges[i].0, ranges[i].1);
+                let ms: Vec<Multiplier> = (0..l.out_channels)
+                    .map(|o| mult(q.scale as f64 * sw[o] / oq.scale as f64, i))
+                    .collect::<Result<_, _>>()?;
+                ms.iter().for_each(|m| push_i32(&mut out, m.mult));
+                ms.iter().for_each(|m| push_i32(&mut out, m.shift));
+                out.extend_from_slice(&oq.scale.to_le_bytes());
+                push_i32(&mut out, oq.zero_point);
+                q = oq;
+            }
+        }
+        for (j, l) in self.layers.iter().enumerate() {
+            let i = nc + j;
+            let last = j + 1 == n;
             match l {
                 FloatLayer::Dense(d) => {
-                    header(&mut out, 1, d.relu, last, d.inputs, d.outputs);
+                    header(&mut out, [1, d.relu as u8, last as u8, 0], d.inputs, d.outputs);
                     let (wq, sw) = per_channel(&d.w, d.outputs, d.inputs);
                     push_padded(&mut out, &wq);
                     for o in 0..d.outputs {
@@ -252,7 +441,7 @@ impl FloatPolicy {
                     }
                 }
                 FloatLayer::Lstm(l) => {
-                    header(&mut out, 2, false, last, l.inputs, l.hidden);
+                    header(&mut out, [2, 0, last as u8, 0], l.inputs, l.hidden);
                     let g = 4 * l.hidden;
                     let (wxq, sx) = per_channel(&l.wx, g, l.inputs);
                     let (whq, sh) = per_channel(&l.wh, g, l.hidden);
@@ -285,8 +474,9 @@ fn mult(real: f64, layer: usize) -> Result<Multiplier, String> {
     Multiplier::from_real(real).ok_or_else(|| format!("layer {layer}: requantisation scale {real} out of range"))
 }
 
-fn header(out: &mut Vec<u8>, kind: u8, relu: bool, float_out: bool, inputs: usize, outputs: usize) {
-    out.extend_from_slice(&[kind, relu as u8, float_out as u8, 0]);
+/// A layer header: `flags` are kind, relu, float output, pool.
+fn header(out: &mut Vec<u8>, flags: [u8; 4], inputs: usize, outputs: usize) {
+    out.extend_from_slice(&flags);
     out.extend_from_slice(&(inputs as u32).to_le_bytes());
     out.extend_from_slice(&(outputs as u32).to_le_bytes());
     out.extend_from_slice(&0u32.to_le_bytes());

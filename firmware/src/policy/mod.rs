@@ -1,6 +1,9 @@
 //! int8 inference of the control networks: `fc`, `fc5` (with its five-frame ring) and
-//! `lstm` (state kept between frames, reset on demand), from a [`blob`]. All buffers are
-//! fixed-capacity fields of [`Policy`]: no allocation, no panics on any input.
+//! `lstm` (state kept between frames, reset on demand), on backbone features
+//! ([`Policy::step`]) or, for the end-to-end networks, on the camera image through the int8
+//! convolution encoder ([`Policy::step_image`]), from a [`blob`]. All buffers are
+//! fixed-capacity fields of [`Policy`] and [`ConvScratch`]: no allocation, no panics on any
+//! input.
 
 pub mod blob;
 #[cfg(feature = "std")]
@@ -8,7 +11,10 @@ pub mod float;
 
 use core::fmt;
 
-use blob::{Arch, BlobError, BlobView, DenseOutput, LayerView, MAX_HIDDEN, MAX_LAYERS, MAX_WIDTH, multiplier};
+use blob::{
+    Arch, BlobError, BlobView, DenseOutput, ENC_MAX_ACT, ENC_MAX_PLANE, LayerView, MAX_HIDDEN, MAX_LAYERS, MAX_WIDTH,
+    multiplier,
+};
 
 use crate::quant::{self, GATE_FRAC};
 
@@ -27,6 +33,18 @@ pub enum PolicyError {
     },
     /// The output is not finite (never expected from integer kernels; reported, not used).
     NonFinite,
+    /// An end-to-end policy was given features, or a feature policy an image.
+    WrongInputKind {
+        /// Whether the policy takes images.
+        takes_images: bool,
+    },
+    /// The image has the wrong size (or its byte count does not match its size).
+    ImageMismatch {
+        /// Expected width and height.
+        expected: (usize, usize),
+        /// Given width and height.
+        got: (usize, usize),
+    },
 }
 
 impl fmt::Display for PolicyError {
@@ -36,11 +54,47 @@ impl fmt::Display for PolicyError {
                 write!(f, "policy input has {got} features, expected {expected}")
             }
             PolicyError::NonFinite => write!(f, "policy output is not finite"),
+            PolicyError::WrongInputKind { takes_images: true } => {
+                write!(f, "this end-to-end policy takes camera images, not backbone features")
+            }
+            PolicyError::WrongInputKind { takes_images: false } => {
+                write!(f, "this policy takes backbone features, not camera images")
+            }
+            PolicyError::ImageMismatch { expected, got } => write!(
+                f,
+                "policy takes {}x{} RGB8 images, got {}x{} (or a buffer of another size)",
+                expected.0, expected.1, got.0, got.1
+            ),
         }
     }
 }
 
 const FC5_FRAMES: usize = 5;
+
+/// Working memory of the end-to-end policies' convolution encoder (about 160 KB), kept out
+/// of [`Policy`] so that feature policies do not pay for it. Create one per flight loop
+/// (on a host, boxed; on a microcontroller, a `static`).
+pub struct ConvScratch {
+    /// A layer's input with its zero point subtracted.
+    input: [i16; ENC_MAX_ACT],
+    /// One pre-pool accumulator plane.
+    acc: [i32; ENC_MAX_PLANE],
+    /// A layer's pooled int8 output.
+    output: [i8; ENC_MAX_ACT],
+}
+
+impl ConvScratch {
+    /// Zeroed scratch.
+    pub const fn new() -> Self {
+        ConvScratch { input: [0; ENC_MAX_ACT], acc: [0; ENC_MAX_PLANE], output: [0; ENC_MAX_ACT] }
+    }
+}
+
+impl Default for ConvScratch {
+    fn default() -> Self {
+        Self::new()
+    }
+}
 
 /// A loaded policy with its state.
 pub struct Policy<'a> {
@@ -57,10 +111,11 @@ pub struct Policy<'a> {
 }
 
 impl<'a> Policy<'a> {
-    /// Load a blob; `backbone_dim` is the feature size the backbone produces.
+    /// Load a blob; `backbone_dim` is the feature size the backbone produces (not checked
+    /// for an end-to-end policy, which takes the camera image instead).
     pub fn load(bytes: &'a [u8], backbone_dim: usize) -> Result<Self, BlobError> {
         let blob = BlobView::parse(bytes)?;
-        if blob.input_dim != backbone_dim {
+        if blob.image.is_none() && blob.input_dim != backbone_dim {
             return Err(BlobError::InputMismatch { expected: blob.input_dim, got: backbone_dim });
         }
         Ok(Policy {
@@ -91,8 +146,72 @@ impl<'a> Policy<'a> {
         self.ring_filled = 0;
     }
 
+    /// The camera image an end-to-end policy takes (width, height), `None` for features.
+    pub fn image_size(&self) -> Option<(usize, usize)> {
+        self.blob.image
+    }
+
+    /// One frame of an end-to-end policy: an RGB8 image (row-major, 3 bytes a pixel, the
+    /// size of [`Policy::image_size`]) through the int8 encoder and the control layers.
+    pub fn step_image(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        scratch: &mut ConvScratch,
+        out: &mut [f32; CONTROLS],
+    ) -> Result<(), PolicyError> {
+        let Some((iw, ih)) = self.blob.image else {
+            return Err(PolicyError::WrongInputKind { takes_images: false });
+        };
+        if (width, height) != (iw, ih) || rgb.len() != width * height * 3 {
+            return Err(PolicyError::ImageMismatch { expected: (iw, ih), got: (width, height) });
+        }
+        let plane = iw * ih;
+        // Channel-major, zero point (−128) subtracted: the centred value is the byte itself.
+        for (p, px) in rgb.chunks_exact(3).enumerate() {
+            for (c, &v) in px.iter().enumerate() {
+                scratch.input[c * plane + p] = v as i16;
+            }
+        }
+        let mut width = 0;
+        let mut zp = 0i16;
+        let blob = self.blob;
+        for layer in blob.layers() {
+            let LayerView::Conv(l) = layer else { break };
+            if width > 0 {
+                // The previous layer's output becomes this one's centred input.
+                for (dst, &q) in scratch.input[..width].iter_mut().zip(&scratch.output[..width]) {
+                    *dst = q as i16 - zp;
+                }
+            }
+            zp = l.q.zero_point as i16;
+            let s = l.shape;
+            quant::conv_relu_pool(
+                s,
+                &scratch.input,
+                l.weights,
+                |o| l.bias.i32(o),
+                |o| multiplier(l.mult, l.shift, o),
+                l.q.zero_point,
+                &mut scratch.acc,
+                &mut scratch.output,
+            )
+            .map_err(|_| PolicyError::InputMismatch { expected: s.input_len(), got: width })?;
+            width = s.output_len();
+        }
+        if width == 0 || width > MAX_WIDTH {
+            return Err(PolicyError::InputMismatch { expected: MAX_WIDTH, got: width });
+        }
+        self.act[0][..width].copy_from_slice(&scratch.output[..width]);
+        self.run_layers(width, out)
+    }
+
     /// One frame: backbone features in, the 6-d control out.
     pub fn step(&mut self, features: &[f32], out: &mut [f32; CONTROLS]) -> Result<(), PolicyError> {
+        if self.blob.image.is_some() {
+            return Err(PolicyError::WrongInputKind { takes_images: true });
+        }
         let d = self.blob.input_dim;
         if features.len() != d {
             return Err(PolicyError::InputMismatch { expected: d, got: features.len() });
@@ -122,12 +241,18 @@ impl<'a> Policy<'a> {
                 d
             }
         };
+        self.run_layers(width, out)
+    }
+
+    /// The dense and LSTM layers on `act[0][..width]`.
+    fn run_layers(&mut self, width: usize, out: &mut [f32; CONTROLS]) -> Result<(), PolicyError> {
         let mut cur = 0usize;
         let mut width = width;
         let mut lstm_index = 0usize;
         let layers = self.blob;
         for layer in layers.layers() {
             match layer {
+                LayerView::Conv(_) => {}
                 LayerView::Dense(l) => {
                     let (src, dst) = split(&mut self.act, cur);
                     let x = &src[..width];

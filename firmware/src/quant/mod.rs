@@ -209,3 +209,147 @@ pub fn lstm_cell(gates: &[i16], c: &mut [i16], h: &mut [i8]) {
         h[u] = hv.clamp(-128, 127) as i8;
     }
 }
+
+/// Geometry of one encoder convolution: stride 1, `same` zero padding (`kernel / 2` on each
+/// side), ReLU, then a 2 × 2 max-pool with stride 2 (odd sizes round down). Tensors are
+/// channel-major `[channels][height][width]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvShape {
+    /// Input channels.
+    pub in_channels: usize,
+    /// Output channels.
+    pub out_channels: usize,
+    /// Square kernel side (odd).
+    pub kernel: usize,
+    /// Input height.
+    pub height: usize,
+    /// Input width.
+    pub width: usize,
+}
+
+impl ConvShape {
+    /// Height after pooling.
+    pub fn out_height(&self) -> usize {
+        self.height / 2
+    }
+    /// Width after pooling.
+    pub fn out_width(&self) -> usize {
+        self.width / 2
+    }
+    /// Input values.
+    pub fn input_len(&self) -> usize {
+        self.in_channels * self.height * self.width
+    }
+    /// Output values after pooling.
+    pub fn output_len(&self) -> usize {
+        self.out_channels * self.out_height() * self.out_width()
+    }
+    /// Weight values `[out][in][k][k]`.
+    pub fn weight_len(&self) -> usize {
+        self.out_channels * self.in_channels * self.kernel * self.kernel
+    }
+}
+
+/// A buffer handed to [`conv_relu_pool`] is shorter than its shape needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BufferTooSmall;
+
+/// Accumulator terms per output value that cannot overflow i32: |x − zp| ≤ 255 and |w| ≤ 127.
+pub const MAX_CONV_TERMS: usize = 65_536;
+
+/// One int8 convolution with ReLU and 2 × 2 max-pool. `x` holds the input with its zero
+/// point already subtracted (`q − zp`, so zero padding is 0), `w` the int8 weights
+/// `[out][in][k][k]` as bytes, `bias(o)` the bias in accumulator units, `mult(o)` the
+/// requantisation to the output scale; `acc` is scratch for one pre-pool plane. Pooling
+/// takes the maximum accumulator: requantisation is monotonic, so this equals pooling after
+/// it, at a quarter of the cost. Writes `[out][h/2][w/2]` int8 at zero point `out_zp`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv_relu_pool(
+    s: ConvShape,
+    x: &[i16],
+    w: &[u8],
+    bias: impl Fn(usize) -> i32,
+    mult: impl Fn(usize) -> Multiplier,
+    out_zp: i32,
+    acc: &mut [i32],
+    y: &mut [i8],
+) -> Result<(), BufferTooSmall> {
+    let (h, wd, k) = (s.height, s.width, s.kernel);
+    let plane = h * wd;
+    if x.len() < s.input_len()
+        || w.len() < s.weight_len()
+        || acc.len() < plane
+        || y.len() < s.output_len()
+        || k % 2 == 0
+        || s.in_channels * k * k > MAX_CONV_TERMS
+    {
+        return Err(BufferTooSmall);
+    }
+    let p = k / 2;
+    let (oh, ow) = (s.out_height(), s.out_width());
+    for o in 0..s.out_channels {
+        let acc = &mut acc[..plane];
+        acc.fill(bias(o));
+        for c in 0..s.in_channels {
+            let src = &x[c * plane..(c + 1) * plane];
+            let wk = &w[(o * s.in_channels + c) * k * k..(o * s.in_channels + c + 1) * k * k];
+            conv_plane(src, wk, acc, h, wd, k, p);
+        }
+        let m = mult(o);
+        let out = &mut y[o * oh * ow..(o + 1) * oh * ow];
+        for py in 0..oh {
+            let (r0, r1) = (&acc[2 * py * wd..(2 * py + 1) * wd], &acc[(2 * py + 1) * wd..(2 * py + 2) * wd]);
+            for (px, v) in out[py * ow..(py + 1) * ow].iter_mut().enumerate() {
+                let a = r0[2 * px].max(r0[2 * px + 1]).max(r1[2 * px]).max(r1[2 * px + 1]);
+                *v = requantize_i8(a, m, out_zp, true);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Add one input plane convolved with one `k × k` kernel to `acc`.
+#[inline]
+fn conv_plane(src: &[i16], wk: &[u8], acc: &mut [i32], h: usize, wd: usize, k: usize, p: usize) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        #[allow(unsafe_code)]
+        return unsafe { conv_plane_avx2(src, wk, acc, h, wd, k, p) };
+    }
+    conv_plane_portable(src, wk, acc, h, wd, k, p)
+}
+
+/// [`conv_plane`] compiled for AVX2; same results.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn conv_plane_avx2(src: &[i16], wk: &[u8], acc: &mut [i32], h: usize, wd: usize, k: usize, p: usize) {
+    conv_plane_portable(src, wk, acc, h, wd, k, p)
+}
+
+#[inline(always)]
+fn conv_plane_portable(src: &[i16], wk: &[u8], acc: &mut [i32], h: usize, wd: usize, k: usize, p: usize) {
+    // Scatter form: for each kernel tap, a shifted row of the input times one weight is
+    // added to a row of accumulators; the inner loop is a contiguous multiply-add.
+    for ky in 0..k {
+        for kx in 0..k {
+            let wv = wk[ky * k + kx] as i8 as i32;
+            if wv == 0 {
+                continue;
+            }
+            let (y0, y1) = (p.saturating_sub(ky), (h + p).saturating_sub(ky).min(h));
+            let (x0, x1) = (p.saturating_sub(kx), (wd + p).saturating_sub(kx).min(wd));
+            if x0 >= x1 {
+                continue;
+            }
+            for yy in y0..y1 {
+                let sy = yy + ky - p;
+                let s = &src[sy * wd + x0 + kx - p..sy * wd + x1 + kx - p];
+                let d = &mut acc[yy * wd + x0..yy * wd + x1];
+                for (a, &v) in d.iter_mut().zip(s) {
+                    *a += wv * v as i32;
+                }
+            }
+        }
+    }
+}
