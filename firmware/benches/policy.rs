@@ -1,14 +1,16 @@
 //! Benchmark: int8 policy step latency against the float reference implementation of the
 //! same network, for lstm (2 × 100), fc (2 × 400) and fc5 (2 × 100) at D = 1280; the
-//! policy's RAM (size of `Policy`) and blob sizes. Run:
+//! policy's RAM (size of `Policy`) and blob sizes; and the end-to-end fc (the paper's conv
+//! encoder on a 128 × 72 RGB image, 2 × 400 head) through the int8 encoder, with the size
+//! of its `ConvScratch`. Run:
 //! `cargo bench -p crossroom-firmware --features std --bench policy`.
 
 use std::hint::black_box;
 use std::time::Instant;
 
 use crossroom_firmware::policy::blob::Arch;
-use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
-use crossroom_firmware::policy::{CONTROLS, Policy};
+use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 
 fn w(n: usize, s: f32, seed: usize) -> Vec<f32> {
     (0..n).map(|i| (((i + seed) * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect()
@@ -106,4 +108,58 @@ fn main() {
             blob.len()
         );
     }
+    end_to_end();
+}
+
+fn end_to_end() {
+    let (iw, ih) = (128, 72);
+    let conv = |i: usize, o: usize, k: usize, seed: usize| FloatConv {
+        in_channels: i,
+        out_channels: o,
+        kernel: k,
+        w: w(o * i * k * k, 1.0 / ((i * k * k) as f32).sqrt(), seed),
+        b: w(o, 0.05, seed + 1),
+    };
+    let encoder = FloatEncoder {
+        width: iw,
+        height: ih,
+        convs: vec![conv(3, 12, 5, 1), conv(12, 24, 5, 2), conv(24, 48, 5, 3), conv(48, 64, 3, 4)],
+    };
+    let f = encoder.output_len();
+    let net = FloatPolicy {
+        arch: Arch::Fc,
+        input_dim: encoder.input_len(),
+        encoder: Some(encoder),
+        layers: vec![dense(f, 400, true, 5), dense(400, 400, true, 6), dense(400, CONTROLS, false, 7)],
+    };
+    let images: Vec<Vec<u8>> =
+        (0..4).map(|t| (0..iw * ih * 3).map(|i| ((i * 7 + t * 31) % 251) as u8).collect()).collect();
+    let cal: Vec<Vec<f32>> = images.iter().map(|im| FloatEncoder::image_input(im, iw, ih)).collect();
+    let blob = net.quantize(std::slice::from_ref(&cal)).expect("quantize");
+    let mut p = Box::new(Policy::load(&blob, 0).expect("load"));
+    let mut scratch = Box::new(ConvScratch::new());
+    let mut out = [0.0; CONTROLS];
+    let mut k = 0;
+    let q = time(
+        || {
+            p.step_image(black_box(&images[k % 4]), iw, ih, &mut scratch, &mut out).expect("step");
+            k += 1;
+        },
+        100,
+    );
+    let mut st = net.new_state();
+    let fl = time(
+        || {
+            black_box(net.step(&mut st, black_box(&cal[0])));
+        },
+        10,
+    );
+    println!(
+        "  e2e fc 128x72 int8 {:8.2} ms/frame float reference {:8.2} ms/frame ({:.1}x)   blob {} bytes, size_of::<ConvScratch>() = {} bytes",
+        q / 1e3,
+        fl / 1e3,
+        fl / q,
+        blob.len(),
+        std::mem::size_of::<ConvScratch>()
+    );
 }

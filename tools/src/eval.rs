@@ -16,7 +16,8 @@ use std::time::Duration;
 
 use crossroom_firmware::backbone::{Backbone, FEATURES};
 use crossroom_firmware::pilot::{PilotConfig, shape_control};
-use crossroom_firmware::policy::{CONTROLS, Policy};
+use crossroom_firmware::policy::float::FloatEncoder;
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::room::{Room, Start, resolve_room};
 use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
@@ -79,7 +80,7 @@ impl StudentModel {
             StudentModel::Int8(bytes)
         } else {
             let p = OnnxPolicy::load(&bytes, 1, 1).map_err(|e| perr(e.to_string()))?;
-            if p.input_dim != FEATURES && p.input_dim != DEPTH_DIM {
+            if p.image.is_none() && p.input_dim != FEATURES && p.input_dim != DEPTH_DIM {
                 return Err(perr(format!(
                     "takes {} inputs per frame; flights provide backbone features ({FEATURES}) or the depth image ({DEPTH_DIM})",
                     p.input_dim
@@ -96,14 +97,18 @@ pub const DEPTH_DIM: usize = 32 * 24;
 
 /// A student ready to fly one flight at a time.
 enum Student<'a> {
-    Int8(Box<Policy<'a>>),
+    Int8(Box<Policy<'a>>, Option<Box<ConvScratch>>),
     Onnx { plan: OnnxPolicy, h: Vec<f32>, c: Vec<f32>, ring: Vec<Vec<f32>> },
 }
 
 impl<'a> Student<'a> {
     fn new(model: &'a StudentModel) -> Result<Self, String> {
         Ok(match model {
-            StudentModel::Int8(b) => Student::Int8(Box::new(Policy::load(b, FEATURES).map_err(|e| e.to_string())?)),
+            StudentModel::Int8(b) => {
+                let p = Box::new(Policy::load(b, FEATURES).map_err(|e| e.to_string())?);
+                let scratch = p.image_size().map(|_| Box::new(ConvScratch::new()));
+                Student::Int8(p, scratch)
+            }
             StudentModel::Onnx(b) => {
                 let plan = OnnxPolicy::load(b, 1, 1).map_err(|e| e.to_string())?;
                 let n = plan.layers * plan.hidden;
@@ -114,14 +119,37 @@ impl<'a> Student<'a> {
 
     fn input_dim(&self) -> usize {
         match self {
-            Student::Int8(p) => p.input_dim(),
+            Student::Int8(p, _) => p.input_dim(),
             Student::Onnx { plan, .. } => plan.input_dim,
+        }
+    }
+
+    /// The camera image (width, height) an end-to-end student takes.
+    fn image_size(&self) -> Option<(usize, usize)> {
+        match self {
+            Student::Int8(p, _) => p.image_size(),
+            Student::Onnx { plan, .. } => plan.image,
+        }
+    }
+
+    /// One frame of an end-to-end student: the camera image, resized to its input.
+    fn step_image(&mut self, img: &crossroom_sitl::camera::render::RgbImage) -> Result<[f32; CONTROLS], String> {
+        let Some((w, h)) = self.image_size() else { return Err("not an end-to-end policy".into()) };
+        let small = crossroom_firmware::backbone::resize_rgb(&img.data, img.width as usize, img.height as usize, w, h)
+            .map_err(|e| e.to_string())?;
+        match self {
+            Student::Int8(p, Some(s)) => {
+                let mut out = [0.0; CONTROLS];
+                p.step_image(&small, w, h, s, &mut out).map_err(|e| e.to_string())?;
+                Ok(out)
+            }
+            _ => self.step(&FloatEncoder::image_input(&small, w, h)),
         }
     }
 
     fn reset(&mut self) {
         match self {
-            Student::Int8(p) => p.reset(),
+            Student::Int8(p, _) => p.reset(),
             Student::Onnx { h, c, ring, .. } => {
                 h.iter_mut().for_each(|v| *v = 0.0);
                 c.iter_mut().for_each(|v| *v = 0.0);
@@ -133,7 +161,7 @@ impl<'a> Student<'a> {
     fn step(&mut self, features: &[f32]) -> Result<[f32; CONTROLS], String> {
         let mut out = [0.0; CONTROLS];
         match self {
-            Student::Int8(p) => p.step(features, &mut out).map_err(|e| e.to_string())?,
+            Student::Int8(p, _) => p.step(features, &mut out).map_err(|e| e.to_string())?,
             Student::Onnx { plan, h, c, ring } => {
                 let frames = plan.kind.frames();
                 // The five-frame ring starts full of the first frame, as the firmware's does.
@@ -258,7 +286,10 @@ fn fly_one(
             rows.push(TrajectoryRow::of(&obs, Control::default()));
             break;
         }
-        let out = if student.input_dim() == obs.depth.data.len() {
+        let out = if student.image_size().is_some() {
+            // An end-to-end network sees the centre camera's image itself.
+            student.step_image(&obs.rgb[0])
+        } else if student.input_dim() == obs.depth.data.len() {
             // A depth network sees the clean depth image (the paper's depth baselines).
             student.step(&obs.depth.data)
         } else {

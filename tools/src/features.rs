@@ -40,11 +40,19 @@ pub struct FeatureOptions {
     pub raw_rgb: Option<(usize, usize)>,
     /// Worker threads.
     pub workers: usize,
+    /// Only the resized RGB images (`raw_rgb`), without the backbone: `rgb-NNNN.safetensors`
+    /// beside the trajectories, for the end-to-end networks.
+    pub rgb_only: bool,
 }
 
 /// Feature file name of trajectory file `traj`.
 pub fn feature_file(traj: &str) -> String {
     traj.replace("traj-", "feat-")
+}
+
+/// RGB-only file name of trajectory file `traj` (`crossroom features --rgb-only`).
+pub fn rgb_file(traj: &str) -> String {
+    traj.replace("traj-", "rgb-")
 }
 
 fn err(path: &Path, m: impl ToString) -> DatasetError {
@@ -59,7 +67,11 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         message: e.to_string(),
     })?;
     let mut camera = opts.camera;
-    camera.recovery_yaw_deg = if opts.recovery { Some(spec.recovery_yaw_deg) } else { None };
+    camera.recovery_yaw_deg = if opts.recovery && !opts.rgb_only { Some(spec.recovery_yaw_deg) } else { None };
+    if opts.rgb_only && opts.raw_rgb.is_none() {
+        return Err(err(dir, "RGB-only extraction needs an image size (--rgb-only WxH)"));
+    }
+    let out_name = |traj: &str| if opts.rgb_only { rgb_file(traj) } else { feature_file(traj) };
     let next = Mutex::new(0usize);
     let done = Mutex::new(0usize);
     let errors: Mutex<Vec<DatasetError>> = Mutex::new(vec![]);
@@ -72,9 +84,13 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                     }
                 };
                 let (cw, ch) = (camera.width as usize, camera.height as usize);
-                let backbone = match Backbone::load(&opts.backbone, cw, ch) {
-                    Ok(b) => b,
-                    Err(e) => return fail(err(&opts.backbone, e)),
+                let backbone = if opts.rgb_only {
+                    None
+                } else {
+                    match Backbone::load(&opts.backbone, cw, ch) {
+                        Ok(b) => Some(b),
+                        Err(e) => return fail(err(&opts.backbone, e)),
+                    }
                 };
                 let mut renderer = match Renderer::new(camera) {
                     Ok(r) => r,
@@ -89,7 +105,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                         Err(_) => return,
                     };
                     let Some(entry) = m.trajectories.get(i) else { return };
-                    let out = dir.join(feature_file(&entry.file));
+                    let out = dir.join(out_name(&entry.file));
                     if out.exists() {
                         if let Ok(mut d) = done.lock() {
                             *d += entry.frames;
@@ -97,7 +113,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                         }
                         continue;
                     }
-                    match one(dir, &entry.file, &entry.room, spec.seed, &backbone, &mut renderer, opts) {
+                    match one(dir, &entry.file, &entry.room, spec.seed, backbone.as_ref(), &mut renderer, opts) {
                         Ok(bytes) => {
                             if let Err(e) = write_atomic(&out, &bytes) {
                                 return fail(e);
@@ -119,7 +135,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
     // An index of the feature files with their checksums.
     let mut index = serde_json::Map::new();
     for e in &m.trajectories {
-        let f = feature_file(&e.file);
+        let f = out_name(&e.file);
         let p = dir.join(&f);
         let bytes = std::fs::read(&p).map_err(|source| DatasetError::Io { path: p.display().to_string(), source })?;
         index.insert(f, serde_json::Value::String(sha256_hex(&bytes)));
@@ -132,7 +148,8 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         "features": FEATURES,
         "files": index,
     });
-    write_atomic(&dir.join("features.json"), doc.to_string().as_bytes())?;
+    let index_name = if opts.rgb_only { "rgb.json" } else { "features.json" };
+    write_atomic(&dir.join(index_name), doc.to_string().as_bytes())?;
     Ok(m.frames)
 }
 
@@ -141,7 +158,7 @@ fn one(
     file: &str,
     room_id: &str,
     seed: u64,
-    backbone: &Backbone,
+    backbone: Option<&Backbone>,
     renderer: &mut Renderer,
     opts: &FeatureOptions,
 ) -> Result<Vec<u8>, DatasetError> {
@@ -163,9 +180,11 @@ fn one(
         let rot = UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]);
         let eye = [p[0], p[1], p[2]];
         let images = renderer.render(eye, &rot).map_err(|e| err(&path, e))?;
-        for (k, img) in images.iter().enumerate() {
-            let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(|e| err(&path, e))?;
-            feats[k].extend_from_slice(&f.features);
+        if let Some(backbone) = backbone {
+            for (k, img) in images.iter().enumerate() {
+                let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(|e| err(&path, e))?;
+                feats[k].extend_from_slice(&f.features);
+            }
         }
         if let Some((w, h)) = opts.raw_rgb {
             let img = &images[0];
@@ -174,10 +193,19 @@ fn one(
                     .map_err(|e| err(&path, e))?,
             );
         }
-        depth.extend(depth_cam.capture(&physics, eye, &rot).data);
+        if backbone.is_some() {
+            depth.extend(depth_cam.capture(&physics, eye, &rot).data);
+        }
     }
     let bytes_of = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let names = ["center", "left", "right"];
+    if backbone.is_none() {
+        let (w, h) = opts.raw_rgb.unwrap_or((0, 0));
+        let view = TensorView::new(Dtype::U8, vec![n, h, w, 3], &raw).map_err(|e| err(&path, e))?;
+        let meta: HashMap<String, String> =
+            HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);
+        return safetensors::serialize([("rgb".to_string(), view)], Some(meta)).map_err(|e| err(&path, e));
+    }
     let bufs: Vec<(String, Vec<u8>, Vec<usize>)> = feats
         .iter()
         .enumerate()

@@ -3,8 +3,8 @@
 //! accumulators, Q31 requantisation, lookup-table gates), and its error against the float
 //! model (run by tract) on held-out frames.
 
-use crossroom_firmware::policy::float::FloatPolicy;
-use crossroom_firmware::policy::{CONTROLS, Policy};
+use crossroom_firmware::policy::float::{FloatEncoder, FloatPolicy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 use crossroom_train::SequenceSet;
 use crossroom_train::runtime::OnnxPolicy;
 
@@ -90,9 +90,16 @@ pub fn run_both(blob: &[u8], onnx: &[u8], set: &SequenceSet, i: usize) -> Result
     let (mut h, mut c) = (vec![0.0; n], vec![0.0; n]);
     let mut ring: Vec<Vec<f32>> = Vec::new();
     let (mut fo, mut qo) = (Vec::new(), Vec::new());
+    let mut scratch = q.image_size().map(|_| Box::new(ConvScratch::new()));
     for x in frames_of(set, i) {
         let mut qy = [0.0; CONTROLS];
-        q.step(&x, &mut qy).map_err(|e| e.to_string())?;
+        match (q.image_size(), scratch.as_mut()) {
+            // An end-to-end policy flies on the camera's bytes.
+            (Some((w, h)), Some(s)) => {
+                q.step_image(&FloatEncoder::image_bytes(&x, w, h), w, h, s, &mut qy).map_err(|e| e.to_string())?
+            }
+            _ => q.step(&x, &mut qy).map_err(|e| e.to_string())?,
+        }
         if ring.is_empty() {
             ring = vec![x.clone(); f.kind.frames()];
         } else {

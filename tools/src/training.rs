@@ -9,7 +9,8 @@ use crossroom_train::{Sequence, SequenceSet};
 use safetensors::{Dtype, SafeTensors};
 
 use crate::dataset::{DatasetError, Manifest, TrajectoryData};
-use crate::features::feature_file;
+use crate::features::{feature_file, rgb_file};
+use crossroom_firmware::policy::float::FloatEncoder;
 
 /// What the network sees.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -19,6 +20,9 @@ pub enum InputKind {
     Features,
     /// The expert's clean depth image, 32 × 24 (768), as in the paper's depth networks.
     Depth,
+    /// The centre camera's RGB image for the end-to-end networks (128 × 72 by default),
+    /// from `crossroom features --rgb-only` or `--raw-rgb`; channel-major, in [0, 1].
+    Rgb,
 }
 
 impl std::str::FromStr for InputKind {
@@ -27,7 +31,8 @@ impl std::str::FromStr for InputKind {
         match s {
             "features" => Ok(InputKind::Features),
             "depth" => Ok(InputKind::Depth),
-            _ => Err(format!("unknown input `{s}` (expected features or depth)")),
+            "rgb" => Ok(InputKind::Rgb),
+            _ => Err(format!("unknown input `{s}` (expected features, depth or rgb)")),
         }
     }
 }
@@ -37,6 +42,7 @@ impl std::fmt::Display for InputKind {
         f.write_str(match self {
             InputKind::Features => "features",
             InputKind::Depth => "depth",
+            InputKind::Rgb => "rgb",
         })
     }
 }
@@ -54,6 +60,61 @@ fn f32s(st: &SafeTensors<'_>, name: &str, path: &Path) -> Result<(Vec<usize>, Ve
     Ok((v.shape().to_vec(), data))
 }
 
+/// The RGB images of a trajectory for the end-to-end networks: from `rgb-NNNN.safetensors`
+/// (`crossroom features --rgb-only`) or the `rgb` tensor of the feature file (`--raw-rgb`).
+/// Returns (width, height, frames, bytes `[T, H, W, 3]`).
+pub fn load_rgb(dir: &Path, traj_file: &str) -> Result<(usize, usize, usize, Vec<u8>), DatasetError> {
+    let (rp, fp) = (dir.join(rgb_file(traj_file)), dir.join(feature_file(traj_file)));
+    let path = if rp.exists() { rp } else { fp };
+    let bytes = std::fs::read(&path)
+        .map_err(|_| corrupt(&path, "missing: run `crossroom features --rgb-only 128x72` on the data set first"))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
+    let v = st.tensor("rgb").map_err(|_| {
+        corrupt(&path, "has no `rgb` images: run `crossroom features --rgb-only 128x72` on the data set")
+    })?;
+    let shape = v.shape().to_vec();
+    if v.dtype() != Dtype::U8 || shape.len() != 4 || shape[3] != 3 || shape[0] == 0 {
+        return Err(corrupt(&path, format!("`rgb` is {:?} {shape:?}, expected u8 [T, H, W, 3]", v.dtype())));
+    }
+    Ok((shape[2], shape[1], shape[0], v.data().to_vec()))
+}
+
+/// The image size (width, height) of a data set's RGB images.
+pub fn rgb_size(dir: &Path) -> Result<(usize, usize), DatasetError> {
+    let m = Manifest::verify(dir)?;
+    let e = m.trajectories.first().ok_or_else(|| corrupt(dir, "the data set has no trajectories"))?;
+    let (w, h, _, _) = load_rgb(dir, &e.file)?;
+    Ok((w, h))
+}
+
+/// Load a data set's RGB images (as the end-to-end encoder's input) and labels, keeping
+/// every `stride`-th frame (frame-wise networks only: it thins the data, not the time).
+pub fn load_rgb_sequences(dir: &Path, stride: usize, source_offset: usize) -> Result<SequenceSet, DatasetError> {
+    let m = Manifest::verify(dir)?;
+    let stride = stride.max(1);
+    let mut set = SequenceSet { dim: 0, seqs: Vec::new() };
+    for (i, e) in m.trajectories.iter().enumerate() {
+        let traj = TrajectoryData::load(&dir.join(&e.file))?;
+        let (w, h, frames, rgb) = load_rgb(dir, &e.file)?;
+        let dim = 3 * w * h;
+        if frames > traj.len() {
+            return Err(corrupt(&dir.join(&e.file), format!("{frames} images for {} frames", traj.len())));
+        }
+        if set.dim != 0 && set.dim != dim {
+            return Err(corrupt(&dir.join(&e.file), format!("{w}x{h} images, earlier files {} values", set.dim)));
+        }
+        set.dim = dim;
+        let keep: Vec<usize> = (0..frames).step_by(stride).collect();
+        let mut x = Vec::with_capacity(keep.len() * dim);
+        for &t in &keep {
+            x.extend(FloatEncoder::image_input(&rgb[t * w * h * 3..(t + 1) * w * h * 3], w, h));
+        }
+        let y = keep.iter().flat_map(|&t| traj.control[t].iter().copied()).collect();
+        set.seqs.push(Sequence { x, y, source: source_offset + i });
+    }
+    Ok(set)
+}
+
 /// Load a data set's features and labels. `recovery` adds the left/right recovery views
 /// (which `crossroom features --recovery` must have rendered); `source_offset` numbers
 /// trajectories so that several data sets (DAgger) keep distinct sources.
@@ -63,6 +124,15 @@ pub fn load_sequences(
     recovery: bool,
     source_offset: usize,
 ) -> Result<SequenceSet, DatasetError> {
+    if input == InputKind::Rgb {
+        if recovery {
+            return Err(corrupt(
+                dir,
+                "recovery views have no RGB images: train end-to-end networks without --recovery",
+            ));
+        }
+        return load_rgb_sequences(dir, 1, source_offset);
+    }
     let m = Manifest::verify(dir)?;
     let mut set = SequenceSet { dim: 0, seqs: Vec::new() };
     for (i, e) in m.trajectories.iter().enumerate() {
@@ -75,7 +145,7 @@ pub fn load_sequences(
         let views: &[(&str, bool)] = match (input, recovery) {
             (InputKind::Features, false) => &[("center", false)],
             (InputKind::Features, true) => &[("center", false), ("left", true), ("right", true)],
-            (InputKind::Depth, _) => &[("depth", false)],
+            (InputKind::Depth | InputKind::Rgb, _) => &[("depth", false)],
         };
         if input == InputKind::Depth && recovery {
             return Err(corrupt(&fp, "recovery views have no depth image: train depth networks without --recovery"));

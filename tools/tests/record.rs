@@ -159,6 +159,7 @@ fn features_are_rendered_deterministically_and_resume() {
         limit_frames: Some(4),
         raw_rgb: Some((128, 72)),
         workers: 2,
+        rgb_only: false,
     };
     featurise(&a, &opts, &|_| {}).expect("features a");
     featurise(&b, &FeatureOptions { workers: 1, ..opts.clone() }, &|_| {}).expect("features b");
@@ -192,6 +193,26 @@ fn features_are_rendered_deterministically_and_resume() {
     assert_eq!(set.seqs.len(), 3 * m.trajectories.len());
     assert!(set.seqs.iter().all(|q| q.len() == 4));
     assert_ne!(set.seqs[1].y, set.seqs[0].y, "the left view's label turns back");
+    // RGB only (no backbone): the same images as the feature file's `rgb`, loaded as the
+    // end-to-end encoder's channel-major input, thinned by a frame stride on request.
+    use crossroom_tools::training::{load_rgb, load_rgb_sequences, rgb_size};
+    let only = FeatureOptions { rgb_only: true, recovery: false, ..opts.clone() };
+    featurise(&b, &only, &|_| {}).expect("rgb only");
+    let rgb_path = b.join(crossroom_tools::features::rgb_file(&m.trajectories[0].file));
+    let (w, h, t, bytes_only) = load_rgb(&b, &m.trajectories[0].file).expect("rgb file");
+    assert!(rgb_path.exists() && b.join("rgb.json").exists());
+    assert_eq!((w, h, t), (128, 72, 4));
+    assert_eq!(bytes_only, rgb.data(), "rgb-only renders the same images");
+    assert_eq!(rgb_size(&b).expect("size"), (128, 72));
+    let images = load_rgb_sequences(&b, 1, 0).expect("rgb sequences");
+    assert_eq!(images.dim, 3 * 128 * 72);
+    assert_eq!(images.seqs[0].len(), 4);
+    let px = 5 * 128 + 7;
+    assert_eq!(images.seqs[0].x[128 * 72 + px], bytes_only[px * 3 + 1] as f32 / 255.0, "channel-major, in [0, 1]");
+    assert_eq!(load_rgb_sequences(&b, 2, 0).expect("strided").seqs[0].len(), 2);
+    let e = crossroom_tools::training::load_sequences(&a, crossroom_tools::training::InputKind::Rgb, true, 0)
+        .expect_err("no recovery rgb");
+    assert!(e.to_string().contains("without --recovery"), "{e}");
     // A montage of frames with labels, for the eye.
     let png = a.join("montage.png");
     let n = crossroom_tools::features::montage(&a, 6, &png).expect("montage");
@@ -218,6 +239,7 @@ fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
         limit_frames: Some(FRAMES),
         raw_rgb: None,
         workers: 2,
+        rgb_only: false,
     };
     featurise(&d, &opts, &|_| {}).expect("features");
     let all = load_sequences(&d, InputKind::Features, false, 0).expect("sequences");

@@ -2,10 +2,13 @@
 //! Windows per second for the LSTM schemes, samples (frames) per second for fc and fc5, and
 //! the `ww-tbptt` replay cost (rebuilding the state cache once per epoch).
 //!
-//! `cargo bench -p crossroom-train --bench train`
+//! The end-to-end fc (the paper's conv encoder on 128 × 72 RGB, batch 32) in samples per
+//! second.
+//!
+//! `cargo bench -p crossroom-train --bench train` (`-- e2e` for the end-to-end network only)
 
 use burn::tensor::Device;
-use crossroom_train::net::{NetConfig, NetKind};
+use crossroom_train::net::{E2E_IMAGE, NetConfig, NetKind};
 use crossroom_train::{Checkpoints, Scheme, Sequence, SequenceSet, TrainConfig, train};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -56,6 +59,22 @@ fn main() {
         println!(
             "{what:16} {:9.1} {unit:15} epoch {:.2} s (replay for the state cache {:.2} s)",
             e.samples_per_s, e.seconds, e.replay_s
+        );
+    }
+    if filter.as_ref().is_none_or(|f| "e2e fc".contains(f.as_str())) {
+        let (w, h) = E2E_IMAGE;
+        let images = data(4, 64, 3 * w * h);
+        let mut cfg = TrainConfig::new(NetConfig::end_to_end(NetKind::Fc, w, h).expect("config"));
+        cfg.epochs = 2;
+        let r = train(&cfg, &images, &empty, None, &Checkpoints::default(), &dev).expect("train");
+        let e = r.history.last().expect("an epoch");
+        println!(
+            "{:16} {:9.1} {:15} epoch {:.2} s ({} frames of {w}x{h} RGB)",
+            "e2e fc",
+            e.samples_per_s,
+            "samples/s",
+            e.seconds,
+            images.frames()
         );
     }
 }

@@ -15,8 +15,10 @@ pub struct OnnxPolicy {
     plan: Plan,
     /// Which network.
     pub kind: NetKind,
-    /// Features per frame.
+    /// Inputs per frame (features, or 3·H·W for an end-to-end network).
     pub input_dim: usize,
+    /// An end-to-end network's image (width, height).
+    pub image: Option<(usize, usize)>,
     /// Window length the plan takes (1 for the frame-wise networks).
     pub steps: usize,
     /// Batch.
@@ -69,7 +71,8 @@ impl OnnxPolicy {
         }
         let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
         let steps = if kind == NetKind::Lstm { steps } else { 1 };
-        Ok(OnnxPolicy { plan, kind, input_dim: d, steps, batch, layers, hidden })
+        let image = policy.encoder.as_ref().map(|e| (e.width, e.height));
+        Ok(OnnxPolicy { plan, kind, input_dim: d, image, steps, batch, layers, hidden })
     }
 
     /// Run: `x` `[S, N, D]` (LSTM) or `[N, frames·D]`; `h0`/`c0` `[layers, N, H]` for the LSTM.

@@ -152,3 +152,56 @@ fn the_same_seed_trains_the_same_network() {
     let d = train(&c, &data, &val, None, &Checkpoints::default(), &dev).expect("train");
     assert_ne!(a.policy, d.policy, "another seed, other weights");
 }
+
+/// The end-to-end network's loss against predicting the mean, on images whose target is
+/// where a bright bar is.
+const E2E_OVER_MEAN: f64 = 0.5;
+
+#[test]
+fn the_end_to_end_network_learns_from_pixels() {
+    // 32 × 16 RGB; a vertical bar at a random column; the target is the column in [-1, 1],
+    // which no single pixel tells but the encoder can find.
+    let (w, h) = (32, 16);
+    let images = |n: usize, seed: u64| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let seqs = (0..n)
+            .map(|i| {
+                let len = 40;
+                let mut x = Vec::with_capacity(len * 3 * w * h);
+                let mut y = Vec::with_capacity(len * 6);
+                for _ in 0..len {
+                    let col = rng.random_range(0..w - 3);
+                    let mut img = vec![0.0f32; 3 * w * h];
+                    for c in 0..3 {
+                        for r in 0..h {
+                            for k in 0..w {
+                                let bar = (col..col + 3).contains(&k);
+                                img[c * w * h + r * w + k] = if bar { 0.9 } else { rng.random_range(0.0f32..0.3) };
+                            }
+                        }
+                    }
+                    x.extend(img);
+                    y.extend([2.0 * col as f32 / (w - 3) as f32 - 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+                }
+                Sequence { x, y, source: i }
+            })
+            .collect();
+        SequenceSet { dim: 3 * w * h, seqs }
+    };
+    let (train_set, val) = (images(24, 11), images(4, 12));
+    let mut c = TrainConfig::new(NetConfig::end_to_end(NetKind::Fc, w, h).expect("config"));
+    c.net.hidden = 64;
+    c.epochs = 8;
+    c.lr = 2e-3;
+    c.seed = 5;
+    let r = train(&c, &train_set, &val, None, &Checkpoints::default(), &Device::flex()).expect("train");
+    eprintln!("end-to-end fc: validation {:.4}, predict-the-mean {:.4}", r.best_val, r.baseline_val);
+    assert!(
+        r.best_val < E2E_OVER_MEAN * r.baseline_val,
+        "end-to-end fc: {:.4} is not below {E2E_OVER_MEAN} × the mean baseline {:.4}",
+        r.best_val,
+        r.baseline_val
+    );
+    // The exported network is the end-to-end one.
+    assert!(r.policy.encoder.is_some());
+}

@@ -7,13 +7,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use crossroom_firmware::backbone::Backbone;
+use crossroom_firmware::backbone::{Backbone, resize_rgb};
 use crossroom_firmware::host::{StdClock, UdpLink, open_link};
 use crossroom_firmware::link::Link;
 use crossroom_firmware::link::frame::{Endpoint, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, FIRMWARE_COMPONENT};
 use crossroom_firmware::pilot::{PilotConfig, PilotState};
-use crossroom_firmware::policy::{CONTROLS, Policy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 use crossroom_firmware::runner::Runner;
 
 /// Largest camera frame accepted (RGB bytes): up to 320 × 240.
@@ -63,22 +63,31 @@ fn run(a: Args) -> Result<()> {
         .filter(|&(w, h)| (8..=1024).contains(&w) && (8..=1024).contains(&h))
         .with_context(|| format!("--input `{}`: expected WxH within 8..1024, e.g. 160x120", a.input))?;
     let blob = std::fs::read(&a.policy).with_context(|| format!("reading policy {}", a.policy.display()))?;
-    let backbone = Backbone::load(&a.backbone, w, h)?;
     let mut policy = Box::new(
         Policy::load(&blob, crossroom_firmware::backbone::FEATURES)
             .map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?,
     );
+    // An end-to-end policy takes the camera image itself: no backbone.
+    let image = policy.image_size();
+    let backbone = match image {
+        Some(_) => None,
+        None => Some(Backbone::load(&a.backbone, w, h)?),
+    };
+    let mut scratch = image.map(|_| Box::new(ConvScratch::new()));
     let mut link = open_link(&a.link, Duration::from_millis(2))?;
     let mut gcs = match &a.gcs {
         Some(addr) => Some(UdpLink::connect(addr, Duration::from_millis(1))?),
         None => None,
     };
+    let input = match image {
+        Some((iw, ih)) => format!("end to end on {iw}x{ih} RGB (no backbone)"),
+        None => format!("backbone {} at {w}x{h}", a.backbone.display()),
+    };
     eprintln!(
-        "crossroom-fw: {:?} policy {} ({} bytes), backbone {} at {w}x{h}, link {}",
+        "crossroom-fw: {:?} policy {} ({} bytes), {input}, link {}",
         policy.arch(),
         a.policy.display(),
         blob.len(),
-        a.backbone.display(),
         a.link
     );
     let clock = StdClock::default();
@@ -101,10 +110,17 @@ fn run(a: Args) -> Result<()> {
             .poll(link.as_mut(), &clock, |frame| {
                 let t = Instant::now();
                 stepped = true;
-                let r = backbone
-                    .run(frame.rgb, frame.width as usize, frame.height as usize)
-                    .map_err(|e| e.to_string())
-                    .and_then(|f| policy.step(&f.features, &mut out).map_err(|e| e.to_string()));
+                let (fw, fh) = (frame.width as usize, frame.height as usize);
+                let r = match (&backbone, image, scratch.as_mut()) {
+                    (Some(b), _, _) => b
+                        .run(frame.rgb, fw, fh)
+                        .map_err(|e| e.to_string())
+                        .and_then(|f| policy.step(&f.features, &mut out).map_err(|e| e.to_string())),
+                    (None, Some((iw, ih)), Some(s)) => resize_rgb(frame.rgb, fw, fh, iw, ih)
+                        .map_err(|e| e.to_string())
+                        .and_then(|img| policy.step_image(&img, iw, ih, s, &mut out).map_err(|e| e.to_string())),
+                    _ => Err("no input path for this policy".to_string()),
+                };
                 busy += t.elapsed();
                 match r {
                     Ok(()) => out,

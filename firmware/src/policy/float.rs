@@ -74,6 +74,18 @@ impl FloatEncoder {
         x
     }
 
+    /// The inverse of [`FloatEncoder::image_input`]: `[3][h][w]` values in [0, 1] back to
+    /// RGB8 bytes (rounded).
+    pub fn image_bytes(x: &[f32], width: usize, height: usize) -> Vec<u8> {
+        let plane = width * height;
+        let mut rgb = vec![0u8; 3 * plane];
+        for (i, v) in rgb.iter_mut().enumerate() {
+            let (p, c) = (i / 3, i % 3);
+            *v = (x.get(c * plane + p).copied().unwrap_or(0.0) * 255.0).round().clamp(0.0, 255.0) as u8;
+        }
+        rgb
+    }
+
     /// Run on `x` (`[3][h][w]`); `trace` sees each convolution's pooled output.
     pub fn forward_traced(&self, x: &[f32], mut trace: impl FnMut(usize, &[f32])) -> Vec<f32> {
         let mut cur = x.to_vec();

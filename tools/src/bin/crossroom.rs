@@ -59,6 +59,10 @@ enum Command {
         /// end-to-end network.
         #[arg(long)]
         raw_rgb: Option<String>,
+        /// Only render the centre image resized to WxH RGB8, without the backbone
+        /// (`rgb-NNNN.safetensors`, for `crossroom train --input rgb`), e.g. 128x72.
+        #[arg(long, conflicts_with_all = ["raw_rgb", "recovery"])]
+        rgb_only: Option<String>,
         /// Worker threads (default: all cores).
         #[arg(long)]
         jobs: Option<usize>,
@@ -140,12 +144,13 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Features { dir, backbone, recovery, limit_frames, raw_rgb, jobs } => {
-            let raw_rgb = match raw_rgb {
+        Command::Features { dir, backbone, recovery, limit_frames, raw_rgb, rgb_only, jobs } => {
+            let only = rgb_only.is_some();
+            let raw_rgb = match raw_rgb.or(rgb_only) {
                 None => None,
                 Some(s) => match s.split_once('x').map(|(w, h)| (w.parse::<usize>(), h.parse::<usize>())) {
                     Some((Ok(w), Ok(h))) if (1..=1024).contains(&w) && (1..=1024).contains(&h) => Some((w, h)),
-                    _ => bail!("--raw-rgb `{s}`: expected WxH, e.g. 128x72"),
+                    _ => bail!("--raw-rgb/--rgb-only `{s}`: expected WxH, e.g. 128x72"),
                 },
             };
             let m = Manifest::verify(&dir)?;
@@ -162,6 +167,7 @@ fn run(cli: Cli) -> Result<()> {
                 limit_frames,
                 raw_rgb,
                 workers: jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+                rgb_only: only,
             };
             let t0 = std::time::Instant::now();
             crossroom_tools::features::featurise(&dir, &opts, &|d| bar.set_position(d as u64))
@@ -170,10 +176,11 @@ fn run(cli: Cli) -> Result<()> {
             let cams = if recovery { 3 } else { 1 };
             let secs = t0.elapsed().as_secs_f64();
             println!(
-                "{} frames × {cams} camera(s) featurised in {secs:.1} s ({:.1} images/s) → {}",
+                "{} frames × {cams} camera(s) {} in {secs:.1} s ({:.1} images/s) → {}",
                 total,
+                if only { "rendered" } else { "featurised" },
                 (total * cams) as f64 / secs.max(1e-9),
-                dir.join("features.json").display()
+                dir.join(if only { "rgb.json" } else { "features.json" }).display()
             );
             Ok(())
         }

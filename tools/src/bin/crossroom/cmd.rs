@@ -39,9 +39,14 @@ pub struct TrainArgs {
     /// Window size of the truncated schemes (5, 10, 20, 40 in the paper).
     #[arg(long, default_value_t = 20)]
     window: usize,
-    /// Input: backbone features or the clean depth image.
+    /// Input: backbone features, the clean depth image, or the RGB image (`rgb`: the
+    /// end-to-end network, the paper's conv encoder before the fc or lstm head).
     #[arg(long, default_value = "features")]
     input: InputKind,
+    /// Keep every K-th frame (end-to-end fc only: thins the data set, which is costly to
+    /// train on at 128x72).
+    #[arg(long, default_value_t = 1)]
+    frame_stride: usize,
     /// Add the recovery cameras' views and labels.
     #[arg(long)]
     recovery: bool,
@@ -83,10 +88,15 @@ pub struct TrainArgs {
     out: PathBuf,
 }
 
-fn load_all(dirs: &[PathBuf], input: InputKind, recovery: bool) -> Result<SequenceSet> {
+fn load_all(dirs: &[PathBuf], input: InputKind, recovery: bool, stride: usize) -> Result<SequenceSet> {
     let mut all = SequenceSet::default();
     for d in dirs {
-        let s = load_sequences(d, input, recovery, 0).with_context(|| format!("loading {}", d.display()))?;
+        let s = if input == InputKind::Rgb && !recovery {
+            crossroom_tools::training::load_rgb_sequences(d, stride, 0)
+        } else {
+            load_sequences(d, input, recovery, 0)
+        }
+        .with_context(|| format!("loading {}", d.display()))?;
         if all.dim != 0 && s.dim != all.dim {
             bail!("{} has {} features per frame, the other data sets {}", d.display(), s.dim, all.dim);
         }
@@ -126,10 +136,18 @@ pub fn train(a: TrainArgs) -> Result<()> {
     if !(0.0..1.0).contains(&a.val_fraction) {
         bail!("--val-fraction must be in [0, 1), got {}", a.val_fraction);
     }
+    if a.frame_stride == 0 || (a.frame_stride > 1 && (a.input != InputKind::Rgb || a.net == NetKind::Lstm)) {
+        bail!("--frame-stride {} is for the end-to-end fc (--input rgb --net fc) only, and at least 1", a.frame_stride);
+    }
     let t0 = Instant::now();
-    let all = load_all(&a.data, a.input, a.recovery)?;
+    let all = load_all(&a.data, a.input, a.recovery, a.frame_stride)?;
     let (train_set, val) = all.split(a.val_fraction, a.seed);
-    let mut net = NetConfig::paper(a.net, all.dim);
+    let mut net = if a.input == InputKind::Rgb {
+        let (w, h) = crossroom_tools::training::rgb_size(&a.data[0])?;
+        NetConfig::end_to_end(a.net, w, h)?
+    } else {
+        NetConfig::paper(a.net, all.dim)
+    };
     if let Some(h) = a.hidden {
         net.hidden = h;
     }
@@ -192,6 +210,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let card = serde_json::json!({
         "architecture": cfg.net,
         "input": a.input,
+        "frame_stride": a.frame_stride,
         "recovery_cameras": a.recovery,
         "training": {
             "config": cfg,
@@ -305,10 +324,28 @@ pub struct QuantizeArgs {
     out: Option<PathBuf>,
 }
 
+/// Frames per trajectory an end-to-end policy is calibrated and compared on.
+const IMAGE_QUANT_FRAMES: usize = 60;
+
 /// `crossroom quantize`.
 pub fn quantize(a: QuantizeArgs) -> Result<()> {
     let onnx_bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
-    let all = load_sequences(&a.data, InputKind::Features, false, 0)?;
+    let float = onnx::import(&onnx_bytes).with_context(|| a.model.display().to_string())?;
+    let mut all = if float.encoder.is_some() {
+        crossroom_tools::training::load_rgb_sequences(&a.data, 1, 0)?
+    } else if float.input_dim == crossroom_tools::eval::DEPTH_DIM {
+        load_sequences(&a.data, InputKind::Depth, false, 0)?
+    } else {
+        load_sequences(&a.data, InputKind::Features, false, 0)?
+    };
+    if float.encoder.is_some() {
+        // The float encoder is slow on a CPU: calibrate and compare on the first frames.
+        let keep = IMAGE_QUANT_FRAMES * all.dim;
+        all.seqs.iter_mut().for_each(|q| {
+            q.x.truncate(keep);
+            q.y.truncate(IMAGE_QUANT_FRAMES * 6);
+        });
+    }
     // Spread both sets over the data set: every other trajectory, up to the counts asked.
     let (mut cal, mut hold) = (SequenceSet { dim: all.dim, seqs: vec![] }, SequenceSet { dim: all.dim, seqs: vec![] });
     for (i, s) in all.seqs.iter().enumerate() {
@@ -677,6 +714,7 @@ fn featurise(dir: &Path, backbone: &Path, recovery: bool) -> Result<()> {
         limit_frames: None,
         raw_rgb: None,
         workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        rgb_only: false,
     };
     crossroom_tools::features::featurise(dir, &opts, &|_| {})
         .with_context(|| format!("featurising {}", dir.display()))?;
