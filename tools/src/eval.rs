@@ -93,7 +93,7 @@ impl StudentModel {
 }
 
 /// Inputs of a depth network: the expert's clean 32 × 24 depth image.
-pub const DEPTH_DIM: usize = 32 * 24;
+pub const DEPTH_DIM: usize = crate::training::DEPTH_INPUTS;
 
 /// A student ready to fly one flight at a time.
 enum Student<'a> {

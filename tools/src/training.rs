@@ -179,3 +179,21 @@ pub fn load_sequences(
     }
     Ok(set)
 }
+
+/// The frames a trained `policy` takes, from a data set: RGB images for an end-to-end
+/// network, the depth image for a depth network (768 inputs), backbone features otherwise.
+pub fn load_for_policy(
+    dir: &Path,
+    policy: &crossroom_firmware::policy::float::FloatPolicy,
+) -> Result<SequenceSet, DatasetError> {
+    if policy.encoder.is_some() {
+        load_rgb_sequences(dir, 1, 0)
+    } else if policy.input_dim == DEPTH_INPUTS {
+        load_sequences(dir, InputKind::Depth, false, 0)
+    } else {
+        load_sequences(dir, InputKind::Features, false, 0)
+    }
+}
+
+/// Inputs of a depth network: the expert's clean 32 × 24 depth image.
+pub const DEPTH_INPUTS: usize = 32 * 24;

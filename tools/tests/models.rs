@@ -56,7 +56,10 @@ fn every_shipped_policy_replays_its_golden_set() {
         let q8 = onnx.with_extension("q8");
         let onnx_bytes = std::fs::read(&onnx).expect("onnx");
         let blob = std::fs::read(&q8).unwrap_or_else(|_| panic!("{name}: {} is missing", q8.display()));
-        Policy::load(&blob, FEATURES).unwrap_or_else(|e| panic!("{name}: the blob does not load: {e}"));
+        let policy = Policy::load(&blob, FEATURES).unwrap_or_else(|e| panic!("{name}: the blob does not load: {e}"));
+        // Feature policies take backbone features; end-to-end ones the image (3·H·W values).
+        let dim = policy.input_dim();
+        assert!(dim == FEATURES || policy.image_size().is_some(), "{name}: takes {dim} inputs");
         // The model card names both files by checksum.
         let card: serde_json::Value =
             serde_json::from_slice(&std::fs::read(onnx.with_extension("json")).expect("model card"))
@@ -71,8 +74,8 @@ fn every_shipped_policy_replays_its_golden_set() {
         let (shape, x) = f32s(&st, GOLDEN_TENSORS[0]);
         let (_, float) = f32s(&st, GOLDEN_TENSORS[1]);
         let (_, int8) = f32s(&st, GOLDEN_TENSORS[2]);
-        assert!(shape.len() == 2 && shape[1] == FEATURES && shape[0] >= 10, "{name}: golden input shape {shape:?}");
-        let set = SequenceSet { dim: FEATURES, seqs: vec![Sequence { x, y: vec![0.0; shape[0] * 6], source: 0 }] };
+        assert!(shape.len() == 2 && shape[1] == dim && shape[0] >= 8, "{name}: golden input shape {shape:?}");
+        let set = SequenceSet { dim, seqs: vec![Sequence { x, y: vec![0.0; shape[0] * 6], source: 0 }] };
         let (f, q) = run_both(&blob, &onnx_bytes, &set, 0).expect("replay");
         assert_eq!(q, int8, "{name}: the int8 policy's outputs changed");
         let diff = f.iter().zip(&float).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);

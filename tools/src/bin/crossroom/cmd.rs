@@ -331,13 +331,7 @@ const IMAGE_QUANT_FRAMES: usize = 60;
 pub fn quantize(a: QuantizeArgs) -> Result<()> {
     let onnx_bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let float = onnx::import(&onnx_bytes).with_context(|| a.model.display().to_string())?;
-    let mut all = if float.encoder.is_some() {
-        crossroom_tools::training::load_rgb_sequences(&a.data, 1, 0)?
-    } else if float.input_dim == crossroom_tools::eval::DEPTH_DIM {
-        load_sequences(&a.data, InputKind::Depth, false, 0)?
-    } else {
-        load_sequences(&a.data, InputKind::Features, false, 0)?
-    };
+    let mut all = crossroom_tools::training::load_for_policy(&a.data, &float)?;
     if float.encoder.is_some() {
         // The float encoder is slow on a CPU: calibrate and compare on the first frames.
         let keep = IMAGE_QUANT_FRAMES * all.dim;
@@ -596,7 +590,8 @@ pub fn golden(a: GoldenArgs) -> Result<()> {
     let q8 = a.model.with_extension("q8");
     let blob =
         std::fs::read(&q8).with_context(|| format!("reading {} (run crossroom quantize first)", q8.display()))?;
-    let all = load_sequences(&a.data, InputKind::Features, false, 0)?;
+    let float = onnx::import(&onnx_bytes).with_context(|| a.model.display().to_string())?;
+    let all = crossroom_tools::training::load_for_policy(&a.data, &float)?;
     let s = all.seqs.get(a.trajectory).with_context(|| format!("the data set has no trajectory {}", a.trajectory))?;
     let n = a.frames.min(s.len());
     let set = SequenceSet {
@@ -704,6 +699,27 @@ fn train_args(a: &DaggerArgs, data: Vec<PathBuf>, init: Option<PathBuf>, out: Pa
         init,
         ..TrainArgs::defaults(data, out)
     }
+}
+
+/// Frame stride of the end-to-end fc in `reproduce`.
+const E2E_FRAME_STRIDE: usize = 8;
+/// Most epochs of the end-to-end fc in `reproduce`.
+const E2E_EPOCHS: usize = 8;
+
+/// The 128 × 72 RGB images the end-to-end networks train on.
+fn render_rgb(dir: &Path) -> Result<()> {
+    let opts = crossroom_tools::features::FeatureOptions {
+        backbone: PathBuf::new(),
+        camera: crossroom_sitl::camera::CameraConfig::default(),
+        recovery: false,
+        limit_frames: None,
+        raw_rgb: Some(crossroom_train::net::E2E_IMAGE),
+        workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        rgb_only: true,
+    };
+    crossroom_tools::features::featurise(dir, &opts, &|_| {})
+        .with_context(|| format!("rendering {}", dir.display()))?;
+    Ok(())
 }
 
 fn featurise(dir: &Path, backbone: &Path, recovery: bool) -> Result<()> {
@@ -839,6 +855,9 @@ struct Variant {
     input: InputKind,
     recovery: bool,
     paper: &'static str,
+    /// Frame stride (end-to-end fc) and most epochs, where they differ from the defaults.
+    stride: usize,
+    epochs: Option<usize>,
 }
 
 fn variant(
@@ -850,7 +869,7 @@ fn variant(
     recovery: bool,
     paper: &'static str,
 ) -> Variant {
-    Variant { name: name.into(), net, scheme, window, input, recovery, paper }
+    Variant { name: name.into(), net, scheme, window, input, recovery, paper, stride: 1, epochs: None }
 }
 
 fn train_variant(
@@ -870,7 +889,8 @@ fn train_variant(
             window: v.window,
             input: v.input,
             recovery: v.recovery,
-            epochs,
+            frame_stride: v.stride,
+            epochs: v.epochs.map_or(epochs, |e| e.min(epochs)),
             val_fraction,
             seed,
             ..TrainArgs::defaults(vec![data.to_path_buf()], run.clone())
@@ -881,7 +901,7 @@ fn train_variant(
 }
 
 /// `crossroom reproduce`: the paper's experiments from recording to markdown tables and
-/// figures (the end-to-end network is not built and is left out of Table 1).
+/// figures.
 pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     use InputKind::{Depth, Features};
     use NetKind::{Fc, Fc5, Lstm};
@@ -902,7 +922,18 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                 variant("lstm-ww10", Lstm, WwTbptt, 10, Features, false, "WW-TBPTT w=10"),
                 variant("lstm-ww20", Lstm, WwTbptt, 20, Features, false, "WW-TBPTT w=20: 18/18"),
                 variant("lstm-ww40", Lstm, WwTbptt, 40, Features, false, "WW-TBPTT w=40"),
+                // The end-to-end fc on 128 × 72 RGB: every 8th frame and 8 epochs, which is
+                // what a 2-core CPU trains in about 20 minutes (the paper: 6.5 h on a GPU).
+                Variant {
+                    stride: E2E_FRAME_STRIDE,
+                    epochs: Some(E2E_EPOCHS),
+                    ..variant("e2e-fc", Fc, WwTbptt, 20, InputKind::Rgb, false, "end FC 4/18 (augmented 12/18)")
+                },
             ];
+            if !data.join("rgb.json").exists() {
+                eprintln!("rendering 128x72 RGB for the end-to-end network into {}", data.display());
+                render_rgb(&data)?;
+            }
             let mut md = String::from(
                 "# Table 1 — RC1, 18 rooms from x = 0, z = 1.5 (float ONNX in process)\n\n| network | validation loss | success | imitation loss | max y | paper |\n|---|---|---|---|---|---|\n",
             );
@@ -916,7 +947,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                 all.push((v.name.clone(), flights));
             }
             md += &format!(
-                "\nThe end-to-end network is not built. Wall time {:.0} s on {}.\n",
+                "\nThe end-to-end fc trains on every {E2E_FRAME_STRIDE}th frame for at most {E2E_EPOCHS} epochs, without the paper's augmentation. Wall time {:.0} s on {}.\n",
                 t0.elapsed().as_secs_f64(),
                 machine()
             );
