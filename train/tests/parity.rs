@@ -200,40 +200,24 @@ fn onnxruntime_gives_the_same_outputs() {
     let mut inputs: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     let mut expected: Vec<(String, Vec<f32>)> = Vec::new();
     let mut paths = Vec::new();
-    for (i, kind) in [NetKind::Fc, NetKind::Fc5, NetKind::Lstm].into_iter().enumerate() {
-        let (cfg, n, bytes) = net(kind, d, 10 + i as u64);
-        let p = dir.join(format!("{kind}.onnx"));
-        std::fs::write(&p, &bytes).expect("write");
-        paths.push(p);
-        if kind == NetKind::Lstm {
-            let (s, b, h) = (5, 2, cfg.hidden);
-            let x = rand_vec(&mut rng, s * b * d);
-            let h0 = rand_vec(&mut rng, 2 * b * h);
-            let c0 = rand_vec(&mut rng, 2 * b * h);
-            let (y, st) = n.forward_seq(t3(x.clone(), [s, b, d]), state(&h0, &c0, 2, b, h));
-            let (hn, cn) = flat(&st);
-            expected.extend([(format!("{i}/y"), values(&y)), (format!("{i}/hn"), hn), (format!("{i}/cn"), cn)]);
-            inputs.push((format!("{i}/x"), vec![s, b, d], x));
-            inputs.push((format!("{i}/h0"), vec![2, b, h], h0));
-            inputs.push((format!("{i}/c0"), vec![2, b, h], c0));
-        } else {
-            let b = 3;
-            let x = rand_vec(&mut rng, b * d * kind.frames());
-            expected.push((format!("{i}/y"), values(&n.forward_frames(t2(x.clone(), [b, d * kind.frames()])))));
-            inputs.push((format!("{i}/x"), vec![b, d * kind.frames()], x));
-        }
-    }
-    // The end-to-end networks (images in [0, 1]).
-    for (j, kind) in [NetKind::Fc, NetKind::Lstm].into_iter().enumerate() {
-        let i = 3 + j;
-        let (cfg, n, bytes) = e2e_net(kind, 30 + i as u64);
+    // Feature networks, then the end-to-end ones (images in [0, 1]).
+    let cases = [
+        (NetKind::Fc, false),
+        (NetKind::Fc5, false),
+        (NetKind::Lstm, false),
+        (NetKind::Fc, true),
+        (NetKind::Lstm, true),
+    ];
+    for (i, (kind, e2e)) in cases.into_iter().enumerate() {
+        let (cfg, n, bytes) = if e2e { e2e_net(kind, 10 + i as u64) } else { net(kind, d, 10 + i as u64) };
         let d = cfg.input_dim;
-        let p = dir.join(format!("e2e-{kind}.onnx"));
+        let input = |rng: &mut ChaCha8Rng, len: usize| if e2e { rand_image(rng, len) } else { rand_vec(rng, len) };
+        let p = dir.join(format!("{}{kind}.onnx", if e2e { "e2e-" } else { "" }));
         std::fs::write(&p, &bytes).expect("write");
         paths.push(p);
         if kind == NetKind::Lstm {
-            let (s, b, h) = (3, 2, cfg.hidden);
-            let x = rand_image(&mut rng, s * b * d);
+            let (s, b, h) = (if e2e { 3 } else { 5 }, 2, cfg.hidden);
+            let x = input(&mut rng, s * b * d);
             let h0 = rand_vec(&mut rng, 2 * b * h);
             let c0 = rand_vec(&mut rng, 2 * b * h);
             let (y, st) = n.forward_seq(t3(x.clone(), [s, b, d]), state(&h0, &c0, 2, b, h));
@@ -244,9 +228,9 @@ fn onnxruntime_gives_the_same_outputs() {
             inputs.push((format!("{i}/c0"), vec![2, b, h], c0));
         } else {
             let b = 2;
-            let x = rand_image(&mut rng, b * d);
-            expected.push((format!("{i}/y"), values(&n.forward_frames(t2(x.clone(), [b, d])))));
-            inputs.push((format!("{i}/x"), vec![b, d], x));
+            let x = input(&mut rng, b * d * kind.frames());
+            expected.push((format!("{i}/y"), values(&n.forward_frames(t2(x.clone(), [b, d * kind.frames()])))));
+            inputs.push((format!("{i}/x"), vec![b, d * kind.frames()], x));
         }
     }
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = inputs

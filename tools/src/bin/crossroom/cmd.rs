@@ -914,14 +914,14 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             ensure_data("rc1", &data, false, a.seed, &a.backbone)?;
             let variants = vec![
                 variant("fc-features", Fc, WwTbptt, 20, Features, false, "inception FC 18/18"),
-                variant("fc-depth", Fc, WwTbptt, 20, Depth, false, "depth FC"),
-                variant("lstm-depth-ww20", Lstm, WwTbptt, 20, Depth, false, "depth LSTM"),
-                variant("lstm-fbptt", Lstm, FBptt, 20, Features, false, "LSTM F-BPTT"),
-                variant("lstm-stbptt20", Lstm, STbptt, 20, Features, false, "LSTM S-TBPTT"),
-                variant("lstm-ww5", Lstm, WwTbptt, 5, Features, false, "WW-TBPTT w=5"),
-                variant("lstm-ww10", Lstm, WwTbptt, 10, Features, false, "WW-TBPTT w=10"),
-                variant("lstm-ww20", Lstm, WwTbptt, 20, Features, false, "WW-TBPTT w=20: 18/18"),
-                variant("lstm-ww40", Lstm, WwTbptt, 40, Features, false, "WW-TBPTT w=40"),
+                variant("fc-depth", Fc, WwTbptt, 20, Depth, false, "depth FC 2/18"),
+                variant("lstm-depth-ww20", Lstm, WwTbptt, 20, Depth, false, "depth LSTM 3/18"),
+                variant("lstm-fbptt", Lstm, FBptt, 20, Features, false, "LSTM F-BPTT 0/18"),
+                variant("lstm-stbptt20", Lstm, STbptt, 20, Features, false, "LSTM S-TBPTT 18/18"),
+                variant("lstm-ww5", Lstm, WwTbptt, 5, Features, false, "w=5 18/18"),
+                variant("lstm-ww10", Lstm, WwTbptt, 10, Features, false, "w=10 17/18"),
+                variant("lstm-ww20", Lstm, WwTbptt, 20, Features, false, "WW-TBPTT w=20 18/18"),
+                variant("lstm-ww40", Lstm, WwTbptt, 40, Features, false, "w=40 18/18"),
                 // The end-to-end fc on 128 × 72 RGB: every 8th frame and 8 epochs, which is
                 // what a 2-core CPU trains in about 20 minutes (the paper: 6.5 h on a GPU).
                 Variant {
