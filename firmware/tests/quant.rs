@@ -39,10 +39,12 @@ proptest! {
         let (sx, sw) = (0.02f64, 0.01f64);
         let out_q = QParams::from_range(0.0, 60.0 * sx as f32 * sw as f32 * (in_c * k * k) as f32);
         let m = Multiplier::from_real(sx * sw / out_q.scale as f64).expect("range");
-        let centred: Vec<i16> = xq.iter().map(|&v| v as i16 - zp as i16).collect();
-        let mut acc = vec![0i32; h * w];
+        let stride = quant::conv_patch_stride(in_c * k * k);
+        let mut patches = vec![0i8; w * stride];
+        let mut wrow = vec![0u8; stride];
+        let mut acc = vec![0i32; 2 * out_c * w];
         let mut y = vec![0i8; s.output_len()];
-        quant::conv_relu_pool(s, &centred, &wq, |o| bias[o], |_| m, out_q.zero_point, &mut acc, &mut y).expect("fits");
+        quant::conv_relu_pool(s, &xq, zp, &wq, |o| bias[o], |_| m, out_q.zero_point, &mut patches, &mut wrow, &mut acc, &mut y).expect("fits");
         let (oh, ow, p) = (h / 2, w / 2, (k / 2) as i64);
         for o in 0..out_c {
             for py in 0..oh {
@@ -71,7 +73,8 @@ proptest! {
             }
         }
         // Buffers too small are refused, not indexed out of bounds.
-        prop_assert!(quant::conv_relu_pool(s, &centred[..s.input_len() - 1], &wq, |o| bias[o], |_| m, 0, &mut acc, &mut y).is_err());
+        prop_assert!(quant::conv_relu_pool(s, &xq[..s.input_len() - 1], zp, &wq, |o| bias[o], |_| m, 0, &mut patches, &mut wrow, &mut acc, &mut y).is_err());
+        prop_assert!(quant::conv_relu_pool(s, &xq, zp, &wq, |o| bias[o], |_| m, 0, &mut patches[1..], &mut wrow, &mut acc, &mut y).is_err());
     }
 
     #[test]

@@ -94,3 +94,95 @@ fn crossroom_fw_flies_the_sitl_over_udp() {
     // The policy's bias asks for forward flight: the vehicle moved down the room.
     assert!(served.trajectory.max_y() > -15.9, "max y {}", served.trajectory.max_y());
 }
+
+#[test]
+fn crossroom_fw_flies_an_end_to_end_policy_without_a_backbone() {
+    use crossroom_firmware::policy::float::{FloatConv, FloatEncoder};
+    let cam = CameraConfig::default();
+    let (iw, ih) = (128, 72);
+    // The paper's encoder with fixed pseudo-random weights and an fc head whose bias asks
+    // for forward flight; calibrated on frames the camera sees.
+    let convs = [(3, 12, 5), (12, 24, 5), (24, 48, 5), (48, 64, 3)]
+        .iter()
+        .enumerate()
+        .map(|(k, &(i, o, ks))| FloatConv {
+            in_channels: i,
+            out_channels: o,
+            kernel: ks,
+            w: weights(o * i * ks * ks, 1.0 / ((i * ks * ks) as f32).sqrt(), 10 + k),
+            b: vec![0.05; o],
+        })
+        .collect();
+    let encoder = FloatEncoder { width: iw, height: ih, convs };
+    let f = encoder.output_len();
+    let mut head_bias = vec![0.0; 6];
+    head_bias[0] = 0.6;
+    let net = FloatPolicy {
+        arch: Arch::Fc,
+        input_dim: encoder.input_len(),
+        encoder: Some(encoder),
+        layers: vec![
+            FloatLayer::Dense(FloatDense {
+                inputs: f,
+                outputs: 16,
+                w: weights(16 * f, 0.02, 3),
+                b: vec![0.0; 16],
+                relu: true,
+            }),
+            FloatLayer::Dense(FloatDense {
+                inputs: 16,
+                outputs: 6,
+                w: weights(6 * 16, 0.05, 4),
+                b: head_bias,
+                relu: false,
+            }),
+        ],
+    };
+    let mut sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
+    let mut obs = sim.reset(RoomSet::Rc1.room(2).expect("room"), Start::TEST, 0).expect("reset");
+    let mut frames = Vec::new();
+    for _ in 0..6 {
+        let img = &obs.rgb[0];
+        let small =
+            crossroom_firmware::backbone::resize_rgb(&img.data, img.width as usize, img.height as usize, iw, ih)
+                .expect("resize");
+        frames.push(FloatEncoder::image_input(&small, iw, ih));
+        obs = sim.step(Control { vx: 0.5, ..Control::default() }).expect("step");
+    }
+    let blob = net.quantize(&[frames]).expect("quantize");
+    let dir = std::env::temp_dir().join(format!("crossroom-fullstack-e2e-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let policy = dir.join("policy_e2e.q8");
+    std::fs::write(&policy, &blob).expect("write blob");
+
+    let port = crossroom_tests::free_udp_port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
+    let config = ServeConfig {
+        api: ([127, 0, 0, 1], port).into(),
+        gcs: None,
+        clock: ClockMode::Lockstep { timeout: Duration::from_secs(5) },
+        max_wall: Some(Duration::from_secs(120)),
+        stop: Some(stop.clone()),
+        ..ServeConfig::default()
+    };
+    let mut server = Server::bind(sim, config).expect("bind");
+    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(2).expect("room"), Start::TEST, 0));
+    // No backbone file: an end-to-end policy must not need one.
+    let out = Command::new(crossroom_tests::fw_binary())
+        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-frames", "25", "--max-wall-s", "100"])
+        .arg("--policy")
+        .arg(&policy)
+        .args(["--backbone", "/nonexistent/backbone.onnx"])
+        .output()
+        .expect("run crossroom-fw");
+    stop.store(true, Ordering::Relaxed);
+    let served = handle.join().expect("server").expect("served");
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stderr.contains("end to end on 128x72 RGB"), "{stderr}");
+    assert!(stdout.contains("answered 25") && stdout.contains("failures 0"), "{stdout}");
+    assert!(served.stats.answers >= 24 && served.stats.lockstep_timeouts == 0, "{:?}", served.stats);
+    assert!(served.trajectory.max_y() > -15.9, "max y {}", served.trajectory.max_y());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,5 +1,6 @@
 //! The shipped policies, one control step each: the firmware's int8 kernels against tract
-//! running the float ONNX export of the same network (S = 1, N = 1, state fed back).
+//! running the float ONNX export of the same network (S = 1, N = 1, state fed back); and the
+//! end-to-end fc on a 128 × 72 image (int8 encoder and head against tract's Conv/MaxPool).
 //!
 //! `cargo bench -p crossroom-tools --bench policy_vs_tract`
 
@@ -7,7 +8,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use crossroom_firmware::backbone::FEATURES;
-use crossroom_firmware::policy::Policy;
+use crossroom_firmware::policy::float::FloatEncoder;
+use crossroom_firmware::policy::{ConvScratch, Policy};
 use crossroom_train::runtime::OnnxPolicy;
 
 fn main() {
@@ -51,4 +53,36 @@ fn main() {
             blob.len()
         );
     }
+    let (blob, onnx) = (models.join("policy_e2e_fc.q8"), models.join("policy_e2e_fc.onnx"));
+    let (Ok(blob), Ok(onnx)) = (std::fs::read(blob), std::fs::read(onnx)) else { return };
+    let mut q = Policy::load(&blob, FEATURES).expect("int8 policy");
+    let (w, h) = q.image_size().expect("an end-to-end policy");
+    let f = OnnxPolicy::load(&onnx, 1, 1).expect("tract plan");
+    let img: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let x = FloatEncoder::image_input(&img, w, h);
+    let mut scratch = Box::new(ConvScratch::new());
+    let steps = 100;
+    let (mut int8, mut tract) = (Vec::new(), Vec::new());
+    for _ in 0..5 {
+        let t = Instant::now();
+        let mut out = [0.0; 6];
+        for _ in 0..steps {
+            q.step_image(std::hint::black_box(&img), w, h, &mut scratch, &mut out).expect("step");
+        }
+        int8.push(t.elapsed().as_secs_f64() * 1e3 / steps as f64);
+        let t = Instant::now();
+        for _ in 0..steps {
+            std::hint::black_box(f.run(std::hint::black_box(&x), &[], &[]).expect("run"));
+        }
+        tract.push(t.elapsed().as_secs_f64() * 1e3 / steps as f64);
+    }
+    int8.sort_by(f64::total_cmp);
+    tract.sort_by(f64::total_cmp);
+    println!(
+        "policy_e2e_fc ({w}x{h}) int8 {:6.2} ms   tract f32 {:6.2} ms   speed-up {:.2}×   blob {} bytes",
+        int8[2],
+        tract[2],
+        tract[2] / int8[2],
+        blob.len()
+    );
 }

@@ -88,8 +88,15 @@ pub fn rgb_size(dir: &Path) -> Result<(usize, usize), DatasetError> {
 }
 
 /// Load a data set's RGB images (as the end-to-end encoder's input) and labels, keeping
-/// every `stride`-th frame (frame-wise networks only: it thins the data, not the time).
-pub fn load_rgb_sequences(dir: &Path, stride: usize, source_offset: usize) -> Result<SequenceSet, DatasetError> {
+/// every `stride`-th frame (frame-wise networks only: it thins the data, not the time) of
+/// the first `max_frames` of each trajectory (all if `None`). As f32 an image takes 108 KB:
+/// all of RC1 would take 10 GB.
+pub fn load_rgb_sequences(
+    dir: &Path,
+    stride: usize,
+    max_frames: Option<usize>,
+    source_offset: usize,
+) -> Result<SequenceSet, DatasetError> {
     let m = Manifest::verify(dir)?;
     let stride = stride.max(1);
     let mut set = SequenceSet { dim: 0, seqs: Vec::new() };
@@ -104,7 +111,7 @@ pub fn load_rgb_sequences(dir: &Path, stride: usize, source_offset: usize) -> Re
             return Err(corrupt(&dir.join(&e.file), format!("{w}x{h} images, earlier files {} values", set.dim)));
         }
         set.dim = dim;
-        let keep: Vec<usize> = (0..frames).step_by(stride).collect();
+        let keep: Vec<usize> = (0..max_frames.map_or(frames, |m| m.min(frames))).step_by(stride).collect();
         let mut x = Vec::with_capacity(keep.len() * dim);
         for &t in &keep {
             x.extend(FloatEncoder::image_input(&rgb[t * w * h * 3..(t + 1) * w * h * 3], w, h));
@@ -131,7 +138,7 @@ pub fn load_sequences(
                 "recovery views have no RGB images: train end-to-end networks without --recovery",
             ));
         }
-        return load_rgb_sequences(dir, 1, source_offset);
+        return load_rgb_sequences(dir, 1, None, source_offset);
     }
     let m = Manifest::verify(dir)?;
     let mut set = SequenceSet { dim: 0, seqs: Vec::new() };
@@ -181,13 +188,15 @@ pub fn load_sequences(
 }
 
 /// The frames a trained `policy` takes, from a data set: RGB images for an end-to-end
-/// network, the depth image for a depth network (768 inputs), backbone features otherwise.
+/// network (the first `image_frames` of each trajectory), the depth image for a depth
+/// network (768 inputs), backbone features otherwise.
 pub fn load_for_policy(
     dir: &Path,
     policy: &crossroom_firmware::policy::float::FloatPolicy,
+    image_frames: Option<usize>,
 ) -> Result<SequenceSet, DatasetError> {
     if policy.encoder.is_some() {
-        load_rgb_sequences(dir, 1, 0)
+        load_rgb_sequences(dir, 1, image_frames, 0)
     } else if policy.input_dim == DEPTH_INPUTS {
         load_sequences(dir, InputKind::Depth, false, 0)
     } else {

@@ -204,12 +204,13 @@ fn features_are_rendered_deterministically_and_resume() {
     assert_eq!((w, h, t), (128, 72, 4));
     assert_eq!(bytes_only, rgb.data(), "rgb-only renders the same images");
     assert_eq!(rgb_size(&b).expect("size"), (128, 72));
-    let images = load_rgb_sequences(&b, 1, 0).expect("rgb sequences");
+    let images = load_rgb_sequences(&b, 1, None, 0).expect("rgb sequences");
     assert_eq!(images.dim, 3 * 128 * 72);
     assert_eq!(images.seqs[0].len(), 4);
     let px = 5 * 128 + 7;
     assert_eq!(images.seqs[0].x[128 * 72 + px], bytes_only[px * 3 + 1] as f32 / 255.0, "channel-major, in [0, 1]");
-    assert_eq!(load_rgb_sequences(&b, 2, 0).expect("strided").seqs[0].len(), 2);
+    assert_eq!(load_rgb_sequences(&b, 2, None, 0).expect("strided").seqs[0].len(), 2);
+    assert_eq!(load_rgb_sequences(&b, 1, Some(3), 0).expect("first frames").seqs[0].len(), 3);
     let e = crossroom_tools::training::load_sequences(&a, crossroom_tools::training::InputKind::Rgb, true, 0)
         .expect_err("no recovery rgb");
     assert!(e.to_string().contains("without --recovery"), "{e}");

@@ -31,7 +31,7 @@
 
 use core::fmt;
 
-use crate::quant::{ConvShape, MAX_CONV_TERMS, Multiplier, QParams};
+use crate::quant::{ConvShape, MAX_CONV_TERMS, Multiplier, QParams, conv_patch_stride};
 
 /// Magic bytes.
 pub const MAGIC: [u8; 4] = *b"CRQ8";
@@ -49,8 +49,10 @@ pub const MAX_LAYERS: usize = 8;
 pub const CONV_HEADER_LEN: usize = 16;
 /// Largest activation (values) an encoder layer may read or write: [`ConvScratch`](super::ConvScratch) size.
 pub const ENC_MAX_ACT: usize = 32_768;
-/// Largest pre-pool plane (height × width) of an encoder layer.
-pub const ENC_MAX_PLANE: usize = 16_384;
+/// Largest input patch row (width × in_channels·k·k) of an encoder layer.
+pub const ENC_MAX_PATCH: usize = 32_768;
+/// Largest accumulator block (2 rows × out_channels × width) of an encoder layer.
+pub const ENC_MAX_ACC: usize = 8_192;
 
 /// Network architecture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -380,9 +382,11 @@ impl<'a> BlobView<'a> {
                     {
                         return Err(BlobError::BadLayer(i));
                     }
-                    if plane > ENC_MAX_PLANE
-                        || outputs > ENC_MAX_ACT
-                        || in_c.saturating_mul(kernel).saturating_mul(kernel) > MAX_CONV_TERMS
+                    let terms = in_c.saturating_mul(kernel).saturating_mul(kernel);
+                    if outputs > ENC_MAX_ACT
+                        || terms > MAX_CONV_TERMS
+                        || width.saturating_mul(conv_patch_stride(terms)) > ENC_MAX_PATCH
+                        || (outputs / pooled).saturating_mul(2 * width) > ENC_MAX_ACC
                     {
                         return Err(BlobError::TooLarge(i));
                     }

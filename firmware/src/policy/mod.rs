@@ -12,11 +12,11 @@ pub mod float;
 use core::fmt;
 
 use blob::{
-    Arch, BlobError, BlobView, DenseOutput, ENC_MAX_ACT, ENC_MAX_PLANE, LayerView, MAX_HIDDEN, MAX_LAYERS, MAX_WIDTH,
-    multiplier,
+    Arch, BlobError, BlobView, DenseOutput, ENC_MAX_ACC, ENC_MAX_ACT, ENC_MAX_PATCH, LayerView, MAX_HIDDEN, MAX_LAYERS,
+    MAX_WIDTH, multiplier,
 };
 
-use crate::quant::{self, GATE_FRAC};
+use crate::quant::{self, GATE_FRAC, MAX_CONV_TERMS};
 
 /// Number of controls the policy outputs (the paper's 6-d control).
 pub const CONTROLS: usize = 6;
@@ -75,10 +75,14 @@ const FC5_FRAMES: usize = 5;
 /// of [`Policy`] so that feature policies do not pay for it. Create one per flight loop
 /// (on a host, boxed; on a microcontroller, a `static`).
 pub struct ConvScratch {
-    /// A layer's input with its zero point subtracted.
-    input: [i16; ENC_MAX_ACT],
-    /// One pre-pool accumulator plane.
-    acc: [i32; ENC_MAX_PLANE],
+    /// A layer's int8 input.
+    input: [i8; ENC_MAX_ACT],
+    /// One output row's input patches.
+    patches: [i8; ENC_MAX_PATCH],
+    /// One padded weight row.
+    wrow: [u8; MAX_CONV_TERMS],
+    /// Two pre-pool rows of accumulators per output channel.
+    acc: [i32; ENC_MAX_ACC],
     /// A layer's pooled int8 output.
     output: [i8; ENC_MAX_ACT],
 }
@@ -86,7 +90,13 @@ pub struct ConvScratch {
 impl ConvScratch {
     /// Zeroed scratch.
     pub const fn new() -> Self {
-        ConvScratch { input: [0; ENC_MAX_ACT], acc: [0; ENC_MAX_PLANE], output: [0; ENC_MAX_ACT] }
+        ConvScratch {
+            input: [0; ENC_MAX_ACT],
+            patches: [0; ENC_MAX_PATCH],
+            wrow: [0; MAX_CONV_TERMS],
+            acc: [0; ENC_MAX_ACC],
+            output: [0; ENC_MAX_ACT],
+        }
     }
 }
 
@@ -168,36 +178,36 @@ impl<'a> Policy<'a> {
             return Err(PolicyError::ImageMismatch { expected: (iw, ih), got: (width, height) });
         }
         let plane = iw * ih;
-        // Channel-major, zero point (−128) subtracted: the centred value is the byte itself.
+        // Channel-major int8 at zero point −128: q = v − 128.
         for (p, px) in rgb.chunks_exact(3).enumerate() {
             for (c, &v) in px.iter().enumerate() {
-                scratch.input[c * plane + p] = v as i16;
+                scratch.input[c * plane + p] = (v as i16 - 128) as i8;
             }
         }
         let mut width = 0;
-        let mut zp = 0i16;
-        let blob = self.blob;
-        for layer in blob.layers() {
+        let mut zp = self.blob.input_q.zero_point;
+        for layer in self.blob.layers() {
             let LayerView::Conv(l) = layer else { break };
             if width > 0 {
-                // The previous layer's output becomes this one's centred input.
-                for (dst, &q) in scratch.input[..width].iter_mut().zip(&scratch.output[..width]) {
-                    *dst = q as i16 - zp;
-                }
+                // The previous layer's output is this one's input.
+                scratch.input[..width].copy_from_slice(&scratch.output[..width]);
             }
-            zp = l.q.zero_point as i16;
             let s = l.shape;
             quant::conv_relu_pool(
                 s,
                 &scratch.input,
+                zp,
                 l.weights,
                 |o| l.bias.i32(o),
                 |o| multiplier(l.mult, l.shift, o),
                 l.q.zero_point,
+                &mut scratch.patches,
+                &mut scratch.wrow,
                 &mut scratch.acc,
                 &mut scratch.output,
             )
             .map_err(|_| PolicyError::InputMismatch { expected: s.input_len(), got: width })?;
+            zp = l.q.zero_point;
             width = s.output_len();
         }
         if width == 0 || width > MAX_WIDTH {

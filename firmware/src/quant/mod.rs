@@ -254,102 +254,105 @@ impl ConvShape {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BufferTooSmall;
 
-/// Accumulator terms per output value that cannot overflow i32: |x − zp| ≤ 255 and |w| ≤ 127.
-pub const MAX_CONV_TERMS: usize = 65_536;
+/// Most terms (`in_channels · k · k`) per convolution output: |q·w| ≤ 2^14 and the
+/// folded zero point at most as much again, so the accumulator stays inside i32.
+pub const MAX_CONV_TERMS: usize = 32_768;
 
-/// One int8 convolution with ReLU and 2 × 2 max-pool. `x` holds the input with its zero
-/// point already subtracted (`q − zp`, so zero padding is 0), `w` the int8 weights
-/// `[out][in][k][k]` as bytes, `bias(o)` the bias in accumulator units, `mult(o)` the
-/// requantisation to the output scale; `acc` is scratch for one pre-pool plane. Pooling
-/// takes the maximum accumulator: requantisation is monotonic, so this equals pooling after
-/// it, at a quarter of the cost. Writes `[out][h/2][w/2]` int8 at zero point `out_zp`.
+/// Length of one padded patch (and weight row) of `terms` values in [`conv_relu_pool`]:
+/// rounded up to the dot product's 32 lanes.
+pub const fn conv_patch_stride(terms: usize) -> usize {
+    terms.div_ceil(32) * 32
+}
+
+/// One int8 convolution with ReLU and 2 × 2 max-pool. `x` is the int8 input at zero point
+/// `in_zp`, `w` the int8 weights `[out][in][k][k]` as bytes, `bias(o)` the bias in
+/// accumulator units, `mult(o)` the requantisation to the output scale. Scratch: `patches`
+/// holds one output row's input patches (`width · conv_patch_stride(in·k·k)` values;
+/// padding is the zero point, so folding `−in_zp·Σw` into the bias is exact), `wrow` one
+/// weight row padded the same way, `acc` two rows of accumulators for every
+/// output channel (`2 · out · width`). Each output is one [`dot_i8`] of a patch with a weight row, as a dense layer's.
+/// Pooling takes the maximum accumulator: requantisation is monotonic, so this equals
+/// pooling after it. Writes `[out][h/2][w/2]` int8 at zero point `out_zp`.
 #[allow(clippy::too_many_arguments)]
 pub fn conv_relu_pool(
     s: ConvShape,
-    x: &[i16],
+    x: &[i8],
+    in_zp: i32,
     w: &[u8],
     bias: impl Fn(usize) -> i32,
     mult: impl Fn(usize) -> Multiplier,
     out_zp: i32,
+    patches: &mut [i8],
+    wrow: &mut [u8],
     acc: &mut [i32],
     y: &mut [i8],
 ) -> Result<(), BufferTooSmall> {
-    let (h, wd, k) = (s.height, s.width, s.kernel);
-    let plane = h * wd;
+    let (h, wd, k, c_in) = (s.height, s.width, s.kernel, s.in_channels);
+    let terms = c_in * k * k;
+    // Rows padded with zeros to whole SIMD chunks: the dot product then has no scalar tail.
+    let stride = conv_patch_stride(terms);
     if x.len() < s.input_len()
         || w.len() < s.weight_len()
-        || acc.len() < plane
+        || patches.len() < wd * stride
+        || wrow.len() < stride
+        || acc.len() < 2 * s.out_channels * wd
         || y.len() < s.output_len()
         || k % 2 == 0
-        || s.in_channels * k * k > MAX_CONV_TERMS
+        || terms > MAX_CONV_TERMS
+        || !(-128..=127).contains(&in_zp)
     {
         return Err(BufferTooSmall);
     }
     let p = k / 2;
     let (oh, ow) = (s.out_height(), s.out_width());
-    for o in 0..s.out_channels {
-        let acc = &mut acc[..plane];
-        acc.fill(bias(o));
-        for c in 0..s.in_channels {
-            let src = &x[c * plane..(c + 1) * plane];
-            let wk = &w[(o * s.in_channels + c) * k * k..(o * s.in_channels + c + 1) * k * k];
-            conv_plane(src, wk, acc, h, wd, k, p);
+    let plane = h * wd;
+    let pad = in_zp as i8;
+    for py in 0..oh {
+        for r in 0..2 {
+            let yy = 2 * py + r;
+            // The patches of output row `yy`, laid out [x][c][ky][kx] like a weight row.
+            for xx in 0..wd {
+                let patch = &mut patches[xx * stride..(xx + 1) * stride];
+                patch[terms..].fill(0);
+                for c in 0..c_in {
+                    for ky in 0..k {
+                        let dst = &mut patch[(c * k + ky) * k..(c * k + ky + 1) * k];
+                        let sy = (yy + ky).wrapping_sub(p);
+                        if sy >= h {
+                            dst.fill(pad);
+                            continue;
+                        }
+                        let row = &x[c * plane + sy * wd..c * plane + (sy + 1) * wd];
+                        for (kx, d) in dst.iter_mut().enumerate() {
+                            let sx = (xx + kx).wrapping_sub(p);
+                            *d = if sx < wd { row[sx] } else { pad };
+                        }
+                    }
+                }
+            }
+            for o in 0..s.out_channels {
+                wrow[..terms].copy_from_slice(&w[o * terms..(o + 1) * terms]);
+                wrow[terms..stride].fill(0);
+                let wr = &wrow[..stride];
+                let fold = in_zp.wrapping_mul(wr.iter().map(|&v| v as i8 as i32).sum::<i32>());
+                let b = bias(o).wrapping_sub(fold);
+                let a = &mut acc[(r * s.out_channels + o) * wd..(r * s.out_channels + o + 1) * wd];
+                // Only the pooled columns are needed; odd widths drop the last one.
+                for (xx, v) in a.iter_mut().enumerate().take(2 * ow) {
+                    *v = dot_i8(&patches[xx * stride..(xx + 1) * stride], wr).wrapping_add(b);
+                }
+            }
         }
-        let m = mult(o);
-        let out = &mut y[o * oh * ow..(o + 1) * oh * ow];
-        for py in 0..oh {
-            let (r0, r1) = (&acc[2 * py * wd..(2 * py + 1) * wd], &acc[(2 * py + 1) * wd..(2 * py + 2) * wd]);
-            for (px, v) in out[py * ow..(py + 1) * ow].iter_mut().enumerate() {
-                let a = r0[2 * px].max(r0[2 * px + 1]).max(r1[2 * px]).max(r1[2 * px + 1]);
-                *v = requantize_i8(a, m, out_zp, true);
+        let (r0, r1) = acc.split_at(s.out_channels * wd);
+        for o in 0..s.out_channels {
+            let m = mult(o);
+            let (a0, a1) = (&r0[o * wd..(o + 1) * wd], &r1[o * wd..(o + 1) * wd]);
+            let out = &mut y[o * oh * ow + py * ow..o * oh * ow + (py + 1) * ow];
+            for (px, v) in out.iter_mut().enumerate() {
+                let best = a0[2 * px].max(a0[2 * px + 1]).max(a1[2 * px]).max(a1[2 * px + 1]);
+                *v = requantize_i8(best, m, out_zp, true);
             }
         }
     }
     Ok(())
-}
-
-/// Add one input plane convolved with one `k × k` kernel to `acc`.
-#[inline]
-fn conv_plane(src: &[i16], wk: &[u8], acc: &mut [i32], h: usize, wd: usize, k: usize, p: usize) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        #[allow(unsafe_code)]
-        return unsafe { conv_plane_avx2(src, wk, acc, h, wd, k, p) };
-    }
-    conv_plane_portable(src, wk, acc, h, wd, k, p)
-}
-
-/// [`conv_plane`] compiled for AVX2; same results.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
-fn conv_plane_avx2(src: &[i16], wk: &[u8], acc: &mut [i32], h: usize, wd: usize, k: usize, p: usize) {
-    conv_plane_portable(src, wk, acc, h, wd, k, p)
-}
-
-#[inline(always)]
-fn conv_plane_portable(src: &[i16], wk: &[u8], acc: &mut [i32], h: usize, wd: usize, k: usize, p: usize) {
-    // Scatter form: for each kernel tap, a shifted row of the input times one weight is
-    // added to a row of accumulators; the inner loop is a contiguous multiply-add.
-    for ky in 0..k {
-        for kx in 0..k {
-            let wv = wk[ky * k + kx] as i8 as i32;
-            if wv == 0 {
-                continue;
-            }
-            let (y0, y1) = (p.saturating_sub(ky), (h + p).saturating_sub(ky).min(h));
-            let (x0, x1) = (p.saturating_sub(kx), (wd + p).saturating_sub(kx).min(wd));
-            if x0 >= x1 {
-                continue;
-            }
-            for yy in y0..y1 {
-                let sy = yy + ky - p;
-                let s = &src[sy * wd + x0 + kx - p..sy * wd + x1 + kx - p];
-                let d = &mut acc[yy * wd + x0..yy * wd + x1];
-                for (a, &v) in d.iter_mut().zip(s) {
-                    *a += wv * v as i32;
-                }
-            }
-        }
-    }
 }

@@ -92,7 +92,7 @@ fn load_all(dirs: &[PathBuf], input: InputKind, recovery: bool, stride: usize) -
     let mut all = SequenceSet::default();
     for d in dirs {
         let s = if input == InputKind::Rgb && !recovery {
-            crossroom_tools::training::load_rgb_sequences(d, stride, 0)
+            crossroom_tools::training::load_rgb_sequences(d, stride, None, 0)
         } else {
             load_sequences(d, input, recovery, 0)
         }
@@ -331,15 +331,8 @@ const IMAGE_QUANT_FRAMES: usize = 60;
 pub fn quantize(a: QuantizeArgs) -> Result<()> {
     let onnx_bytes = std::fs::read(&a.model).with_context(|| format!("reading {}", a.model.display()))?;
     let float = onnx::import(&onnx_bytes).with_context(|| a.model.display().to_string())?;
-    let mut all = crossroom_tools::training::load_for_policy(&a.data, &float)?;
-    if float.encoder.is_some() {
-        // The float encoder is slow on a CPU: calibrate and compare on the first frames.
-        let keep = IMAGE_QUANT_FRAMES * all.dim;
-        all.seqs.iter_mut().for_each(|q| {
-            q.x.truncate(keep);
-            q.y.truncate(IMAGE_QUANT_FRAMES * 6);
-        });
-    }
+    // The float encoder is slow on a CPU: calibrate and compare on the first frames.
+    let all = crossroom_tools::training::load_for_policy(&a.data, &float, Some(IMAGE_QUANT_FRAMES))?;
     // Spread both sets over the data set: every other trajectory, up to the counts asked.
     let (mut cal, mut hold) = (SequenceSet { dim: all.dim, seqs: vec![] }, SequenceSet { dim: all.dim, seqs: vec![] });
     for (i, s) in all.seqs.iter().enumerate() {
@@ -591,7 +584,7 @@ pub fn golden(a: GoldenArgs) -> Result<()> {
     let blob =
         std::fs::read(&q8).with_context(|| format!("reading {} (run crossroom quantize first)", q8.display()))?;
     let float = onnx::import(&onnx_bytes).with_context(|| a.model.display().to_string())?;
-    let all = crossroom_tools::training::load_for_policy(&a.data, &float)?;
+    let all = crossroom_tools::training::load_for_policy(&a.data, &float, Some(a.frames))?;
     let s = all.seqs.get(a.trajectory).with_context(|| format!("the data set has no trajectory {}", a.trajectory))?;
     let n = a.frames.min(s.len());
     let set = SequenceSet {
@@ -701,6 +694,8 @@ fn train_args(a: &DaggerArgs, data: Vec<PathBuf>, init: Option<PathBuf>, out: Pa
     }
 }
 
+/// Most epochs of the f-bptt lstm in `reproduce`.
+const FBPTT_EPOCHS: usize = 12;
 /// Frame stride of the end-to-end fc in `reproduce`.
 const E2E_FRAME_STRIDE: usize = 8;
 /// Most epochs of the end-to-end fc in `reproduce`.
@@ -916,7 +911,11 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                 variant("fc-features", Fc, WwTbptt, 20, Features, false, "inception FC 18/18"),
                 variant("fc-depth", Fc, WwTbptt, 20, Depth, false, "depth FC 2/18"),
                 variant("lstm-depth-ww20", Lstm, WwTbptt, 20, Depth, false, "depth LSTM 3/18"),
-                variant("lstm-fbptt", Lstm, FBptt, 20, Features, false, "LSTM F-BPTT 0/18"),
+                // Whole trajectories of ~875 frames: about 80 s an epoch here, so fewer epochs.
+                Variant {
+                    epochs: Some(FBPTT_EPOCHS),
+                    ..variant("lstm-fbptt", Lstm, FBptt, 20, Features, false, "LSTM F-BPTT 0/18")
+                },
                 variant("lstm-stbptt20", Lstm, STbptt, 20, Features, false, "LSTM S-TBPTT 18/18"),
                 variant("lstm-ww5", Lstm, WwTbptt, 5, Features, false, "w=5 18/18"),
                 variant("lstm-ww10", Lstm, WwTbptt, 10, Features, false, "w=10 17/18"),
