@@ -614,6 +614,9 @@ pub struct DaggerArgs {
     /// LSTM scheme.
     #[arg(long, default_value = "ww-tbptt")]
     pub scheme: Scheme,
+    /// Window size of the truncated LSTM schemes.
+    #[arg(long, default_value_t = 20)]
+    pub window: usize,
     /// Train with the recovery cameras (every data set is featurised with them).
     #[arg(long)]
     pub recovery: bool,
@@ -684,6 +687,7 @@ fn train_args(a: &DaggerArgs, data: Vec<PathBuf>, init: Option<PathBuf>, out: Pa
     TrainArgs {
         net: a.net,
         scheme: a.scheme,
+        window: a.window,
         recovery: a.recovery,
         epochs: a.epochs,
         // Five rooms are too few to hold one out: train on all, keep the lowest training loss.
@@ -990,6 +994,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                     data: data.clone(),
                     net: Lstm,
                     scheme: WwTbptt,
+                    window: 20,
                     recovery: true,
                     iterations: 3,
                     rooms_per_iteration: 2,
