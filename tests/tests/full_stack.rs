@@ -13,7 +13,7 @@ use crossroom_firmware::policy::blob::Arch;
 use crossroom_firmware::policy::float::{FloatDense, FloatLayer, FloatLstm, FloatPolicy};
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::room::{RoomSet, Start};
-use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+use crossroom_sitl::server::{ClockMode, ServeConfig, ServeOutcome, Server};
 use crossroom_sitl::sim::{Sim, SimConfig};
 use crossroom_sitl::vehicle::Control;
 
@@ -58,34 +58,8 @@ fn crossroom_fw_flies_the_sitl_over_udp() {
         ],
     };
     let blob = net.quantize(&[frames]).expect("quantize");
-    let dir = std::env::temp_dir().join(format!("crossroom-fullstack-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("tmp");
-    let policy = dir.join("policy.q8");
-    std::fs::write(&policy, &blob).expect("write blob");
-
-    let port = crossroom_tests::free_udp_port();
-    let stop = Arc::new(AtomicBool::new(false));
-    let sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
-    let config = ServeConfig {
-        api: ([127, 0, 0, 1], port).into(),
-        gcs: None,
-        clock: ClockMode::Lockstep { timeout: Duration::from_secs(5) },
-        max_wall: Some(Duration::from_secs(120)),
-        stop: Some(stop.clone()),
-        ..ServeConfig::default()
-    };
-    let mut server = Server::bind(sim, config).expect("bind");
-    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0));
-    let out = Command::new(crossroom_tests::fw_binary())
-        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-frames", "25", "--max-wall-s", "100"])
-        .arg("--policy")
-        .arg(&policy)
-        .arg("--backbone")
-        .arg(crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx"))
-        .output()
-        .expect("run crossroom-fw");
-    stop.store(true, Ordering::Relaxed);
-    let served = handle.join().expect("server").expect("served");
+    let (out, served) =
+        fly_25_frames(&blob, 0, &crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx"));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("answered 25") && stdout.contains("failures 0"), "{stdout}");
@@ -150,14 +124,26 @@ fn crossroom_fw_flies_an_end_to_end_policy_without_a_backbone() {
         obs = sim.step(Control { vx: 0.5, ..Control::default() }).expect("step");
     }
     let blob = net.quantize(&[frames]).expect("quantize");
-    let dir = std::env::temp_dir().join(format!("crossroom-fullstack-e2e-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("tmp");
-    let policy = dir.join("policy_e2e.q8");
-    std::fs::write(&policy, &blob).expect("write blob");
+    // No backbone file: an end-to-end policy must not need one.
+    let (out, served) = fly_25_frames(&blob, 2, std::path::Path::new("/nonexistent/backbone.onnx"));
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stderr.contains("end to end on 128x72 RGB"), "{stderr}");
+    assert!(stdout.contains("answered 25") && stdout.contains("failures 0"), "{stdout}");
+    assert!(served.stats.answers >= 24 && served.stats.lockstep_timeouts == 0, "{:?}", served.stats);
+    assert!(served.trajectory.max_y() > -15.9, "max y {}", served.trajectory.max_y());
+}
 
+/// Serve `room` of RC1 in lockstep and fly it with `crossroom-fw` on `blob` for 25 frames,
+/// with `backbone` passed as its backbone; returns the firmware's output and what was served.
+fn fly_25_frames(blob: &[u8], room: usize, backbone: &std::path::Path) -> (std::process::Output, ServeOutcome) {
+    let dir = std::env::temp_dir().join(format!("crossroom-fullstack-{}-{room}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let policy = dir.join("policy.q8");
+    std::fs::write(&policy, blob).expect("write blob");
     let port = crossroom_tests::free_udp_port();
     let stop = Arc::new(AtomicBool::new(false));
-    let sim = Sim::new(SimConfig { camera: Some(cam), ..SimConfig::default() }).expect("sim");
+    let sim = Sim::new(SimConfig { camera: Some(CameraConfig::default()), ..SimConfig::default() }).expect("sim");
     let config = ServeConfig {
         api: ([127, 0, 0, 1], port).into(),
         gcs: None,
@@ -167,22 +153,17 @@ fn crossroom_fw_flies_an_end_to_end_policy_without_a_backbone() {
         ..ServeConfig::default()
     };
     let mut server = Server::bind(sim, config).expect("bind");
-    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(2).expect("room"), Start::TEST, 0));
-    // No backbone file: an end-to-end policy must not need one.
+    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(room).expect("room"), Start::TEST, 0));
     let out = Command::new(crossroom_tests::fw_binary())
         .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-frames", "25", "--max-wall-s", "100"])
         .arg("--policy")
         .arg(&policy)
-        .args(["--backbone", "/nonexistent/backbone.onnx"])
+        .arg("--backbone")
+        .arg(backbone)
         .output()
         .expect("run crossroom-fw");
     stop.store(true, Ordering::Relaxed);
     let served = handle.join().expect("server").expect("served");
-    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "{stdout}\n{stderr}");
-    assert!(stderr.contains("end to end on 128x72 RGB"), "{stderr}");
-    assert!(stdout.contains("answered 25") && stdout.contains("failures 0"), "{stdout}");
-    assert!(served.stats.answers >= 24 && served.stats.lockstep_timeouts == 0, "{:?}", served.stats);
-    assert!(served.trajectory.max_y() > -15.9, "max y {}", served.trajectory.max_y());
     std::fs::remove_dir_all(&dir).ok();
+    (out, served)
 }
