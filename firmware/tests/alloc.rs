@@ -32,6 +32,13 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
+/// Allocations this thread makes while running `f`.
+fn allocations_in(f: impl FnOnce()) -> u64 {
+    let before = ALLOCS.with(|c| c.get());
+    f();
+    ALLOCS.with(|c| c.get()) - before
+}
+
 #[test]
 fn step_loop_allocates_nothing() {
     let (d, h) = (1280, 100);
@@ -71,15 +78,15 @@ fn step_loop_allocates_nothing() {
     let blob = net.quantize(std::slice::from_ref(&frames)).expect("quantize");
     let mut policy = Box::new(Policy::load(&blob, d).expect("load"));
     let mut out = [0.0; CONTROLS];
-    let before = ALLOCS.with(|c| c.get());
-    for k in 0..200 {
-        policy.step(&frames[k % frames.len()], &mut out).expect("step");
-        if k == 100 {
-            policy.reset();
+    let allocs = allocations_in(|| {
+        for k in 0..200 {
+            policy.step(&frames[k % frames.len()], &mut out).expect("step");
+            if k == 100 {
+                policy.reset();
+            }
         }
-    }
-    let after = ALLOCS.with(|c| c.get());
-    assert_eq!(after - before, 0, "the step loop allocated");
+    });
+    assert_eq!(allocs, 0, "the step loop allocated");
     assert!(out.iter().all(|v| v.is_finite()));
 }
 
@@ -131,11 +138,11 @@ fn end_to_end_step_allocates_nothing() {
     let mut policy = Box::new(Policy::load(&blob, 0).expect("load"));
     let mut scratch = Box::new(ConvScratch::new());
     let mut out = [0.0; CONTROLS];
-    let before = ALLOCS.with(|c| c.get());
-    for k in 0..50 {
-        policy.step_image(&images[k % images.len()], iw, ih, &mut scratch, &mut out).expect("step");
-    }
-    let after = ALLOCS.with(|c| c.get());
-    assert_eq!(after - before, 0, "the end-to-end step loop allocated");
+    let allocs = allocations_in(|| {
+        for k in 0..50 {
+            policy.step_image(&images[k % images.len()], iw, ih, &mut scratch, &mut out).expect("step");
+        }
+    });
+    assert_eq!(allocs, 0, "the end-to-end step loop allocated");
     assert!(out.iter().all(|v| v.is_finite()));
 }

@@ -111,9 +111,9 @@ fn conv_relu_pool(l: &FloatConv, s: ConvShape, x: &[f32]) -> Vec<f32> {
             for ky in 0..k {
                 for kx in 0..k {
                     let wv = l.w[((o * s.in_channels + c) * k + ky) * k + kx];
+                    let (x0, x1) = (p.saturating_sub(kx), (w + p).saturating_sub(kx).min(w));
                     for yy in p.saturating_sub(ky)..(h + p).saturating_sub(ky).min(h) {
                         let sy = yy + ky - p;
-                        let (x0, x1) = (p.saturating_sub(kx), (w + p).saturating_sub(kx).min(w));
                         for xx in x0..x1 {
                             acc[yy * w + xx] += wv * src[sy * w + xx + kx - p];
                         }
