@@ -20,7 +20,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, thiserror::Error)]
 pub enum RoomError {
     /// A room id such as `rc1:3` did not name a room.
-    #[error("unknown room `{0}`: expected rc1:0..=17, rc2:0..=14 or a path to a .toml/.json spec")]
+    #[error(
+        "unknown room `{0}`: expected rc1:0..=17, rc2:0..=14 or a path to a .toml/.json spec, optionally with +lookK (K an integer)"
+    )]
     UnknownRoom(String),
     /// The spec file could not be read.
     #[error("cannot read room spec {path}: {source}")]
@@ -889,8 +891,36 @@ fn rc2_spec(index: usize) -> RoomSpec {
     }
 }
 
-/// Resolve a room id: `rc1:N`, `rc2:N`, or a path to a spec file (resolved with `seed`).
+/// Separator of a room id's appearance suffix: `rc2:3+look7` is room `rc2:3` with its
+/// textures and lighting redrawn from look 7 (see [`Room::relook`]).
+pub const LOOK_SUFFIX: &str = "+look";
+
+/// Salt of the look seeds, so a look never repeats the appearance stream of a set's room.
+const LOOK_SALT: u64 = 0x100C_A11E_5EED;
+
+impl Room {
+    /// Redraw this room's wall, floor and obstacle textures and its lighting as RC2 draws
+    /// them, from `look`, keeping its geometry. The same geometry seen under other looks is
+    /// what appearance augmentation trains on: the expert's labels depend on the geometry and
+    /// the pose only, so they stay valid.
+    pub fn relook(&mut self, look: u64) {
+        let mut rng = ChaCha8Rng::seed_from_u64(look ^ LOOK_SALT);
+        let (materials, lighting) = varied_appearance(self.obstacles.len(), &mut rng);
+        self.materials = materials;
+        self.lighting = lighting;
+        self.name = format!("{}{LOOK_SUFFIX}{look}", self.name);
+    }
+}
+
+/// Resolve a room id: `rc1:N`, `rc2:N`, or a path to a spec file (resolved with `seed`),
+/// optionally followed by an appearance suffix `+lookK` ([`Room::relook`]).
 pub fn resolve_room(id: &str, seed: u64) -> Result<Room, RoomError> {
+    if let Some((base, look)) = id.rsplit_once(LOOK_SUFFIX) {
+        let look: u64 = look.parse().map_err(|_| RoomError::UnknownRoom(id.into()))?;
+        let mut room = resolve_room(base, seed)?;
+        room.relook(look);
+        return Ok(room);
+    }
     if let Some((set, idx)) = id.split_once(':')
         && let Some(set) = RoomSet::parse(set)
     {
@@ -975,6 +1005,23 @@ mod tests {
         assert!(e.contains("bad.toml") && e.contains("tree"), "{e}");
         let e = err_of("widht = 3.0");
         assert!(e.contains("widht"), "{e}");
+    }
+
+    #[test]
+    fn a_look_keeps_the_geometry_and_redraws_the_appearance() {
+        let base = resolve_room("rc2:3", 0).expect("rc2:3");
+        let a = resolve_room("rc2:3+look7", 0).expect("look 7");
+        let b = resolve_room("rc2:3+look8", 0).expect("look 8");
+        assert_eq!(a.name, "rc2:3+look7");
+        let boxes = |r: &Room| r.boxes().into_iter().map(|(b, _)| b).collect::<Vec<_>>();
+        assert_eq!(boxes(&base), boxes(&a));
+        assert_eq!(base.waypoints(), a.waypoints());
+        assert_ne!(base.materials, a.materials);
+        assert_ne!(a.materials, b.materials);
+        assert_eq!(a.materials, resolve_room("rc2:3+look7", 0).expect("again").materials);
+        for bad in ["rc2:3+look", "rc2:3+lookx", "rc2:3+look-1", "rc9:1+look2"] {
+            assert!(matches!(resolve_room(bad, 0), Err(RoomError::UnknownRoom(_))), "{bad}");
+        }
     }
 
     #[test]

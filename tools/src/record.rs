@@ -44,6 +44,22 @@ pub struct DatasetSpec {
     /// off gives labels that are a function of the state alone).
     #[serde(default = "default_expert_noise")]
     pub expert_noise: bool,
+    /// Set when the data set is another one's flights under new looks
+    /// (`crossroom dataset looks`), not a recording.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub looks: Option<Looks>,
+}
+
+/// Where an appearance-augmented data set comes from ([`crate::augment`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Looks {
+    /// The data set whose flights were copied.
+    pub source: String,
+    /// Looks per trajectory.
+    pub per_trajectory: usize,
+    /// Seed of the looks.
+    pub seed: u64,
 }
 
 fn default_expert_noise() -> bool {
@@ -72,6 +88,7 @@ impl DatasetSpec {
             recovery_yaw_deg: default_recovery_yaw(),
             recovery_s: default_recovery_s(),
             expert_noise: true,
+            looks: None,
         }
     }
 
@@ -104,6 +121,12 @@ pub struct Job {
 /// Expand a spec into flights; an unknown room is an error naming it.
 pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
     let bad = |m: String| DatasetError::Manifest { path: "spec".into(), message: m };
+    if let Some(l) = &spec.looks {
+        return Err(bad(format!(
+            "this spec describes {}'s flights under new looks: make it with `crossroom dataset looks`, not by recording",
+            l.source
+        )));
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
     let noise = spec.yaw_noise_deg.to_radians();
     let yaw = |rng: &mut ChaCha8Rng| if noise > 0.0 { (rng.random::<f32>() * 2.0 - 1.0) * noise } else { 0.0 };

@@ -101,6 +101,22 @@ enum DatasetCommand {
         #[arg(long)]
         montage_out: Option<PathBuf>,
     },
+    /// Appearance augmentation: copy every flight of a data set under K new looks
+    /// (textures and lighting redrawn, geometry and labels kept) into a new data set, to
+    /// featurise with `crossroom features` and train beside the original.
+    Looks {
+        /// The recorded data set.
+        dir: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Looks per trajectory.
+        #[arg(long, default_value_t = 3)]
+        looks: usize,
+        /// Seed of the looks.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 fn main() {
@@ -181,6 +197,18 @@ fn run(cli: Cli) -> Result<()> {
                 if only { "rendered" } else { "featurised" },
                 (total * cams) as f64 / secs.max(1e-9),
                 dir.join(if only { "rgb.json" } else { "features.json" }).display()
+            );
+            Ok(())
+        }
+        Command::Dataset { command: DatasetCommand::Looks { dir, out, looks, seed } } => {
+            let m = crossroom_tools::augment::add_looks(&dir, &out, looks, seed)?;
+            println!(
+                "{}: {} trajectories ({looks} looks of each of {}'s), {} frames; featurise it with `crossroom features {}`",
+                out.display(),
+                m.trajectories.len(),
+                dir.display(),
+                m.frames,
+                out.display()
             );
             Ok(())
         }

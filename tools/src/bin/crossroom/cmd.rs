@@ -644,12 +644,32 @@ pub struct DaggerArgs {
     /// … and never trained on (unknown).
     #[arg(long, default_value = "rc2-unknown")]
     pub unknown: String,
+    /// Appearance augmentation: also train on every data set's flights (the initial one and
+    /// each iteration's) under this many new looks, as `crossroom dataset looks` makes them;
+    /// 0 turns it off.
+    #[arg(long, default_value_t = 0)]
+    pub looks: usize,
     /// Backbone ONNX.
     #[arg(long, default_value = "models/mobilenet_v2_features.onnx")]
     pub backbone: PathBuf,
     /// Output directory (resumable: finished iterations are kept).
     #[arg(long)]
     pub out: PathBuf,
+}
+
+/// `src`'s flights under `looks` new looks in `dst`, featurised (kept when already there).
+fn ensure_looks(src: &Path, dst: &Path, looks: usize, seed: u64, backbone: &Path, recovery: bool) -> Result<PathBuf> {
+    if !dst.join("features.json").exists() {
+        eprintln!("{} under {looks} new looks into {}", src.display(), dst.display());
+        crossroom_tools::augment::add_looks(src, dst, looks, seed)?;
+        featurise(dst, backbone, recovery)?;
+    }
+    Ok(dst.to_path_buf())
+}
+
+/// Seed of the looks of DAgger data set `it` (0: the initial one): distinct per data set.
+fn looks_seed(seed: u64, it: usize) -> u64 {
+    seed.wrapping_mul(1000).wrapping_add(it as u64 + 1)
 }
 
 /// Success count, mean imitation loss and mean max y of flights.
@@ -750,12 +770,17 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
     }
     std::fs::create_dir_all(&a.out)?;
     let mut data = vec![a.data.clone()];
+    if a.looks > 0 {
+        let dst = a.out.join("data-0-looks");
+        data.push(ensure_looks(&a.data, &dst, a.looks, looks_seed(a.seed, 0), &a.backbone, a.recovery)?);
+    }
     let mut results = Vec::new();
     let mut md = format!(
-        "# DAgger: {} {}{}, {}\n\n| iteration | known | unknown | imitation loss known | unknown | max y known | unknown |\n|---|---|---|---|---|---|---|\n",
+        "# DAgger: {} {}{}{}, {}\n\n| iteration | known | unknown | imitation loss known | unknown | max y known | unknown |\n|---|---|---|---|---|---|---|\n",
         a.net,
         a.scheme,
         if a.recovery { " + recovery" } else { "" },
+        if a.looks > 0 { format!(" + {} looks", a.looks) } else { String::new() },
         if a.finetune { "fine-tuned" } else { "retrained from scratch" }
     );
     let mut prev: Option<PathBuf> = None;
@@ -773,6 +798,10 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
                 let flights = eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?;
                 crossroom_tools::dagger::write_annotated(&dir, &flights, &opts.starts)?;
                 featurise(&dir, &a.backbone, a.recovery)?;
+            }
+            if a.looks > 0 {
+                let dst = a.out.join(format!("data-{it}-looks"));
+                data.push(ensure_looks(&dir, &dst, a.looks, looks_seed(a.seed, it), &a.backbone, a.recovery)?);
             }
             data.push(dir);
         }
@@ -857,6 +886,9 @@ struct Variant {
     /// Frame stride (end-to-end fc) and most epochs, where they differ from the defaults.
     stride: usize,
     epochs: Option<usize>,
+    /// Appearance augmentation: also train on the data set's flights under this many new
+    /// looks (0: none, as in the paper).
+    looks: usize,
 }
 
 fn variant(
@@ -868,7 +900,7 @@ fn variant(
     recovery: bool,
     paper: &'static str,
 ) -> Variant {
-    Variant { name: name.into(), net, scheme, window, input, recovery, paper, stride: 1, epochs: None }
+    Variant { name: name.into(), net, scheme, window, input, recovery, paper, stride: 1, epochs: None, looks: 0 }
 }
 
 fn train_variant(
@@ -878,10 +910,16 @@ fn train_variant(
     epochs: usize,
     seed: u64,
     val_fraction: f64,
+    backbone: &Path,
 ) -> Result<(PathBuf, f64)> {
     let run = out.join(&v.name);
     let model = run.join("model.onnx");
     if !model.exists() {
+        let mut dirs = vec![data.to_path_buf()];
+        if v.looks > 0 {
+            let name = format!("{}-looks{}", data.file_name().and_then(|n| n.to_str()).unwrap_or("data"), v.looks);
+            dirs.push(ensure_looks(data, &out.join(name), v.looks, looks_seed(seed, 0), backbone, v.recovery)?);
+        }
         train(TrainArgs {
             net: v.net,
             scheme: v.scheme,
@@ -892,7 +930,7 @@ fn train_variant(
             epochs: v.epochs.map_or(epochs, |e| e.min(epochs)),
             val_fraction,
             seed,
-            ..TrainArgs::defaults(vec![data.to_path_buf()], run.clone())
+            ..TrainArgs::defaults(dirs, run.clone())
         })?;
     }
     let card: serde_json::Value = serde_json::from_slice(&std::fs::read(model.with_extension("json"))?)?;
@@ -942,7 +980,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             );
             let mut all = Vec::new();
             for v in &variants {
-                let (model, val) = train_variant(v, &data, &a.out, a.epochs, a.seed, 0.1)?;
+                let (model, val) = train_variant(v, &data, &a.out, a.epochs, a.seed, 0.1, &a.backbone)?;
                 let flights = eval_rooms(&model, "rc1", &a.backbone)?;
                 let (k, n, l, y) = summary(&flights);
                 md += &format!("| {} | {val:.4} | {k}/{n} | {l:.3} | {y:.1} | {} |\n", v.name, v.paper);
@@ -982,7 +1020,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             );
             for v in &variants {
                 // Five training rooms: no room is held out; the lowest training loss is kept.
-                let (model, _) = train_variant(v, &data, &a.out, a.epochs, a.seed, 0.0)?;
+                let (model, _) = train_variant(v, &data, &a.out, a.epochs, a.seed, 0.0, &a.backbone)?;
                 let (k, kn, kl, _) = summary(&eval_rooms(&model, "rc2-known", &a.backbone)?);
                 let (u, un, ul, _) = summary(&eval_rooms(&model, "rc2-unknown", &a.backbone)?);
                 md += &format!("| {} | {k}/{kn} | {u}/{un} | {kl:.3} | {ul:.3} | {} |\n", v.name, v.paper);
@@ -1004,6 +1042,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                     seed: a.seed,
                     known: "rc2-known".into(),
                     unknown: "rc2-unknown".into(),
+                    looks: 0,
                     backbone: a.backbone.clone(),
                     out: a.out.join(name),
                 })?;

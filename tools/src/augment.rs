@@ -1,0 +1,70 @@
+//! Appearance augmentation: the same flights, seen under other looks.
+//!
+//! RC2's rooms differ in lighting and textures as well as in obstacle order, and five
+//! training rooms show the networks only five looks. `crossroom dataset looks` copies every
+//! trajectory of a data set `K` times into a new data set whose room ids carry an appearance
+//! suffix (`rc2:3+look12`, see [`crossroom_sitl::room::Room::relook`]): the poses and the
+//! expert's labels are unchanged (they depend on the geometry and the pose, not on the
+//! textures), and `crossroom features` renders them under the new look. No new room is
+//! flown, so the unknown rooms stay unknown.
+
+use std::path::Path;
+
+use crossroom_sitl::room::{LOOK_SUFFIX, resolve_room};
+
+use crate::dataset::{DatasetError, Entry, Manifest, sha256_hex, write_atomic};
+use crate::record::{DatasetSpec, Looks, file_name};
+
+/// The look of copy `copy` of trajectory `index` in a data set augmented with `looks`
+/// looks per trajectory and seed `seed`: distinct for every copy of every trajectory.
+pub fn look_of(seed: u64, index: usize, looks: usize, copy: usize) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add((index * looks + copy) as u64)
+}
+
+/// Write into `dst` `looks` copies of every trajectory of the data set in `src`, each
+/// under a new look (seeded by `seed`). Trajectory files are written atomically and the
+/// manifest last, so an interrupted run leaves no data set that claims missing files; a
+/// rerun rewrites the same bytes.
+pub fn add_looks(src: &Path, dst: &Path, looks: usize, seed: u64) -> Result<Manifest, DatasetError> {
+    if looks == 0 {
+        return Err(DatasetError::Manifest {
+            path: dst.display().to_string(),
+            message: "--looks must be at least 1".into(),
+        });
+    }
+    let m = Manifest::verify(src)?;
+    std::fs::create_dir_all(dst).map_err(|source| DatasetError::Io { path: dst.display().to_string(), source })?;
+    let mut spec: DatasetSpec = serde_json::from_value(m.spec.clone()).map_err(|e| DatasetError::Manifest {
+        path: Manifest::path(src).display().to_string(),
+        message: e.to_string(),
+    })?;
+    let mut entries = Vec::with_capacity(m.trajectories.len() * looks);
+    let mut rooms = Vec::with_capacity(m.trajectories.len() * looks);
+    for (i, e) in m.trajectories.iter().enumerate() {
+        if e.room.contains(LOOK_SUFFIX) {
+            return Err(DatasetError::Corrupt {
+                path: src.join(&e.file).display().to_string(),
+                message: format!("room `{}` already has a look: augment the original data set", e.room),
+            });
+        }
+        let from = src.join(&e.file);
+        let bytes =
+            std::fs::read(&from).map_err(|source| DatasetError::Io { path: from.display().to_string(), source })?;
+        for k in 0..looks {
+            let room = format!("{}{LOOK_SUFFIX}{}", e.room, look_of(seed, i, looks, k));
+            // Refuse now what `crossroom features` would refuse later.
+            resolve_room(&room, 0)
+                .map_err(|err| DatasetError::Corrupt { path: from.display().to_string(), message: err.to_string() })?;
+            let file = file_name(entries.len());
+            write_atomic(&dst.join(&file), &bytes)?;
+            rooms.push(room.clone());
+            entries.push(Entry { file, room, ..e.clone() });
+        }
+    }
+    spec.rooms = rooms;
+    spec.looks = Some(Looks { source: src.display().to_string(), per_trajectory: looks, seed });
+    let spec_json = serde_json::to_value(&spec)
+        .map_err(|e| DatasetError::Manifest { path: "spec".into(), message: e.to_string() })?;
+    let spec_hash = sha256_hex(spec_json.to_string().as_bytes());
+    Manifest::write(dst, spec_json, spec_hash, entries)
+}
