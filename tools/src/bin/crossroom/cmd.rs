@@ -720,6 +720,8 @@ fn train_args(a: &DaggerArgs, data: Vec<PathBuf>, init: Option<PathBuf>, out: Pa
 
 /// Most epochs of the f-bptt lstm in `reproduce`.
 const FBPTT_EPOCHS: usize = 12;
+/// Looks per trajectory of the appearance-augmented Table 2 rows in `reproduce`.
+const RC2_LOOKS: usize = 3;
 /// Frame stride of the end-to-end fc in `reproduce`.
 const E2E_FRAME_STRIDE: usize = 8;
 /// Most epochs of the end-to-end fc in `reproduce`.
@@ -1014,6 +1016,21 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                     recovery,
                     if recovery { "best LSTM with recovery 2/5 (2/4)" } else { "—" },
                 ));
+            }
+            // Not in the paper: the same flights under RC2_LOOKS new looks each.
+            for (name, net) in [("fc-recovery", Fc), ("lstm-ww-recovery", Lstm)] {
+                variants.push(Variant {
+                    looks: RC2_LOOKS,
+                    ..variant(
+                        &format!("{name}-looks{RC2_LOOKS}"),
+                        net,
+                        WwTbptt,
+                        20,
+                        Features,
+                        true,
+                        "— (not in the paper)",
+                    )
+                });
             }
             let mut md = String::from(
                 "# Table 2 — RC2, known (5) and unknown (4) rooms from x = 0, z = 1.5 (float ONNX in process)\n\n| network | known | unknown | imitation loss known | unknown | paper known (unknown) |\n|---|---|---|---|---|---|\n",
