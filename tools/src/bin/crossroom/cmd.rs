@@ -1002,20 +1002,26 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             let data = a.out.join("data-rc2");
             ensure_data("rc2", &data, true, a.seed, &a.backbone)?;
             let mut variants = Vec::new();
+            // The paper's Table 2: success known (unknown), without and with recovery cameras.
+            let rows: [(&str, NetKind, Scheme, [&'static str; 2]); 4] = [
+                ("fc", Fc, WwTbptt, ["FC 1/5 (0/4)", "FC with recovery 3/5 (1/4)"]),
+                ("fc5", Fc5, WwTbptt, ["5-FC 1/5 (0/4)", "5-FC with recovery 2/5 (0/4)"]),
+                ("lstm-stbptt", Lstm, STbptt, ["S-TBPTT 2/5 (0/4)", "S-TBPTT with recovery 2/5 (2/4)"]),
+                ("lstm-ww", Lstm, WwTbptt, ["WW-TBPTT 2/5 (0/4)", "WW-TBPTT with recovery 2/5 (1/4)"]),
+            ];
             for recovery in [false, true] {
                 let r = if recovery { "-recovery" } else { "" };
-                variants.push(variant(&format!("fc{r}"), Fc, WwTbptt, 20, Features, recovery, "—"));
-                variants.push(variant(&format!("fc5{r}"), Fc5, WwTbptt, 20, Features, recovery, "—"));
-                variants.push(variant(&format!("lstm-stbptt{r}"), Lstm, STbptt, 20, Features, recovery, "—"));
-                variants.push(variant(
-                    &format!("lstm-ww{r}"),
-                    Lstm,
-                    WwTbptt,
-                    20,
-                    Features,
-                    recovery,
-                    if recovery { "best LSTM with recovery 2/5 (2/4)" } else { "—" },
-                ));
+                for (name, net, scheme, paper) in rows {
+                    variants.push(variant(
+                        &format!("{name}{r}"),
+                        net,
+                        scheme,
+                        20,
+                        Features,
+                        recovery,
+                        paper[recovery as usize],
+                    ));
+                }
             }
             // Not in the paper: the same flights under RC2_LOOKS new looks each.
             for (name, net) in [("fc-recovery", Fc), ("lstm-ww-recovery", Lstm)] {
@@ -1066,7 +1072,14 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                 for (i, (known, unknown)) in results.iter().enumerate().skip(1) {
                     let (k, kn, kl, _) = summary(known);
                     let (u, un, ul, _) = summary(unknown);
-                    let paper = if i == 2 && !finetune { "LSTM DAgger 2: 4/5 (0/4)" } else { "—" };
+                    // The paper ran DAgger 1–4 from scratch and DAgger 2 with fine-tuning.
+                    let paper = match (i, finetune) {
+                        (1, false) => "LSTM DAgger 1 2/5 (1/4)",
+                        (2, false) => "LSTM DAgger 2 4/5 (0/4)",
+                        (3, false) => "LSTM DAgger 3 2/5 (1/4)",
+                        (2, true) => "LSTM DAgger 2 with fine-tuning 4/5 (1/4)",
+                        _ => "—",
+                    };
                     md += &format!(
                         "| lstm-ww-recovery DAgger {i} ({name}) | {k}/{kn} | {u}/{un} | {kl:.3} | {ul:.3} | {paper} |\n"
                     );
