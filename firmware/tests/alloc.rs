@@ -39,42 +39,40 @@ fn allocations_in(f: impl FnOnce()) -> u64 {
     ALLOCS.with(|c| c.get()) - before
 }
 
+/// Deterministic weights in [-s, s].
+fn weights(n: usize, s: f32) -> Vec<f32> {
+    (0..n).map(|i| ((i * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect()
+}
+
+/// An lstm layer with deterministic weights.
+fn lstm(inputs: usize, hidden: usize) -> FloatLayer {
+    FloatLayer::Lstm(FloatLstm {
+        inputs,
+        hidden,
+        wx: weights(4 * hidden * inputs, if inputs > hidden { 0.03 } else { 0.1 }),
+        wh: weights(4 * hidden * hidden, 0.1),
+        b: weights(4 * hidden, 0.1),
+    })
+}
+
+/// The linear layer to the controls.
+fn head(inputs: usize) -> FloatLayer {
+    FloatLayer::Dense(FloatDense {
+        inputs,
+        outputs: CONTROLS,
+        w: weights(CONTROLS * inputs, 0.1),
+        b: vec![0.0; CONTROLS],
+        relu: false,
+    })
+}
+
 #[test]
 fn step_loop_allocates_nothing() {
     let (d, h) = (1280, 100);
-    let w = |n: usize, s: f32| {
-        (0..n).map(|i| ((i * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect::<Vec<f32>>()
-    };
-    let net = FloatPolicy {
-        arch: Arch::Lstm,
-        input_dim: d,
-        encoder: None,
-        layers: vec![
-            FloatLayer::Lstm(FloatLstm {
-                inputs: d,
-                hidden: h,
-                wx: w(4 * h * d, 0.03),
-                wh: w(4 * h * h, 0.1),
-                b: w(4 * h, 0.1),
-            }),
-            FloatLayer::Lstm(FloatLstm {
-                inputs: h,
-                hidden: h,
-                wx: w(4 * h * h, 0.1),
-                wh: w(4 * h * h, 0.1),
-                b: w(4 * h, 0.1),
-            }),
-            FloatLayer::Dense(FloatDense {
-                inputs: h,
-                outputs: CONTROLS,
-                w: w(CONTROLS * h, 0.1),
-                b: vec![0.0; CONTROLS],
-                relu: false,
-            }),
-        ],
-    };
+    let net =
+        FloatPolicy { arch: Arch::Lstm, input_dim: d, encoder: None, layers: vec![lstm(d, h), lstm(h, h), head(h)] };
     let frames: Vec<Vec<f32>> =
-        (0..20).map(|t| w(d, 1.0 + t as f32 * 0.01).iter().map(|v| v.abs()).collect()).collect();
+        (0..20).map(|t| weights(d, 1.0 + t as f32 * 0.01).iter().map(|v| v.abs()).collect()).collect();
     let blob = net.quantize(std::slice::from_ref(&frames)).expect("quantize");
     let mut policy = Box::new(Policy::load(&blob, d).expect("load"));
     let mut out = [0.0; CONTROLS];
@@ -93,14 +91,11 @@ fn step_loop_allocates_nothing() {
 #[test]
 fn end_to_end_step_allocates_nothing() {
     let (iw, ih) = (128, 72);
-    let w = |n: usize, s: f32| {
-        (0..n).map(|i| ((i * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect::<Vec<f32>>()
-    };
     let conv = |i: usize, o: usize, k: usize| FloatConv {
         in_channels: i,
         out_channels: o,
         kernel: k,
-        w: w(o * i * k * k, 1.0 / ((i * k * k) as f32).sqrt()),
+        w: weights(o * i * k * k, 1.0 / ((i * k * k) as f32).sqrt()),
         b: vec![0.01; o],
     };
     let encoder = FloatEncoder {
@@ -114,22 +109,7 @@ fn end_to_end_step_allocates_nothing() {
         arch: Arch::Lstm,
         input_dim: encoder.input_len(),
         encoder: Some(encoder),
-        layers: vec![
-            FloatLayer::Lstm(FloatLstm {
-                inputs: f,
-                hidden: h,
-                wx: w(4 * h * f, 0.03),
-                wh: w(4 * h * h, 0.1),
-                b: w(4 * h, 0.1),
-            }),
-            FloatLayer::Dense(FloatDense {
-                inputs: h,
-                outputs: CONTROLS,
-                w: w(CONTROLS * h, 0.1),
-                b: vec![0.0; CONTROLS],
-                relu: false,
-            }),
-        ],
+        layers: vec![lstm(f, h), head(h)],
     };
     let images: Vec<Vec<u8>> =
         (0..3).map(|t| (0..iw * ih * 3).map(|i| ((i * 7 + t * 31) % 251) as u8).collect()).collect();
