@@ -895,6 +895,10 @@ fn rc2_spec(index: usize) -> RoomSpec {
 /// textures and lighting redrawn from look 7 (see [`Room::relook`]).
 pub const LOOK_SUFFIX: &str = "+look";
 
+/// Suffix of a mirrored room id: `rc2:3+mirror` is room `rc2:3` reflected across x = 0
+/// (see [`Room::mirror`]); it combines with a look (`rc2:3+mirror+look7`).
+pub const MIRROR_SUFFIX: &str = "+mirror";
+
 /// Salt of the look seeds, so a look never repeats the appearance stream of a set's room.
 const LOOK_SALT: u64 = 0x100C_A11E_5EED;
 
@@ -910,11 +914,29 @@ impl Room {
         self.lighting = lighting;
         self.name = format!("{}{LOOK_SUFFIX}{look}", self.name);
     }
+
+    /// Reflect the room across the plane x = 0: the wall's opening changes side, heights and
+    /// positions along y stay. A flight reflected the same way (x, roll, heading, lateral and
+    /// roll/yaw rates negated) is a flight of this room, with the expert's labels reflected.
+    pub fn mirror(&mut self) {
+        for o in &mut self.obstacles {
+            let b = o.aabb;
+            o.aabb = Aabb { min: [-b.max[0], b.min[1], b.min[2]], max: [-b.min[0], b.max[1], b.max[2]] };
+        }
+        self.lighting.sun_direction[0] = -self.lighting.sun_direction[0];
+        self.lighting.lamp_position[0] = -self.lighting.lamp_position[0];
+        self.name = format!("{}{MIRROR_SUFFIX}", self.name);
+    }
 }
 
 /// Resolve a room id: `rc1:N`, `rc2:N`, or a path to a spec file (resolved with `seed`),
 /// optionally followed by an appearance suffix `+lookK` ([`Room::relook`]).
 pub fn resolve_room(id: &str, seed: u64) -> Result<Room, RoomError> {
+    if let Some(base) = id.strip_suffix(MIRROR_SUFFIX) {
+        let mut room = resolve_room(base, seed)?;
+        room.mirror();
+        return Ok(room);
+    }
     if let Some((base, look)) = id.rsplit_once(LOOK_SUFFIX) {
         let look: u64 = look.parse().map_err(|_| RoomError::UnknownRoom(id.into()))?;
         let mut room = resolve_room(base, seed)?;
@@ -1005,6 +1027,28 @@ mod tests {
         assert!(e.contains("bad.toml") && e.contains("tree"), "{e}");
         let e = err_of("widht = 3.0");
         assert!(e.contains("widht"), "{e}");
+    }
+
+    #[test]
+    fn a_mirror_reflects_the_geometry_across_x() {
+        let base = resolve_room("rc2:12", 0).expect("rc2:12");
+        let m = resolve_room("rc2:12+mirror", 0).expect("mirror");
+        assert_eq!(m.name, "rc2:12+mirror");
+        for (a, b) in base.obstacles.iter().zip(&m.obstacles) {
+            assert_eq!((a.kind, a.material), (b.kind, b.material));
+            assert_eq!([a.aabb.min[0], a.aabb.max[0]], [-b.aabb.max[0], -b.aabb.min[0]]);
+            assert_eq!((&a.aabb.min[1..], &a.aabb.max[1..]), (&b.aabb.min[1..], &b.aabb.max[1..]));
+        }
+        for (a, b) in base.waypoints().iter().zip(&m.waypoints()) {
+            assert_eq!((a.x, a.y, a.z), (-b.x, b.y, b.z));
+        }
+        let wall = |r: &Room| r.waypoints().iter().map(|w| w.x).fold(0.0f32, |acc, x| acc + x.abs());
+        assert!(wall(&base) > 1.0, "the wall's opening is off the centre line, so a mirror moves it");
+        let both = resolve_room("rc2:12+mirror+look3", 0).expect("mirror and look");
+        let boxes = |r: &Room| r.boxes().into_iter().map(|(b, _)| b).collect::<Vec<_>>();
+        assert_eq!(boxes(&both), boxes(&m));
+        assert_eq!(both.materials, resolve_room("rc2:12+look3", 0).expect("look").materials);
+        assert_eq!(boxes(&resolve_room("rc2:12+mirror+mirror", 0).expect("twice")), boxes(&base));
     }
 
     #[test]

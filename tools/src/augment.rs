@@ -10,9 +10,9 @@
 
 use std::path::Path;
 
-use crossroom_sitl::room::{LOOK_SUFFIX, resolve_room};
+use crossroom_sitl::room::{LOOK_SUFFIX, MIRROR_SUFFIX, resolve_room};
 
-use crate::dataset::{DatasetError, Entry, Manifest, sha256_hex, write_atomic};
+use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex, write_atomic};
 use crate::record::{DatasetSpec, Looks, file_name};
 
 /// The look of copy `copy` of trajectory `index` in a data set augmented with `looks`
@@ -26,6 +26,31 @@ pub fn look_of(seed: u64, index: usize, looks: usize, copy: usize) -> u64 {
 /// manifest last, so an interrupted run leaves no data set that claims missing files; a
 /// rerun rewrites the same bytes.
 pub fn add_looks(src: &Path, dst: &Path, looks: usize, seed: u64) -> Result<Manifest, DatasetError> {
+    add_copies(src, dst, looks, seed, false)
+}
+
+/// `t` reflected across x = 0 (see [`crossroom_sitl::room::Room::mirror`]): x, roll and the
+/// heading (measured from +x) reflected; lateral velocity, roll and yaw rates negated; the
+/// left and right recovery cameras swap their (reflected) labels.
+pub fn mirrored(t: &TrajectoryData) -> TrajectoryData {
+    let pose = |p: &[f32; 6]| [-p[0], p[1], p[2], -p[3], p[4], std::f32::consts::PI - p[5]];
+    let control = |c: &[f32; 6]| [c[0], -c[1], c[2], -c[3], c[4], -c[5]];
+    let mut metadata = t.metadata.clone();
+    metadata.insert("mirrored".into(), "true".into());
+    TrajectoryData {
+        pose: t.pose.iter().map(pose).collect(),
+        control: t.control.iter().map(control).collect(),
+        recovery_left: t.recovery_right.iter().map(control).collect(),
+        recovery_right: t.recovery_left.iter().map(control).collect(),
+        flags: t.flags.clone(),
+        metadata,
+    }
+}
+
+/// [`add_looks`], with every copy also reflected across x = 0 when `mirror`
+/// (`rc2:3+mirror+look12`, flights by [`mirrored`]): the wall's opening changes side, so
+/// the copies add geometry that the recorded rooms do not have.
+pub fn add_copies(src: &Path, dst: &Path, looks: usize, seed: u64, mirror: bool) -> Result<Manifest, DatasetError> {
     if looks == 0 {
         return Err(DatasetError::Manifest {
             path: dst.display().to_string(),
@@ -33,6 +58,7 @@ pub fn add_looks(src: &Path, dst: &Path, looks: usize, seed: u64) -> Result<Mani
         });
     }
     let m = Manifest::verify(src)?;
+    let suffix = if mirror { MIRROR_SUFFIX } else { "" };
     std::fs::create_dir_all(dst).map_err(|source| DatasetError::Io { path: dst.display().to_string(), source })?;
     let mut spec: DatasetSpec = serde_json::from_value(m.spec.clone()).map_err(|e| DatasetError::Manifest {
         path: Manifest::path(src).display().to_string(),
@@ -41,28 +67,31 @@ pub fn add_looks(src: &Path, dst: &Path, looks: usize, seed: u64) -> Result<Mani
     let mut entries = Vec::with_capacity(m.trajectories.len() * looks);
     let mut rooms = Vec::with_capacity(m.trajectories.len() * looks);
     for (i, e) in m.trajectories.iter().enumerate() {
-        if e.room.contains(LOOK_SUFFIX) {
+        if e.room.contains(LOOK_SUFFIX) || e.room.contains(MIRROR_SUFFIX) {
             return Err(DatasetError::Corrupt {
                 path: src.join(&e.file).display().to_string(),
-                message: format!("room `{}` already has a look: augment the original data set", e.room),
+                message: format!("room `{}` already has a look or a mirror: augment the original data set", e.room),
             });
         }
         let from = src.join(&e.file);
-        let bytes =
+        let mut bytes =
             std::fs::read(&from).map_err(|source| DatasetError::Io { path: from.display().to_string(), source })?;
+        if mirror {
+            bytes = mirrored(&TrajectoryData::from_bytes(&bytes, &from)?).to_bytes()?;
+        }
         for k in 0..looks {
-            let room = format!("{}{LOOK_SUFFIX}{}", e.room, look_of(seed, i, looks, k));
+            let room = format!("{}{suffix}{LOOK_SUFFIX}{}", e.room, look_of(seed, i, looks, k));
             // Refuse now what `crossroom features` would refuse later.
             resolve_room(&room, 0)
                 .map_err(|err| DatasetError::Corrupt { path: from.display().to_string(), message: err.to_string() })?;
             let file = file_name(entries.len());
             write_atomic(&dst.join(&file), &bytes)?;
             rooms.push(room.clone());
-            entries.push(Entry { file, room, ..e.clone() });
+            entries.push(Entry { file, room, sha256: sha256_hex(&bytes), ..e.clone() });
         }
     }
     spec.rooms = rooms;
-    spec.looks = Some(Looks { source: src.display().to_string(), per_trajectory: looks, seed });
+    spec.looks = Some(Looks { source: src.display().to_string(), per_trajectory: looks, seed, mirror });
     let spec_json = serde_json::to_value(&spec)
         .map_err(|e| DatasetError::Manifest { path: "spec".into(), message: e.to_string() })?;
     let spec_hash = sha256_hex(spec_json.to_string().as_bytes());

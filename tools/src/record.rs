@@ -60,6 +60,9 @@ pub struct Looks {
     pub per_trajectory: usize,
     /// Seed of the looks.
     pub seed: u64,
+    /// Every copy is also reflected across x = 0.
+    #[serde(default)]
+    pub mirror: bool,
 }
 
 fn default_expert_noise() -> bool {

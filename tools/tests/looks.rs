@@ -3,8 +3,8 @@
 
 use std::path::PathBuf;
 
-use crossroom_tools::augment::add_looks;
-use crossroom_tools::dataset::Manifest;
+use crossroom_tools::augment::{add_copies, add_looks, mirrored};
+use crossroom_tools::dataset::{Manifest, TrajectoryData};
 use crossroom_tools::features::{FeatureOptions, featurise};
 use crossroom_tools::record::{DatasetSpec, plan, record};
 use crossroom_tools::training::load_rgb_sequences;
@@ -75,4 +75,52 @@ fn looks_keep_the_flights_and_labels_and_change_the_images() {
     assert!(e.to_string().contains("crossroom dataset looks"), "{e}");
     let e = add_looks(&tmp("missing"), &tmp("out"), 1, 7).expect_err("missing source");
     assert!(e.to_string().contains("manifest"), "{e}");
+}
+
+/// Largest difference between a reflected flight and the expert's flight in the reflected
+/// room: the simulation is not bit-symmetric (summation order), so they drift apart a
+/// little over ~870 frames (2.7e-3 measured).
+const MIRROR_TOL: f32 = 0.01;
+
+#[test]
+fn a_reflected_flight_is_the_experts_flight_in_the_reflected_room() {
+    let d = tmp("mirror");
+    let spec = DatasetSpec {
+        set: None,
+        rooms: vec!["rc2:12".into(), "rc2:12+mirror".into()],
+        starts: vec![[0.0, 1.5]],
+        yaw_noise_deg: 0.0,
+        expert_noise: false,
+        ..DatasetSpec::set("rc2", 0)
+    };
+    let m = record(&spec, &d, 2, &|_, _| {}).expect("record");
+    let load = |i: usize| TrajectoryData::load(&d.join(&m.trajectories[i].file)).expect("trajectory");
+    let (t, in_mirror) = (load(0), load(1));
+    let r = mirrored(&t);
+    assert_eq!(r.len(), in_mirror.len(), "the same number of frames");
+    let worst = |a: &[[f32; 6]], b: &[[f32; 6]]| {
+        a.iter().zip(b).flat_map(|(p, q)| p.iter().zip(q).map(|(x, y)| (x - y).abs())).fold(0.0f32, f32::max)
+    };
+    for (name, a, b) in [
+        ("pose", &r.pose, &in_mirror.pose),
+        ("control", &r.control, &in_mirror.control),
+        ("left recovery label", &r.recovery_left, &in_mirror.recovery_left),
+        ("right recovery label", &r.recovery_right, &in_mirror.recovery_right),
+    ] {
+        let e = worst(a, b);
+        assert!(e < MIRROR_TOL, "{name}: {e}");
+    }
+    assert!(t.control.iter().any(|c| c[5].abs() > 0.3), "the flight turns, so the reflection is seen");
+    assert_eq!(mirrored(&r).control, t.control, "reflecting twice gives the flight back");
+
+    // As a data set: reflected flights under new looks.
+    let out = tmp("mirror-looks");
+    let src = tmp("mirror-src");
+    record(&DatasetSpec { rooms: vec!["rc2:12".into()], ..spec }, &src, 1, &|_, _| {}).expect("record one");
+    let mm = add_copies(&src, &out, 2, 1, true).expect("mirrored looks");
+    assert!(mm.trajectories.iter().all(|e| e.room.starts_with("rc2:12+mirror+look")));
+    let copy = TrajectoryData::load(&out.join(&mm.trajectories[0].file)).expect("copy");
+    assert_eq!(copy.control, r.control);
+    let e = add_looks(&out, &tmp("mirror-twice"), 1, 1).expect_err("copies of copies");
+    assert!(e.to_string().contains("already"), "{e}");
 }

@@ -116,6 +116,10 @@ enum DatasetCommand {
         /// Seed of the looks.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Also reflect every copy across x = 0 (room and flight): the wall's opening
+        /// changes side.
+        #[arg(long)]
+        mirror: bool,
     },
 }
 
@@ -200,8 +204,8 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Dataset { command: DatasetCommand::Looks { dir, out, looks, seed } } => {
-            let m = crossroom_tools::augment::add_looks(&dir, &out, looks, seed)?;
+        Command::Dataset { command: DatasetCommand::Looks { dir, out, looks, seed, mirror } } => {
+            let m = crossroom_tools::augment::add_copies(&dir, &out, looks, seed, mirror)?;
             println!(
                 "{}: {} trajectories ({looks} looks of each of {}'s), {} frames; featurise it with `crossroom features {}`",
                 out.display(),
