@@ -87,7 +87,9 @@ pub fn add_copies(src: &Path, dst: &Path, looks: usize, seed: u64, mirror: bool)
             let file = file_name(entries.len());
             write_atomic(&dst.join(&file), &bytes)?;
             rooms.push(room.clone());
-            entries.push(Entry { file, room, sha256: sha256_hex(&bytes), ..e.clone() });
+            // A reflected flight starts from the reflected start.
+            let start = if mirror { [-e.start[0], e.start[1], -e.start[2]] } else { e.start };
+            entries.push(Entry { file, room, start, sha256: sha256_hex(&bytes), ..e.clone() });
         }
     }
     spec.rooms = rooms;

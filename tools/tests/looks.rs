@@ -116,11 +116,17 @@ fn a_reflected_flight_is_the_experts_flight_in_the_reflected_room() {
     // As a data set: reflected flights under new looks.
     let out = tmp("mirror-looks");
     let src = tmp("mirror-src");
-    record(&DatasetSpec { rooms: vec!["rc2:12".into()], ..spec }, &src, 1, &|_, _| {}).expect("record one");
+    record(&DatasetSpec { rooms: vec!["rc2:12".into()], starts: vec![[0.3, 1.2]], ..spec }, &src, 1, &|_, _| {})
+        .expect("record one");
     let mm = add_copies(&src, &out, 2, 1, true).expect("mirrored looks");
     assert!(mm.trajectories.iter().all(|e| e.room.starts_with("rc2:12+mirror+look")));
+    let recorded = Manifest::verify(&src).expect("source");
+    let source = &recorded.trajectories[0];
+    let s0 = source.start;
+    assert_eq!(mm.trajectories[0].start, [-s0[0], s0[1], -s0[2]], "the reflected start");
     let copy = TrajectoryData::load(&out.join(&mm.trajectories[0].file)).expect("copy");
-    assert_eq!(copy.control, r.control);
+    let flown = TrajectoryData::load(&src.join(&source.file)).expect("source flight");
+    assert_eq!(copy.control, mirrored(&flown).control);
     let e = add_looks(&out, &tmp("mirror-twice"), 1, 1).expect_err("copies of copies");
     assert!(e.to_string().contains("already"), "{e}");
 }
