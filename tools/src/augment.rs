@@ -79,6 +79,8 @@ pub fn add_copies(src: &Path, dst: &Path, looks: usize, seed: u64, mirror: bool)
         if mirror {
             bytes = mirrored(&TrajectoryData::from_bytes(&bytes, &from)?).to_bytes()?;
         }
+        // Every copy holds the same bytes: one checksum serves them all.
+        let sha256 = sha256_hex(&bytes);
         for k in 0..looks {
             let room = format!("{}{suffix}{LOOK_SUFFIX}{}", e.room, look_of(seed, i, looks, k));
             // Refuse now what `crossroom features` would refuse later.
@@ -89,7 +91,7 @@ pub fn add_copies(src: &Path, dst: &Path, looks: usize, seed: u64, mirror: bool)
             rooms.push(room.clone());
             // A reflected flight starts from the reflected start.
             let start = if mirror { [-e.start[0], e.start[1], -e.start[2]] } else { e.start };
-            entries.push(Entry { file, room, start, sha256: sha256_hex(&bytes), ..e.clone() });
+            entries.push(Entry { file, room, start, sha256: sha256.clone(), ..e.clone() });
         }
     }
     spec.rooms = rooms;
