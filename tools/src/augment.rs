@@ -10,6 +10,7 @@
 
 use std::path::Path;
 
+use crossroom_firmware::policy::mirror_control;
 use crossroom_sitl::room::{LOOK_SUFFIX, MIRROR_SUFFIX, resolve_room};
 
 use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex, write_atomic};
@@ -34,7 +35,7 @@ pub fn add_looks(src: &Path, dst: &Path, looks: usize, seed: u64) -> Result<Mani
 /// left and right recovery cameras swap their (reflected) labels.
 pub fn mirrored(t: &TrajectoryData) -> TrajectoryData {
     let pose = |p: &[f32; 6]| [-p[0], p[1], p[2], -p[3], p[4], std::f32::consts::PI - p[5]];
-    let control = |c: &[f32; 6]| [c[0], -c[1], c[2], -c[3], c[4], -c[5]];
+    let control = |c: &[f32; 6]| mirror_control(*c);
     let mut metadata = t.metadata.clone();
     metadata.insert("mirrored".into(), "true".into());
     TrajectoryData {

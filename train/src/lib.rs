@@ -7,6 +7,7 @@
 //! weights leave as ONNX ([`onnx::export`]) and, through the firmware's float reference, as
 //! the int8 blob.
 
+pub mod augment;
 pub mod net;
 pub mod onnx;
 pub mod runtime;

@@ -183,6 +183,15 @@ pub struct TrainConfig {
     pub patience: usize,
     /// Seed for initialisation and sampling.
     pub seed: u64,
+    /// Image augmentation factor of an end-to-end fc: each frame is trained on this many
+    /// times an epoch, once as recorded and otherwise under a random
+    /// [`augment_frame`](crate::augment::augment_frame). 1 is none.
+    #[serde(default = "no_augmentation")]
+    pub augment: usize,
+}
+
+fn no_augmentation() -> usize {
+    1
 }
 
 impl TrainConfig {
@@ -201,6 +210,7 @@ impl TrainConfig {
             clip: 5.0,
             patience: 5,
             seed: 0,
+            augment: 1,
         }
     }
 
@@ -216,6 +226,16 @@ impl TrainConfig {
         }
         if !(self.lr > 0.0 && self.lr.is_finite() && self.lr_decay > 0.0 && self.clip > 0.0) {
             return Err(TrainError::Config("lr, lr decay and clip must be positive".into()));
+        }
+        if self.augment == 0 {
+            return Err(TrainError::Config("the augmentation factor must be at least 1 (1: none)".into()));
+        }
+        if self.augment > 1 && (self.net.image.is_none() || self.net.kind != NetKind::Fc) {
+            return Err(TrainError::Config(format!(
+                "image augmentation is for the end-to-end fc, not a {} on {}",
+                self.net.kind,
+                if self.net.image.is_some() { "images" } else { "features, which cannot be mirrored" }
+            )));
         }
         Ok(())
     }
@@ -465,6 +485,32 @@ fn frame_batch(data: &SequenceSet, chunk: &[(usize, usize)], frames: usize, d: &
     (tensor2(x, [chunk.len(), dim * frames], d), tensor2(y, [chunk.len(), CONTROLS], d))
 }
 
+/// [`frame_batch`] of single images `(sequence, frame, copy)`, every copy but the first
+/// augmented (`image` is the end-to-end network's (width, height)).
+fn augmented_batch(
+    data: &SequenceSet,
+    chunk: &[(usize, usize, usize)],
+    image: (usize, usize),
+    rng: &mut ChaCha8Rng,
+    d: &Device,
+) -> (Tensor<2>, Tensor<2>) {
+    let dim = data.dim;
+    let mut x = Vec::with_capacity(chunk.len() * dim);
+    let mut y = Vec::with_capacity(chunk.len() * CONTROLS);
+    for &(i, t, copy) in chunk {
+        let s = &data.seqs[i];
+        let mut img = s.x[t * dim..(t + 1) * dim].to_vec();
+        let mut label = [0.0f32; CONTROLS];
+        label.copy_from_slice(&s.y[t * CONTROLS..(t + 1) * CONTROLS]);
+        if copy > 0 {
+            crate::augment::augment_frame(&mut img, &mut label, image.0, image.1, rng);
+        }
+        x.extend_from_slice(&img);
+        y.extend_from_slice(&label);
+    }
+    (tensor2(x, [chunk.len(), dim], d), tensor2(y, [chunk.len(), CONTROLS], d))
+}
+
 /// A batch of windows: `(sequence, start, length)`.
 type Window = (usize, usize, usize);
 
@@ -590,6 +636,22 @@ fn run_epoch(
         v
     };
     match cfg.net.kind {
+        NetKind::Fc if cfg.augment > 1 => {
+            let image =
+                cfg.net.image.ok_or_else(|| TrainError::Config("augmentation needs an image network".into()))?;
+            let mut idx: Vec<(usize, usize, usize)> =
+                frame_index(data).into_iter().flat_map(|(i, t)| (0..cfg.augment).map(move |c| (i, t, c))).collect();
+            idx.shuffle(rng);
+            let pb = bar(idx.len().div_ceil(cfg.batch), 0);
+            for chunk in idx.chunks(cfg.batch) {
+                let (x, y) = augmented_batch(data, chunk, image, rng, ad);
+                let l = loss_2norm(net.forward_frames(x), y, None);
+                let v = step(net, l, chunk.len());
+                pb.inc(1);
+                pb.set_message(format!("loss {v:.4}"));
+            }
+            pb.finish_and_clear();
+        }
         NetKind::Fc | NetKind::Fc5 => {
             let frames = cfg.net.kind.frames();
             let mut idx = frame_index(data);

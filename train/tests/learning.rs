@@ -5,6 +5,8 @@
 use burn::tensor::Device;
 use crossroom_train::net::{ControlNet, NetConfig, NetKind};
 use crossroom_train::{Checkpoints, Scheme, Sequence, SequenceSet, TrainConfig, TrainError, train};
+use std::ops::Range;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -157,44 +159,54 @@ fn the_same_seed_trains_the_same_network() {
 /// where a bright bar is.
 const E2E_OVER_MEAN: f64 = 0.5;
 
-#[test]
-fn the_end_to_end_network_learns_from_pixels() {
-    // 32 × 16 RGB; a vertical bar at a random column; the target is the column in [-1, 1],
-    // which no single pixel tells but the encoder can find.
-    let (w, h) = (32, 16);
-    let images = |n: usize, seed: u64| {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let seqs = (0..n)
-            .map(|i| {
-                let len = 40;
-                let mut x = Vec::with_capacity(len * 3 * w * h);
-                let mut y = Vec::with_capacity(len * 6);
-                for _ in 0..len {
-                    let col = rng.random_range(0..w - 3);
-                    let mut img = vec![0.0f32; 3 * w * h];
-                    for c in 0..3 {
-                        for r in 0..h {
-                            for k in 0..w {
-                                let bar = (col..col + 3).contains(&k);
-                                img[c * w * h + r * w + k] = if bar { 0.9 } else { rng.random_range(0.0f32..0.3) };
-                            }
+/// Images of `w` × `h` RGB with a vertical bar three pixels wide at a random column of
+/// `cols` (all if `None`), and as the target (at control `target`) the column in [-1, 1],
+/// which no single pixel tells but the encoder can find.
+fn bar_images(n: usize, seed: u64, (w, h): (usize, usize), target: usize, cols: Option<Range<usize>>) -> SequenceSet {
+    let cols = cols.unwrap_or(0..w - 3);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let seqs = (0..n)
+        .map(|i| {
+            let len = 40;
+            let mut x = Vec::with_capacity(len * 3 * w * h);
+            let mut y = Vec::with_capacity(len * 6);
+            for _ in 0..len {
+                let col = rng.random_range(cols.clone());
+                let mut img = vec![0.0f32; 3 * w * h];
+                for c in 0..3 {
+                    for r in 0..h {
+                        for k in 0..w {
+                            let bar = (col..col + 3).contains(&k);
+                            img[c * w * h + r * w + k] = if bar { 0.9 } else { rng.random_range(0.0f32..0.3) };
                         }
                     }
-                    x.extend(img);
-                    y.extend([2.0 * col as f32 / (w - 3) as f32 - 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
                 }
-                Sequence { x, y, source: i }
-            })
-            .collect();
-        SequenceSet { dim: 3 * w * h, seqs }
-    };
-    let (train_set, val) = (images(24, 11), images(4, 12));
+                x.extend(img);
+                let mut control = [0.0f32; 6];
+                control[target] = 2.0 * col as f32 / (w - 3) as f32 - 1.0;
+                y.extend(control);
+            }
+            Sequence { x, y, source: i }
+        })
+        .collect();
+    SequenceSet { dim: 3 * w * h, seqs }
+}
+
+/// A small end-to-end fc for [`bar_images`].
+fn bar_config((w, h): (usize, usize)) -> TrainConfig {
     let mut c = TrainConfig::new(NetConfig::end_to_end(NetKind::Fc, w, h).expect("config"));
     c.net.hidden = 64;
     c.epochs = 8;
     c.lr = 2e-3;
     c.seed = 5;
-    let r = train(&c, &train_set, &val, None, &Checkpoints::default(), &Device::flex()).expect("train");
+    c
+}
+
+#[test]
+fn the_end_to_end_network_learns_from_pixels() {
+    let size = (32, 16);
+    let (train_set, val) = (bar_images(24, 11, size, 0, None), bar_images(4, 12, size, 0, None));
+    let r = train(&bar_config(size), &train_set, &val, None, &Checkpoints::default(), &Device::flex()).expect("train");
     eprintln!("end-to-end fc: validation {:.4}, predict-the-mean {:.4}", r.best_val, r.baseline_val);
     assert!(
         r.best_val < E2E_OVER_MEAN * r.baseline_val,
@@ -204,4 +216,48 @@ fn the_end_to_end_network_learns_from_pixels() {
     );
     // The exported network is the end-to-end one.
     assert!(r.policy.encoder.is_some());
+}
+
+#[test]
+fn augmented_training_mirrors_the_label_with_the_image() {
+    // The bar's column is the lateral velocity (control 1), which a mirror image negates.
+    // Training sees bars in the left half only, validation in the right half only: the
+    // network flies those only if augmentation showed it mirror images with mirrored labels
+    // (with the labels left as they were it learns the opposite sign there, and without
+    // augmentation it never saw a bar there).
+    let size = (32, 16);
+    let (left, right) = (Some(0..size.0 / 2 - 3), Some(size.0 / 2..size.0 - 3));
+    let (train_set, val) = (bar_images(12, 13, size, 1, left), bar_images(4, 14, size, 1, right));
+    let mut c = bar_config(size);
+    c.augment = 4;
+    c.epochs = 4;
+    let dev = Device::flex();
+    let r = train(&c, &train_set, &val, None, &Checkpoints::default(), &dev).expect("train");
+    eprintln!("augmented end-to-end fc: validation {:.4}, predict-the-mean {:.4}", r.best_val, r.baseline_val);
+    assert!(
+        r.best_val < E2E_OVER_MEAN * r.baseline_val,
+        "augmented end-to-end fc: {:.4} is not below {E2E_OVER_MEAN} × the mean baseline {:.4}",
+        r.best_val,
+        r.baseline_val
+    );
+    // Each epoch trains on every frame `augment` times, deterministically.
+    let frames = train_set.frames() as f64;
+    let again = train(&c, &train_set, &val, None, &Checkpoints::default(), &dev).expect("train");
+    assert_eq!(r.policy, again.policy, "same seed, same augmented run");
+    assert!(r.history.iter().all(|e| (e.samples_per_s * (e.seconds - e.replay_s) - 4.0 * frames).abs() < 0.5));
+    // Augmentation is refused where it cannot apply: on features, on an lstm, or as 0.
+    let features = synthetic(4, 20, 6);
+    let mut on_features = config(NetKind::Fc);
+    on_features.augment = 2;
+    let e = train(&on_features, &features, &SequenceSet::default(), None, &Checkpoints::default(), &dev)
+        .expect_err("features");
+    assert!(matches!(e, TrainError::Config(_)) && e.to_string().contains("mirrored"), "{e}");
+    let mut lstm = c.clone();
+    lstm.net = NetConfig::end_to_end(NetKind::Lstm, size.0, size.1).expect("config");
+    let e = train(&lstm, &train_set, &val, None, &Checkpoints::default(), &dev).expect_err("lstm");
+    assert!(e.to_string().contains("end-to-end fc"), "{e}");
+    let mut zero = c.clone();
+    zero.augment = 0;
+    let e = train(&zero, &train_set, &val, None, &Checkpoints::default(), &dev).expect_err("zero");
+    assert!(e.to_string().contains("at least 1"), "{e}");
 }

@@ -21,6 +21,13 @@ use crate::quant::{self, GATE_FRAC, MAX_CONV_TERMS};
 /// Number of controls the policy outputs (the paper's 6-d control).
 pub const CONTROLS: usize = 6;
 
+/// The control that flies the mirror image of a flight, reflected through the drone's
+/// forward axis (vx, vy, vz, roll rate, pitch rate, yaw rate): the lateral velocity, the
+/// roll rate and the yaw rate change sign, the rest stay.
+pub const fn mirror_control(c: [f32; CONTROLS]) -> [f32; CONTROLS] {
+    [c[0], -c[1], c[2], -c[3], c[4], -c[5]]
+}
+
 /// Errors of a policy step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PolicyError {

@@ -47,6 +47,12 @@ pub struct TrainArgs {
     /// train on at 128x72).
     #[arg(long, default_value_t = 1)]
     frame_stride: usize,
+    /// Image augmentation factor (end-to-end fc only; the paper's "augmented" end FC used 8):
+    /// each frame is trained on K times an epoch, once as recorded and K − 1 times mirrored
+    /// (with the mirrored control) at random and under random exposure, contrast, colour and
+    /// noise. 1 is none.
+    #[arg(long, default_value_t = 1)]
+    augment: usize,
     /// Add the recovery cameras' views and labels.
     #[arg(long)]
     recovery: bool,
@@ -139,6 +145,9 @@ pub fn train(a: TrainArgs) -> Result<()> {
     if a.frame_stride == 0 || (a.frame_stride > 1 && (a.input != InputKind::Rgb || a.net == NetKind::Lstm)) {
         bail!("--frame-stride {} is for the end-to-end fc (--input rgb --net fc) only, and at least 1", a.frame_stride);
     }
+    if a.augment == 0 || (a.augment > 1 && (a.input != InputKind::Rgb || a.net != NetKind::Fc)) {
+        bail!("--augment {} is for the end-to-end fc (--input rgb --net fc) only, and at least 1", a.augment);
+    }
     let t0 = Instant::now();
     let all = load_all(&a.data, a.input, a.recovery, a.frame_stride)?;
     let (train_set, val) = all.split(a.val_fraction, a.seed);
@@ -162,6 +171,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         clip: a.clip,
         patience: a.patience,
         seed: a.seed,
+        augment: a.augment,
     };
     let init = match &a.init {
         Some(p) => Some(
@@ -726,6 +736,11 @@ const RC2_LOOKS: usize = 3;
 const E2E_FRAME_STRIDE: usize = 8;
 /// Most epochs of the end-to-end fc in `reproduce`.
 const E2E_EPOCHS: usize = 8;
+/// Image augmentation factor of the augmented end-to-end fc in `reproduce` (the paper's 8).
+const E2E_AUGMENT: usize = 8;
+/// Most epochs of the augmented end-to-end fc in `reproduce`: each is eight plain epochs'
+/// worth of steps, about 22 minutes here.
+const E2E_AUGMENTED_EPOCHS: usize = 2;
 
 /// The 128 × 72 RGB images the end-to-end networks train on.
 fn render_rgb(dir: &Path) -> Result<()> {
@@ -885,8 +900,10 @@ struct Variant {
     input: InputKind,
     recovery: bool,
     paper: &'static str,
-    /// Frame stride (end-to-end fc) and most epochs, where they differ from the defaults.
+    /// Frame stride and image augmentation factor (end-to-end fc) and most epochs, where
+    /// they differ from the defaults.
     stride: usize,
+    augment: usize,
     epochs: Option<usize>,
     /// Appearance augmentation: also train on the data set's flights under this many new
     /// looks (0: none, as in the paper).
@@ -902,7 +919,19 @@ fn variant(
     recovery: bool,
     paper: &'static str,
 ) -> Variant {
-    Variant { name: name.into(), net, scheme, window, input, recovery, paper, stride: 1, epochs: None, looks: 0 }
+    Variant {
+        name: name.into(),
+        net,
+        scheme,
+        window,
+        input,
+        recovery,
+        paper,
+        stride: 1,
+        augment: 1,
+        epochs: None,
+        looks: 0,
+    }
 }
 
 fn train_variant(
@@ -929,6 +958,7 @@ fn train_variant(
             input: v.input,
             recovery: v.recovery,
             frame_stride: v.stride,
+            augment: v.augment,
             epochs: v.epochs.map_or(epochs, |e| e.min(epochs)),
             val_fraction,
             seed,
@@ -970,7 +1000,15 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                 Variant {
                     stride: E2E_FRAME_STRIDE,
                     epochs: Some(E2E_EPOCHS),
-                    ..variant("e2e-fc", Fc, WwTbptt, 20, InputKind::Rgb, false, "end FC 4/18 (augmented 12/18)")
+                    ..variant("e2e-fc", Fc, WwTbptt, 20, InputKind::Rgb, false, "end FC 4/18")
+                },
+                // The same frames, each seen 8 times an epoch (mirrored and photometric
+                // changes): 8 times the cost of an epoch, so fewer epochs.
+                Variant {
+                    stride: E2E_FRAME_STRIDE,
+                    augment: E2E_AUGMENT,
+                    epochs: Some(E2E_AUGMENTED_EPOCHS),
+                    ..variant("e2e-fc-augmented", Fc, WwTbptt, 20, InputKind::Rgb, false, "end FC augmented 12/18")
                 },
             ];
             if !data.join("rgb.json").exists() {
@@ -990,7 +1028,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                 all.push((v.name.clone(), flights));
             }
             md += &format!(
-                "\nThe end-to-end fc trains on every {E2E_FRAME_STRIDE}th frame for at most {E2E_EPOCHS} epochs, without the paper's augmentation. Wall time {:.0} s on {}.\n",
+                "\nThe end-to-end fc trains on every {E2E_FRAME_STRIDE}th frame for at most {E2E_EPOCHS} epochs; augmented, each of those frames {E2E_AUGMENT} times an epoch (at random mirrored, and under random exposure, contrast, colour and noise) for at most {E2E_AUGMENTED_EPOCHS} epochs. Wall time {:.0} s on {}.\n",
                 t0.elapsed().as_secs_f64(),
                 machine()
             );
