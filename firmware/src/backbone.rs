@@ -9,6 +9,13 @@ use tract_onnx::prelude::*;
 
 /// Feature size of the backbone.
 pub const FEATURES: usize = 1280;
+/// The strips of the camera image (`crossroom features --strips`) whose features a policy
+/// taking `input_dim` inputs a frame flies on: `Some(k)` for k × [`FEATURES`], `None` if
+/// `input_dim` is not a whole number of strips.
+pub fn strips_of(input_dim: usize) -> Option<usize> {
+    (input_dim > 0 && input_dim % FEATURES == 0).then_some(input_dim / FEATURES)
+}
+
 /// ImageNet classes of the kept classifier.
 pub const CLASSES: usize = 1000;
 /// ImageNet channel means (RGB).
@@ -33,6 +40,13 @@ pub enum BackboneError {
         /// Width × height × 3.
         expected: usize,
     },
+    /// An image cannot be cut into this many strips.
+    BadStrips {
+        /// Strips asked for.
+        strips: usize,
+        /// The image's width.
+        width: usize,
+    },
     /// Inference failed.
     Run(String),
 }
@@ -43,6 +57,9 @@ impl fmt::Display for BackboneError {
             BackboneError::Model { path, message } => write!(f, "cannot load backbone {path}: {message}"),
             BackboneError::BadImage { len, expected } => {
                 write!(f, "image has {len} bytes, expected {expected} (width × height × 3 RGB)")
+            }
+            BackboneError::BadStrips { strips, width } => {
+                write!(f, "cannot cut a {width}-pixel-wide image into {strips} strips (1 to {width})")
             }
             BackboneError::Run(m) => write!(f, "backbone inference failed: {m}"),
         }
@@ -179,6 +196,41 @@ impl Backbone {
     pub fn run(&self, rgb: &[u8], width: usize, height: usize) -> Result<BackboneOutput, BackboneError> {
         let x = preprocess(rgb, width, height, self.width, self.height)?;
         self.run_preprocessed(x)
+    }
+
+    /// The features of an RGB8 image cut into `strips` vertical strips of equal width (the
+    /// last takes the remainder), concatenated left to right: `strips` × [`FEATURES`]
+    /// values. One strip is [`Backbone::run`]'s features. More keep where across the image
+    /// a thing is, which the global pool averages away (on which side of a wall its opening
+    /// lies); load the backbone at (`width / strips`, `height`) for them.
+    pub fn strip_features(
+        &self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        strips: usize,
+    ) -> Result<Vec<f32>, BackboneError> {
+        let expected = width * height * 3;
+        if rgb.len() != expected {
+            return Err(BackboneError::BadImage { len: rgb.len(), expected });
+        }
+        if strips == 0 || strips > width {
+            return Err(BackboneError::BadStrips { strips, width });
+        }
+        if strips == 1 {
+            return Ok(self.run(rgb, width, height)?.features);
+        }
+        let mut out = Vec::with_capacity(strips * FEATURES);
+        let mut strip = Vec::with_capacity(expected);
+        for k in 0..strips {
+            let (x0, x1) = (k * width / strips, if k + 1 == strips { width } else { (k + 1) * width / strips });
+            strip.clear();
+            for row in rgb.chunks_exact(width * 3) {
+                strip.extend_from_slice(&row[x0 * 3..x1 * 3]);
+            }
+            out.extend(self.run(&strip, x1 - x0, height)?.features);
+        }
+        Ok(out)
     }
 
     fn run_preprocessed(&self, x: Vec<f32>) -> Result<BackboneOutput, BackboneError> {

@@ -62,3 +62,41 @@ fn missing_or_corrupt_model_files_are_clear_errors() {
     let e = Backbone::load(&bad, 224, 224).err().expect("corrupt");
     assert!(e.to_string().contains("truncated.onnx"), "{e}");
 }
+
+/// Mirrored left–right, row by row.
+fn mirrored(rgb: &[u8], w: usize) -> Vec<u8> {
+    rgb.chunks_exact(3 * w).flat_map(|row| row.chunks_exact(3).rev().flatten().copied().collect::<Vec<u8>>()).collect()
+}
+
+fn distance(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
+}
+
+#[test]
+fn strip_features_are_each_strips_features_left_to_right() {
+    let (rgb, w, h) = load_png(&models().join("testdata/chelsea.png"));
+    let half = w / 2;
+    let b = Backbone::load(&models().join("mobilenet_v2_features.onnx"), half, h).expect("load backbone");
+    let two = b.strip_features(&rgb, w, h, 2).expect("two strips");
+    assert_eq!(two.len(), 2 * FEATURES);
+    let strip = |x0: usize, x1: usize| -> Vec<u8> {
+        rgb.chunks_exact(3 * w).flat_map(|row| row[3 * x0..3 * x1].iter().copied()).collect()
+    };
+    let left = b.run(&strip(0, half), half, h).expect("left").features;
+    let right = b.run(&strip(half, w), w - half, h).expect("right").features;
+    assert_eq!(two, [left, right].concat());
+    assert_eq!(b.strip_features(&rgb, w, h, 1).expect("one strip"), b.run(&rgb, w, h).expect("run").features);
+    // The global pool keeps little of left and right; two strips keep it: mirroring the photo
+    // moves the strip features (relative to their size) more than the pooled ones.
+    let flipped = mirrored(&rgb, w);
+    let rel = |a: &[f32], b: &[f32]| distance(a, b) / a.iter().map(|v| v * v).sum::<f32>().sqrt();
+    let pooled = rel(&b.run(&rgb, w, h).expect("run").features, &b.run(&flipped, w, h).expect("run").features);
+    let strips = rel(&two, &b.strip_features(&flipped, w, h, 2).expect("mirrored strips"));
+    eprintln!("mirroring moves two-strip features by {strips:.3} of their size, pooled ones by {pooled:.3}");
+    assert!(strips > 1.5 * pooled, "mirroring moves strip features by {strips:.3}, pooled ones by {pooled:.3}");
+    // Bad requests are errors, not panics.
+    assert!(matches!(b.strip_features(&rgb, w, h, 0), Err(BackboneError::BadStrips { strips: 0, .. })));
+    assert!(matches!(b.strip_features(&rgb[1..], w, h, 2), Err(BackboneError::BadImage { .. })));
+    let e = b.strip_features(&rgb, w, h, w + 1).expect_err("too many strips");
+    assert!(e.to_string().contains(&format!("{w}-pixel-wide image into {} strips", w + 1)), "{e}");
+}

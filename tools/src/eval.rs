@@ -14,8 +14,9 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use crossroom_firmware::backbone::{Backbone, FEATURES};
+use crossroom_firmware::backbone::{Backbone, FEATURES, strips_of};
 use crossroom_firmware::pilot::{PilotConfig, shape_control};
+use crossroom_firmware::policy::blob::BlobView;
 use crossroom_firmware::policy::float::FloatEncoder;
 use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 use crossroom_sitl::camera::CameraConfig;
@@ -76,13 +77,13 @@ impl StudentModel {
             .map_err(|e| EvalError::File { path: path.display().to_string(), message: e.to_string() })?;
         let perr = |m: String| EvalError::Policy { path: path.display().to_string(), message: m };
         let m = if path.extension().is_some_and(|e| e == "q8") {
-            Policy::load(&bytes, FEATURES).map_err(|e| perr(e.to_string()))?;
+            load_int8(&bytes).map_err(perr)?;
             StudentModel::Int8(bytes)
         } else {
             let p = OnnxPolicy::load(&bytes, 1, 1).map_err(|e| perr(e.to_string()))?;
-            if p.image.is_none() && p.input_dim != FEATURES && p.input_dim != DEPTH_DIM {
+            if p.image.is_none() && (p.input_dim == 0 || p.input_dim % FEATURES != 0) && p.input_dim != DEPTH_DIM {
                 return Err(perr(format!(
-                    "takes {} inputs per frame; flights provide backbone features ({FEATURES}) or the depth image ({DEPTH_DIM})",
+                    "takes {} inputs per frame; flights provide backbone features (1280 for each strip of the image) or the depth image ({DEPTH_DIM})",
                     p.input_dim
                 )));
             }
@@ -90,6 +91,24 @@ impl StudentModel {
         };
         Ok(m)
     }
+}
+
+/// An int8 policy on the image, or on backbone features of the whole image or its strips.
+fn load_int8(bytes: &[u8]) -> Result<Policy<'_>, String> {
+    let view = BlobView::parse(bytes).map_err(|e| e.to_string())?;
+    let dim = match view.image {
+        Some(_) => FEATURES,
+        None => {
+            FEATURES
+                * strips_of(view.input_dim).ok_or_else(|| {
+                    format!(
+                        "takes {} features a frame, not a whole number of the backbone's {FEATURES}",
+                        view.input_dim
+                    )
+                })?
+        }
+    };
+    Policy::load(bytes, dim).map_err(|e| e.to_string())
 }
 
 /// Inputs of a depth network: the expert's clean 32 × 24 depth image.
@@ -105,7 +124,7 @@ impl<'a> Student<'a> {
     fn new(model: &'a StudentModel) -> Result<Self, String> {
         Ok(match model {
             StudentModel::Int8(b) => {
-                let p = Box::new(Policy::load(b, FEATURES).map_err(|e| e.to_string())?);
+                let p = Box::new(load_int8(b)?);
                 let scratch = p.image_size().map(|_| Box::new(ConvScratch::new()));
                 Student::Int8(p, scratch)
             }
@@ -115,6 +134,14 @@ impl<'a> Student<'a> {
                 Student::Onnx { plan, h: vec![0.0; n], c: vec![0.0; n], ring: Vec::new() }
             }
         })
+    }
+
+    /// Vertical strips of the camera image whose backbone features the student takes
+    /// (`crossroom features --strips`): 1 for the paper's features (and for image or depth
+    /// students, which do not use the backbone).
+    fn strips(&self) -> usize {
+        let d = self.input_dim();
+        if self.image_size().is_none() && d != DEPTH_DIM { strips_of(d).unwrap_or(1) } else { 1 }
     }
 
     fn input_dim(&self) -> usize {
@@ -294,8 +321,10 @@ fn fly_one(
             student.step(&obs.depth.data)
         } else {
             let img = &obs.rgb[0];
-            let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(sim_err)?;
-            student.step(&f.features)
+            let f = backbone
+                .strip_features(&img.data, img.width as usize, img.height as usize, student.strips())
+                .map_err(sim_err)?;
+            student.step(&f)
         }
         .map_err(|m| EvalError::Policy { path: id.into(), message: m })?;
         expert.push(e.to_array());
@@ -347,14 +376,18 @@ pub fn eval_in_process(
                 let setup = || -> Result<(Sim, Backbone, Student<'_>), EvalError> {
                     let sim =
                         Sim::new(SimConfig { camera: Some(opts.camera), ..SimConfig::default() }).map_err(sim_err)?;
-                    let backbone =
-                        Backbone::load(&opts.backbone, opts.camera.width as usize, opts.camera.height as usize)
-                            .map_err(|e| EvalError::File {
-                                path: opts.backbone.display().to_string(),
-                                message: e.to_string(),
-                            })?;
                     let student =
                         Student::new(model).map_err(|m| EvalError::Policy { path: "student".into(), message: m })?;
+                    let strips = student.strips();
+                    let backbone = Backbone::load(
+                        &opts.backbone,
+                        opts.camera.width as usize / strips,
+                        opts.camera.height as usize,
+                    )
+                    .map_err(|e| EvalError::File {
+                        path: opts.backbone.display().to_string(),
+                        message: e.to_string(),
+                    })?;
                     Ok((sim, backbone, student))
                 };
                 let mut ctx = None;

@@ -43,6 +43,10 @@ pub struct FeatureOptions {
     /// Only the resized RGB images (`raw_rgb`), without the backbone: `rgb-NNNN.safetensors`
     /// beside the trajectories, for the end-to-end networks.
     pub rgb_only: bool,
+    /// Vertical strips each camera image is cut into before the backbone
+    /// ([`Backbone::strip_features`]): `strips` × 1280 features a view. 1 is the paper's
+    /// pooled features.
+    pub strips: usize,
 }
 
 /// Feature file name of trajectory file `traj`.
@@ -71,6 +75,9 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
     if opts.rgb_only && opts.raw_rgb.is_none() {
         return Err(err(dir, "RGB-only extraction needs an image size (--rgb-only WxH)"));
     }
+    if opts.strips == 0 || opts.strips > camera.width as usize {
+        return Err(err(dir, format!("--strips {} must be between 1 and the camera's width", opts.strips)));
+    }
     let out_name = |traj: &str| if opts.rgb_only { rgb_file(traj) } else { feature_file(traj) };
     let next = Mutex::new(0usize);
     let done = Mutex::new(0usize);
@@ -87,7 +94,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                 let backbone = if opts.rgb_only {
                     None
                 } else {
-                    match Backbone::load(&opts.backbone, cw, ch) {
+                    match Backbone::load(&opts.backbone, cw / opts.strips, ch) {
                         Ok(b) => Some(b),
                         Err(e) => return fail(err(&opts.backbone, e)),
                     }
@@ -107,6 +114,12 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                     let Some(entry) = m.trajectories.get(i) else { return };
                     let out = dir.join(out_name(&entry.file));
                     if out.exists() {
+                        // Resuming: the file must hold what this run would write.
+                        if !opts.rgb_only
+                            && let Err(e) = check_strips(&out, opts.strips)
+                        {
+                            return fail(e);
+                        }
                         if let Ok(mut d) = done.lock() {
                             *d += entry.frames;
                             progress(*d);
@@ -145,12 +158,31 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         "backbone": opts.backbone.display().to_string(),
         "backbone_sha256": backbone_sha,
         "camera": camera,
-        "features": FEATURES,
+        "features": FEATURES * opts.strips,
+        "strips": opts.strips,
         "files": index,
     });
     let index_name = if opts.rgb_only { "rgb.json" } else { "features.json" };
     write_atomic(&dir.join(index_name), doc.to_string().as_bytes())?;
     Ok(m.frames)
+}
+
+/// A feature file written earlier must have `strips` × 1280 features a frame.
+fn check_strips(path: &Path, strips: usize) -> Result<(), DatasetError> {
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.display().to_string(), source })?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
+    let dim = st.tensor("center").map_err(|e| err(path, format!("center: {e}")))?.shape().get(1).copied();
+    if dim != Some(FEATURES * strips) {
+        return Err(err(
+            path,
+            format!(
+                "holds {} features a frame, this run writes {} (--strips {strips}): featurise into a fresh copy of the data set",
+                dim.unwrap_or(0),
+                FEATURES * strips
+            ),
+        ));
+    }
+    Ok(())
 }
 
 fn one(
@@ -172,7 +204,8 @@ fn one(
     let depth_cam = DepthCamera::new(DepthConfig::default());
     let n = limit.map_or(t.len(), |l| l.min(t.len()));
     let cams = renderer.config().yaw_offsets().len();
-    let mut feats: Vec<Vec<f32>> = vec![Vec::with_capacity(n * FEATURES); cams];
+    let dim = FEATURES * opts.strips;
+    let mut feats: Vec<Vec<f32>> = vec![Vec::with_capacity(n * dim); cams];
     let mut depth = Vec::with_capacity(n * 32 * 24);
     let mut raw = Vec::new();
     for p in &t.pose[..n] {
@@ -182,8 +215,10 @@ fn one(
         let images = renderer.render(eye, &rot).map_err(|e| err(&path, e))?;
         if let Some(backbone) = backbone {
             for (k, img) in images.iter().enumerate() {
-                let f = backbone.run(&img.data, img.width as usize, img.height as usize).map_err(|e| err(&path, e))?;
-                feats[k].extend_from_slice(&f.features);
+                let f = backbone
+                    .strip_features(&img.data, img.width as usize, img.height as usize, opts.strips)
+                    .map_err(|e| err(&path, e))?;
+                feats[k].extend_from_slice(&f);
             }
         }
         if let Some((w, h)) = opts.raw_rgb {
@@ -209,7 +244,7 @@ fn one(
     let bufs: Vec<(String, Vec<u8>, Vec<usize>)> = feats
         .iter()
         .enumerate()
-        .map(|(k, f)| (names[k].to_string(), bytes_of(f), vec![n, FEATURES]))
+        .map(|(k, f)| (names[k].to_string(), bytes_of(f), vec![n, dim]))
         .chain(std::iter::once(("depth".to_string(), bytes_of(&depth), vec![n, 24, 32])))
         .collect();
     let mut views = Vec::new();

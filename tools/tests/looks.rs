@@ -52,6 +52,7 @@ fn looks_keep_the_flights_and_labels_and_change_the_images() {
         raw_rgb: Some((64, 36)),
         workers: 2,
         rgb_only: true,
+        strips: 1,
     };
     featurise(&src, &opts, &|_| {}).expect("render source");
     featurise(&a, &opts, &|_| {}).expect("render looks");

@@ -160,6 +160,7 @@ fn features_are_rendered_deterministically_and_resume() {
         raw_rgb: Some((128, 72)),
         workers: 2,
         rgb_only: false,
+        strips: 1,
     };
     featurise(&a, &opts, &|_| {}).expect("features a");
     featurise(&b, &FeatureOptions { workers: 1, ..opts.clone() }, &|_| {}).expect("features b");
@@ -186,6 +187,25 @@ fn features_are_rendered_deterministically_and_resume() {
     let before = std::fs::metadata(a.join(&f0)).and_then(|m| m.modified()).expect("mtime");
     featurise(&a, &opts, &|_| {}).expect("rerun");
     assert_eq!(std::fs::metadata(a.join(&f0)).and_then(|m| m.modified()).expect("mtime"), before);
+    // Strip features: another run into a fresh copy of the data set (manifest and
+    // trajectories), 2 × 1280 a view; into a featurised copy it is refused, not mixed.
+    let e = featurise(&a, &FeatureOptions { strips: 2, ..opts.clone() }, &|_| {}).expect_err("mixed strips");
+    assert!(e.to_string().contains("fresh copy"), "{e}");
+    let c = tmp("feat-strips");
+    std::fs::create_dir_all(&c).expect("dir");
+    for e in std::iter::once("manifest.json".to_string()).chain(m.trajectories.iter().map(|t| t.file.clone())) {
+        std::fs::copy(a.join(&e), c.join(&e)).expect("copy");
+    }
+    let strips = FeatureOptions { strips: 2, recovery: false, raw_rgb: None, ..opts.clone() };
+    featurise(&c, &strips, &|_| {}).expect("strips");
+    let sb = std::fs::read(c.join(&f0)).expect("strip features");
+    let ss = safetensors::SafeTensors::deserialize(&sb).expect("safetensors");
+    assert_eq!(ss.tensor("center").expect("center").shape(), &[4, 2560]);
+    let index: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(c.join("features.json")).expect("index")).expect("json");
+    assert_eq!((index["strips"].as_u64(), index["features"].as_u64()), (Some(2), Some(2560)));
+    let e = featurise(&c, &FeatureOptions { strips: 0, ..strips.clone() }, &|_| {}).expect_err("0 strips");
+    assert!(e.to_string().contains("--strips 0"), "{e}");
     // The training loader: one sequence per view, recovery views labelled with their turn.
     let set = crossroom_tools::training::load_sequences(&a, crossroom_tools::training::InputKind::Features, true, 0)
         .expect("sequences");
@@ -241,6 +261,7 @@ fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
         raw_rgb: None,
         workers: 2,
         rgb_only: false,
+        strips: 1,
     };
     featurise(&d, &opts, &|_| {}).expect("features");
     let all = load_sequences(&d, InputKind::Features, false, 0).expect("sequences");

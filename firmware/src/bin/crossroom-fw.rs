@@ -7,12 +7,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use crossroom_firmware::backbone::{Backbone, resize_rgb};
+use crossroom_firmware::backbone::{Backbone, FEATURES, resize_rgb, strips_of};
 use crossroom_firmware::host::{StdClock, UdpLink, open_link};
 use crossroom_firmware::link::Link;
 use crossroom_firmware::link::frame::{Endpoint, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, FIRMWARE_COMPONENT};
 use crossroom_firmware::pilot::{PilotConfig, PilotState};
+use crossroom_firmware::policy::blob::BlobView;
 use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 use crossroom_firmware::runner::Runner;
 
@@ -63,15 +64,26 @@ fn run(a: Args) -> Result<()> {
         .filter(|&(w, h)| (8..=1024).contains(&w) && (8..=1024).contains(&h))
         .with_context(|| format!("--input `{}`: expected WxH within 8..1024, e.g. 160x120", a.input))?;
     let blob = std::fs::read(&a.policy).with_context(|| format!("reading policy {}", a.policy.display()))?;
+    let view = BlobView::parse(&blob).map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?;
+    // Backbone features of the whole image, or of each of its strips.
+    let strips = match view.image {
+        Some(_) => 1,
+        None => strips_of(view.input_dim).with_context(|| {
+            format!(
+                "policy {} takes {} features a frame, not a whole number of the backbone's {FEATURES}",
+                a.policy.display(),
+                view.input_dim
+            )
+        })?,
+    };
     let mut policy = Box::new(
-        Policy::load(&blob, crossroom_firmware::backbone::FEATURES)
-            .map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?,
+        Policy::load(&blob, FEATURES * strips).map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?,
     );
     // An end-to-end policy takes the camera image itself: no backbone.
     let image = policy.image_size();
     let backbone = match image {
         Some(_) => None,
-        None => Some(Backbone::load(&a.backbone, w, h)?),
+        None => Some(Backbone::load(&a.backbone, (w / strips).max(1), h)?),
     };
     let mut scratch = image.map(|_| Box::new(ConvScratch::new()));
     let mut link = open_link(&a.link, Duration::from_millis(2))?;
@@ -81,6 +93,7 @@ fn run(a: Args) -> Result<()> {
     };
     let input = match image {
         Some((iw, ih)) => format!("end to end on {iw}x{ih} RGB (no backbone)"),
+        None if strips > 1 => format!("backbone {} on {strips} strips of {w}x{h}", a.backbone.display()),
         None => format!("backbone {} at {w}x{h}", a.backbone.display()),
     };
     eprintln!(
@@ -113,9 +126,9 @@ fn run(a: Args) -> Result<()> {
                 let (fw, fh) = (frame.width as usize, frame.height as usize);
                 let r = match (&backbone, image, scratch.as_mut()) {
                     (Some(b), _, _) => b
-                        .run(frame.rgb, fw, fh)
+                        .strip_features(frame.rgb, fw, fh, strips)
                         .map_err(|e| e.to_string())
-                        .and_then(|f| policy.step(&f.features, &mut out).map_err(|e| e.to_string())),
+                        .and_then(|f| policy.step(&f, &mut out).map_err(|e| e.to_string())),
                     (None, Some((iw, ih)), Some(s)) => resize_rgb(frame.rgb, fw, fh, iw, ih)
                         .map_err(|e| e.to_string())
                         .and_then(|img| policy.step_image(&img, iw, ih, s, &mut out).map_err(|e| e.to_string())),

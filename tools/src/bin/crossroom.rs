@@ -63,6 +63,12 @@ enum Command {
         /// (`rgb-NNNN.safetensors`, for `crossroom train --input rgb`), e.g. 128x72.
         #[arg(long, conflicts_with_all = ["raw_rgb", "recovery"])]
         rgb_only: Option<String>,
+        /// Cut each camera image into K vertical strips before the backbone and keep each
+        /// strip's 1280 features, left to right (K × 1280 a view): where across the image a
+        /// thing is survives the global pool. 1 is the paper's features. Featurise a
+        /// fresh copy of the data set (its manifest and trajectories) to keep both.
+        #[arg(long, default_value_t = 1)]
+        strips: usize,
         /// Worker threads (default: all cores).
         #[arg(long)]
         jobs: Option<usize>,
@@ -164,7 +170,7 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Features { dir, backbone, recovery, limit_frames, raw_rgb, rgb_only, jobs } => {
+        Command::Features { dir, backbone, recovery, limit_frames, raw_rgb, rgb_only, strips, jobs } => {
             let only = rgb_only.is_some();
             let raw_rgb = match raw_rgb.or(rgb_only) {
                 None => None,
@@ -188,6 +194,7 @@ fn run(cli: Cli) -> Result<()> {
                 raw_rgb,
                 workers: jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
                 rgb_only: only,
+                strips,
             };
             let t0 = std::time::Instant::now();
             crossroom_tools::features::featurise(&dir, &opts, &|d| bar.set_position(d as u64))

@@ -752,6 +752,7 @@ fn render_rgb(dir: &Path) -> Result<()> {
         raw_rgb: Some(crossroom_train::net::E2E_IMAGE),
         workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
         rgb_only: true,
+        strips: 1,
     };
     crossroom_tools::features::featurise(dir, &opts, &|_| {})
         .with_context(|| format!("rendering {}", dir.display()))?;
@@ -767,6 +768,7 @@ fn featurise(dir: &Path, backbone: &Path, recovery: bool) -> Result<()> {
         raw_rgb: None,
         workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
         rgb_only: false,
+        strips: 1,
     };
     crossroom_tools::features::featurise(dir, &opts, &|_| {})
         .with_context(|| format!("featurising {}", dir.display()))?;
