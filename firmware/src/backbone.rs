@@ -13,7 +13,7 @@ pub const FEATURES: usize = 1280;
 /// taking `input_dim` inputs a frame flies on: `Some(k)` for k × [`FEATURES`], `None` if
 /// `input_dim` is not a whole number of strips.
 pub fn strips_of(input_dim: usize) -> Option<usize> {
-    (input_dim > 0 && input_dim % FEATURES == 0).then_some(input_dim / FEATURES)
+    (input_dim > 0 && input_dim.is_multiple_of(FEATURES)).then_some(input_dim / FEATURES)
 }
 
 /// ImageNet classes of the kept classifier.
