@@ -49,6 +49,23 @@ pub struct FeatureOptions {
     pub strips: usize,
 }
 
+impl FeatureOptions {
+    /// The paper's features of the centre camera through `backbone` (default camera, every
+    /// frame, one strip, on every core); set the other fields for more.
+    pub fn new(backbone: PathBuf) -> Self {
+        FeatureOptions {
+            backbone,
+            camera: CameraConfig::default(),
+            recovery: false,
+            limit_frames: None,
+            raw_rgb: None,
+            workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            rgb_only: false,
+            strips: 1,
+        }
+    }
+}
+
 /// Feature file name of trajectory file `traj`.
 pub fn feature_file(traj: &str) -> String {
     traj.replace("traj-", "feat-")

@@ -45,14 +45,11 @@ fn looks_keep_the_flights_and_labels_and_change_the_images() {
 
     // Rendered: other images, the same labels.
     let opts = FeatureOptions {
-        backbone: PathBuf::new(),
-        camera: crossroom_sitl::camera::CameraConfig::default(),
-        recovery: false,
         limit_frames: Some(3),
         raw_rgb: Some((64, 36)),
         workers: 2,
         rgb_only: true,
-        strips: 1,
+        ..FeatureOptions::new(PathBuf::new())
     };
     featurise(&src, &opts, &|_| {}).expect("render source");
     featurise(&a, &opts, &|_| {}).expect("render looks");

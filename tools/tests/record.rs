@@ -153,14 +153,11 @@ fn features_are_rendered_deterministically_and_resume() {
         record(&DatasetSpec::set("rc2", 9), d, 2, &|_, _| {}).expect("record");
     }
     let opts = FeatureOptions {
-        backbone: Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx"),
-        camera: crossroom_sitl::camera::CameraConfig::default(),
         recovery: true,
         limit_frames: Some(4),
         raw_rgb: Some((128, 72)),
         workers: 2,
-        rgb_only: false,
-        strips: 1,
+        ..FeatureOptions::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx"))
     };
     featurise(&a, &opts, &|_| {}).expect("features a");
     featurise(&b, &FeatureOptions { workers: 1, ..opts.clone() }, &|_| {}).expect("features b");
@@ -254,14 +251,9 @@ fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
         .expect("spec");
     record(&DatasetSpec::load(&spec).expect("spec"), &d, 2, &|_, _| {}).expect("record");
     let opts = FeatureOptions {
-        backbone: Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx"),
-        camera: crossroom_sitl::camera::CameraConfig::default(),
-        recovery: false,
         limit_frames: Some(FRAMES),
-        raw_rgb: None,
         workers: 2,
-        rgb_only: false,
-        strips: 1,
+        ..FeatureOptions::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx"))
     };
     featurise(&d, &opts, &|_| {}).expect("features");
     let all = load_sequences(&d, InputKind::Features, false, 0).expect("sequences");

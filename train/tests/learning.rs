@@ -202,18 +202,23 @@ fn bar_config((w, h): (usize, usize)) -> TrainConfig {
     c
 }
 
+/// The validation loss is below [`E2E_OVER_MEAN`] × that of predicting the mean.
+fn assert_learned(what: &str, r: &crossroom_train::TrainReport) {
+    eprintln!("{what}: validation {:.4}, predict-the-mean {:.4}", r.best_val, r.baseline_val);
+    assert!(
+        r.best_val < E2E_OVER_MEAN * r.baseline_val,
+        "{what}: {:.4} is not below {E2E_OVER_MEAN} × the mean baseline {:.4}",
+        r.best_val,
+        r.baseline_val
+    );
+}
+
 #[test]
 fn the_end_to_end_network_learns_from_pixels() {
     let size = (32, 16);
     let (train_set, val) = (bar_images(24, 11, size, 0, None), bar_images(4, 12, size, 0, None));
     let r = train(&bar_config(size), &train_set, &val, None, &Checkpoints::default(), &Device::flex()).expect("train");
-    eprintln!("end-to-end fc: validation {:.4}, predict-the-mean {:.4}", r.best_val, r.baseline_val);
-    assert!(
-        r.best_val < E2E_OVER_MEAN * r.baseline_val,
-        "end-to-end fc: {:.4} is not below {E2E_OVER_MEAN} × the mean baseline {:.4}",
-        r.best_val,
-        r.baseline_val
-    );
+    assert_learned("end-to-end fc", &r);
     // The exported network is the end-to-end one.
     assert!(r.policy.encoder.is_some());
 }
@@ -233,13 +238,7 @@ fn augmented_training_mirrors_the_label_with_the_image() {
     c.epochs = 4;
     let dev = Device::flex();
     let r = train(&c, &train_set, &val, None, &Checkpoints::default(), &dev).expect("train");
-    eprintln!("augmented end-to-end fc: validation {:.4}, predict-the-mean {:.4}", r.best_val, r.baseline_val);
-    assert!(
-        r.best_val < E2E_OVER_MEAN * r.baseline_val,
-        "augmented end-to-end fc: {:.4} is not below {E2E_OVER_MEAN} × the mean baseline {:.4}",
-        r.best_val,
-        r.baseline_val
-    );
+    assert_learned("augmented end-to-end fc", &r);
     // Each epoch trains on every frame `augment` times, deterministically.
     let frames = train_set.frames() as f64;
     let again = train(&c, &train_set, &val, None, &Checkpoints::default(), &dev).expect("train");

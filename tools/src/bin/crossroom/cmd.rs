@@ -745,14 +745,9 @@ const E2E_AUGMENTED_EPOCHS: usize = 2;
 /// The 128 × 72 RGB images the end-to-end networks train on.
 fn render_rgb(dir: &Path) -> Result<()> {
     let opts = crossroom_tools::features::FeatureOptions {
-        backbone: PathBuf::new(),
-        camera: crossroom_sitl::camera::CameraConfig::default(),
-        recovery: false,
-        limit_frames: None,
         raw_rgb: Some(crossroom_train::net::E2E_IMAGE),
-        workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
         rgb_only: true,
-        strips: 1,
+        ..crossroom_tools::features::FeatureOptions::new(PathBuf::new())
     };
     crossroom_tools::features::featurise(dir, &opts, &|_| {})
         .with_context(|| format!("rendering {}", dir.display()))?;
@@ -761,14 +756,8 @@ fn render_rgb(dir: &Path) -> Result<()> {
 
 fn featurise(dir: &Path, backbone: &Path, recovery: bool) -> Result<()> {
     let opts = crossroom_tools::features::FeatureOptions {
-        backbone: backbone.to_path_buf(),
-        camera: crossroom_sitl::camera::CameraConfig::default(),
         recovery,
-        limit_frames: None,
-        raw_rgb: None,
-        workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        rgb_only: false,
-        strips: 1,
+        ..crossroom_tools::features::FeatureOptions::new(backbone.to_path_buf())
     };
     crossroom_tools::features::featurise(dir, &opts, &|_| {})
         .with_context(|| format!("featurising {}", dir.display()))?;
