@@ -14,9 +14,8 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use crossroom_firmware::backbone::{Backbone, FEATURES, strips_of};
+use crossroom_firmware::backbone::{Backbone, load_policy, strips_of};
 use crossroom_firmware::pilot::{PilotConfig, shape_control};
-use crossroom_firmware::policy::blob::BlobView;
 use crossroom_firmware::policy::float::FloatEncoder;
 use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 use crossroom_sitl::camera::CameraConfig;
@@ -77,11 +76,11 @@ impl StudentModel {
             .map_err(|e| EvalError::File { path: path.display().to_string(), message: e.to_string() })?;
         let perr = |m: String| EvalError::Policy { path: path.display().to_string(), message: m };
         let m = if path.extension().is_some_and(|e| e == "q8") {
-            load_int8(&bytes).map_err(perr)?;
+            load_policy(&bytes).map_err(|e| perr(e.to_string()))?;
             StudentModel::Int8(bytes)
         } else {
             let p = OnnxPolicy::load(&bytes, 1, 1).map_err(|e| perr(e.to_string()))?;
-            if p.image.is_none() && (p.input_dim == 0 || p.input_dim % FEATURES != 0) && p.input_dim != DEPTH_DIM {
+            if p.image.is_none() && strips_of(p.input_dim).is_none() && p.input_dim != DEPTH_DIM {
                 return Err(perr(format!(
                     "takes {} inputs per frame; flights provide backbone features (1280 for each strip of the image) or the depth image ({DEPTH_DIM})",
                     p.input_dim
@@ -91,24 +90,6 @@ impl StudentModel {
         };
         Ok(m)
     }
-}
-
-/// An int8 policy on the image, or on backbone features of the whole image or its strips.
-fn load_int8(bytes: &[u8]) -> Result<Policy<'_>, String> {
-    let view = BlobView::parse(bytes).map_err(|e| e.to_string())?;
-    let dim = match view.image {
-        Some(_) => FEATURES,
-        None => {
-            FEATURES
-                * strips_of(view.input_dim).ok_or_else(|| {
-                    format!(
-                        "takes {} features a frame, not a whole number of the backbone's {FEATURES}",
-                        view.input_dim
-                    )
-                })?
-        }
-    };
-    Policy::load(bytes, dim).map_err(|e| e.to_string())
 }
 
 /// Inputs of a depth network: the expert's clean 32 × 24 depth image.
@@ -124,7 +105,7 @@ impl<'a> Student<'a> {
     fn new(model: &'a StudentModel) -> Result<Self, String> {
         Ok(match model {
             StudentModel::Int8(b) => {
-                let p = Box::new(load_int8(b)?);
+                let p = Box::new(load_policy(b).map_err(|e| e.to_string())?.0);
                 let scratch = p.image_size().map(|_| Box::new(ConvScratch::new()));
                 Student::Int8(p, scratch)
             }

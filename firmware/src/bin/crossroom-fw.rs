@@ -7,14 +7,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use crossroom_firmware::backbone::{Backbone, FEATURES, resize_rgb, strips_of};
+use crossroom_firmware::backbone::{Backbone, load_policy, resize_rgb};
 use crossroom_firmware::host::{StdClock, UdpLink, open_link};
 use crossroom_firmware::link::Link;
 use crossroom_firmware::link::frame::{Endpoint, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, FIRMWARE_COMPONENT};
 use crossroom_firmware::pilot::{PilotConfig, PilotState};
-use crossroom_firmware::policy::blob::BlobView;
-use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch};
 use crossroom_firmware::runner::Runner;
 
 /// Largest camera frame accepted (RGB bytes): up to 320 × 240.
@@ -64,21 +63,9 @@ fn run(a: Args) -> Result<()> {
         .filter(|&(w, h)| (8..=1024).contains(&w) && (8..=1024).contains(&h))
         .with_context(|| format!("--input `{}`: expected WxH within 8..1024, e.g. 160x120", a.input))?;
     let blob = std::fs::read(&a.policy).with_context(|| format!("reading policy {}", a.policy.display()))?;
-    let view = BlobView::parse(&blob).map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?;
     // Backbone features of the whole image, or of each of its strips.
-    let strips = match view.image {
-        Some(_) => 1,
-        None => strips_of(view.input_dim).with_context(|| {
-            format!(
-                "policy {} takes {} features a frame, not a whole number of the backbone's {FEATURES}",
-                a.policy.display(),
-                view.input_dim
-            )
-        })?,
-    };
-    let mut policy = Box::new(
-        Policy::load(&blob, FEATURES * strips).map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?,
-    );
+    let (policy, strips) = load_policy(&blob).map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?;
+    let mut policy = Box::new(policy);
     // An end-to-end policy takes the camera image itself: no backbone.
     let image = policy.image_size();
     let backbone = match image {
