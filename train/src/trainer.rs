@@ -636,29 +636,23 @@ fn run_epoch(
         v
     };
     match cfg.net.kind {
-        NetKind::Fc if cfg.augment > 1 => {
-            let image =
-                cfg.net.image.ok_or_else(|| TrainError::Config("augmentation needs an image network".into()))?;
-            let mut idx: Vec<(usize, usize, usize)> =
-                frame_index(data).into_iter().flat_map(|(i, t)| (0..cfg.augment).map(move |c| (i, t, c))).collect();
-            idx.shuffle(rng);
-            let pb = bar(idx.len().div_ceil(cfg.batch), 0);
-            for chunk in idx.chunks(cfg.batch) {
-                let (x, y) = augmented_batch(data, chunk, image, rng, ad);
-                let l = loss_2norm(net.forward_frames(x), y, None);
-                let v = step(net, l, chunk.len());
-                pb.inc(1);
-                pb.set_message(format!("loss {v:.4}"));
-            }
-            pb.finish_and_clear();
-        }
         NetKind::Fc | NetKind::Fc5 => {
             let frames = cfg.net.kind.frames();
-            let mut idx = frame_index(data);
+            // Every frame `augment` times (copy 0 as recorded); `check` allows more than one
+            // copy only for the end-to-end fc.
+            let copies = cfg.augment.max(1);
+            let mut idx: Vec<(usize, usize, usize)> =
+                frame_index(data).into_iter().flat_map(|(i, t)| (0..copies).map(move |c| (i, t, c))).collect();
             idx.shuffle(rng);
             let pb = bar(idx.len().div_ceil(cfg.batch), 0);
             for chunk in idx.chunks(cfg.batch) {
-                let (x, y) = frame_batch(data, chunk, frames, ad);
+                let (x, y) = match cfg.net.image {
+                    Some(image) if copies > 1 => augmented_batch(data, chunk, image, rng, ad),
+                    _ => {
+                        let plain: Vec<(usize, usize)> = chunk.iter().map(|&(i, t, _)| (i, t)).collect();
+                        frame_batch(data, &plain, frames, ad)
+                    }
+                };
                 let l = loss_2norm(net.forward_frames(x), y, None);
                 let v = step(net, l, chunk.len());
                 pb.inc(1);
