@@ -5,7 +5,8 @@
 //! * [`camera`] — the wgpu RGB camera rig and the expert's ray-cast depth camera;
 //! * [`expert`] — the behaviour-arbitration expert;
 //! * [`sim`] — the lockstep stepping API used by the other crates;
-//! * [`plot`] — top and side views of rooms and flights as PNG.
+//! * [`plot`] — top and side views of rooms and flights as PNG;
+//! * [`stdout`] — printing results for the command-line tools, quiet on a closed pipe.
 
 pub mod camera;
 pub mod expert;
@@ -13,6 +14,7 @@ pub mod plot;
 pub mod room;
 pub mod server;
 pub mod sim;
+pub mod stdout;
 pub mod vehicle;
 
 pub use camera::CameraConfig;

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 pub enum RoomError {
     /// A room id such as `rc1:3` did not name a room.
     #[error(
-        "unknown room `{0}`: expected rc1:0..=17, rc2:0..=14 or a path to a .toml/.json spec, optionally with +lookK (K an integer)"
+        "unknown room `{0}`: expected rc1:0..=17, rc2:N (0..=14 the paper's rooms, 15 and up more draws) or a path to a .toml/.json spec, optionally with +lookK (K an integer)"
     )]
     UnknownRoom(String),
     /// The spec file could not be read.
@@ -761,7 +761,7 @@ pub mod rc2_group {
 }
 
 impl RoomSet {
-    /// Number of rooms in the set.
+    /// Number of rooms in the set (for RC2, the paper's 15; see [`RoomSet::spec`]).
     pub fn len(self) -> usize {
         match self {
             RoomSet::Rc1 => 18,
@@ -791,9 +791,12 @@ impl RoomSet {
         }
     }
 
-    /// Spec and seed of room `index`.
+    /// Spec and seed of room `index`. RC1 has exactly its 18 rooms. RC2 is a generator:
+    /// `rc2:0`–`rc2:14` are the paper's groups ([`rc2_group`]), and any higher index is one
+    /// more room drawn from the same distribution (beyond the paper; for studying how many
+    /// training rooms generalise to the unknown ones).
     pub fn spec(self, index: usize) -> Result<(RoomSpec, u64), RoomError> {
-        if index >= self.len() {
+        if self == RoomSet::Rc1 && index >= self.len() {
             return Err(RoomError::UnknownRoom(format!("{}:{index}", self.name())));
         }
         Ok(match self {
@@ -1077,5 +1080,23 @@ mod tests {
         assert!(resolve_room("rc2:14", 0).is_ok());
         let e = resolve_room("/nonexistent/room.toml", 0).expect_err("missing file").to_string();
         assert!(e.contains("/nonexistent/room.toml"), "{e}");
+    }
+
+    #[test]
+    fn rc2_draws_more_rooms_from_the_same_distribution() {
+        let paper = RoomSet::Rc2.rooms().expect("rc2");
+        let extra: Vec<Room> =
+            (15..40).map(|i| resolve_room(&format!("rc2:{i}"), 0).expect("extra rc2 room")).collect();
+        assert_eq!(paper.len(), 15, "the set itself stays the paper's 15 rooms");
+        let boxes = |r: &Room| r.obstacles.iter().map(|o| o.aabb).collect::<Vec<_>>();
+        for (i, r) in extra.iter().enumerate() {
+            assert_eq!(r.name, format!("rc2:{}", i + 15));
+            assert_eq!(boxes(r), boxes(&resolve_room(&r.name, 7).expect("again")), "{} is not stable", r.name);
+            assert!(paper.iter().all(|p| boxes(p) != boxes(r)), "{} repeats a paper room", r.name);
+            assert_eq!(r.obstacles.len(), 3);
+        }
+        let orders: std::collections::BTreeSet<Vec<u8>> =
+            extra.iter().map(|r| r.obstacles.iter().map(|o| o.kind as u8).collect()).collect();
+        assert!(orders.len() >= 3, "only {} obstacle orders", orders.len());
     }
 }

@@ -85,6 +85,21 @@ fn spec_output_is_a_valid_spec_file() {
 }
 
 #[test]
+fn spec_into_a_closed_pipe_exits_quietly() {
+    // The reading end is closed before the process starts, so its write fails with
+    // EPIPE every time (as in `crossroom-sitl spec --room rc2:3 | head -0`).
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let o = Command::new(env!("CARGO_BIN_EXE_crossroom-sitl"))
+        .args(["spec", "--room", "rc2:40"])
+        .stdout(writer)
+        .output()
+        .expect("run crossroom-sitl");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+}
+
+#[test]
 fn bad_input_gets_clear_errors() {
     let cases: [(&[&str], &str); 6] = [
         (&["fly-expert", "--room", "rc1:99"], "unknown room `rc1:99`"),

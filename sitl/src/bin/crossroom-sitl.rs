@@ -240,7 +240,7 @@ fn run(cli: Cli) -> Result<()> {
                 Some((set, idx)) => set.spec(idx)?,
                 None => (crossroom_sitl::RoomSpec::load(Path::new(&room))?, 0),
             };
-            println!("# {room}: resolve with seed {seed}\n{}", toml::to_string(&spec)?);
+            crossroom_sitl::stdout::print(&format!("# {room}: resolve with seed {seed}\n{}", toml::to_string(&spec)?))?;
             Ok(())
         }
         Command::Bench(a) => bench(a),

@@ -502,7 +502,7 @@ pub fn eval(a: EvalArgs) -> Result<Vec<(String, Vec<FlightEval>)>> {
         let secs = t0.elapsed().as_secs_f64();
         let path = if a.full_stack { "full stack" } else { "in process" };
         let table = metrics_table(&name, &flights);
-        println!("{name} ({path}, {} rooms in {secs:.1} s):\n{table}", rooms.len());
+        crossroom_sitl::stdout::print(&format!("{name} ({path}, {} rooms in {secs:.1} s):\n{table}", rooms.len()))?;
         md += &format!("## {name} ({path})\n\n{table}\nwall time {secs:.1} s on {}\n\n", machine());
         crossroom_tools::eval::write_flights(&a.out.join("flights").join(name.replace('.', "_")), &flights)?;
         if a.update_card {
@@ -530,7 +530,11 @@ pub fn eval(a: EvalArgs) -> Result<Vec<(String, Vec<FlightEval>)>> {
     write_atomic(&a.out.join("metrics.md"), md.as_bytes())?;
     let fig = a.out.join("trajectories.png");
     plot_flights(&format!("{} from x={}, z={}", a.rooms, opts.start.x, opts.start.z), &rooms, opts.start, &all, &fig)?;
-    println!("metrics: {}\ntrajectories: {}", a.out.join("metrics.md").display(), fig.display());
+    crossroom_sitl::stdout::print(&format!(
+        "metrics: {}\ntrajectories: {}",
+        a.out.join("metrics.md").display(),
+        fig.display()
+    ))?;
     Ok(all)
 }
 
