@@ -124,6 +124,16 @@ fn bad_data_sets_and_specs_are_clear_errors() {
 }
 
 #[test]
+fn the_extra_rc2_rooms_spec_plans_one_flight_in_each_new_room() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs/rc2-extra25.toml");
+    let jobs = plan(&DatasetSpec::load(&path).expect("docs/specs/rc2-extra25.toml")).expect("plan");
+    let rooms: Vec<&str> = jobs.iter().map(|j| j.room.as_str()).collect();
+    let want: Vec<String> = (15..40).map(|i| format!("rc2:{i}")).collect();
+    // One flight in each of rc2:15–39: none of the paper's training, DAgger or unknown rooms.
+    assert_eq!(rooms, want.iter().map(String::as_str).collect::<Vec<_>>());
+}
+
+#[test]
 fn python_safetensors_reads_the_files() {
     let py = std::env::var_os("CROSSROOM_PYTHON")
         .map(PathBuf::from)
