@@ -801,7 +801,8 @@ impl RoomSet {
         }
         Ok(match self {
             RoomSet::Rc1 => (rc1_spec(index), index as u64),
-            RoomSet::Rc2 => (rc2_spec(index), 0x5EED_0000 + index as u64),
+            // Wrapping: any index is a room, and none overflows the seed.
+            RoomSet::Rc2 => (rc2_spec(index), 0x5EED_0000u64.wrapping_add(index as u64)),
         })
     }
 
@@ -1098,5 +1099,7 @@ mod tests {
         let orders: std::collections::BTreeSet<Vec<u8>> =
             extra.iter().map(|r| r.obstacles.iter().map(|o| o.kind as u8).collect()).collect();
         assert!(orders.len() >= 3, "only {} obstacle orders", orders.len());
+        let last = format!("rc2:{}", usize::MAX);
+        assert_eq!(resolve_room(&last, 0).expect("the largest index").name, last);
     }
 }
