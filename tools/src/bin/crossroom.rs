@@ -225,8 +225,8 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Dataset { command: DatasetCommand::Inspect { dir, montage, montage_out } } => {
             let m = Manifest::verify(&dir)?;
-            println!(
-                "{}: {} trajectories, {} frames, all checksums match",
+            let mut report = format!(
+                "{}: {} trajectories, {} frames, all checksums match\n",
                 dir.display(),
                 m.trajectories.len(),
                 m.frames
@@ -243,18 +243,20 @@ fn run(cli: Cli) -> Result<()> {
                     successes += (f & FLAG_SUCCESS != 0) as usize;
                 }
             }
-            println!("success frames {successes}, collision frames {collisions}");
+            report += &format!("success frames {successes}, collision frames {collisions}");
             for (name, h) in ["vx", "vz", "yaw_rate"].iter().zip(hist) {
                 let total: usize = h.iter().sum::<usize>().max(1);
                 let bars: String =
                     h.iter().map(|&n| [' ', '▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'][(n * 8 / total).min(8)]).collect();
-                println!("  {name:9} [-1 {bars} +1]  {h:?}");
+                report += &format!("\n  {name:9} [-1 {bars} +1]  {h:?}");
             }
             if montage > 0 {
                 let out = montage_out.unwrap_or_else(|| dir.join("montage.png"));
                 let n = crossroom_tools::features::montage(&dir, montage, &out)?;
-                println!("montage of {n} frames with their labels: {}", out.display());
+                report += &format!("\nmontage of {n} frames with their labels: {}", out.display());
             }
+            // Printed once at the end, and quietly into a closed pipe (`inspect DIR | head -1`).
+            crossroom_sitl::stdout::print(&report)?;
             Ok(())
         }
     }
