@@ -14,3 +14,12 @@ pub fn print(text: &str) -> std::io::Result<()> {
         r => r,
     }
 }
+
+/// `println!` through [`print`]: formats its arguments and returns [`print`]'s result, so a
+/// closed pipe stops the output quietly instead of panicking.
+#[macro_export]
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        $crate::stdout::print(&::std::format!($($arg)*))
+    };
+}

@@ -240,7 +240,7 @@ fn run(cli: Cli) -> Result<()> {
                 Some((set, idx)) => set.spec(idx)?,
                 None => (crossroom_sitl::RoomSpec::load(Path::new(&room))?, 0),
             };
-            crossroom_sitl::stdout::print(&format!("# {room}: resolve with seed {seed}\n{}", toml::to_string(&spec)?))?;
+            crossroom_sitl::outln!("# {room}: resolve with seed {seed}\n{}", toml::to_string(&spec)?)?;
             Ok(())
         }
         Command::Bench(a) => bench(a),
@@ -317,7 +317,7 @@ fn fly(a: FlyArgs) -> Result<()> {
         for t in flights {
             let ok = t.outcome() == FlightStatus::Crossed;
             crossed += ok as usize;
-            println!(
+            crossroom_sitl::outln!(
                 "{:8} {:12} {:>16} max_y {:6.2} frames {:4} digest {}",
                 room.name,
                 start_label(&t.start),
@@ -325,11 +325,11 @@ fn fly(a: FlyArgs) -> Result<()> {
                 t.max_y(),
                 t.rows.len(),
                 &t.digest()[..16]
-            );
+            )?;
         }
     }
-    println!("plots and trajectories in {}", a.out.display());
-    println!("{crossed}/{} crossed", results.len());
+    crossroom_sitl::outln!("plots and trajectories in {}", a.out.display())?;
+    crossroom_sitl::outln!("{crossed}/{} crossed", results.len())?;
     if crossed != results.len() && a.max_frames.is_none() {
         std::process::exit(2);
     }
@@ -352,7 +352,7 @@ fn render(a: RenderArgs) -> Result<()> {
             _ => PathBuf::from(format!("{}-right.png", stem.display())),
         };
         img.save_png(&path).with_context(|| format!("writing {}", path.display()))?;
-        println!("wrote {} ({}x{}, {})", path.display(), img.width, img.height, r.adapter());
+        crossroom_sitl::outln!("wrote {} ({}x{}, {})", path.display(), img.width, img.height, r.adapter())?;
     }
     if let Some(dp) = a.depth_out {
         let cfg = SimConfig::default();
@@ -369,7 +369,7 @@ fn render(a: RenderArgs) -> Result<()> {
         crossroom_sitl::camera::render::RgbImage { width: d.width, height: d.height, data: grey }
             .save_png(&dp)
             .with_context(|| format!("writing {}", dp.display()))?;
-        println!("wrote {} ({}x{} depth, range {})", dp.display(), d.width, d.height, d.range);
+        crossroom_sitl::outln!("wrote {} ({}x{} depth, range {})", dp.display(), d.width, d.height, d.range)?;
     }
     Ok(())
 }
@@ -421,7 +421,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
     }
     let s = out.stats;
-    println!(
+    crossroom_sitl::outln!(
         "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {}",
         t.room,
         format!("{:?}", t.outcome()).to_lowercase(),
@@ -434,7 +434,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         s.lockstep_timeouts,
         s.failsafes,
         s.injected_drops
-    );
+    )?;
     Ok(())
 }
 
@@ -449,16 +449,19 @@ fn bench(a: BenchArgs) -> Result<()> {
             Some(CameraConfig { recovery_yaw_deg: Some(base.recovery_yaw_deg.unwrap_or(30.0)), ..base }),
         ),
     ];
-    println!(
+    crossroom_sitl::outln!(
         "room {}, {}x{} RGB, {} simulated s per row, lockstep, one thread",
-        room.name, base.width, base.height, a.seconds
-    );
+        room.name,
+        base.width,
+        base.height,
+        a.seconds
+    )?;
     for (name, cam) in configs {
         let config = SimConfig { camera: cam, ..SimConfig::default() };
         let frames = (a.seconds * config.camera_hz as f32) as u64;
         let mut sim = Sim::new(config.clone())?;
         if let Some(r) = sim.renderer() {
-            println!("  adapter: {}", r.adapter());
+            crossroom_sitl::outln!("  adapter: {}", r.adapter())?;
         }
         let mut done = 0u64;
         let t0 = Instant::now();
@@ -473,12 +476,12 @@ fn bench(a: BenchArgs) -> Result<()> {
         }
         let wall = t0.elapsed().as_secs_f64();
         let sim_s = done as f64 / config.camera_hz as f64;
-        println!(
+        crossroom_sitl::outln!(
             "{name:24} {:8.1}x real time  ({:.3} ms per frame, {} frames)",
             sim_s / wall,
             wall * 1e3 / done as f64,
             done
-        );
+        )?;
     }
     Ok(())
 }

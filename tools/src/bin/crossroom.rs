@@ -162,12 +162,12 @@ fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("recording into {}", out.display()))?;
             bar.finish_and_clear();
             let crossed = m.trajectories.iter().filter(|e| e.outcome == "crossed").count();
-            println!(
+            crossroom_sitl::outln!(
                 "{} trajectories, {} frames, {crossed} crossed → {}",
                 m.trajectories.len(),
                 m.frames,
                 out.display()
-            );
+            )?;
             Ok(())
         }
         Command::Features { dir, backbone, recovery, limit_frames, raw_rgb, rgb_only, strips, jobs } => {
@@ -202,25 +202,25 @@ fn run(cli: Cli) -> Result<()> {
             bar.finish_and_clear();
             let cams = if recovery { 3 } else { 1 };
             let secs = t0.elapsed().as_secs_f64();
-            println!(
+            crossroom_sitl::outln!(
                 "{} frames × {cams} camera(s) {} in {secs:.1} s ({:.1} images/s) → {}",
                 total,
                 if only { "rendered" } else { "featurised" },
                 (total * cams) as f64 / secs.max(1e-9),
                 dir.join(if only { "rgb.json" } else { "features.json" }).display()
-            );
+            )?;
             Ok(())
         }
         Command::Dataset { command: DatasetCommand::Looks { dir, out, looks, seed, mirror } } => {
             let m = crossroom_tools::augment::add_copies(&dir, &out, looks, seed, mirror)?;
-            println!(
+            crossroom_sitl::outln!(
                 "{}: {} trajectories ({looks} looks of each of {}'s), {} frames; featurise it with `crossroom features {}`",
                 out.display(),
                 m.trajectories.len(),
                 dir.display(),
                 m.frames,
                 out.display()
-            );
+            )?;
             Ok(())
         }
         Command::Dataset { command: DatasetCommand::Inspect { dir, montage, montage_out } } => {

@@ -243,7 +243,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     });
     write_model(&a.out.join("model.onnx"), &report.policy, card)?;
     let last = report.history.last();
-    println!(
+    crossroom_sitl::outln!(
         "{}: best {} loss {:.4} (epoch {}, predict-the-mean {:.4}); {} epochs in {:.0} s, {:.0} samples/s → {}",
         cfg.net.kind,
         if val.seqs.is_empty() { "training" } else { "validation" },
@@ -254,7 +254,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         wall,
         last.map_or(0.0, |e| e.samples_per_s),
         a.out.join("model.onnx").display()
-    );
+    )?;
     Ok(())
 }
 
@@ -310,7 +310,7 @@ pub fn export(a: ExportArgs) -> Result<()> {
         std::fs::create_dir_all(dir)?;
     }
     write_model(&a.out, &policy, card)?;
-    println!("{} → {} (+ {})", ck.display(), a.out.display(), a.out.with_extension("json").display());
+    crossroom_sitl::outln!("{} → {} (+ {})", ck.display(), a.out.display(), a.out.with_extension("json").display())?;
     Ok(())
 }
 
@@ -380,7 +380,7 @@ pub fn quantize(a: QuantizeArgs) -> Result<()> {
         write_atomic(&card_path, serde_json::to_string_pretty(&card)?.as_bytes())?;
     }
     match report {
-        Some(r) => println!(
+        Some(r) => crossroom_sitl::outln!(
             "{} bytes → {}; int8 vs float on {} held-out frames: RMS {:.4}, max |Δ| {:.4} (float output RMS {:.3})",
             blob.len(),
             out.display(),
@@ -388,8 +388,12 @@ pub fn quantize(a: QuantizeArgs) -> Result<()> {
             r.rms,
             r.max_abs,
             r.float_rms
-        ),
-        None => println!("{} bytes → {} (no held-out trajectories for an error report)", blob.len(), out.display()),
+        )?,
+        None => crossroom_sitl::outln!(
+            "{} bytes → {} (no held-out trajectories for an error report)",
+            blob.len(),
+            out.display()
+        )?,
     }
     Ok(())
 }
@@ -502,7 +506,7 @@ pub fn eval(a: EvalArgs) -> Result<Vec<(String, Vec<FlightEval>)>> {
         let secs = t0.elapsed().as_secs_f64();
         let path = if a.full_stack { "full stack" } else { "in process" };
         let table = metrics_table(&name, &flights);
-        crossroom_sitl::stdout::print(&format!("{name} ({path}, {} rooms in {secs:.1} s):\n{table}", rooms.len()))?;
+        crossroom_sitl::outln!("{name} ({path}, {} rooms in {secs:.1} s):\n{table}", rooms.len())?;
         md += &format!("## {name} ({path})\n\n{table}\nwall time {secs:.1} s on {}\n\n", machine());
         crossroom_tools::eval::write_flights(&a.out.join("flights").join(name.replace('.', "_")), &flights)?;
         if a.update_card {
@@ -530,11 +534,7 @@ pub fn eval(a: EvalArgs) -> Result<Vec<(String, Vec<FlightEval>)>> {
     write_atomic(&a.out.join("metrics.md"), md.as_bytes())?;
     let fig = a.out.join("trajectories.png");
     plot_flights(&format!("{} from x={}, z={}", a.rooms, opts.start.x, opts.start.z), &rooms, opts.start, &all, &fig)?;
-    crossroom_sitl::stdout::print(&format!(
-        "metrics: {}\ntrajectories: {}",
-        a.out.join("metrics.md").display(),
-        fig.display()
-    ))?;
+    crossroom_sitl::outln!("metrics: {}\ntrajectories: {}", a.out.join("metrics.md").display(), fig.display())?;
     Ok(all)
 }
 
@@ -612,7 +612,7 @@ pub fn golden(a: GoldenArgs) -> Result<()> {
         std::fs::create_dir_all(d)?;
     }
     write_atomic(&out, &g)?;
-    println!("{n} frames of {} → {}", a.data.display(), out.display());
+    crossroom_sitl::outln!("{n} frames of {} → {}", a.data.display(), out.display())?;
     Ok(())
 }
 
@@ -829,7 +829,7 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
         let (u, un, ul, uy) = summary(&unknown);
         md += &format!("| {it} | {k}/{kn} | {u}/{un} | {kl:.3} | {ul:.3} | {ky:.1} | {uy:.1} |\n");
         pb.finish_and_clear();
-        println!("iteration {it}: known {k}/{kn}, unknown {u}/{un}");
+        crossroom_sitl::outln!("iteration {it}: known {k}/{kn}, unknown {u}/{un}")?;
         results.push((known, unknown));
         prev = Some(model);
     }
