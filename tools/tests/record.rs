@@ -124,13 +124,16 @@ fn bad_data_sets_and_specs_are_clear_errors() {
 }
 
 #[test]
-fn the_extra_rc2_rooms_spec_plans_one_flight_in_each_new_room() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs/rc2-extra25.toml");
-    let jobs = plan(&DatasetSpec::load(&path).expect("docs/specs/rc2-extra25.toml")).expect("plan");
-    let rooms: Vec<&str> = jobs.iter().map(|j| j.room.as_str()).collect();
-    let want: Vec<String> = (15..40).map(|i| format!("rc2:{i}")).collect();
-    // One flight in each of rc2:15–39: none of the paper's training, DAgger or unknown rooms.
-    assert_eq!(rooms, want.iter().map(String::as_str).collect::<Vec<_>>());
+fn the_extra_rc2_rooms_specs_plan_one_flight_in_each_new_room() {
+    // rc2:15–39 and rc2:60–159: none of the paper's training, DAgger or unknown rooms, and not
+    // rc2:40–59, where the networks trained on them are flown as further unknown rooms.
+    for (file, first, end) in [("rc2-extra25.toml", 15, 40), ("rc2-extra100.toml", 60, 160)] {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs").join(file);
+        let jobs = plan(&DatasetSpec::load(&path).expect(file)).expect("plan");
+        let rooms: Vec<&str> = jobs.iter().map(|j| j.room.as_str()).collect();
+        let want: Vec<String> = (first..end).map(|i| format!("rc2:{i}")).collect();
+        assert_eq!(rooms, want.iter().map(String::as_str).collect::<Vec<_>>(), "{file}");
+    }
 }
 
 #[test]

@@ -743,8 +743,8 @@ const E2E_EPOCHS: usize = 8;
 /// Image augmentation factor of the augmented end-to-end fc in `reproduce` (the paper's 8).
 const E2E_AUGMENT: usize = 8;
 /// Most epochs of the augmented end-to-end fc in `reproduce`: each is eight plain epochs'
-/// worth of steps, about 22 minutes here.
-const E2E_AUGMENTED_EPOCHS: usize = 2;
+/// worth of steps, about 20 minutes here (2 epochs fly 8/18, 4 fly 16/18).
+const E2E_AUGMENTED_EPOCHS: usize = 4;
 
 /// The 128 × 72 RGB images the end-to-end networks train on.
 fn render_rgb(dir: &Path) -> Result<()> {
