@@ -4,6 +4,10 @@
 //! * `depth` f32 [T, 24, 32]: the expert's clean depth image (range 4), downscaled;
 //! * with `raw_rgb`, `rgb` u8 [T, H, W, 3]: the centre image resized (e.g. 128 × 72).
 //!
+//! With `rgb_only` no backbone runs and `rgb-NNNN.safetensors` holds `rgb` alone, or with
+//! the recovery cameras also `rgb_left` and `rgb_right` (the end-to-end networks' recovery
+//! views).
+//!
 //! Images are a deterministic function of (room, pose, camera), so they are not stored.
 //! Files are written atomically; a rerun skips trajectories whose feature file exists.
 
@@ -41,7 +45,7 @@ pub struct FeatureOptions {
     /// Worker threads.
     pub workers: usize,
     /// Only the resized RGB images (`raw_rgb`), without the backbone: `rgb-NNNN.safetensors`
-    /// beside the trajectories, for the end-to-end networks.
+    /// beside the trajectories, for the end-to-end networks; with `recovery` every camera's.
     pub rgb_only: bool,
     /// Vertical strips each camera image is cut into before the backbone
     /// ([`Backbone::strip_features`]): `strips` × 1280 features a view. 1 is the paper's
@@ -88,7 +92,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         message: e.to_string(),
     })?;
     let mut camera = opts.camera;
-    camera.recovery_yaw_deg = if opts.recovery && !opts.rgb_only { Some(spec.recovery_yaw_deg) } else { None };
+    camera.recovery_yaw_deg = if opts.recovery { Some(spec.recovery_yaw_deg) } else { None };
     if opts.rgb_only && opts.raw_rgb.is_none() {
         return Err(err(dir, "RGB-only extraction needs an image size (--rgb-only WxH)"));
     }
@@ -130,8 +134,9 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                     };
                     let Some(entry) = m.trajectories.get(i) else { return };
                     let out = dir.join(out_name(&entry.file));
-                    if out.exists() {
-                        // Resuming: the file must hold what this run would write.
+                    // Resuming: a file written earlier must hold what this run would write; an
+                    // RGB file without the recovery views asked for now is rendered again.
+                    if out.exists() && (!opts.rgb_only || !opts.recovery || has_recovery_rgb(&out)) {
                         if !opts.rgb_only
                             && let Err(e) = check_strips(&out, opts.strips)
                         {
@@ -184,6 +189,16 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
     Ok(m.frames)
 }
 
+/// Whether the RGB file at `path` holds the recovery cameras' images.
+fn has_recovery_rgb(path: &Path) -> bool {
+    std::fs::read(path).ok().is_some_and(|b| {
+        safetensors::SafeTensors::deserialize(&b).is_ok_and(|st| RGB_VIEWS[1..].iter().all(|v| st.tensor(v).is_ok()))
+    })
+}
+
+/// The tensors of an RGB file (`rgb_only`): centre, left and right camera.
+pub const RGB_VIEWS: [&str; 3] = ["rgb", "rgb_left", "rgb_right"];
+
 /// A feature file written earlier must have `strips` × 1280 features a frame.
 fn check_strips(path: &Path, strips: usize) -> Result<(), DatasetError> {
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.display().to_string(), source })?;
@@ -224,7 +239,9 @@ fn one(
     let dim = FEATURES * opts.strips;
     let mut feats: Vec<Vec<f32>> = vec![Vec::with_capacity(n * dim); cams];
     let mut depth = Vec::with_capacity(n * 32 * 24);
-    let mut raw = Vec::new();
+    // Resized images: the centre camera's, and with `rgb_only` every camera's.
+    let raw_cams = if backbone.is_none() { cams } else { 1 };
+    let mut raw: Vec<Vec<u8>> = vec![Vec::new(); raw_cams];
     for p in &t.pose[..n] {
         // The body rotation as the simulator composes it (pitch positive nose up).
         let rot = UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]);
@@ -239,11 +256,12 @@ fn one(
             }
         }
         if let Some((w, h)) = opts.raw_rgb {
-            let img = &images[0];
-            raw.extend(
-                crossroom_firmware::backbone::resize_rgb(&img.data, img.width as usize, img.height as usize, w, h)
-                    .map_err(|e| err(&path, e))?,
-            );
+            for (img, out) in images.iter().zip(raw.iter_mut()) {
+                out.extend(
+                    crossroom_firmware::backbone::resize_rgb(&img.data, img.width as usize, img.height as usize, w, h)
+                        .map_err(|e| err(&path, e))?,
+                );
+            }
         }
         if backbone.is_some() {
             depth.extend(depth_cam.capture(&physics, eye, &rot).data);
@@ -253,10 +271,13 @@ fn one(
     let names = ["center", "left", "right"];
     if backbone.is_none() {
         let (w, h) = opts.raw_rgb.unwrap_or((0, 0));
-        let view = TensorView::new(Dtype::U8, vec![n, h, w, 3], &raw).map_err(|e| err(&path, e))?;
+        let mut views = Vec::new();
+        for (name, r) in RGB_VIEWS.iter().zip(&raw) {
+            views.push((name.to_string(), TensorView::new(Dtype::U8, vec![n, h, w, 3], r).map_err(|e| err(&path, e))?));
+        }
         let meta: HashMap<String, String> =
             HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);
-        return safetensors::serialize([("rgb".to_string(), view)], Some(meta)).map_err(|e| err(&path, e));
+        return safetensors::serialize(views, Some(meta)).map_err(|e| err(&path, e));
     }
     let bufs: Vec<(String, Vec<u8>, Vec<usize>)> = feats
         .iter()
@@ -269,7 +290,10 @@ fn one(
         views.push((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b).map_err(|e| err(&path, e))?));
     }
     if let Some((w, h)) = opts.raw_rgb {
-        views.push(("rgb".to_string(), TensorView::new(Dtype::U8, vec![n, h, w, 3], &raw).map_err(|e| err(&path, e))?));
+        views.push((
+            "rgb".to_string(),
+            TensorView::new(Dtype::U8, vec![n, h, w, 3], &raw[0]).map_err(|e| err(&path, e))?,
+        ));
     }
     let meta: HashMap<String, String> =
         HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);

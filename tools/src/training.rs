@@ -9,7 +9,7 @@ use crossroom_train::{Sequence, SequenceSet};
 use safetensors::{Dtype, SafeTensors};
 
 use crate::dataset::{DatasetError, Manifest, TrajectoryData};
-use crate::features::{feature_file, rgb_file};
+use crate::features::{RGB_VIEWS, feature_file, rgb_file};
 use crossroom_firmware::policy::float::FloatEncoder;
 
 /// What the network sees.
@@ -64,17 +64,29 @@ fn f32s(st: &SafeTensors<'_>, name: &str, path: &Path) -> Result<(Vec<usize>, Ve
 /// (`crossroom features --rgb-only`) or the `rgb` tensor of the feature file (`--raw-rgb`).
 /// Returns (width, height, frames, bytes `[T, H, W, 3]`).
 pub fn load_rgb(dir: &Path, traj_file: &str) -> Result<(usize, usize, usize, Vec<u8>), DatasetError> {
+    load_rgb_view(dir, traj_file, RGB_VIEWS[0])
+}
+
+/// One camera's RGB images of a trajectory, as [`load_rgb`]: `view` is one of
+/// [`RGB_VIEWS`] (`rgb_left` and `rgb_right` are the recovery cameras, which
+/// `crossroom features --rgb-only WxH --recovery` renders).
+pub fn load_rgb_view(dir: &Path, traj_file: &str, view: &str) -> Result<(usize, usize, usize, Vec<u8>), DatasetError> {
     let (rp, fp) = (dir.join(rgb_file(traj_file)), dir.join(feature_file(traj_file)));
     let path = if rp.exists() { rp } else { fp };
-    let bytes = std::fs::read(&path)
-        .map_err(|_| corrupt(&path, "missing: run `crossroom features --rgb-only 128x72` on the data set first"))?;
+    let recovery = if view == RGB_VIEWS[0] { "" } else { " --recovery" };
+    let bytes = std::fs::read(&path).map_err(|_| {
+        corrupt(&path, format!("missing: run `crossroom features --rgb-only 128x72{recovery}` on the data set first"))
+    })?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
-    let v = st.tensor("rgb").map_err(|_| {
-        corrupt(&path, "has no `rgb` images: run `crossroom features --rgb-only 128x72` on the data set")
+    let v = st.tensor(view).map_err(|_| {
+        corrupt(
+            &path,
+            format!("has no `{view}` images: run `crossroom features --rgb-only 128x72{recovery}` on the data set"),
+        )
     })?;
     let shape = v.shape().to_vec();
     if v.dtype() != Dtype::U8 || shape.len() != 4 || shape[3] != 3 || shape[0] == 0 {
-        return Err(corrupt(&path, format!("`rgb` is {:?} {shape:?}, expected u8 [T, H, W, 3]", v.dtype())));
+        return Err(corrupt(&path, format!("`{view}` is {:?} {shape:?}, expected u8 [T, H, W, 3]", v.dtype())));
     }
     Ok((shape[2], shape[1], shape[0], v.data().to_vec()))
 }
@@ -97,27 +109,48 @@ pub fn load_rgb_sequences(
     max_frames: Option<usize>,
     source_offset: usize,
 ) -> Result<SequenceSet, DatasetError> {
+    load_rgb_views(dir, stride, max_frames, source_offset, false)
+}
+
+/// [`load_rgb_sequences`], and with `recovery` also the recovery cameras' images, each
+/// labelled with its turn back (one sequence per trajectory and camera, as
+/// [`load_sequences`] does for features).
+pub fn load_rgb_views(
+    dir: &Path,
+    stride: usize,
+    max_frames: Option<usize>,
+    source_offset: usize,
+    recovery: bool,
+) -> Result<SequenceSet, DatasetError> {
     let m = Manifest::verify(dir)?;
     let stride = stride.max(1);
+    let views = if recovery { &RGB_VIEWS[..] } else { &RGB_VIEWS[..1] };
     let mut set = SequenceSet { dim: 0, seqs: Vec::new() };
     for (i, e) in m.trajectories.iter().enumerate() {
         let traj = TrajectoryData::load(&dir.join(&e.file))?;
-        let (w, h, frames, rgb) = load_rgb(dir, &e.file)?;
-        let dim = 3 * w * h;
-        if frames > traj.len() {
-            return Err(corrupt(&dir.join(&e.file), format!("{frames} images for {} frames", traj.len())));
+        for &view in views {
+            let (w, h, frames, rgb) = load_rgb_view(dir, &e.file, view)?;
+            let dim = 3 * w * h;
+            if frames > traj.len() {
+                return Err(corrupt(&dir.join(&e.file), format!("{frames} `{view}` images for {} frames", traj.len())));
+            }
+            if set.dim != 0 && set.dim != dim {
+                return Err(corrupt(&dir.join(&e.file), format!("{w}x{h} images, earlier files {} values", set.dim)));
+            }
+            set.dim = dim;
+            let labels = match view {
+                "rgb_left" => &traj.recovery_left,
+                "rgb_right" => &traj.recovery_right,
+                _ => &traj.control,
+            };
+            let keep: Vec<usize> = (0..max_frames.map_or(frames, |m| m.min(frames))).step_by(stride).collect();
+            let mut x = Vec::with_capacity(keep.len() * dim);
+            for &t in &keep {
+                x.extend(FloatEncoder::image_input(&rgb[t * w * h * 3..(t + 1) * w * h * 3], w, h));
+            }
+            let y = keep.iter().flat_map(|&t| labels[t].iter().copied()).collect();
+            set.seqs.push(Sequence { x, y, source: source_offset + i });
         }
-        if set.dim != 0 && set.dim != dim {
-            return Err(corrupt(&dir.join(&e.file), format!("{w}x{h} images, earlier files {} values", set.dim)));
-        }
-        set.dim = dim;
-        let keep: Vec<usize> = (0..max_frames.map_or(frames, |m| m.min(frames))).step_by(stride).collect();
-        let mut x = Vec::with_capacity(keep.len() * dim);
-        for &t in &keep {
-            x.extend(FloatEncoder::image_input(&rgb[t * w * h * 3..(t + 1) * w * h * 3], w, h));
-        }
-        let y = keep.iter().flat_map(|&t| traj.control[t].iter().copied()).collect();
-        set.seqs.push(Sequence { x, y, source: source_offset + i });
     }
     Ok(set)
 }
@@ -132,13 +165,7 @@ pub fn load_sequences(
     source_offset: usize,
 ) -> Result<SequenceSet, DatasetError> {
     if input == InputKind::Rgb {
-        if recovery {
-            return Err(corrupt(
-                dir,
-                "recovery views have no RGB images: train end-to-end networks without --recovery",
-            ));
-        }
-        return load_rgb_sequences(dir, 1, None, source_offset);
+        return load_rgb_views(dir, 1, None, source_offset, recovery);
     }
     let m = Manifest::verify(dir)?;
     let mut set = SequenceSet { dim: 0, seqs: Vec::new() };

@@ -241,9 +241,31 @@ fn features_are_rendered_deterministically_and_resume() {
     assert_eq!(images.seqs[0].x[128 * 72 + px], bytes_only[px * 3 + 1] as f32 / 255.0, "channel-major, in [0, 1]");
     assert_eq!(load_rgb_sequences(&b, 2, None, 0).expect("strided").seqs[0].len(), 2);
     assert_eq!(load_rgb_sequences(&b, 1, Some(3), 0).expect("first frames").seqs[0].len(), 3);
-    let e = crossroom_tools::training::load_sequences(&a, crossroom_tools::training::InputKind::Rgb, true, 0)
-        .expect_err("no recovery rgb");
-    assert!(e.to_string().contains("without --recovery"), "{e}");
+    let e = crossroom_tools::training::load_sequences(&b, crossroom_tools::training::InputKind::Rgb, true, 0)
+        .expect_err("no recovery rgb yet");
+    assert!(e.to_string().contains("rgb_left") && e.to_string().contains("--rgb-only 128x72 --recovery"), "{e}");
+    // With the recovery cameras: the centre-only files are rendered again (not skipped as
+    // done), and each camera becomes a sequence labelled with its own control.
+    featurise(&b, &FeatureOptions { recovery: true, ..only.clone() }, &|_| {}).expect("rgb with recovery");
+    let (_, _, _, centre_again) = load_rgb(&b, &m.trajectories[0].file).expect("rgb file");
+    assert_eq!(centre_again, bytes_only, "the centre images do not change");
+    let (_, _, t_left, left) =
+        crossroom_tools::training::load_rgb_view(&b, &m.trajectories[0].file, "rgb_left").expect("left view");
+    assert_eq!(t_left, 4);
+    assert_ne!(left, bytes_only, "the left camera looks elsewhere");
+    let views = crossroom_tools::training::load_sequences(&b, crossroom_tools::training::InputKind::Rgb, true, 0)
+        .expect("rgb sequences with recovery");
+    assert_eq!(views.dim, 3 * 128 * 72);
+    assert_eq!(views.seqs.len(), 3 * m.trajectories.len());
+    let traj = TrajectoryData::load(&b.join(&m.trajectories[0].file)).expect("trajectory");
+    assert_eq!(views.seqs[0].y[..6], traj.control[0]);
+    assert_eq!(views.seqs[1].y[..6], traj.recovery_left[0], "the left view's label turns back");
+    assert_eq!(views.seqs[2].y[..6], traj.recovery_right[0]);
+    assert_eq!(views.seqs[1].x[px], left[px * 3] as f32 / 255.0);
+    assert_eq!(
+        crossroom_tools::training::load_rgb_views(&b, 2, None, 0, true).expect("strided").seqs.len(),
+        3 * m.trajectories.len()
+    );
     // A montage of frames with labels, for the eye.
     let png = a.join("montage.png");
     let n = crossroom_tools::features::montage(&a, 6, &png).expect("montage");

@@ -60,8 +60,10 @@ enum Command {
         #[arg(long)]
         raw_rgb: Option<String>,
         /// Only render the centre image resized to WxH RGB8, without the backbone
-        /// (`rgb-NNNN.safetensors`, for `crossroom train --input rgb`), e.g. 128x72.
-        #[arg(long, conflicts_with_all = ["raw_rgb", "recovery"])]
+        /// (`rgb-NNNN.safetensors`, for `crossroom train --input rgb`), e.g. 128x72. With
+        /// --recovery also the recovery cameras' images (`crossroom train --input rgb
+        /// --recovery`).
+        #[arg(long, conflicts_with_all = ["raw_rgb"])]
         rgb_only: Option<String>,
         /// Cut each camera image into K vertical strips before the backbone and keep each
         /// strip's 1280 features, left to right (K × 1280 a view): where across the image a

@@ -97,8 +97,8 @@ pub struct TrainArgs {
 fn load_all(dirs: &[PathBuf], input: InputKind, recovery: bool, stride: usize) -> Result<SequenceSet> {
     let mut all = SequenceSet::default();
     for d in dirs {
-        let s = if input == InputKind::Rgb && !recovery {
-            crossroom_tools::training::load_rgb_sequences(d, stride, None, 0)
+        let s = if input == InputKind::Rgb {
+            crossroom_tools::training::load_rgb_views(d, stride, None, 0, recovery)
         } else {
             load_sequences(d, input, recovery, 0)
         }
