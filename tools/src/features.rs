@@ -189,11 +189,20 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
     Ok(m.frames)
 }
 
-/// Whether the RGB file at `path` holds the recovery cameras' images.
+/// Whether the RGB file at `path` holds the recovery cameras' images. Reads only the
+/// safetensors header (an 8-byte length, then the JSON index of the tensors), not the
+/// images: a resumed run checks every file.
 fn has_recovery_rgb(path: &Path) -> bool {
-    std::fs::read(path).ok().is_some_and(|b| {
-        safetensors::SafeTensors::deserialize(&b).is_ok_and(|st| RGB_VIEWS[1..].iter().all(|v| st.tensor(v).is_ok()))
-    })
+    use std::io::Read;
+    let header = || -> Option<serde_json::Map<String, serde_json::Value>> {
+        let mut f = std::fs::File::open(path).ok()?;
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len).ok()?;
+        let mut json = vec![0u8; usize::try_from(u64::from_le_bytes(len)).ok().filter(|&n| n <= 1 << 20)?];
+        f.read_exact(&mut json).ok()?;
+        serde_json::from_slice(&json).ok()
+    };
+    header().is_some_and(|h| RGB_VIEWS[1..].iter().all(|v| h.contains_key(*v)))
 }
 
 /// The tensors of an RGB file (`rgb_only`): centre, left and right camera.
