@@ -71,22 +71,34 @@ pub fn load_rgb(dir: &Path, traj_file: &str) -> Result<(usize, usize, usize, Vec
 /// [`RGB_VIEWS`] (`rgb_left` and `rgb_right` are the recovery cameras, which
 /// `crossroom features --rgb-only WxH --recovery` renders).
 pub fn load_rgb_view(dir: &Path, traj_file: &str, view: &str) -> Result<(usize, usize, usize, Vec<u8>), DatasetError> {
+    let (path, bytes) = read_rgb_file(dir, traj_file, view != RGB_VIEWS[0])?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
+    rgb_view(&st, view, &path)
+}
+
+/// The file holding a trajectory's RGB images (`rgb-NNNN`, else the feature file) and its bytes.
+fn read_rgb_file(dir: &Path, traj_file: &str, recovery: bool) -> Result<(std::path::PathBuf, Vec<u8>), DatasetError> {
     let (rp, fp) = (dir.join(rgb_file(traj_file)), dir.join(feature_file(traj_file)));
     let path = if rp.exists() { rp } else { fp };
-    let recovery = if view == RGB_VIEWS[0] { "" } else { " --recovery" };
+    let flag = if recovery { " --recovery" } else { "" };
     let bytes = std::fs::read(&path).map_err(|_| {
-        corrupt(&path, format!("missing: run `crossroom features --rgb-only 128x72{recovery}` on the data set first"))
+        corrupt(&path, format!("missing: run `crossroom features --rgb-only 128x72{flag}` on the data set first"))
     })?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
+    Ok((path, bytes))
+}
+
+/// One camera's images from an RGB file read by [`read_rgb_file`].
+fn rgb_view(st: &SafeTensors<'_>, view: &str, path: &Path) -> Result<(usize, usize, usize, Vec<u8>), DatasetError> {
+    let recovery = if view == RGB_VIEWS[0] { "" } else { " --recovery" };
     let v = st.tensor(view).map_err(|_| {
         corrupt(
-            &path,
+            path,
             format!("has no `{view}` images: run `crossroom features --rgb-only 128x72{recovery}` on the data set"),
         )
     })?;
     let shape = v.shape().to_vec();
     if v.dtype() != Dtype::U8 || shape.len() != 4 || shape[3] != 3 || shape[0] == 0 {
-        return Err(corrupt(&path, format!("`{view}` is {:?} {shape:?}, expected u8 [T, H, W, 3]", v.dtype())));
+        return Err(corrupt(path, format!("`{view}` is {:?} {shape:?}, expected u8 [T, H, W, 3]", v.dtype())));
     }
     Ok((shape[2], shape[1], shape[0], v.data().to_vec()))
 }
@@ -128,8 +140,11 @@ pub fn load_rgb_views(
     let mut set = SequenceSet { dim: 0, seqs: Vec::new() };
     for (i, e) in m.trajectories.iter().enumerate() {
         let traj = TrajectoryData::load(&dir.join(&e.file))?;
+        // One read of the file for all its cameras.
+        let (path, bytes) = read_rgb_file(dir, &e.file, recovery)?;
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
         for &view in views {
-            let (w, h, frames, rgb) = load_rgb_view(dir, &e.file, view)?;
+            let (w, h, frames, rgb) = rgb_view(&st, view, &path)?;
             let dim = 3 * w * h;
             if frames > traj.len() {
                 return Err(corrupt(&dir.join(&e.file), format!("{frames} `{view}` images for {} frames", traj.len())));
