@@ -619,12 +619,27 @@ pub fn golden(a: GoldenArgs) -> Result<()> {
 /// `crossroom dagger`.
 #[derive(clap::Args, Clone)]
 pub struct DaggerArgs {
-    /// The initial featurised data set (e.g. RC2's 5 training rooms).
-    #[arg(long)]
-    pub data: PathBuf,
+    /// The initial data sets (e.g. RC2's 5 training rooms), featurised for `--input`;
+    /// several are aggregated.
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
     /// Network: fc, fc5 or lstm.
     #[arg(long, default_value = "lstm")]
     pub net: NetKind,
+    /// Input: backbone features, or the RGB image of the end-to-end fc (each iteration's
+    /// flights are then rendered at 128 × 72, as `crossroom features --rgb-only` does).
+    #[arg(long, default_value = "features")]
+    pub input: InputKind,
+    /// Keep every K-th frame in training (end-to-end fc, as `crossroom train --frame-stride`).
+    #[arg(long, default_value_t = 1)]
+    pub frame_stride: usize,
+    /// Image augmentation factor (end-to-end fc, as `crossroom train --augment`).
+    #[arg(long, default_value_t = 1)]
+    pub augment: usize,
+    /// Iteration 0's student: this trained ONNX policy (trained on `--data`) instead of
+    /// training one; with `--finetune`, iteration 1 starts from it.
+    #[arg(long)]
+    pub student: Option<PathBuf>,
     /// LSTM scheme.
     #[arg(long, default_value = "ww-tbptt")]
     pub scheme: Scheme,
@@ -649,6 +664,9 @@ pub struct DaggerArgs {
     /// Epochs per training.
     #[arg(long, default_value_t = 30)]
     pub epochs: usize,
+    /// Initial learning rate of each training (lower it to fine-tune gently).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -671,12 +689,32 @@ pub struct DaggerArgs {
     pub out: PathBuf,
 }
 
-/// `src`'s flights under `looks` new looks in `dst`, featurised (kept when already there).
-fn ensure_looks(src: &Path, dst: &Path, looks: usize, seed: u64, backbone: &Path, recovery: bool) -> Result<PathBuf> {
-    if !dst.join("features.json").exists() {
-        eprintln!("{} under {looks} new looks into {}", src.display(), dst.display());
-        crossroom_tools::augment::add_looks(src, dst, looks, seed)?;
-        featurise(dst, backbone, recovery)?;
+/// Whether `dir` holds what a network of `input` reads: backbone features or RGB images.
+fn prepared(dir: &Path, input: InputKind) -> bool {
+    dir.join(if input == InputKind::Rgb { "rgb.json" } else { "features.json" }).exists()
+}
+
+/// Featurise the data set `dir` for a network of `input` (for the end-to-end fc, render its
+/// RGB images).
+fn prepare(dir: &Path, input: InputKind, backbone: &Path, recovery: bool) -> Result<()> {
+    if input == InputKind::Rgb { render_rgb(dir, recovery) } else { featurise(dir, backbone, recovery) }
+}
+
+/// The looks of a data set: how many, their seed, and what they are prepared for.
+struct Looks<'a> {
+    looks: usize,
+    seed: u64,
+    input: InputKind,
+    backbone: &'a Path,
+    recovery: bool,
+}
+
+/// `src`'s flights under new looks in `dst`, prepared (kept when already there).
+fn ensure_looks(src: &Path, dst: &Path, l: &Looks) -> Result<PathBuf> {
+    if !prepared(dst, l.input) {
+        eprintln!("{} under {} new looks into {}", src.display(), l.looks, dst.display());
+        crossroom_tools::augment::add_looks(src, dst, l.looks, l.seed)?;
+        prepare(dst, l.input, l.backbone, l.recovery)?;
     }
     Ok(dst.to_path_buf())
 }
@@ -723,7 +761,11 @@ fn train_args(a: &DaggerArgs, data: Vec<PathBuf>, init: Option<PathBuf>, out: Pa
         scheme: a.scheme,
         window: a.window,
         recovery: a.recovery,
+        input: a.input,
+        frame_stride: a.frame_stride,
+        augment: a.augment,
         epochs: a.epochs,
+        lr: a.lr,
         // Five rooms are too few to hold one out: train on all, keep the lowest training loss.
         val_fraction: 0.0,
         seed: a.seed,
@@ -746,11 +788,12 @@ const E2E_AUGMENT: usize = 8;
 /// worth of steps, about 20 minutes here (2 epochs fly 8/18, 4 fly 16/18).
 const E2E_AUGMENTED_EPOCHS: usize = 4;
 
-/// The 128 × 72 RGB images the end-to-end networks train on.
-fn render_rgb(dir: &Path) -> Result<()> {
+/// The 128 × 72 RGB images the end-to-end networks train on (every camera's with `recovery`).
+fn render_rgb(dir: &Path, recovery: bool) -> Result<()> {
     let opts = crossroom_tools::features::FeatureOptions {
         raw_rgb: Some(crossroom_train::net::E2E_IMAGE),
         rgb_only: true,
+        recovery,
         ..crossroom_tools::features::FeatureOptions::new(PathBuf::new())
     };
     crossroom_tools::features::featurise(dir, &opts, &|_| {})
@@ -780,16 +823,30 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
     if pool.len() < a.iterations * a.rooms_per_iteration {
         bail!("--rooms has {} rooms, {} iterations × {} need more", pool.len(), a.iterations, a.rooms_per_iteration);
     }
+    if a.input == InputKind::Depth {
+        bail!("--input depth: DAgger trains on backbone features or RGB images, not the expert's depth");
+    }
+    if let Some(s) = &a.student
+        && !s.is_file()
+    {
+        bail!("--student {}: no such file", s.display());
+    }
     std::fs::create_dir_all(&a.out)?;
-    let mut data = vec![a.data.clone()];
+    let mut data = a.data.clone();
+    let looks = |seed| Looks { looks: a.looks, seed, input: a.input, backbone: &a.backbone, recovery: a.recovery };
     if a.looks > 0 {
-        let dst = a.out.join("data-0-looks");
-        data.push(ensure_looks(&a.data, &dst, a.looks, looks_seed(a.seed, 0), &a.backbone, a.recovery)?);
+        for (i, d) in a.data.iter().enumerate() {
+            // The first data set's looks keep their old place (resumable runs find them).
+            let dst = a.out.join(if i == 0 { "data-0-looks".into() } else { format!("data-0.{i}-looks") });
+            let seed = looks_seed(a.seed, 0).wrapping_add(1000 * i as u64);
+            data.push(ensure_looks(d, &dst, &looks(seed))?);
+        }
     }
     let mut results = Vec::new();
     let mut md = format!(
-        "# DAgger: {} {}{}{}, {}\n\n| iteration | known | unknown | imitation loss known | unknown | max y known | unknown |\n|---|---|---|---|---|---|---|\n",
+        "# DAgger: {}{} {}{}{}, {}\n\n| iteration | known | unknown | imitation loss known | unknown | max y known | unknown |\n|---|---|---|---|---|---|---|\n",
         a.net,
+        if a.input == InputKind::Rgb { " end to end" } else { "" },
         a.scheme,
         if a.recovery { " + recovery" } else { "" },
         if a.looks > 0 { format!(" + {} looks", a.looks) } else { String::new() },
@@ -803,22 +860,25 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
             // Fly the last student in new rooms, the expert annotating, and aggregate.
             let dir = a.out.join(format!("data-{it}"));
             let rooms: Vec<String> = pool[(it - 1) * a.rooms_per_iteration..it * a.rooms_per_iteration].to_vec();
-            if !dir.join("features.json").exists() {
+            if !prepared(&dir, a.input) {
                 let Some(model) = &prev else { bail!("no student to fly") };
                 let mut opts = EvalOptions::new(rooms.clone(), a.backbone.clone());
                 opts.starts = crossroom_tools::dagger::random_starts(rooms.len(), a.seed + it as u64);
                 let flights = eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?;
                 crossroom_tools::dagger::write_annotated(&dir, &flights, &opts.starts)?;
-                featurise(&dir, &a.backbone, a.recovery)?;
+                prepare(&dir, a.input, &a.backbone, a.recovery)?;
             }
             if a.looks > 0 {
                 let dst = a.out.join(format!("data-{it}-looks"));
-                data.push(ensure_looks(&dir, &dst, a.looks, looks_seed(a.seed, it), &a.backbone, a.recovery)?);
+                data.push(ensure_looks(&dir, &dst, &looks(looks_seed(a.seed, it)))?);
             }
             data.push(dir);
         }
         let run = a.out.join(format!("iter-{it}"));
-        let model = run.join("model.onnx");
+        let model = match (&a.student, it) {
+            (Some(student), 0) => student.clone(),
+            _ => run.join("model.onnx"),
+        };
         if !model.exists() {
             let init = if a.finetune { prev.clone() } else { None };
             train(train_args(&a, data.clone(), init, run.clone()))?;
@@ -944,7 +1004,14 @@ fn train_variant(
         let mut dirs = vec![data.to_path_buf()];
         if v.looks > 0 {
             let name = format!("{}-looks{}", data.file_name().and_then(|n| n.to_str()).unwrap_or("data"), v.looks);
-            dirs.push(ensure_looks(data, &out.join(name), v.looks, looks_seed(seed, 0), backbone, v.recovery)?);
+            let looks = Looks {
+                looks: v.looks,
+                seed: looks_seed(seed, 0),
+                input: InputKind::Features,
+                backbone,
+                recovery: v.recovery,
+            };
+            dirs.push(ensure_looks(data, &out.join(name), &looks)?);
         }
         train(TrainArgs {
             net: v.net,
@@ -1008,7 +1075,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             ];
             if !data.join("rgb.json").exists() {
                 eprintln!("rendering 128x72 RGB for the end-to-end network into {}", data.display());
-                render_rgb(&data)?;
+                render_rgb(&data, false)?;
             }
             let mut md = String::from(
                 "# Table 1 — RC1, 18 rooms from x = 0, z = 1.5 (float ONNX in process)\n\n| network | validation loss | success | imitation loss | max y | paper |\n|---|---|---|---|---|---|\n",
@@ -1085,8 +1152,12 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
             for finetune in [false, true] {
                 let name = if finetune { "dagger-finetune" } else { "dagger-scratch" };
                 let results = dagger(DaggerArgs {
-                    data: data.clone(),
+                    data: vec![data.clone()],
                     net: Lstm,
+                    input: InputKind::Features,
+                    frame_stride: 1,
+                    augment: 1,
+                    student: None,
                     scheme: WwTbptt,
                     window: 20,
                     recovery: true,
@@ -1095,6 +1166,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
                     rooms: "rc2-dagger".into(),
                     finetune,
                     epochs: a.epochs,
+                    lr: 1e-3,
                     seed: a.seed,
                     known: "rc2-known".into(),
                     unknown: "rc2-unknown".into(),
