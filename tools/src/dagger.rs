@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex, write_atomic};
 use crate::eval::FlightEval;
-use crate::record::{DatasetSpec, file_name, outcome, recovery_turn};
+use crate::record::{DatasetSpec, file_name, outcome_name, recovery_turn};
 
 /// A start as RC2 draws them: x ∈ [-0.5, 0.5], z ∈ [1, 2], facing the goal.
 pub fn random_start(rng: &mut ChaCha8Rng) -> Start {
@@ -58,7 +58,9 @@ pub fn write_annotated(dir: &Path, flights: &[FlightEval], starts: &[Start]) -> 
             start: [start.x, start.z, 0.0],
             seed: 0,
             frames: d.len(),
-            outcome: outcome(&d).into(),
+            // The flight's end, not its last annotated frame's: the frame that crossed or
+            // crashed ends the flight unannotated.
+            outcome: outcome_name(f.outcome()).into(),
             sha256: sha256_hex(&bytes),
         });
     }

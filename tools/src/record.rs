@@ -329,6 +329,15 @@ fn entry_for(
     Ok(entry(&bytes, &d))
 }
 
+/// A flight's end as data-set manifests name it (a flight still flying counts as timed out).
+pub fn outcome_name(status: FlightStatus) -> &'static str {
+    match status {
+        FlightStatus::Crossed => "crossed",
+        FlightStatus::Crashed(_) => "crashed",
+        FlightStatus::Flying | FlightStatus::TimedOut => "timedout",
+    }
+}
+
 /// How a recorded flight ended, from its last frame's flags.
 pub fn outcome(d: &TrajectoryData) -> &'static str {
     match d.flags.last() {

@@ -5,7 +5,8 @@
 use std::path::PathBuf;
 
 use crossroom_sitl::room::resolve_room;
-use crossroom_sitl::sim::{Sim, SimConfig, fly_expert};
+use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, fly_expert};
+use crossroom_sitl::vehicle::Surface;
 use crossroom_tools::dataset::{Manifest, TrajectoryData};
 use crossroom_tools::eval::FlightEval;
 use crossroom_tools::features::{FeatureOptions, featurise, rgb_file};
@@ -27,20 +28,23 @@ fn an_annotated_student_flight_trains_the_end_to_end_fc_on_the_experts_labels() 
     let starts = crossroom_tools::dagger::random_starts(1, 3);
     let mut sim = Sim::new(SimConfig::default()).expect("sim");
     let room = resolve_room("rc2:7", 0).expect("room");
-    let flown = fly_expert(&mut sim, room, starts[0], 1, Some(FRAMES)).expect("flight");
-    assert!(flown.rows.len() >= 2, "{} rows", flown.rows.len());
+    let mut flown = fly_expert(&mut sim, room, starts[0], 1, Some(FRAMES)).expect("flight");
+    assert!(flown.rows.len() >= 3, "{} rows", flown.rows.len());
+    // The flight ends in a wall: its last row is the crash, which no one annotates.
+    flown.rows.last_mut().expect("rows").status = FlightStatus::Crashed(Surface::Wall);
     // The "student" flew these controls; the expert, asked at every frame, said otherwise: a
     // gentle turn (well inside ±1, so the recovery labels are not clamped).
-    let student: Vec<[f32; 6]> = flown.rows.iter().map(|r| r.control.to_array()).collect();
+    let n = flown.rows.len() - 1;
+    let student: Vec<[f32; 6]> = flown.rows[..n].iter().map(|r| r.control.to_array()).collect();
     let expert: Vec<[f32; 6]> = student.iter().map(|c| [c[0], c[1], c[2], c[3], c[4], EXPERT_YAW]).collect();
     assert_ne!(student, expert);
-    let n = flown.rows.len();
     let flight = FlightEval { room: "rc2:7".into(), trajectory: flown, expert: expert.clone(), student };
 
     let dir = tmp("rgb");
     let m = crossroom_tools::dagger::write_annotated(&dir, std::slice::from_ref(&flight), &starts).expect("write");
     assert_eq!(Manifest::verify(&dir).expect("verify"), m);
     assert_eq!(m.trajectories.len(), 1);
+    assert_eq!(m.trajectories[0].outcome, "crashed", "the flight's end, though its crash frame is not in the data");
     let t = TrajectoryData::load(&dir.join(&m.trajectories[0].file)).expect("load");
     assert_eq!(t.len(), n);
     assert_eq!(t.control, expert, "the labels are the expert's");
