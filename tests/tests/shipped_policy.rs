@@ -1,7 +1,8 @@
 //! The shipped int8 lstm flies: through the full stack (the SITL server and a `crossroom-fw`
 //! process over MAVLink/UDP, lockstep) it crosses an RC1 room, and the in-process
 //! evaluation of the same blob gives the same trajectory frame for frame; the float ONNX
-//! policy the blob was quantised from ends the flight the same way.
+//! policy the blob was quantised from ends the flight the same way. The shipped RC2
+//! end-to-end fc crosses a room it never trained on.
 
 use crossroom_sitl::sim::FlightStatus;
 use crossroom_tools::eval::{EvalOptions, StudentModel, eval_full_stack, eval_in_process};
@@ -47,4 +48,17 @@ fn the_float_policy_ends_the_flight_as_the_int8_one_does() {
     let end =
         |f: &crossroom_tools::eval::FlightEval| f.trajectory.rows.last().map(|r| r.pose.position).unwrap_or_default();
     eprintln!("int8 and float flights end {:.2} m apart across the room", (end(&int8)[0] - end(&float)[0]).abs());
+}
+
+#[test]
+fn the_shipped_rc2_end_to_end_fc_crosses_a_room_it_never_trained_on() {
+    // rc2:14 is one of the paper's four unknown RC2 rooms: neither the recorded flights nor
+    // the DAgger flights the policy trained on were flown there.
+    const UNKNOWN_ROOM: &str = "rc2:14";
+    let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
+    let mut opts = EvalOptions::new(vec![UNKNOWN_ROOM.to_string()], backbone);
+    opts.workers = 1;
+    let model = StudentModel::load(&crossroom_tests::workspace().join("models/policy_rc2_e2e_fc.q8")).expect("blob");
+    let f = eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0);
+    assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {UNKNOWN_ROOM}; max y {}", f.max_y());
 }
