@@ -191,7 +191,9 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
 
 /// Whether the RGB file at `path` holds the recovery cameras' images. Reads only the
 /// safetensors header (an 8-byte length, then the JSON index of the tensors), not the
-/// images: a resumed run checks every file.
+/// images: a resumed run checks every file. Read by hand because the crate's
+/// `SafeTensors::read_metadata` wants the whole file in memory (it checks the buffer's
+/// length against the header's offsets).
 fn has_recovery_rgb(path: &Path) -> bool {
     use std::io::Read;
     let header = || -> Option<serde_json::Map<String, serde_json::Value>> {
