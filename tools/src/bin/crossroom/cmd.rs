@@ -689,32 +689,37 @@ pub struct DaggerArgs {
     pub out: PathBuf,
 }
 
-/// Whether `dir` holds what a network of `input` reads: backbone features or RGB images.
-fn prepared(dir: &Path, input: InputKind) -> bool {
-    dir.join(if input == InputKind::Rgb { "rgb.json" } else { "features.json" }).exists()
-}
-
-/// Featurise the data set `dir` for a network of `input` (for the end-to-end fc, render its
-/// RGB images).
-fn prepare(dir: &Path, input: InputKind, backbone: &Path, recovery: bool) -> Result<()> {
-    if input == InputKind::Rgb { render_rgb(dir, recovery) } else { featurise(dir, backbone, recovery) }
-}
-
-/// The looks of a data set: how many, their seed, and what they are prepared for.
-struct Looks<'a> {
-    looks: usize,
-    seed: u64,
+/// What a network reads from a data set: backbone features (through `backbone`) or, for
+/// the end-to-end fc, RGB images; the recovery cameras' too with `recovery`.
+struct Prep<'a> {
     input: InputKind,
     backbone: &'a Path,
     recovery: bool,
 }
 
-/// `src`'s flights under new looks in `dst`, prepared (kept when already there).
-fn ensure_looks(src: &Path, dst: &Path, l: &Looks) -> Result<PathBuf> {
-    if !prepared(dst, l.input) {
-        eprintln!("{} under {} new looks into {}", src.display(), l.looks, dst.display());
-        crossroom_tools::augment::add_looks(src, dst, l.looks, l.seed)?;
-        prepare(dst, l.input, l.backbone, l.recovery)?;
+impl Prep<'_> {
+    /// Whether `dir` already holds it.
+    fn done(&self, dir: &Path) -> bool {
+        dir.join(if self.input == InputKind::Rgb { "rgb.json" } else { "features.json" }).exists()
+    }
+
+    /// Featurise (or render) the data set `dir`.
+    fn run(&self, dir: &Path) -> Result<()> {
+        if self.input == InputKind::Rgb {
+            render_rgb(dir, self.recovery)
+        } else {
+            featurise(dir, self.backbone, self.recovery)
+        }
+    }
+}
+
+/// `src`'s flights under `looks` new looks (drawn from `seed`) in `dst`, prepared (kept when
+/// already there).
+fn ensure_looks(src: &Path, dst: &Path, looks: usize, seed: u64, prep: &Prep) -> Result<PathBuf> {
+    if !prep.done(dst) {
+        eprintln!("{} under {looks} new looks into {}", src.display(), dst.display());
+        crossroom_tools::augment::add_looks(src, dst, looks, seed)?;
+        prep.run(dst)?;
     }
     Ok(dst.to_path_buf())
 }
@@ -833,13 +838,13 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
     }
     std::fs::create_dir_all(&a.out)?;
     let mut data = a.data.clone();
-    let looks = |seed| Looks { looks: a.looks, seed, input: a.input, backbone: &a.backbone, recovery: a.recovery };
+    let prep = Prep { input: a.input, backbone: &a.backbone, recovery: a.recovery };
     if a.looks > 0 {
         for (i, d) in a.data.iter().enumerate() {
             // The first data set's looks keep their old place (resumable runs find them).
             let dst = a.out.join(if i == 0 { "data-0-looks".into() } else { format!("data-0.{i}-looks") });
             let seed = looks_seed(a.seed, 0).wrapping_add(1000 * i as u64);
-            data.push(ensure_looks(d, &dst, &looks(seed))?);
+            data.push(ensure_looks(d, &dst, a.looks, seed, &prep)?);
         }
     }
     let mut results = Vec::new();
@@ -860,17 +865,17 @@ pub fn dagger(a: DaggerArgs) -> Result<Vec<(Vec<FlightEval>, Vec<FlightEval>)>> 
             // Fly the last student in new rooms, the expert annotating, and aggregate.
             let dir = a.out.join(format!("data-{it}"));
             let rooms: Vec<String> = pool[(it - 1) * a.rooms_per_iteration..it * a.rooms_per_iteration].to_vec();
-            if !prepared(&dir, a.input) {
+            if !prep.done(&dir) {
                 let Some(model) = &prev else { bail!("no student to fly") };
                 let mut opts = EvalOptions::new(rooms.clone(), a.backbone.clone());
                 opts.starts = crossroom_tools::dagger::random_starts(rooms.len(), a.seed + it as u64);
                 let flights = eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?;
                 crossroom_tools::dagger::write_annotated(&dir, &flights, &opts.starts)?;
-                prepare(&dir, a.input, &a.backbone, a.recovery)?;
+                prep.run(&dir)?;
             }
             if a.looks > 0 {
                 let dst = a.out.join(format!("data-{it}-looks"));
-                data.push(ensure_looks(&dir, &dst, &looks(looks_seed(a.seed, it)))?);
+                data.push(ensure_looks(&dir, &dst, a.looks, looks_seed(a.seed, it), &prep)?);
             }
             data.push(dir);
         }
@@ -1004,14 +1009,8 @@ fn train_variant(
         let mut dirs = vec![data.to_path_buf()];
         if v.looks > 0 {
             let name = format!("{}-looks{}", data.file_name().and_then(|n| n.to_str()).unwrap_or("data"), v.looks);
-            let looks = Looks {
-                looks: v.looks,
-                seed: looks_seed(seed, 0),
-                input: InputKind::Features,
-                backbone,
-                recovery: v.recovery,
-            };
-            dirs.push(ensure_looks(data, &out.join(name), &looks)?);
+            let prep = Prep { input: InputKind::Features, backbone, recovery: v.recovery };
+            dirs.push(ensure_looks(data, &out.join(name), v.looks, looks_seed(seed, 0), &prep)?);
         }
         train(TrainArgs {
             net: v.net,
