@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use crossroom_firmware::policy::blob::Arch;
 use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
-use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyInput};
 
 fn w(n: usize, s: f32, seed: usize) -> Vec<f32> {
     (0..n).map(|i| (((i + seed) * 2654435761usize % 1000) as f32 / 500.0 - 1.0) * s).collect()
@@ -54,7 +54,7 @@ fn main() {
             "lstm 2x100",
             FloatPolicy {
                 arch: Arch::Lstm,
-                input_dim: d,
+                input: PolicyInput::POOLED,
                 encoder: None,
                 layers: vec![lstm(d, 100, 1), lstm(100, 100, 2), dense(100, CONTROLS, false, 3)],
             },
@@ -63,7 +63,7 @@ fn main() {
             "fc 2x400",
             FloatPolicy {
                 arch: Arch::Fc,
-                input_dim: d,
+                input: PolicyInput::POOLED,
                 encoder: None,
                 layers: vec![dense(d, 400, true, 4), dense(400, 400, true, 5), dense(400, CONTROLS, false, 6)],
             },
@@ -72,7 +72,7 @@ fn main() {
             "fc5 2x100",
             FloatPolicy {
                 arch: Arch::Fc5,
-                input_dim: d,
+                input: PolicyInput::POOLED,
                 encoder: None,
                 layers: vec![dense(5 * d, 100, true, 7), dense(100, 100, true, 8), dense(100, CONTROLS, false, 9)],
             },
@@ -83,7 +83,7 @@ fn main() {
     println!("  size_of::<Policy>() = {} bytes (activations, fc5 ring, LSTM state)", std::mem::size_of::<Policy>());
     for (name, net) in nets {
         let blob = net.quantize(std::slice::from_ref(&frames)).expect("quantize");
-        let mut p = Box::new(Policy::load(&blob, d).expect("load"));
+        let mut p = Box::new(Policy::load(&blob).expect("load"));
         let mut out = [0.0; CONTROLS];
         let mut k = 0;
         let q = time(
@@ -128,7 +128,7 @@ fn end_to_end() {
     let f = encoder.output_len();
     let net = FloatPolicy {
         arch: Arch::Fc,
-        input_dim: encoder.input_len(),
+        input: PolicyInput::Rgb { width: iw as u16, height: ih as u16 },
         encoder: Some(encoder),
         layers: vec![dense(f, 400, true, 5), dense(400, 400, true, 6), dense(400, CONTROLS, false, 7)],
     };
@@ -136,7 +136,7 @@ fn end_to_end() {
         (0..4).map(|t| (0..iw * ih * 3).map(|i| ((i * 7 + t * 31) % 251) as u8).collect()).collect();
     let cal: Vec<Vec<f32>> = images.iter().map(|im| FloatEncoder::image_input(im, iw, ih)).collect();
     let blob = net.quantize(std::slice::from_ref(&cal)).expect("quantize");
-    let mut p = Box::new(Policy::load(&blob, 0).expect("load"));
+    let mut p = Box::new(Policy::load(&blob).expect("load"));
     let mut scratch = Box::new(ConvScratch::new());
     let mut out = [0.0; CONTROLS];
     let mut k = 0;

@@ -1,4 +1,4 @@
-//! (feature `std`) The pretrained backbone: MobileNetV2 features through tract-onnx, and the
+//! (feature `backbone`) The pretrained backbone: MobileNetV2 features through tract-onnx, and the
 //! one preprocessing function shared by training (`crossroom features`) and flight
 //! (`crossroom-fw`).
 
@@ -7,27 +7,8 @@ use std::path::Path;
 
 use tract_onnx::prelude::*;
 
-use crate::policy::Policy;
-use crate::policy::blob::{BlobError, BlobView};
-
 /// Feature size of the backbone.
-pub const FEATURES: usize = 1280;
-/// The strips of the camera image (`crossroom features --strips`) whose features a policy
-/// taking `input_dim` inputs a frame flies on: `Some(k)` for k × [`FEATURES`], `None` if
-/// `input_dim` is not a whole number of strips.
-pub fn strips_of(input_dim: usize) -> Option<usize> {
-    (input_dim > 0 && input_dim.is_multiple_of(FEATURES)).then_some(input_dim / FEATURES)
-}
-
-/// Load an int8 policy blob for flight behind the backbone: one on the camera image (end to
-/// end), or on the features of the whole image or of its strips. Returns the policy and the
-/// strips the backbone must cut each image into (1 for an end-to-end policy). A policy whose
-/// input is not a whole number of strips is an input mismatch against [`FEATURES`].
-pub fn load_policy(bytes: &[u8]) -> Result<(Policy<'_>, usize), BlobError> {
-    let view = BlobView::parse(bytes)?;
-    let strips = if view.image.is_some() { 1 } else { strips_of(view.input_dim).unwrap_or(1) };
-    Ok((Policy::load(bytes, FEATURES * strips)?, strips))
-}
+pub const FEATURES: usize = crate::policy::input::BACKBONE_FEATURES;
 
 /// ImageNet classes of the kept classifier.
 pub const CLASSES: usize = 1000;

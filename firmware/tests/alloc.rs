@@ -7,7 +7,7 @@ use std::cell::Cell;
 
 use crossroom_firmware::policy::blob::Arch;
 use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
-use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyInput};
 
 struct Counting;
 
@@ -69,12 +69,16 @@ fn head(inputs: usize) -> FloatLayer {
 #[test]
 fn step_loop_allocates_nothing() {
     let (d, h) = (1280, 100);
-    let net =
-        FloatPolicy { arch: Arch::Lstm, input_dim: d, encoder: None, layers: vec![lstm(d, h), lstm(h, h), head(h)] };
+    let net = FloatPolicy {
+        arch: Arch::Lstm,
+        input: PolicyInput::POOLED,
+        encoder: None,
+        layers: vec![lstm(d, h), lstm(h, h), head(h)],
+    };
     let frames: Vec<Vec<f32>> =
         (0..20).map(|t| weights(d, 1.0 + t as f32 * 0.01).iter().map(|v| v.abs()).collect()).collect();
     let blob = net.quantize(std::slice::from_ref(&frames)).expect("quantize");
-    let mut policy = Box::new(Policy::load(&blob, d).expect("load"));
+    let mut policy = Box::new(Policy::load(&blob).expect("load"));
     let mut out = [0.0; CONTROLS];
     let allocs = allocations_in(|| {
         for k in 0..200 {
@@ -107,7 +111,7 @@ fn end_to_end_step_allocates_nothing() {
     let h = 32;
     let net = FloatPolicy {
         arch: Arch::Lstm,
-        input_dim: encoder.input_len(),
+        input: PolicyInput::Rgb { width: iw as u16, height: ih as u16 },
         encoder: Some(encoder),
         layers: vec![lstm(f, h), head(h)],
     };
@@ -115,7 +119,7 @@ fn end_to_end_step_allocates_nothing() {
         (0..3).map(|t| (0..iw * ih * 3).map(|i| ((i * 7 + t * 31) % 251) as u8).collect()).collect();
     let cal: Vec<Vec<f32>> = images.iter().map(|im| FloatEncoder::image_input(im, iw, ih)).collect();
     let blob = net.quantize(std::slice::from_ref(&cal)).expect("quantize");
-    let mut policy = Box::new(Policy::load(&blob, 0).expect("load"));
+    let mut policy = Box::new(Policy::load(&blob).expect("load"));
     let mut scratch = Box::new(ConvScratch::new());
     let mut out = [0.0; CONTROLS];
     let allocs = allocations_in(|| {

@@ -1,8 +1,9 @@
 //! The int8 policy against its float reference, and the blob's validation.
 
-use crossroom_firmware::policy::blob::{Arch, BlobError, BlobView, crc32};
+use crossroom_firmware::policy::blob::write::{downgrade, upgrade};
+use crossroom_firmware::policy::blob::{Arch, BlobError, BlobView, INPUT_RECORD_AT, VERSION, crc32};
 use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
-use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyError};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyError, PolicyInput};
 use proptest::prelude::*;
 
 /// RMS control error of the int8 policy relative to the float policy's RMS output, over a
@@ -53,7 +54,7 @@ fn network(arch: Arch, d: usize, seed: u64) -> FloatPolicy {
         }
         Arch::Lstm => vec![lstm(&mut r, d, 24), lstm(&mut r, 24, 24), dense(&mut r, 24, CONTROLS, false)],
     };
-    FloatPolicy { arch, input_dim: d, encoder: None, layers }
+    FloatPolicy { arch, input: PolicyInput::Features { strips: 1, features: d as u16 }, encoder: None, layers }
 }
 
 /// Smoothly varying, stationary feature sequences, like consecutive frames' features
@@ -74,7 +75,7 @@ fn sequences(d: usize, n: usize, len: usize, seed: u64) -> Vec<Vec<Vec<f32>>> {
 }
 
 fn rel_rms(net: &FloatPolicy, blob: &[u8], seq: &[Vec<f32>]) -> f32 {
-    let mut p = Policy::load(blob, net.input_dim).expect("load");
+    let mut p = Policy::load(blob).expect("load");
     let mut st = net.new_state();
     let (mut err, mut mag, mut n) = (0.0f32, 0.0f32, 0);
     for x in seq {
@@ -125,7 +126,7 @@ fn lstm_state_persists_and_resets() {
     let net = network(Arch::Lstm, 16, 9);
     let seq = sequences(16, 1, 20, 4).remove(0);
     let blob = net.quantize(std::slice::from_ref(&seq)).expect("quantize");
-    let mut p = Policy::load(&blob, 16).expect("load");
+    let mut p = Policy::load(&blob).expect("load");
     let mut first = [0.0; CONTROLS];
     p.step(&seq[0], &mut first).expect("step");
     let mut again = [0.0; CONTROLS];
@@ -143,37 +144,44 @@ fn lstm_state_persists_and_resets() {
 fn bad_blobs_get_clear_errors() {
     let net = network(Arch::Fc, 32, 5);
     let blob = net.quantize(&sequences(32, 2, 10, 2)).expect("quantize");
-    assert!(Policy::load(&blob, 32).is_ok());
+    assert!(Policy::load(&blob).is_ok());
 
     let mut bad = blob.clone();
     let mid = bad.len() / 2;
     bad[mid] ^= 0x40;
-    let e = Policy::load(&bad, 32).err().expect("crc");
+    let e = Policy::load(&bad).err().expect("crc");
     assert!(matches!(e, BlobError::BadCrc { .. }) && e.to_string().contains("CRC mismatch"), "{e}");
 
-    let mut v3 = blob.clone();
-    v3[4] = 3;
-    let n = v3.len() - 4;
-    let crc = crc32(&v3[..n]);
-    v3[n..].copy_from_slice(&crc.to_le_bytes());
-    let e = Policy::load(&v3, 32).err().expect("version");
-    assert_eq!(e, BlobError::UnsupportedVersion(3));
-    assert!(e.to_string().contains("version 3"));
+    let mut v4 = blob.clone();
+    v4[4] = 4;
+    let n = v4.len() - 4;
+    let crc = crc32(&v4[..n]);
+    v4[n..].copy_from_slice(&crc.to_le_bytes());
+    let e = Policy::load(&v4).err().expect("version");
+    assert_eq!(e, BlobError::UnsupportedVersion(4));
+    assert!(e.to_string().contains("version 4"));
 
-    let e = Policy::load(&blob[..blob.len() / 3], 32).err().expect("truncated");
+    let e = Policy::load(&blob[..blob.len() / 3]).err().expect("truncated");
     assert!(matches!(e, BlobError::BadCrc { .. } | BlobError::Truncated { .. }), "{e}");
-    let e = Policy::load(&blob[..10], 32).err().expect("truncated");
+    let e = Policy::load(&blob[..10]).err().expect("truncated");
     assert!(matches!(e, BlobError::Truncated { .. }) && e.to_string().contains("truncated"), "{e}");
 
-    let e = Policy::load(&blob, 1280).err().expect("shape");
-    assert_eq!(e, BlobError::InputMismatch { expected: 32, got: 1280 });
-    assert!(e.to_string().contains("1280"));
+    // The blob says what it takes; a record that does not match the input size is refused.
+    assert_eq!(Policy::load(&blob).expect("load").input(), PolicyInput::Features { strips: 1, features: 32 });
+    let mut lie = blob.clone();
+    lie[INPUT_RECORD_AT + 2] = 2; // two strips of 32 = 64 values, but the input is 32
+    let n = lie.len() - 4;
+    let crc = crc32(&lie[..n]);
+    lie[n..].copy_from_slice(&crc.to_le_bytes());
+    let e = Policy::load(&lie).err().expect("input record");
+    assert_eq!(e, BlobError::BadInput);
+    assert!(e.to_string().contains("input record"), "{e}");
 
     let mut magic = blob.clone();
     magic[0] = b'X';
-    assert_eq!(Policy::load(&magic, 32).err(), Some(BlobError::BadMagic));
+    assert_eq!(Policy::load(&magic).err(), Some(BlobError::BadMagic));
 
-    let mut p = Policy::load(&blob, 32).expect("load");
+    let mut p = Policy::load(&blob).expect("load");
     let mut out = [0.0; CONTROLS];
     assert_eq!(p.step(&[0.0; 31], &mut out), Err(PolicyError::InputMismatch { expected: 32, got: 31 }));
 }
@@ -192,7 +200,7 @@ fn e2e_network(arch: Arch, w: usize, h: usize, seed: u64) -> FloatPolicy {
         Arch::Lstm => vec![lstm(&mut r, f, 16), dense(&mut r, 16, CONTROLS, false)],
         _ => vec![dense(&mut r, f, 32, true), dense(&mut r, 32, CONTROLS, false)],
     };
-    FloatPolicy { arch, input_dim: encoder.input_len(), encoder: Some(encoder), layers }
+    FloatPolicy { arch, input: PolicyInput::Rgb { width: w as u16, height: h as u16 }, encoder: Some(encoder), layers }
 }
 
 /// Moving RGB8 scenes: coloured blobs drifting over a gradient, as a camera sees walls and
@@ -230,7 +238,7 @@ fn end_to_end_int8_policies_track_their_float_reference() {
         let frames = images(w, h, 60, 3);
         let x: Vec<Vec<f32>> = frames.iter().map(|f| FloatEncoder::image_input(f, w, h)).collect();
         let blob = net.quantize(&[x[..40].to_vec()]).expect("quantize");
-        let mut p = Policy::load(&blob, 0).expect("load");
+        let mut p = Policy::load(&blob).expect("load");
         assert_eq!(p.image_size(), Some((w, h)));
         let mut scratch = Box::new(ConvScratch::new());
         let mut st = net.new_state();
@@ -272,7 +280,7 @@ fn end_to_end_input_errors_are_clear() {
     let net = e2e_network(Arch::Fc, w, h, 5);
     let x: Vec<Vec<f32>> = images(w, h, 4, 1).iter().map(|f| FloatEncoder::image_input(f, w, h)).collect();
     let blob = net.quantize(&[x]).expect("quantize");
-    let mut p = Policy::load(&blob, 1280).expect("the backbone size does not apply to an image policy");
+    let mut p = Policy::load(&blob).expect("the backbone size does not apply to an image policy");
     let mut out = [0.0; CONTROLS];
     let mut scratch = Box::new(ConvScratch::new());
     let e = p.step(&[0.0; 1280], &mut out).expect_err("features");
@@ -286,7 +294,7 @@ fn end_to_end_input_errors_are_clear() {
 
     let feat = network(Arch::Fc, 32, 5);
     let fblob = feat.quantize(&sequences(32, 2, 10, 2)).expect("quantize");
-    let mut fp = Policy::load(&fblob, 32).expect("load");
+    let mut fp = Policy::load(&fblob).expect("load");
     let e = fp.step_image(&[0; 24 * 16 * 3], w, h, &mut scratch, &mut out).expect_err("no encoder");
     assert_eq!(e, PolicyError::WrongInputKind { takes_images: false });
 
@@ -298,6 +306,42 @@ fn end_to_end_input_errors_are_clear() {
     }
     // A float model that is inconsistent is refused before quantising.
     let mut broken = net.clone();
-    broken.input_dim += 1;
+    broken.input = PolicyInput::Rgb { width: w as u16 + 1, height: h as u16 };
     assert!(broken.quantize(&[]).expect_err("shape").contains("encoder"));
+}
+
+#[test]
+fn old_blobs_load_as_they_did_and_upgrade_to_the_same_policy() {
+    // Version 1 (features) and 2 (an image) blobs have no input record: their input is the
+    // old rule's, and `upgrade` gives back exactly the version 3 bytes.
+    let feat = network(Arch::Lstm, 1280, 3);
+    let seqs = sequences(1280, 2, 12, 8);
+    let (w, h) = (24, 16);
+    let img = e2e_network(Arch::Fc, w, h, 4);
+    let x: Vec<Vec<f32>> = images(w, h, 6, 2).iter().map(|f| FloatEncoder::image_input(f, w, h)).collect();
+    for (blob, want_version, input) in [
+        (feat.quantize(&seqs).expect("quantize"), 1, PolicyInput::POOLED),
+        (img.quantize(&[x]).expect("quantize"), 2, PolicyInput::Rgb { width: w as u16, height: h as u16 }),
+    ] {
+        let view = BlobView::parse(&blob).expect("v3 parses");
+        assert_eq!((view.version, view.input), (VERSION, input));
+        let old = downgrade(&blob).expect("downgrade");
+        let old_view = BlobView::parse(&old).expect("old parses");
+        assert_eq!((old_view.version, old_view.input), (want_version, input), "the legacy rule");
+        assert_eq!(old.len() + 8, blob.len());
+        assert_eq!(upgrade(&old, None).expect("upgrade"), blob);
+        assert_eq!(upgrade(&old, Some(input)).expect("upgrade"), blob);
+        // An upgrade that names another input of a different size is refused.
+        assert_eq!(upgrade(&old, Some(PolicyInput::strips(2))).err(), Some(BlobError::BadInput));
+    }
+    // The same outputs from the old and the new layout.
+    let blob = feat.quantize(&seqs).expect("quantize");
+    let old = downgrade(&blob).expect("downgrade");
+    let (mut a, mut b) = (Policy::load(&blob).expect("new"), Policy::load(&old).expect("old"));
+    for x in &seqs[0] {
+        let (mut ya, mut yb) = ([0.0; CONTROLS], [0.0; CONTROLS]);
+        a.step(x, &mut ya).expect("step");
+        b.step(x, &mut yb).expect("step");
+        assert_eq!(ya, yb);
+    }
 }

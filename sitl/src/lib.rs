@@ -6,7 +6,7 @@
 //! * [`expert`] — the behaviour-arbitration expert;
 //! * [`sim`] — the lockstep stepping API used by the other crates;
 //! * [`plot`] — top and side views of rooms and flights as PNG;
-//! * [`stdout`] — printing results for the command-line tools, quiet on a closed pipe.
+//! * [`server`] — the MAVLink autopilot and camera endpoint (`crossroom-sitl serve`).
 
 pub mod camera;
 pub mod expert;
@@ -14,7 +14,6 @@ pub mod plot;
 pub mod room;
 pub mod server;
 pub mod sim;
-pub mod stdout;
 pub mod vehicle;
 
 pub use camera::CameraConfig;

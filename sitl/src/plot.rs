@@ -88,9 +88,8 @@ fn err(e: impl std::fmt::Display) -> std::io::Error {
 /// Draw `room` with `flights`: the top view above the side view. Written atomically.
 pub fn plot_room(room: &Room, flights: &[FlightPlot<'_>], path: &Path) -> std::io::Result<()> {
     register_font();
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (1000, 780)).into_drawing_area();
+    crossroom_io::write_atomic_with(path, |tmp| -> std::io::Result<()> {
+        let root = BitMapBackend::new(tmp, (1000, 780)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let (top, side) = root.split_vertically(520);
         let (hw, hl, h) = (room.width / 2.0, room.length / 2.0, room.height);
@@ -133,8 +132,9 @@ pub fn plot_room(room: &Room, flights: &[FlightPlot<'_>], path: &Path) -> std::i
             s.draw_series(LineSeries::new(pts, f.color.stroke_width(2))).map_err(err)?;
         }
         root.present().map_err(err)?;
-    }
-    std::fs::rename(&tmp, path)
+        Ok(())
+    })
+    .map_err(std::io::Error::other)
 }
 
 /// One room of a grid figure: the room and the flights in it.
@@ -153,9 +153,8 @@ pub fn plot_room_grid(title: &str, panels: &[RoomPanel<'_>], cols: usize, path: 
     let cols = cols.clamp(1, panels.len().max(1));
     let rows = panels.len().div_ceil(cols).max(1);
     let (pw, ph) = (420u32, 250u32);
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (pw * cols as u32, ph * rows as u32 + 40)).into_drawing_area();
+    crossroom_io::write_atomic_with(path, |tmp| -> std::io::Result<()> {
+        let root = BitMapBackend::new(tmp, (pw * cols as u32, ph * rows as u32 + 40)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let (head, body) = root.split_vertically(40);
         head.draw_text(title, &("sans-serif", 24).into_text_style(&head), (12, 8)).map_err(err)?;
@@ -182,8 +181,9 @@ pub fn plot_room_grid(title: &str, panels: &[RoomPanel<'_>], cols: usize, path: 
             }
         }
         root.present().map_err(err)?;
-    }
-    std::fs::rename(&tmp, path)
+        Ok(())
+    })
+    .map_err(std::io::Error::other)
 }
 
 /// One line of a chart: label, colour, (x, y) points.
@@ -193,9 +193,8 @@ pub type Series = (String, RGBColor, Vec<(f32, f32)>);
 /// draws y on a log scale. Written atomically.
 pub fn plot_lines(title: &str, x_desc: &str, y_desc: &str, series: &[Series], path: &Path) -> std::io::Result<()> {
     register_font();
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (800, 500)).into_drawing_area();
+    crossroom_io::write_atomic_with(path, |tmp| -> std::io::Result<()> {
+        let root = BitMapBackend::new(tmp, (800, 500)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let pts = series.iter().flat_map(|s| s.2.iter()).filter(|p| p.1.is_finite());
         let (mut x1, mut y0, mut y1) = (1.0f32, f32::INFINITY, 0.0f32);
@@ -229,8 +228,9 @@ pub fn plot_lines(title: &str, x_desc: &str, y_desc: &str, series: &[Series], pa
             .draw()
             .map_err(err)?;
         root.present().map_err(err)?;
-    }
-    std::fs::rename(&tmp, path)
+        Ok(())
+    })
+    .map_err(std::io::Error::other)
 }
 
 /// A montage of camera frames with a caption under each (for checking data by eye): `cols`

@@ -39,7 +39,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::room::{Room, Start};
 use crate::sim::{FlightStatus, Observation, Sim, SimError, Trajectory, TrajectoryRow};
-use crate::vehicle::{Control, Setpoint, wrap_angle as wrap};
+use crate::vehicle::{Control, Setpoint, VehicleParams, wrap_angle as wrap};
 
 /// `time_boot_ms` of frame 0: the flight starts one second after the autopilot booted, so
 /// setpoints a pilot sends before its first frame (stamped 0) never answer a frame.
@@ -392,15 +392,7 @@ impl Server {
         obs: Observation,
         sp: Setpoint,
     ) -> Result<Observation, ServeError> {
-        let v = self.sim.config().vehicle;
-        let control = Control {
-            vx: sp.forward / v.max_speed,
-            vy: sp.left / v.max_speed,
-            vz: sp.up / v.max_vertical_speed,
-            yaw_rate: sp.yaw_rate / v.max_yaw_rate,
-            ..Control::default()
-        };
-        rows.push(TrajectoryRow::of(&obs, control));
+        rows.push(TrajectoryRow::of(&obs, normalised(&self.sim.config().vehicle, sp)));
         let next = self.sim.step_setpoint(sp)?;
         self.status = next.status;
         self.yaw = next.pose.yaw;
@@ -766,11 +758,8 @@ impl Server {
     }
 
     fn setpoint(&mut self, sp: &SET_POSITION_TARGET_LOCAL_NED_DATA) -> Result<(), ServeError> {
-        let mask = sp.type_mask.bits();
-        #[allow(deprecated)]
-        let frame_ok = matches!(sp.coordinate_frame, MavFrame::MAV_FRAME_BODY_NED | MavFrame::MAV_FRAME_LOCAL_NED);
-        let finite = [sp.vx, sp.vy, sp.vz, sp.yaw_rate].iter().all(|v| v.is_finite());
-        if mask != fwmsg::TYPE_MASK_VELOCITY_YAW_RATE || !frame_ok || !finite {
+        let Some(v) = body_setpoint(sp, self.yaw) else {
+            let mask = sp.type_mask.bits();
             self.stats.setpoints_refused += 1;
             if self.stats.setpoints_refused.is_power_of_two() {
                 self.statustext(
@@ -779,21 +768,44 @@ impl Server {
                 )?;
             }
             return Ok(());
-        }
-        // NED → FLU body: right → left, down → up, clockwise → counter-clockwise.
-        let (mut forward, mut left) = (sp.vx, -sp.vy);
-        #[allow(deprecated)]
-        if sp.coordinate_frame == MavFrame::MAV_FRAME_LOCAL_NED {
-            // World NED velocity (north = +y, east = +x) → body forward/left by the yaw.
-            let yaw = self.yaw;
-            let (vx_w, vy_w) = (sp.vy, sp.vx);
-            let (s, c) = yaw.sin_cos();
-            forward = c * vx_w + s * vy_w;
-            left = -s * vx_w + c * vy_w;
-        }
-        let v = Setpoint { forward, left, up: -sp.vz, yaw_rate: -sp.yaw_rate };
+        };
         self.stats.setpoints += 1;
         self.last_setpoint = Some((Instant::now(), sp.time_boot_ms, v));
         Ok(())
+    }
+}
+
+/// The body setpoint a SET_POSITION_TARGET_LOCAL_NED asks for, `yaw` being the vehicle's
+/// heading; `None` for what the autopilot refuses (another type mask or frame, non-finite
+/// values). Shared by the server and the in-process evaluation, so both fly a setpoint the
+/// same way.
+pub fn body_setpoint(sp: &SET_POSITION_TARGET_LOCAL_NED_DATA, yaw: f32) -> Option<Setpoint> {
+    #[allow(deprecated)]
+    let frame_ok = matches!(sp.coordinate_frame, MavFrame::MAV_FRAME_BODY_NED | MavFrame::MAV_FRAME_LOCAL_NED);
+    let finite = [sp.vx, sp.vy, sp.vz, sp.yaw_rate].iter().all(|v| v.is_finite());
+    if sp.type_mask.bits() != fwmsg::TYPE_MASK_VELOCITY_YAW_RATE || !frame_ok || !finite {
+        return None;
+    }
+    // NED → FLU body: right → left, down → up, clockwise → counter-clockwise.
+    let (mut forward, mut left) = (sp.vx, -sp.vy);
+    #[allow(deprecated)]
+    if sp.coordinate_frame == MavFrame::MAV_FRAME_LOCAL_NED {
+        // World NED velocity (north = +y, east = +x) → body forward/left by the yaw.
+        let (vx_w, vy_w) = (sp.vy, sp.vx);
+        let (s, c) = yaw.sin_cos();
+        forward = c * vx_w + s * vy_w;
+        left = -s * vx_w + c * vy_w;
+    }
+    Some(Setpoint { forward, left, up: -sp.vz, yaw_rate: -sp.yaw_rate })
+}
+
+/// A setpoint as the paper's normalised control (what flight logs record).
+pub fn normalised(v: &VehicleParams, sp: Setpoint) -> Control {
+    Control {
+        vx: sp.forward / v.max_speed,
+        vy: sp.left / v.max_speed,
+        vz: sp.up / v.max_vertical_speed,
+        yaw_rate: sp.yaw_rate / v.max_yaw_rate,
+        ..Control::default()
     }
 }

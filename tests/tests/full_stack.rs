@@ -3,6 +3,7 @@
 //! untrained lstm calibrated on real backbone features of rendered frames: this checks the
 //! plumbing (frames in, features, policy, setpoints out, every frame answered), not skill.
 
+use crossroom_firmware::policy::PolicyInput;
 use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -38,7 +39,7 @@ fn crossroom_fw_flies_the_sitl_over_udp() {
     let h = 32;
     let net = FloatPolicy {
         arch: Arch::Lstm,
-        input_dim: FEATURES,
+        input: PolicyInput::POOLED,
         encoder: None,
         layers: vec![
             FloatLayer::Lstm(FloatLstm {
@@ -93,7 +94,7 @@ fn crossroom_fw_flies_an_end_to_end_policy_without_a_backbone() {
     head_bias[0] = 0.6;
     let net = FloatPolicy {
         arch: Arch::Fc,
-        input_dim: encoder.input_len(),
+        input: PolicyInput::Rgb { width: iw as u16, height: ih as u16 },
         encoder: Some(encoder),
         layers: vec![
             FloatLayer::Dense(FloatDense {

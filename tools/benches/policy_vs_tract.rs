@@ -19,7 +19,7 @@ fn main() {
     for name in ["policy_lstm", "policy_fc"] {
         let blob = std::fs::read(models.join(format!("{name}.q8"))).expect("blob");
         let onnx = std::fs::read(models.join(format!("{name}.onnx"))).expect("onnx");
-        let mut q = Policy::load(&blob, FEATURES).expect("int8 policy");
+        let mut q = Policy::load(&blob).expect("int8 policy");
         let f = OnnxPolicy::load(&onnx, 1, 1).expect("tract plan");
         let n = f.layers * f.hidden;
         let (mut h, mut c) = (vec![0.0f32; n], vec![0.0f32; n]);
@@ -55,7 +55,7 @@ fn main() {
     }
     let (blob, onnx) = (models.join("policy_e2e_fc.q8"), models.join("policy_e2e_fc.onnx"));
     let (Ok(blob), Ok(onnx)) = (std::fs::read(blob), std::fs::read(onnx)) else { return };
-    let mut q = Policy::load(&blob, FEATURES).expect("int8 policy");
+    let mut q = Policy::load(&blob).expect("int8 policy");
     let (w, h) = q.image_size().expect("an end-to-end policy");
     let f = OnnxPolicy::load(&onnx, 1, 1).expect("tract plan");
     let img: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();

@@ -13,7 +13,7 @@ use std::path::Path;
 use crossroom_firmware::policy::mirror_control;
 use crossroom_sitl::room::{LOOK_SUFFIX, MIRROR_SUFFIX, resolve_room};
 
-use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex, write_atomic};
+use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex};
 use crate::record::{DatasetSpec, Looks, file_name};
 
 /// The look of copy `copy` of trajectory `index` in a data set augmented with `looks`
@@ -61,10 +61,7 @@ pub fn add_copies(src: &Path, dst: &Path, looks: usize, seed: u64, mirror: bool)
     let m = Manifest::verify(src)?;
     let suffix = if mirror { MIRROR_SUFFIX } else { "" };
     std::fs::create_dir_all(dst).map_err(|source| DatasetError::Io { path: dst.display().to_string(), source })?;
-    let mut spec: DatasetSpec = serde_json::from_value(m.spec.clone()).map_err(|e| DatasetError::Manifest {
-        path: Manifest::path(src).display().to_string(),
-        message: e.to_string(),
-    })?;
+    let mut spec: DatasetSpec = m.spec.clone();
     let mut entries = Vec::with_capacity(m.trajectories.len() * looks);
     let mut rooms = Vec::with_capacity(m.trajectories.len() * looks);
     for (i, e) in m.trajectories.iter().enumerate() {
@@ -88,7 +85,7 @@ pub fn add_copies(src: &Path, dst: &Path, looks: usize, seed: u64, mirror: bool)
             resolve_room(&room, 0)
                 .map_err(|err| DatasetError::Corrupt { path: from.display().to_string(), message: err.to_string() })?;
             let file = file_name(entries.len());
-            write_atomic(&dst.join(&file), &bytes)?;
+            crossroom_io::write_atomic(&dst.join(&file), &bytes)?;
             rooms.push(room.clone());
             // A reflected flight starts from the reflected start.
             let start = if mirror { [-e.start[0], e.start[1], -e.start[2]] } else { e.start };
@@ -97,8 +94,6 @@ pub fn add_copies(src: &Path, dst: &Path, looks: usize, seed: u64, mirror: bool)
     }
     spec.rooms = rooms;
     spec.looks = Some(Looks { source: src.display().to_string(), per_trajectory: looks, seed, mirror });
-    let spec_json = serde_json::to_value(&spec)
-        .map_err(|e| DatasetError::Manifest { path: "spec".into(), message: e.to_string() })?;
-    let spec_hash = sha256_hex(spec_json.to_string().as_bytes());
-    Manifest::write(dst, spec_json, spec_hash, entries)
+    let spec_hash = spec.hash();
+    Manifest::write(dst, spec, spec_hash, entries)
 }

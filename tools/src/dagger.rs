@@ -1,17 +1,28 @@
-//! DAgger's data: the student's flights with the expert's annotation of every frame, written
-//! as an ordinary data set (the student's poses, the expert's controls as labels, recovery
-//! labels from them) so `crossroom features` and `crossroom train` take it like any other.
+//! `crossroom dagger`: iteration 0 trains on the data sets (or takes a trained student);
+//! each iteration flies the last student in new rooms from RC2-style starts with the expert
+//! annotating every frame, writes the flights as a data set ([`write_annotated`]: the
+//! student's poses, the expert's controls as labels, recovery labels from them), prepares it
+//! (backbone features or RGB images), aggregates, and retrains from scratch or fine-tunes.
+//! Every iteration is scored on known and unknown rooms; `dagger.md` holds the table and
+//! `dagger-*.png` the flights. Finished iterations are kept, so a rerun resumes.
 
-use std::path::Path;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Result, bail};
 
 use crossroom_sitl::room::Start;
 use crossroom_sitl::sim::SimConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex, write_atomic};
-use crate::eval::FlightEval;
+use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex};
+use crate::eval::{EvalOptions, FlightEval, StudentModel, Summary, eval_in_process, eval_rooms, plot_flights};
+use crate::features::{FeatureOptions, featurise};
 use crate::record::{DatasetSpec, file_name, outcome_name, recovery_turn};
+use crate::rooms::room_list;
+use crate::sequences::InputKind;
+use crate::train::{TrainOptions, TrainSettings, train};
 
 /// A start as RC2 draws them: x ∈ [-0.5, 0.5], z ∈ [1, 2], facing the goal.
 pub fn random_start(rng: &mut ChaCha8Rng) -> Start {
@@ -34,9 +45,7 @@ pub fn write_annotated(dir: &Path, flights: &[FlightEval], starts: &[Start]) -> 
         starts: starts.iter().map(|s| [s.x, s.z]).collect(),
         ..DatasetSpec::set("rc2", 0)
     };
-    let spec_json = serde_json::to_value(&spec)
-        .map_err(|e| DatasetError::Manifest { path: "spec".into(), message: e.to_string() })?;
-    let spec_hash = sha256_hex(spec_json.to_string().as_bytes());
+    let spec_hash = spec.hash();
     let turn = recovery_turn(&spec, SimConfig::default().vehicle.max_yaw_rate);
     let mut entries = Vec::new();
     for (i, (f, start)) in flights.iter().zip(starts).enumerate() {
@@ -51,7 +60,7 @@ pub fn write_annotated(dir: &Path, flights: &[FlightEval], starts: &[Start]) -> 
         d.metadata.insert("spec_hash".into(), spec_hash.clone());
         let bytes = d.to_bytes()?;
         let file = file_name(i);
-        write_atomic(&dir.join(&file), &bytes)?;
+        crossroom_io::write_atomic(&dir.join(&file), &bytes)?;
         entries.push(Entry {
             file,
             room: f.room.clone(),
@@ -64,5 +73,235 @@ pub fn write_annotated(dir: &Path, flights: &[FlightEval], starts: &[Start]) -> 
             sha256: sha256_hex(&bytes),
         });
     }
-    Manifest::write(dir, spec_json, spec_hash, entries)
+    Manifest::write(dir, spec, spec_hash, entries)
+}
+
+/// What a network reads from a data set: backbone features (through `backbone`) or, for
+/// the end-to-end networks, RGB images; the recovery cameras' too with `recovery`.
+#[derive(Debug, Clone, Copy)]
+pub struct Prep<'a> {
+    /// Features or RGB.
+    pub input: InputKind,
+    /// The backbone ONNX (features).
+    pub backbone: &'a Path,
+    /// Every camera, not only the centre one.
+    pub recovery: bool,
+}
+
+impl Prep<'_> {
+    /// Whether `dir` already holds it.
+    pub fn done(&self, dir: &Path) -> bool {
+        dir.join(if self.input == InputKind::Rgb { "rgb.json" } else { "features.json" }).exists()
+    }
+
+    /// Featurise (or render) the data set `dir`.
+    pub fn run(&self, dir: &Path) -> Result<()> {
+        let opts = if self.input == InputKind::Rgb {
+            FeatureOptions {
+                raw_rgb: Some(crossroom_train::net::E2E_IMAGE),
+                rgb_only: true,
+                recovery: self.recovery,
+                ..FeatureOptions::new(PathBuf::new())
+            }
+        } else {
+            FeatureOptions { recovery: self.recovery, ..FeatureOptions::new(self.backbone.to_path_buf()) }
+        };
+        featurise(dir, &opts, &|_| {}).map_err(|e| anyhow::anyhow!("preparing {}: {e}", dir.display()))?;
+        Ok(())
+    }
+}
+
+/// `src`'s flights under `looks` new looks (drawn from `seed`) in `dst`, prepared (kept when
+/// already there).
+pub fn ensure_looks(src: &Path, dst: &Path, looks: usize, seed: u64, prep: &Prep) -> Result<PathBuf> {
+    if !prep.done(dst) {
+        eprintln!("{} under {looks} new looks into {}", src.display(), dst.display());
+        crate::augment::add_looks(src, dst, looks, seed)?;
+        prep.run(dst)?;
+    }
+    Ok(dst.to_path_buf())
+}
+
+/// Seed of the looks of DAgger data set `it` (0: the initial one): distinct per data set.
+pub fn looks_seed(seed: u64, it: usize) -> u64 {
+    seed.wrapping_mul(1000).wrapping_add(it as u64 + 1)
+}
+
+/// What `crossroom dagger` does.
+#[derive(Debug, Clone)]
+pub struct DaggerOptions {
+    /// The initial data sets (e.g. RC2's 5 training rooms), prepared for the input; several
+    /// are aggregated.
+    pub data: Vec<PathBuf>,
+    /// Output directory (resumable).
+    pub out: PathBuf,
+    /// Iteration 0's student: a policy already trained on `data`, instead of training one.
+    pub student: Option<PathBuf>,
+    /// DAgger iterations (3).
+    pub iterations: usize,
+    /// New rooms flown per iteration, in order from `rooms` (2).
+    pub rooms_per_iteration: usize,
+    /// Rooms the student flies for annotation (rc2-dagger).
+    pub rooms: String,
+    /// Fine-tune from the last network instead of training from scratch (no).
+    pub finetune: bool,
+    /// Rooms each iteration is scored on, known (rc2-known) …
+    pub known: String,
+    /// … and never trained on (rc2-unknown).
+    pub unknown: String,
+    /// Appearance augmentation: every data set's flights also under this many new looks (0).
+    pub looks: usize,
+    /// Backbone ONNX.
+    pub backbone: PathBuf,
+    /// Each training's settings; DAgger holds nothing out (`val_fraction` is ignored: five
+    /// rooms are too few to hold one out, so the lowest training loss is kept).
+    pub train: TrainSettings,
+}
+
+impl DaggerOptions {
+    /// The paper's DAgger on `data` into `out`: 3 iterations of 2 rc2-dagger rooms, trained
+    /// from scratch with the default settings, scored on rc2-known and rc2-unknown.
+    pub fn new(data: Vec<PathBuf>, out: PathBuf, backbone: PathBuf) -> Self {
+        DaggerOptions {
+            data,
+            out,
+            student: None,
+            iterations: 3,
+            rooms_per_iteration: 2,
+            rooms: "rc2-dagger".into(),
+            finetune: false,
+            known: "rc2-known".into(),
+            unknown: "rc2-unknown".into(),
+            looks: 0,
+            backbone,
+            train: TrainSettings::DEFAULT,
+        }
+    }
+}
+
+/// One iteration's student and its flights.
+#[derive(Debug, Clone)]
+pub struct Iteration {
+    /// The student.
+    pub model: PathBuf,
+    /// In the known rooms.
+    pub known: Vec<FlightEval>,
+    /// In the unknown rooms.
+    pub unknown: Vec<FlightEval>,
+}
+
+/// A DAgger run.
+#[derive(Debug, Clone)]
+pub struct DaggerOutcome {
+    /// Iterations 0 (the first student) to N.
+    pub iterations: Vec<Iteration>,
+    /// `dagger.md`.
+    pub table: String,
+}
+
+impl fmt::Display for DaggerOutcome {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.table.trim_end())
+    }
+}
+
+/// `crossroom dagger`.
+pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
+    let pool = room_list(&o.rooms)?;
+    if pool.len() < o.iterations * o.rooms_per_iteration {
+        bail!("--rooms has {} rooms, {} iterations × {} need more", pool.len(), o.iterations, o.rooms_per_iteration);
+    }
+    if o.train.input == InputKind::Depth {
+        bail!("--input depth: DAgger trains on backbone features or RGB images, not the expert's depth");
+    }
+    if let Some(s) = &o.student
+        && !s.is_file()
+    {
+        bail!("--student {}: no such file", s.display());
+    }
+    std::fs::create_dir_all(&o.out)?;
+    let s = &o.train;
+    let mut data = o.data.clone();
+    let prep = Prep { input: s.input, backbone: &o.backbone, recovery: s.recovery };
+    if o.looks > 0 {
+        for (i, d) in o.data.iter().enumerate() {
+            // The first data set's looks keep their old place (resumable runs find them).
+            let dst = o.out.join(if i == 0 { "data-0-looks".into() } else { format!("data-0.{i}-looks") });
+            let seed = looks_seed(s.seed, 0).wrapping_add(1000 * i as u64);
+            data.push(ensure_looks(d, &dst, o.looks, seed, &prep)?);
+        }
+    }
+    let mut table = format!(
+        "# DAgger: {}{} {}{}{}, {}\n\n| iteration | known | unknown | imitation loss known | unknown | max y known | unknown |\n|---|---|---|---|---|---|---|\n",
+        s.net,
+        if s.input == InputKind::Rgb { " end to end" } else { "" },
+        s.scheme,
+        if s.recovery { " + recovery" } else { "" },
+        if o.looks > 0 { format!(" + {} looks", o.looks) } else { String::new() },
+        if o.finetune { "fine-tuned" } else { "retrained from scratch" }
+    );
+    let mut iterations: Vec<Iteration> = Vec::new();
+    for it in 0..=o.iterations {
+        let pb = crate::progress::spinner(format!("DAgger iteration {it}"));
+        if let Some(last) = iterations.last() {
+            // Fly the last student in new rooms, the expert annotating, and aggregate.
+            let dir = o.out.join(format!("data-{it}"));
+            let rooms: Vec<String> = pool[(it - 1) * o.rooms_per_iteration..it * o.rooms_per_iteration].to_vec();
+            if !prep.done(&dir) {
+                let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
+                opts.starts = random_starts(rooms.len(), s.seed + it as u64);
+                let flights = eval_in_process(&StudentModel::load(&last.model)?, &opts, &|_| {})?;
+                write_annotated(&dir, &flights, &opts.starts)?;
+                prep.run(&dir)?;
+            }
+            if o.looks > 0 {
+                let dst = o.out.join(format!("data-{it}-looks"));
+                data.push(ensure_looks(&dir, &dst, o.looks, looks_seed(s.seed, it), &prep)?);
+            }
+            data.push(dir);
+        }
+        let run = o.out.join(format!("iter-{it}"));
+        let model = match (&o.student, it) {
+            (Some(student), 0) => student.clone(),
+            _ => run.join("model.onnx"),
+        };
+        if !model.exists() {
+            let init = if o.finetune { iterations.last().map(|i| i.model.clone()) } else { None };
+            train(&TrainOptions {
+                data: data.clone(),
+                out: run.clone(),
+                init,
+                resume: true,
+                settings: TrainSettings { val_fraction: 0.0, ..*s },
+            })?;
+        }
+        let known = eval_rooms(&model, &o.known, &o.backbone)?;
+        let unknown = eval_rooms(&model, &o.unknown, &o.backbone)?;
+        let (k, u) = (Summary::of(&known), Summary::of(&unknown));
+        table += &format!(
+            "| {it} | {} | {} | {:.3} | {:.3} | {:.1} | {:.1} |\n",
+            k.success(),
+            u.success(),
+            k.imitation_loss,
+            u.imitation_loss,
+            k.max_y,
+            u.max_y
+        );
+        pb.finish_and_clear();
+        eprintln!("iteration {it}: known {}, unknown {}", k.success(), u.success());
+        iterations.push(Iteration { model, known, unknown });
+    }
+    crossroom_io::write_atomic(&o.out.join("dagger.md"), table.as_bytes())?;
+    // Figures: every iteration's flights, blue (first) → red (last).
+    for (group, unknown) in [(&o.known, false), (&o.unknown, true)] {
+        let rooms = room_list(group)?;
+        let policies: Vec<(String, Vec<FlightEval>)> = iterations
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (format!("DAgger {i}"), if unknown { r.unknown.clone() } else { r.known.clone() }))
+            .collect();
+        let path = o.out.join(format!("dagger-{}.png", group.replace([':', ','], "_")));
+        plot_flights(&format!("DAgger iterations, {group}"), &rooms, Start::TEST, &policies, &path)?;
+    }
+    Ok(DaggerOutcome { iterations, table })
 }

@@ -1,6 +1,6 @@
 //! The data-set format: a directory with `manifest.json` and one safetensors file per
-//! trajectory (readable by Python's `safetensors` too). Every file is written to a temporary
-//! name and renamed when complete, so an interrupted run never leaves a partial file under
+//! trajectory (readable by Python's `safetensors` too). Every file is written through
+//! [`crossroom_io::write_atomic`], so an interrupted run never leaves a partial file under
 //! a final name.
 //!
 //! Per trajectory (`traj-NNNN.safetensors`), T frames:
@@ -18,6 +18,8 @@ use std::path::{Path, PathBuf};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+
+use crate::record::DatasetSpec;
 
 /// Format name in manifests.
 pub const FORMAT: &str = "crossroom-dataset/1";
@@ -49,6 +51,9 @@ pub enum DatasetError {
         /// Why.
         message: String,
     },
+    /// Writing a file.
+    #[error(transparent)]
+    Write(#[from] crossroom_io::WriteError),
     /// A file's checksum differs from the manifest's.
     #[error("{path}: sha256 {actual} does not match the manifest's {expected}")]
     Checksum {
@@ -63,18 +68,6 @@ pub enum DatasetError {
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
     move |source| DatasetError::Io { path: path.display().to_string(), source }
-}
-
-/// Write `bytes` to `path` atomically: a temporary sibling, flushed, then renamed.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
-    use std::io::Write;
-    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-        f.write_all(bytes).map_err(io(&tmp))?;
-        f.sync_all().map_err(io(&tmp))?;
-    }
-    std::fs::rename(&tmp, path).map_err(io(path))
 }
 
 /// SHA-256 hex of bytes.
@@ -222,8 +215,8 @@ pub struct Entry {
 pub struct Manifest {
     /// [`FORMAT`].
     pub format: String,
-    /// The spec the data set was recorded from (as given).
-    pub spec: serde_json::Value,
+    /// The spec the data set was recorded from.
+    pub spec: DatasetSpec,
     /// sha256 of the canonical spec JSON: resuming into a directory of another spec fails.
     pub spec_hash: String,
     /// Versions of the code that wrote it.
@@ -239,7 +232,7 @@ impl Manifest {
     /// into `dir`.
     pub fn write(
         dir: &Path,
-        spec: serde_json::Value,
+        spec: DatasetSpec,
         spec_hash: String,
         entries: Vec<Entry>,
     ) -> Result<Manifest, DatasetError> {
@@ -249,7 +242,22 @@ impl Manifest {
         let m = Manifest { format: FORMAT.into(), spec, spec_hash, versions, trajectories: entries, frames };
         let text = serde_json::to_string_pretty(&m)
             .map_err(|e| DatasetError::Manifest { path: "manifest".into(), message: e.to_string() })?;
-        write_atomic(&Manifest::path(dir), text.as_bytes())?;
+        crossroom_io::write_atomic(&Manifest::path(dir), text.as_bytes())?;
+        Ok(m)
+    }
+
+    /// Read a data set's manifest without checking its files (see [`Manifest::verify`]).
+    pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
+        let mp = Self::path(dir);
+        let text = std::fs::read_to_string(&mp).map_err(io(&mp))?;
+        let m: Manifest = serde_json::from_str(&text)
+            .map_err(|e| DatasetError::Manifest { path: mp.display().to_string(), message: e.to_string() })?;
+        if m.format != FORMAT {
+            return Err(DatasetError::Manifest {
+                path: mp.display().to_string(),
+                message: format!("format `{}`, expected `{FORMAT}`", m.format),
+            });
+        }
         Ok(m)
     }
 
@@ -261,16 +269,8 @@ impl Manifest {
     /// Read a data set's manifest and check every file against it: present, parseable,
     /// checksum equal. Errors name the file.
     pub fn verify(dir: &Path) -> Result<Manifest, DatasetError> {
+        let m = Self::read(dir)?;
         let mp = Self::path(dir);
-        let text = std::fs::read_to_string(&mp).map_err(io(&mp))?;
-        let m: Manifest = serde_json::from_str(&text)
-            .map_err(|e| DatasetError::Manifest { path: mp.display().to_string(), message: e.to_string() })?;
-        if m.format != FORMAT {
-            return Err(DatasetError::Manifest {
-                path: mp.display().to_string(),
-                message: format!("format `{}`, expected `{FORMAT}`", m.format),
-            });
-        }
         for e in &m.trajectories {
             let p = dir.join(&e.file);
             let bytes = std::fs::read(&p).map_err(io(&p))?;
@@ -292,4 +292,38 @@ impl Manifest {
         }
         Ok(m)
     }
+}
+
+/// `crossroom dataset inspect`: verify the data set against its manifest and report its
+/// counts and control histograms; with `montage` > 0 also write a PNG montage of that many
+/// frames with their labels (at `montage_out`, default `DIR/montage.png`).
+pub fn inspect(dir: &Path, montage: usize, montage_out: Option<PathBuf>) -> Result<String, DatasetError> {
+    let m = Manifest::verify(dir)?;
+    let mut report =
+        format!("{}: {} trajectories, {} frames, all checksums match\n", dir.display(), m.trajectories.len(), m.frames);
+    let mut hist = [[0usize; 10]; 3];
+    let (mut collisions, mut successes) = (0, 0);
+    for e in &m.trajectories {
+        let t = TrajectoryData::load(&dir.join(&e.file))?;
+        for (c, f) in t.control.iter().zip(&t.flags) {
+            for (h, v) in hist.iter_mut().zip([c[0], c[2], c[5]]) {
+                h[(((v + 1.0) / 2.0 * 10.0) as usize).min(9)] += 1;
+            }
+            collisions += (f & FLAG_COLLISION != 0) as usize;
+            successes += (f & FLAG_SUCCESS != 0) as usize;
+        }
+    }
+    report += &format!("success frames {successes}, collision frames {collisions}");
+    for (name, h) in ["vx", "vz", "yaw_rate"].iter().zip(hist) {
+        let total: usize = h.iter().sum::<usize>().max(1);
+        let bars: String =
+            h.iter().map(|&n| [' ', '▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'][(n * 8 / total).min(8)]).collect();
+        report += &format!("\n  {name:9} [-1 {bars} +1]  {h:?}");
+    }
+    if montage > 0 {
+        let out = montage_out.unwrap_or_else(|| dir.join("montage.png"));
+        let n = crate::features::montage(dir, montage, &out)?;
+        report += &format!("\nmontage of {n} frames with their labels: {}", out.display());
+    }
+    Ok(report)
 }

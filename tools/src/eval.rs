@@ -4,8 +4,9 @@
 //! and the largest y reached.
 //!
 //! Two paths give the same trajectories in lockstep:
-//! * in process: the simulator and the firmware's policy code as libraries, the camera frame
-//!   through the same backbone and the same pilot shaping ([`shape_control`]);
+//! * in process: the simulator and the firmware as libraries: the frame → control path
+//!   `crossroom-fw` flies ([`FramePolicy`]) and the firmware's [`Pilot`], whose setpoints are
+//!   flown as the SITL server flies them;
 //! * full stack: the SITL server (the code of `crossroom-sitl serve`) answers over MAVLink/UDP
 //!   to a `crossroom-fw` process, and the expert annotates by replaying the recorded controls.
 
@@ -14,16 +15,24 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use crossroom_firmware::backbone::{Backbone, load_policy, strips_of};
-use crossroom_firmware::pilot::{PilotConfig, shape_control};
+use crossroom_firmware::frame_policy::{Frame, FrameError, FramePolicy, Int8Net, NetError, StepNet};
+use crossroom_firmware::link::messages::{AUTOPILOT_COMPONENT, PX4_OFFBOARD_CUSTOM_MODE};
+use crossroom_firmware::mavlink::dialects::common::{ATTITUDE_DATA, HEARTBEAT_DATA, MavMessage, MavModeFlag};
+use crossroom_firmware::pilot::{Pilot, PilotConfig, PilotState};
 use crossroom_firmware::policy::float::FloatEncoder;
-use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
+use crossroom_firmware::policy::{CONTROLS, Policy, PolicyInput};
 use crossroom_sitl::camera::CameraConfig;
+use crossroom_sitl::plot::{FlightPlot, RoomPanel, plot_room_grid, ramp};
 use crossroom_sitl::room::{Room, Start, resolve_room};
-use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+use crossroom_sitl::server::{ClockMode, ServeConfig, Server, body_setpoint, normalised, stamp};
+use crossroom_sitl::sim::fly_expert;
 use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, Trajectory, TrajectoryRow};
-use crossroom_sitl::vehicle::Control;
+use crossroom_sitl::vehicle::{Control, Setpoint};
 use crossroom_train::runtime::OnnxPolicy;
+use plotters::style::RGBColor;
+
+use crate::card::{FlightRecord, ModelCard, finite};
+use crate::rooms::room_list;
 
 /// Frames of the running imitation-loss average (the paper's 100).
 pub const LOSS_WINDOW: usize = 100;
@@ -70,124 +79,87 @@ pub enum StudentModel {
 }
 
 impl StudentModel {
-    /// Load by extension: `.q8` is int8, anything else ONNX; checked against the backbone.
+    /// Load by extension: `.q8` is int8, anything else ONNX.
     pub fn load(path: &Path) -> Result<Self, EvalError> {
         let bytes = std::fs::read(path)
             .map_err(|e| EvalError::File { path: path.display().to_string(), message: e.to_string() })?;
         let perr = |m: String| EvalError::Policy { path: path.display().to_string(), message: m };
         let m = if path.extension().is_some_and(|e| e == "q8") {
-            load_policy(&bytes).map_err(|e| perr(e.to_string()))?;
+            Policy::load(&bytes).map_err(|e| perr(e.to_string()))?;
             StudentModel::Int8(bytes)
         } else {
-            let p = OnnxPolicy::load(&bytes, 1, 1).map_err(|e| perr(e.to_string()))?;
-            if p.image.is_none() && strips_of(p.input_dim).is_none() && p.input_dim != DEPTH_DIM {
-                return Err(perr(format!(
-                    "takes {} inputs per frame; flights provide backbone features (1280 for each strip of the image) or the depth image ({DEPTH_DIM})",
-                    p.input_dim
-                )));
-            }
+            OnnxPolicy::load(&bytes, 1, 1).map_err(|e| perr(e.to_string()))?;
             StudentModel::Onnx(bytes)
         };
         Ok(m)
     }
-}
 
-/// Inputs of a depth network: the expert's clean 32 × 24 depth image.
-pub const DEPTH_DIM: usize = crate::training::DEPTH_INPUTS;
-
-/// A student ready to fly one flight at a time.
-enum Student<'a> {
-    Int8(Box<Policy<'a>>, Option<Box<ConvScratch>>),
-    Onnx { plan: OnnxPolicy, h: Vec<f32>, c: Vec<f32>, ring: Vec<Vec<f32>> },
-}
-
-impl<'a> Student<'a> {
-    fn new(model: &'a StudentModel) -> Result<Self, String> {
-        Ok(match model {
-            StudentModel::Int8(b) => {
-                let p = Box::new(load_policy(b).map_err(|e| e.to_string())?.0);
-                let scratch = p.image_size().map(|_| Box::new(ConvScratch::new()));
-                Student::Int8(p, scratch)
-            }
-            StudentModel::Onnx(b) => {
-                let plan = OnnxPolicy::load(b, 1, 1).map_err(|e| e.to_string())?;
-                let n = plan.layers * plan.hidden;
-                Student::Onnx { plan, h: vec![0.0; n], c: vec![0.0; n], ring: Vec::new() }
-            }
+    /// The network, ready to step one frame at a time.
+    pub fn net(&self) -> Result<Box<dyn StepNet + '_>, EvalError> {
+        let perr = |m: String| EvalError::Policy { path: "student".into(), message: m };
+        Ok(match self {
+            StudentModel::Int8(b) => Box::new(Int8Net::load(b).map_err(|e| perr(e.to_string()))?),
+            StudentModel::Onnx(b) => Box::new(OnnxNet::load(b).map_err(|e| perr(e.to_string()))?),
         })
     }
 
-    /// Vertical strips of the camera image whose backbone features the student takes
-    /// (`crossroom features --strips`): 1 for the paper's features (and for image or depth
-    /// students, which do not use the backbone).
-    fn strips(&self) -> usize {
-        let d = self.input_dim();
-        if self.image_size().is_none() && d != DEPTH_DIM { strips_of(d).unwrap_or(1) } else { 1 }
+    /// What the student takes each frame.
+    pub fn input(&self) -> Result<PolicyInput, EvalError> {
+        Ok(self.net()?.input())
     }
+}
 
-    fn input_dim(&self) -> usize {
-        match self {
-            Student::Int8(p, _) => p.input_dim(),
-            Student::Onnx { plan, .. } => plan.input_dim,
-        }
+/// An ONNX policy on tract, stepped one frame at a time as the firmware steps its int8
+/// blob (the five-frame ring of an fc5 starts full of the first frame, as the firmware's).
+pub struct OnnxNet {
+    plan: OnnxPolicy,
+    h: Vec<f32>,
+    c: Vec<f32>,
+    ring: Vec<Vec<f32>>,
+}
+
+impl OnnxNet {
+    /// Load an export for single steps.
+    pub fn load(bytes: &[u8]) -> Result<Self, crossroom_train::TrainError> {
+        let plan = OnnxPolicy::load(bytes, 1, 1)?;
+        let n = plan.layers * plan.hidden;
+        Ok(OnnxNet { plan, h: vec![0.0; n], c: vec![0.0; n], ring: Vec::new() })
     }
+}
 
-    /// The camera image (width, height) an end-to-end student takes.
-    fn image_size(&self) -> Option<(usize, usize)> {
-        match self {
-            Student::Int8(p, _) => p.image_size(),
-            Student::Onnx { plan, .. } => plan.image,
-        }
-    }
-
-    /// One frame of an end-to-end student: the camera image, resized to its input.
-    fn step_image(&mut self, img: &crossroom_sitl::camera::render::RgbImage) -> Result<[f32; CONTROLS], String> {
-        let Some((w, h)) = self.image_size() else { return Err("not an end-to-end policy".into()) };
-        let small = crossroom_firmware::backbone::resize_rgb(&img.data, img.width as usize, img.height as usize, w, h)
-            .map_err(|e| e.to_string())?;
-        match self {
-            Student::Int8(p, Some(s)) => {
-                let mut out = [0.0; CONTROLS];
-                p.step_image(&small, w, h, s, &mut out).map_err(|e| e.to_string())?;
-                Ok(out)
-            }
-            _ => self.step(&FloatEncoder::image_input(&small, w, h)),
-        }
+impl StepNet for OnnxNet {
+    fn input(&self) -> PolicyInput {
+        self.plan.input
     }
 
     fn reset(&mut self) {
-        match self {
-            Student::Int8(p, _) => p.reset(),
-            Student::Onnx { h, c, ring, .. } => {
-                h.iter_mut().for_each(|v| *v = 0.0);
-                c.iter_mut().for_each(|v| *v = 0.0);
-                ring.clear();
-            }
-        }
+        self.h.iter_mut().for_each(|v| *v = 0.0);
+        self.c.iter_mut().for_each(|v| *v = 0.0);
+        self.ring.clear();
     }
 
-    fn step(&mut self, features: &[f32]) -> Result<[f32; CONTROLS], String> {
+    fn step(&mut self, x: &[f32]) -> Result<[f32; CONTROLS], NetError> {
+        let frames = self.plan.kind.frames();
+        if self.ring.is_empty() {
+            self.ring = vec![x.to_vec(); frames];
+        } else {
+            self.ring.remove(0);
+            self.ring.push(x.to_vec());
+        }
+        let o = self.plan.run(&self.ring.concat(), &self.h, &self.c)?;
         let mut out = [0.0; CONTROLS];
-        match self {
-            Student::Int8(p, _) => p.step(features, &mut out).map_err(|e| e.to_string())?,
-            Student::Onnx { plan, h, c, ring } => {
-                let frames = plan.kind.frames();
-                // The five-frame ring starts full of the first frame, as the firmware's does.
-                if ring.is_empty() {
-                    *ring = vec![features.to_vec(); frames];
-                } else {
-                    ring.remove(0);
-                    ring.push(features.to_vec());
-                }
-                let o = plan.run(&ring.concat(), h, c).map_err(|e| e.to_string())?;
-                out.copy_from_slice(&o.y[..CONTROLS]);
-                if !o.hn.is_empty() {
-                    *h = o.hn;
-                    *c = o.cn;
-                }
-            }
+        let y = o.y.get(..CONTROLS).ok_or("the policy returned fewer than 6 controls")?;
+        out.copy_from_slice(y);
+        if !o.hn.is_empty() {
+            self.h = o.hn;
+            self.c = o.cn;
         }
         Ok(out)
+    }
+
+    fn step_image(&mut self, rgb: &[u8]) -> Result<[f32; CONTROLS], NetError> {
+        let (w, h) = self.plan.image().ok_or("this policy takes a vector, not an image")?;
+        self.step(&FloatEncoder::image_input(rgb, w, h))
     }
 }
 
@@ -271,56 +243,100 @@ fn sim_err(e: impl std::fmt::Display) -> EvalError {
     EvalError::Sim(e.to_string())
 }
 
+/// The firmware's [`Pilot`] in process, between the policy and the simulator. This struct is
+/// the autopilot's side of the link: its heartbeat says armed and OFFBOARD, its telemetry
+/// stamps each frame, and the setpoint the pilot sends is read from its outbox and flown as
+/// the SITL server flies one ([`body_setpoint`]). So the pilot's shaping and hold rules are
+/// the firmware's own, and an in-process flight is the full stack's, frame for frame.
+struct InProcessPilot {
+    pilot: Pilot,
+}
+
+impl InProcessPilot {
+    fn autopilot_heartbeat() -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: PX4_OFFBOARD_CUSTOM_MODE,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            ..Default::default()
+        })
+    }
+
+    /// A pilot brought to its crossing, as an armed autopilot in OFFBOARD brings it.
+    fn crossing(cfg: PilotConfig) -> Result<Self, EvalError> {
+        let mut pilot = Pilot::new(cfg);
+        // Waiting → arming → offboard → crossing, one heartbeat each.
+        for _ in 0..3 {
+            pilot.on_message(0, AUTOPILOT_COMPONENT, &Self::autopilot_heartbeat());
+        }
+        pilot.drain().for_each(drop);
+        if pilot.state() != PilotState::Crossing {
+            return Err(EvalError::Sim(format!("the pilot did not reach its crossing: {:?}", pilot.state())));
+        }
+        Ok(InProcessPilot { pilot })
+    }
+
+    /// One camera frame at `now_ms` (its telemetry stamp): the policy's `control`, if the
+    /// pilot wants one, goes in; the setpoint the pilot sends comes out (zero velocity if
+    /// it sent none).
+    fn frame(&mut self, now_ms: u32, yaw: f32, control: &[f32; CONTROLS]) -> Setpoint {
+        let now = u64::from(now_ms);
+        let p = &mut self.pilot;
+        p.on_message(now, AUTOPILOT_COMPONENT, &Self::autopilot_heartbeat());
+        p.on_message(
+            now,
+            AUTOPILOT_COMPONENT,
+            &MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms: now_ms, ..Default::default() }),
+        );
+        p.on_frame(now);
+        if p.wants_control() {
+            p.on_control(now, control);
+        }
+        p.tick(now);
+        let mut sp = None;
+        for m in p.drain() {
+            if let MavMessage::SET_POSITION_TARGET_LOCAL_NED(t) = m {
+                sp = body_setpoint(&t, yaw).or(sp);
+            }
+        }
+        sp.unwrap_or_default()
+    }
+}
+
 /// Fly `student` through `room` in process (lockstep), the expert annotating each frame.
-#[allow(clippy::too_many_arguments)]
 fn fly_one(
     sim: &mut Sim,
-    backbone: &Backbone,
-    student: &mut Student<'_>,
+    student: &mut FramePolicy<Box<dyn StepNet + '_>>,
     id: &str,
     room: Room,
     start: Start,
     opts: &EvalOptions,
 ) -> Result<FlightEval, EvalError> {
     student.reset();
+    let mut pilot = InProcessPilot::crossing(opts.pilot)?;
+    let vehicle = sim.config().vehicle;
     let mut obs = sim.reset(room, start, 0).map_err(sim_err)?;
     let mut rows = Vec::new();
     let (mut expert, mut outputs) = (Vec::new(), Vec::new());
-    let mut current = [0.0f32; 3];
-    let mut held = false;
     loop {
         let e = sim.expert().map_err(sim_err)?;
         if obs.status.is_over() {
             rows.push(TrajectoryRow::of(&obs, Control::default()));
             break;
         }
-        let out = if student.image_size().is_some() {
-            // An end-to-end network sees the centre camera's image itself.
-            student.step_image(&obs.rgb[0])
-        } else if student.input_dim() == obs.depth.data.len() {
-            // A depth network sees the clean depth image (the paper's depth baselines).
-            student.step(&obs.depth.data)
-        } else {
-            let img = &obs.rgb[0];
-            let f = backbone
-                .strip_features(&img.data, img.width as usize, img.height as usize, student.strips())
-                .map_err(sim_err)?;
-            student.step(&f)
-        }
-        .map_err(|m| EvalError::Policy { path: id.into(), message: m })?;
+        let img = &obs.rgb[0];
+        let frame = Frame {
+            rgb: &img.data,
+            width: img.width as usize,
+            height: img.height as usize,
+            depth: Some(&obs.depth.data),
+        };
+        // The student runs every frame, so that the imitation loss covers a held flight too.
+        let out = student.control(&frame).map_err(|m| EvalError::Policy { path: id.into(), message: m.to_string() })?;
         expert.push(e.to_array());
         outputs.push(out);
-        // The firmware's pilot: a bad output holds (zero velocity) for the rest of the flight.
-        if !held && shape_control(&mut current, &out, opts.pilot.max_step, opts.pilot.saturation).is_err() {
-            held = true;
-        }
-        let c = if held {
-            Control::default()
-        } else {
-            Control { vx: current[0], vz: current[1], yaw_rate: current[2], ..Control::default() }
-        };
-        rows.push(TrajectoryRow::of(&obs, c));
-        obs = sim.step(c).map_err(sim_err)?;
+        let sp = pilot.frame(stamp(&obs), obs.pose.yaw, &out);
+        rows.push(TrajectoryRow::of(&obs, normalised(&vehicle, sp)));
+        obs = sim.step_setpoint(sp).map_err(sim_err)?;
     }
     Ok(FlightEval {
         room: id.into(),
@@ -354,22 +370,17 @@ pub fn eval_in_process(
                         v[i] = Some(r);
                     }
                 };
-                let setup = || -> Result<(Sim, Backbone, Student<'_>), EvalError> {
+                let setup = || -> Result<(Sim, FramePolicy<Box<dyn StepNet + '_>>), EvalError> {
                     let sim =
                         Sim::new(SimConfig { camera: Some(opts.camera), ..SimConfig::default() }).map_err(sim_err)?;
-                    let student =
-                        Student::new(model).map_err(|m| EvalError::Policy { path: "student".into(), message: m })?;
-                    let strips = student.strips();
-                    let backbone = Backbone::load(
-                        &opts.backbone,
-                        opts.camera.width as usize / strips,
-                        opts.camera.height as usize,
-                    )
-                    .map_err(|e| EvalError::File {
-                        path: opts.backbone.display().to_string(),
-                        message: e.to_string(),
+                    let frame = (opts.camera.width as usize, opts.camera.height as usize);
+                    let student = FramePolicy::new(model.net()?, &opts.backbone, frame).map_err(|e| match e {
+                        FrameError::Backbone(e) => {
+                            EvalError::File { path: opts.backbone.display().to_string(), message: e.to_string() }
+                        }
+                        e => EvalError::Policy { path: "student".into(), message: e.to_string() },
                     })?;
-                    Ok((sim, backbone, student))
+                    Ok((sim, student))
                 };
                 let mut ctx = None;
                 loop {
@@ -387,9 +398,9 @@ pub fn eval_in_process(
                             Err(e) => return put(i, Err(e)),
                         }
                     }
-                    let Some((sim, backbone, student)) = ctx.as_mut() else { return };
+                    let Some((sim, student)) = ctx.as_mut() else { return };
                     let start = opts.starts.get(i).copied().unwrap_or(opts.start);
-                    put(i, fly_one(sim, backbone, student, id, room.clone(), start, opts));
+                    put(i, fly_one(sim, student, id, room.clone(), start, opts));
                     if let Ok(mut d) = done.lock() {
                         *d += 1;
                         progress(*d);
@@ -498,12 +509,40 @@ pub fn metrics_table(name: &str, flights: &[FlightEval]) -> String {
         };
         s += &format!("| {} | {outcome} | {:.3} | {:.1} |\n", f.room, f.imitation_loss(), f.max_y());
     }
-    let n = flights.len().max(1) as f64;
-    let ok = flights.iter().filter(|f| f.success()).count();
-    let loss = flights.iter().map(FlightEval::imitation_loss).filter(|v| v.is_finite()).sum::<f64>() / n;
-    let my = flights.iter().map(|f| f.max_y() as f64).sum::<f64>() / n;
-    s += &format!("| **all** | **{ok}/{}** | **{loss:.3}** | **{my:.1}** |\n", flights.len());
+    let t = Summary::of(flights);
+    s += &format!("| **all** | **{}/{}** | **{:.3}** | **{:.1}** |\n", t.crossed, t.flights, t.imitation_loss, t.max_y);
     s
+}
+
+/// A set of flights in four numbers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Summary {
+    /// Flights that crossed.
+    pub crossed: usize,
+    /// Flights.
+    pub flights: usize,
+    /// Mean imitation loss (flights without one count as 0).
+    pub imitation_loss: f64,
+    /// Mean largest y.
+    pub max_y: f64,
+}
+
+impl Summary {
+    /// Of `f`.
+    pub fn of(f: &[FlightEval]) -> Self {
+        let n = f.len().max(1) as f64;
+        Summary {
+            crossed: f.iter().filter(|x| x.success()).count(),
+            flights: f.len(),
+            imitation_loss: f.iter().map(FlightEval::imitation_loss).filter(|v| v.is_finite()).sum::<f64>() / n,
+            max_y: f.iter().map(|x| x.max_y() as f64).sum::<f64>() / n,
+        }
+    }
+
+    /// `crossed/flights`.
+    pub fn success(&self) -> String {
+        format!("{}/{}", self.crossed, self.flights)
+    }
 }
 
 /// Write flights as one CSV per room into `dir` (the student's trajectory with the expert's
@@ -514,8 +553,176 @@ pub fn write_flights(dir: &Path, flights: &[FlightEval]) -> Result<(), EvalError
     for f in flights {
         let name = f.room.replace([':', '/', '\\'], "_");
         let p = dir.join(format!("{name}.csv"));
-        crossroom_train::write_atomic(&p, f.trajectory.to_csv().as_bytes())
+        crossroom_io::write_atomic(&p, f.trajectory.to_csv().as_bytes())
             .map_err(|e| EvalError::File { path: p.display().to_string(), message: e.to_string() })?;
     }
     Ok(())
+}
+
+/// Top views of every room: the expert's flight from the same start in black, then each
+/// policy in its colour (blue → red).
+pub fn plot_flights(
+    title: &str,
+    rooms: &[String],
+    start: Start,
+    policies: &[(String, Vec<FlightEval>)],
+    path: &Path,
+) -> Result<(), EvalError> {
+    let mut sim = Sim::new(SimConfig::default()).map_err(sim_err)?;
+    let resolved: Vec<_> = rooms.iter().map(|id| resolve_room(id, 0)).collect::<Result<_, _>>().map_err(sim_err)?;
+    let experts = resolved
+        .iter()
+        .map(|r| fly_expert(&mut sim, r.clone(), start, 0, None))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(sim_err)?;
+    let n = policies.len();
+    let panels: Vec<RoomPanel<'_>> = resolved
+        .iter()
+        .enumerate()
+        .map(|(i, room)| {
+            let mut flights =
+                vec![FlightPlot { trajectory: &experts[i], color: RGBColor(0, 0, 0), label: "expert".into() }];
+            for (k, (name, fl)) in policies.iter().enumerate() {
+                if let Some(f) = fl.get(i) {
+                    let t = if n > 1 { k as f32 / (n - 1) as f32 } else { 0.0 };
+                    flights.push(FlightPlot { trajectory: &f.trajectory, color: ramp(t), label: name.clone() });
+                }
+            }
+            RoomPanel { room, flights }
+        })
+        .collect();
+    plot_room_grid(title, &panels, 3, path)
+        .map_err(|e| EvalError::File { path: path.display().to_string(), message: e.to_string() })
+}
+
+/// Evaluate a model in process on a room list (`rc1`, `rc2-unknown`, `rc1:3,rc2:12`, …)
+/// from the test start, on every core.
+pub fn eval_rooms(model: &Path, rooms: &str, backbone: &Path) -> anyhow::Result<Vec<FlightEval>> {
+    let opts = EvalOptions::new(room_list(rooms)?, backbone.to_path_buf());
+    Ok(eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?)
+}
+
+/// What `crossroom eval` does.
+#[derive(Debug, Clone)]
+pub struct EvalRun {
+    /// Policies to fly (`.q8` int8 blobs or `.onnx`); each gets its colour in the figure.
+    pub policies: Vec<PathBuf>,
+    /// Rooms, as [`room_list`] reads them (rc1).
+    pub rooms: String,
+    /// Start of every flight (the test start x = 0, z = 1.5).
+    pub start: Start,
+    /// Backbone ONNX.
+    pub backbone: PathBuf,
+    /// Fly through the full stack (the SITL server and a `crossroom-fw` process over
+    /// MAVLink/UDP) instead of in process; int8 blobs only.
+    pub full_stack: bool,
+    /// The `crossroom-fw` binary for the full stack (default: beside the running program).
+    pub fw: Option<PathBuf>,
+    /// Worker threads in process (every core).
+    pub workers: Option<usize>,
+    /// Output directory: `metrics.md`, `trajectories.png`, `flights/`.
+    pub out: PathBuf,
+    /// Record the results in each policy's model card.
+    pub update_card: bool,
+}
+
+impl EvalRun {
+    /// `policies` in `rooms` from the test start, in process, into `out/eval`.
+    pub fn new(policies: Vec<PathBuf>, rooms: &str, backbone: PathBuf) -> Self {
+        EvalRun {
+            policies,
+            rooms: rooms.into(),
+            start: Start::TEST,
+            backbone,
+            full_stack: false,
+            fw: None,
+            workers: None,
+            out: PathBuf::from("out/eval"),
+            update_card: false,
+        }
+    }
+}
+
+/// One policy's evaluation.
+#[derive(Debug, Clone)]
+pub struct PolicyFlights {
+    /// Its file name.
+    pub name: String,
+    /// Its flights, in the order of the rooms.
+    pub flights: Vec<FlightEval>,
+    /// The metrics table (markdown).
+    pub table: String,
+    /// Wall time (s).
+    pub wall_s: f64,
+}
+
+/// `crossroom eval`: fly every policy, write `metrics.md`, one CSV per flight, the figure
+/// and (with `update_card`) the cards. `report(line)` sees each policy's table as it is done.
+pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<PolicyFlights>> {
+    use anyhow::{Context, bail};
+    let rooms = room_list(&o.rooms)?;
+    let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
+    opts.start = o.start;
+    if let Some(j) = o.workers {
+        opts.workers = j.max(1);
+    }
+    let path = if o.full_stack { "full stack" } else { "in process" };
+    let mut all = Vec::new();
+    let mut md = String::new();
+    for p in &o.policies {
+        let name = p.file_name().map_or_else(|| p.display().to_string(), |f| f.to_string_lossy().to_string());
+        let model = StudentModel::load(p)?;
+        let t0 = std::time::Instant::now();
+        let pb = crate::progress::bar(rooms.len(), "rooms");
+        let flights = if o.full_stack {
+            if !matches!(model, StudentModel::Int8(_)) {
+                bail!("--full-stack flies the firmware, which takes int8 blobs (.q8); {} is not one", p.display());
+            }
+            let fw = match &o.fw {
+                Some(f) => f.clone(),
+                None => std::env::current_exe()?.with_file_name("crossroom-fw"),
+            };
+            if !fw.exists() {
+                bail!(
+                    "{} not found: build it (cargo build --release -p crossroom-firmware --features host,backbone) or pass --fw",
+                    fw.display()
+                );
+            }
+            eval_full_stack(&fw, p, &opts, &|d| pb.set_position(d as u64))?
+        } else {
+            eval_in_process(&model, &opts, &|d| pb.set_position(d as u64))?
+        };
+        pb.finish_and_clear();
+        let wall_s = t0.elapsed().as_secs_f64();
+        let table = metrics_table(&name, &flights);
+        report(&format!("{name} ({path}, {} rooms in {wall_s:.1} s):\n{table}", rooms.len()));
+        md += &format!("## {name} ({path})\n\n{table}\nwall time {wall_s:.1} s on {}\n\n", crate::progress::machine());
+        write_flights(&o.out.join("flights").join(name.replace('.', "_")), &flights)?;
+        if o.update_card {
+            let card_path = ModelCard::path_of(p);
+            let mut card =
+                ModelCard::load(&card_path).with_context(|| format!("--update-card: {}", card_path.display()))?;
+            let t = Summary::of(&flights);
+            let kind = if matches!(model, StudentModel::Int8(_)) { "int8" } else { "float" };
+            card.metrics.flights.insert(
+                format!("{} {kind} {path}", o.rooms),
+                FlightRecord {
+                    success: t.success(),
+                    imitation_loss: finite(t.imitation_loss),
+                    max_y: finite(t.max_y),
+                    start: [opts.start.x, opts.start.z],
+                    wall_s,
+                    machine: crate::progress::machine(),
+                },
+            );
+            card.save(&card_path)?;
+        }
+        all.push(PolicyFlights { name, flights, table, wall_s });
+    }
+    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    crossroom_io::write_atomic(&o.out.join("metrics.md"), md.as_bytes())?;
+    let policies: Vec<(String, Vec<FlightEval>)> = all.iter().map(|p| (p.name.clone(), p.flights.clone())).collect();
+    let title = format!("{} from x={}, z={}", o.rooms, opts.start.x, opts.start.z);
+    plot_flights(&title, &rooms, opts.start, &policies, &o.out.join("trajectories.png"))?;
+    Ok(all)
 }

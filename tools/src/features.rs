@@ -25,7 +25,7 @@ use crossroom_sitl::vehicle::Physics;
 use nalgebra::UnitQuaternion;
 use safetensors::tensor::{Dtype, TensorView};
 
-use crate::dataset::{DatasetError, Manifest, TrajectoryData, sha256_hex, write_atomic};
+use crate::dataset::{DatasetError, Manifest, TrajectoryData, sha256_hex};
 use crate::record::DatasetSpec;
 
 /// Options of a featurisation run.
@@ -87,10 +87,7 @@ fn err(path: &Path, m: impl ToString) -> DatasetError {
 /// Featurise the data set in `dir`; `progress(done_frames)` after each trajectory.
 pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + Sync)) -> Result<usize, DatasetError> {
     let m = Manifest::verify(dir)?;
-    let spec: DatasetSpec = serde_json::from_value(m.spec.clone()).map_err(|e| DatasetError::Manifest {
-        path: Manifest::path(dir).display().to_string(),
-        message: e.to_string(),
-    })?;
+    let spec: DatasetSpec = m.spec.clone();
     let mut camera = opts.camera;
     camera.recovery_yaw_deg = if opts.recovery { Some(spec.recovery_yaw_deg) } else { None };
     if opts.rgb_only && opts.raw_rgb.is_none() {
@@ -150,8 +147,8 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                     }
                     match one(dir, &entry.file, &entry.room, spec.seed, backbone.as_ref(), &mut renderer, opts) {
                         Ok(bytes) => {
-                            if let Err(e) = write_atomic(&out, &bytes) {
-                                return fail(e);
+                            if let Err(e) = crossroom_io::write_atomic(&out, &bytes) {
+                                return fail(e.into());
                             }
                         }
                         Err(e) => return fail(e),
@@ -185,7 +182,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         "files": index,
     });
     let index_name = if opts.rgb_only { "rgb.json" } else { "features.json" };
-    write_atomic(&dir.join(index_name), doc.to_string().as_bytes())?;
+    crossroom_io::write_atomic(&dir.join(index_name), doc.to_string().as_bytes())?;
     Ok(m.frames)
 }
 
@@ -316,10 +313,7 @@ fn one(
 /// features` renders them.
 pub fn montage(dir: &Path, count: usize, out: &Path) -> Result<usize, DatasetError> {
     let m = Manifest::verify(dir)?;
-    let spec: DatasetSpec = serde_json::from_value(m.spec.clone()).map_err(|e| DatasetError::Manifest {
-        path: Manifest::path(dir).display().to_string(),
-        message: e.to_string(),
-    })?;
+    let spec: DatasetSpec = m.spec.clone();
     let mut renderer = Renderer::new(CameraConfig::default()).map_err(|e| err(Path::new("renderer"), e))?;
     let mut frames = Vec::new();
     let n = m.trajectories.len();
@@ -350,4 +344,51 @@ pub fn montage(dir: &Path, count: usize, out: &Path) -> Result<usize, DatasetErr
     }
     crossroom_sitl::plot::montage(&frames, 4, out).map_err(|x| err(out, x))?;
     Ok(frames.len())
+}
+
+/// What [`featurise_with_progress`] did.
+#[derive(Debug, Clone)]
+pub struct FeatureReport {
+    /// Frames featurised (or rendered).
+    pub frames: usize,
+    /// Cameras per frame.
+    pub cameras: usize,
+    /// Wall time (s).
+    pub seconds: f64,
+    /// The index written (`features.json` or `rgb.json`).
+    pub index: PathBuf,
+    /// Images only, no backbone.
+    pub rgb_only: bool,
+}
+
+impl std::fmt::Display for FeatureReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} frames × {} camera(s) {} in {:.1} s ({:.1} images/s) → {}",
+            self.frames,
+            self.cameras,
+            if self.rgb_only { "rendered" } else { "featurised" },
+            self.seconds,
+            (self.frames * self.cameras) as f64 / self.seconds.max(1e-9),
+            self.index.display()
+        )
+    }
+}
+
+/// `crossroom features`: [`featurise`] with a progress bar and a report.
+pub fn featurise_with_progress(dir: &Path, opts: &FeatureOptions) -> Result<FeatureReport, DatasetError> {
+    let m = Manifest::verify(dir)?;
+    let frames = m.trajectories.iter().map(|e| opts.limit_frames.map_or(e.frames, |l| l.min(e.frames))).sum();
+    let bar = crate::progress::bar(m.frames, "frames");
+    let t0 = std::time::Instant::now();
+    featurise(dir, opts, &|d| bar.set_position(d as u64))?;
+    bar.finish_and_clear();
+    Ok(FeatureReport {
+        frames,
+        cameras: if opts.recovery { 3 } else { 1 },
+        seconds: t0.elapsed().as_secs_f64(),
+        index: dir.join(if opts.rgb_only { "rgb.json" } else { "features.json" }),
+        rgb_only: opts.rgb_only,
+    })
 }

@@ -9,9 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{
-    DatasetError, Entry, FLAG_COLLISION, FLAG_SUCCESS, Manifest, TrajectoryData, sha256_hex, write_atomic,
-};
+use crate::dataset::{DatasetError, Entry, FLAG_COLLISION, FLAG_SUCCESS, Manifest, TrajectoryData, sha256_hex};
 
 /// What to record (TOML or JSON). `set = "rc1"`: 18 rooms × z ∈ {1, 2} × x ∈ {-0.5, 0,
 /// 0.5} = 108 trajectories; `set = "rc2"`: the 5 training rooms, one random start each;
@@ -93,6 +91,13 @@ impl DatasetSpec {
             expert_noise: true,
             looks: None,
         }
+    }
+
+    /// sha256 of the spec's canonical JSON (what a manifest records: resuming into a
+    /// directory of another spec fails).
+    pub fn hash(&self) -> String {
+        // A spec is plain data: serialising cannot fail.
+        sha256_hex(serde_json::to_value(self).map(|v| v.to_string()).unwrap_or_default().as_bytes())
     }
 
     /// Load a spec file (`.json` or TOML).
@@ -231,9 +236,7 @@ pub fn record(
 ) -> Result<Manifest, DatasetError> {
     let jobs = plan(spec)?;
     std::fs::create_dir_all(out).map_err(|source| DatasetError::Io { path: out.display().to_string(), source })?;
-    let spec_json = serde_json::to_value(spec)
-        .map_err(|e| DatasetError::Manifest { path: "spec".into(), message: e.to_string() })?;
-    let spec_hash = sha256_hex(spec_json.to_string().as_bytes());
+    let spec_hash = spec.hash();
     let results: Mutex<Vec<Option<Entry>>> = Mutex::new(vec![None; jobs.len()]);
     let errors: Mutex<Vec<DatasetError>> = Mutex::new(vec![]);
     let next = Mutex::new(0usize);
@@ -290,7 +293,7 @@ pub fn record(
         return Err(e);
     }
     let entries: Vec<Entry> = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
-    Manifest::write(out, spec_json, spec_hash, entries)
+    Manifest::write(out, spec.clone(), spec_hash, entries)
 }
 
 fn entry_for(
@@ -325,7 +328,7 @@ fn entry_for(
     let d = record_one(sim, job, spec, spec_hash)
         .map_err(|m| DatasetError::Manifest { path: job.room.clone(), message: m })?;
     let bytes = d.to_bytes()?;
-    write_atomic(path, &bytes)?;
+    crossroom_io::write_atomic(path, &bytes)?;
     Ok(entry(&bytes, &d))
 }
 
@@ -345,4 +348,35 @@ pub fn outcome(d: &TrajectoryData) -> &'static str {
         Some(&f) if f & FLAG_COLLISION != 0 => "crashed",
         _ => "timedout",
     }
+}
+
+/// What [`record_with_progress`] recorded.
+#[derive(Debug, Clone)]
+pub struct RecordReport {
+    /// Where.
+    pub out: std::path::PathBuf,
+    /// Its manifest.
+    pub manifest: Manifest,
+}
+
+impl std::fmt::Display for RecordReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let m = &self.manifest;
+        let crossed = m.trajectories.iter().filter(|e| e.outcome == "crossed").count();
+        write!(
+            f,
+            "{} trajectories, {} frames, {crossed} crossed → {}",
+            m.trajectories.len(),
+            m.frames,
+            self.out.display()
+        )
+    }
+}
+
+/// `crossroom record`: [`record`] on `workers` threads with a progress bar.
+pub fn record_with_progress(spec: &DatasetSpec, out: &Path, workers: usize) -> Result<RecordReport, DatasetError> {
+    let bar = crate::progress::bar(plan(spec)?.len(), "trajectories");
+    let manifest = record(spec, out, workers, &|d, _| bar.set_position(d as u64))?;
+    bar.finish_and_clear();
+    Ok(RecordReport { out: out.to_path_buf(), manifest })
 }

@@ -10,7 +10,7 @@ use crossroom_sitl::vehicle::Surface;
 use crossroom_tools::dataset::{Manifest, TrajectoryData};
 use crossroom_tools::eval::FlightEval;
 use crossroom_tools::features::{FeatureOptions, featurise, rgb_file};
-use crossroom_tools::training::load_rgb_views;
+use crossroom_tools::sequences::load_rgb_views;
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("crossroom-dagger-{}-{name}", std::process::id()));

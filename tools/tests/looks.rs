@@ -7,7 +7,7 @@ use crossroom_tools::augment::{add_copies, add_looks, mirrored};
 use crossroom_tools::dataset::{Manifest, TrajectoryData};
 use crossroom_tools::features::{FeatureOptions, featurise};
 use crossroom_tools::record::{DatasetSpec, plan, record};
-use crossroom_tools::training::load_rgb_sequences;
+use crossroom_tools::sequences::load_rgb_sequences;
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("crossroom-looks-{}-{name}", std::process::id()));
@@ -37,7 +37,7 @@ fn looks_keep_the_flights_and_labels_and_change_the_images() {
     rooms.sort();
     rooms.dedup();
     assert_eq!(rooms.len(), m.trajectories.len(), "every copy has its own look");
-    let spec: DatasetSpec = serde_json::from_value(m.spec.clone()).expect("spec");
+    let spec: &DatasetSpec = &m.spec;
     assert_eq!(spec.looks.as_ref().map(|l| (l.per_trajectory, l.seed)), Some((2, 7)));
     // Deterministic: the same request writes the same data set.
     add_looks(&src, &b, 2, 7).expect("again");
@@ -69,7 +69,7 @@ fn looks_keep_the_flights_and_labels_and_change_the_images() {
     assert!(e.to_string().contains("at least 1"), "{e}");
     let e = add_looks(&a, &tmp("twice"), 1, 7).expect_err("looks of looks");
     assert!(e.to_string().contains("already has a look"), "{e}");
-    let e = plan(&spec).expect_err("a looks spec is not a recording");
+    let e = plan(spec).expect_err("a looks spec is not a recording");
     assert!(e.to_string().contains("crossroom dataset looks"), "{e}");
     let e = add_looks(&tmp("missing"), &tmp("out"), 1, 7).expect_err("missing source");
     assert!(e.to_string().contains("manifest"), "{e}");

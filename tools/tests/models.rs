@@ -1,14 +1,17 @@
 //! Every shipped policy in `models/` replays its golden set: the int8 blob gives exactly
 //! the recorded outputs, the ONNX file (on tract) gives them within [`FLOAT_TOL`], the blob
 //! stays within [`INT8_VS_FLOAT_RMS`] of the float model, and the model card's checksums
-//! match the files.
+//! match the files. The blob says what it takes, as its card does; the same blob in the old
+//! layout (format 1 or 2) replays the same, and a schema 1 card still reads.
 
 use std::path::{Path, PathBuf};
 
-use crossroom_firmware::backbone::FEATURES;
-use crossroom_firmware::policy::Policy;
+use crossroom_firmware::policy::blob::{VERSION, write::downgrade};
+use crossroom_firmware::policy::{Policy, PolicyInput};
+use crossroom_tools::card::{CARD_SCHEMA, ModelCard};
 use crossroom_tools::dataset::sha256_hex;
-use crossroom_tools::quantize::{GOLDEN_TENSORS, run_both};
+use crossroom_tools::golden::GOLDEN_TENSORS;
+use crossroom_tools::quantize::run_both;
 use crossroom_train::{Sequence, SequenceSet};
 
 /// Float replay tolerance (same tract, same machine class; summation order may differ
@@ -56,17 +59,22 @@ fn every_shipped_policy_replays_its_golden_set() {
         let q8 = onnx.with_extension("q8");
         let onnx_bytes = std::fs::read(&onnx).expect("onnx");
         let blob = std::fs::read(&q8).unwrap_or_else(|_| panic!("{name}: {} is missing", q8.display()));
-        let policy = Policy::load(&blob, FEATURES).unwrap_or_else(|e| panic!("{name}: the blob does not load: {e}"));
-        // Feature policies take backbone features; end-to-end ones the image (3·H·W values).
+        let policy = Policy::load(&blob).unwrap_or_else(|e| panic!("{name}: the blob does not load: {e}"));
+        assert_eq!(policy.blob_version(), VERSION, "{name}: run `crossroom upgrade` on it");
         let dim = policy.input_dim();
-        assert!(dim == FEATURES || policy.image_size().is_some(), "{name}: takes {dim} inputs");
-        // The model card names both files by checksum.
-        let card: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(onnx.with_extension("json")).expect("model card"))
-                .expect("card JSON");
-        assert_eq!(card["onnx"]["sha256"].as_str(), Some(sha256_hex(&onnx_bytes).as_str()), "{name}: ONNX sha256");
-        assert_eq!(card["int8"]["sha256"].as_str(), Some(sha256_hex(&blob).as_str()), "{name}: blob sha256");
-        assert!(card["metrics"].is_object(), "{name}: the card has no metrics");
+        // The model card names both files by checksum and says what the policy takes.
+        let card = ModelCard::load(&onnx.with_extension("json")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(card.schema, CARD_SCHEMA, "{name}: the card's schema");
+        assert_eq!(card.input(), policy.input(), "{name}: the card and the blob disagree on the input");
+        assert!(
+            matches!(policy.input(), PolicyInput::Features { features: 1280, .. } | PolicyInput::Rgb { .. }),
+            "{name}: takes {}",
+            policy.input()
+        );
+        let (o, q) = (card.onnx.as_ref().expect("onnx record"), card.int8.as_ref().expect("int8 record"));
+        assert_eq!(o.sha256, sha256_hex(&onnx_bytes), "{name}: ONNX sha256");
+        assert_eq!(q.sha256, sha256_hex(&blob), "{name}: blob sha256");
+        assert!(card.metrics.val_loss.is_some(), "{name}: the card has no validation loss");
         // The golden set.
         let g = models().join("testdata").join(format!("{name}.golden.safetensors"));
         let bytes = std::fs::read(&g).unwrap_or_else(|_| panic!("{name}: {} is missing", g.display()));
@@ -78,9 +86,26 @@ fn every_shipped_policy_replays_its_golden_set() {
         let set = SequenceSet { dim, seqs: vec![Sequence { x, y: vec![0.0; shape[0] * 6], source: 0 }] };
         let (f, q) = run_both(&blob, &onnx_bytes, &set, 0).expect("replay");
         assert_eq!(q, int8, "{name}: the int8 policy's outputs changed");
+        let old = downgrade(&blob).expect("the old layout");
+        assert_eq!(run_both(&old, &onnx_bytes, &set, 0).expect("replay").1, int8, "{name}: the old layout replays");
         let diff = f.iter().zip(&float).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
         assert!(diff <= FLOAT_TOL, "{name}: the float outputs changed by {diff}");
         let rms = (q.iter().zip(&f).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / q.len() as f64).sqrt();
         assert!(rms < INT8_VS_FLOAT_RMS, "{name}: int8 vs float RMS {rms}");
     }
+}
+
+#[test]
+fn a_schema_1_card_reads_as_its_migrated_copy() {
+    // The shipped lstm's card as it was before schemas (kept in testdata).
+    let old = ModelCard::load(&models().join("testdata/policy_lstm.card-schema1.json")).expect("schema 1 reads");
+    let new = ModelCard::load(&models().join("policy_lstm.json")).expect("schema 2 reads");
+    assert_eq!(old.schema, CARD_SCHEMA);
+    assert_eq!(
+        (old.architecture, old.training.as_ref().map(|t| &t.config)),
+        (new.architecture, new.training.as_ref().map(|t| &t.config))
+    );
+    assert_eq!(old.metrics, new.metrics);
+    // Only the blob's record moved on (format 3: new bytes, the same weights).
+    assert_eq!(old.onnx, new.onnx);
 }

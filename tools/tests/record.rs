@@ -73,7 +73,7 @@ fn killing_record_part_way_and_rerunning_gives_the_uninterrupted_data_set() {
     loop {
         let n = std::fs::read_dir(&killed)
             .map(|d| {
-                d.filter(|e| e.as_ref().is_ok_and(|e| e.path().extension().is_some_and(|x| x == "safetensors"))).count()
+                d.filter(|e| e.as_ref().is_ok_and(|e| e.file_name().to_string_lossy().starts_with("traj-"))).count()
             })
             .unwrap_or(0);
         if n >= 2 || t0.elapsed() > Duration::from_secs(60) {
@@ -88,8 +88,12 @@ fn killing_record_part_way_and_rerunning_gives_the_uninterrupted_data_set() {
     assert!(st.success());
     let st = Command::new(exe).args(args(&clean)).status().expect("clean run");
     assert!(st.success());
-    let strip = |v: Vec<(String, Vec<u8>)>| v.into_iter().filter(|(n, _)| !n.ends_with(".tmp")).collect::<Vec<_>>();
-    assert_eq!(strip(files(&killed)), strip(files(&clean)));
+    // A write cut short leaves only its temporary file (`.traj-0001.safetensors.XXXX.tmp.safetensors`).
+    let strip = |v: Vec<(String, Vec<u8>)>| v.into_iter().filter(|(n, _)| !n.contains(".tmp")).collect::<Vec<_>>();
+    let (a, b) = (strip(files(&killed)), strip(files(&clean)));
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&a), names(&b));
+    assert!(a == b, "the resumed data set's files differ from the uninterrupted one's");
     Manifest::verify(&killed).expect("resumed data set verifies");
 }
 
@@ -217,7 +221,7 @@ fn features_are_rendered_deterministically_and_resume() {
     let e = featurise(&c, &FeatureOptions { strips: 0, ..strips.clone() }, &|_| {}).expect_err("0 strips");
     assert!(e.to_string().contains("--strips 0"), "{e}");
     // The training loader: one sequence per view, recovery views labelled with their turn.
-    let set = crossroom_tools::training::load_sequences(&a, crossroom_tools::training::InputKind::Features, true, 0)
+    let set = crossroom_tools::sequences::load_sequences(&a, crossroom_tools::sequences::InputKind::Features, true, 0)
         .expect("sequences");
     assert_eq!(set.dim, 1280);
     assert_eq!(set.seqs.len(), 3 * m.trajectories.len());
@@ -225,7 +229,7 @@ fn features_are_rendered_deterministically_and_resume() {
     assert_ne!(set.seqs[1].y, set.seqs[0].y, "the left view's label turns back");
     // RGB only (no backbone): the same images as the feature file's `rgb`, loaded as the
     // end-to-end encoder's channel-major input, thinned by a frame stride on request.
-    use crossroom_tools::training::{load_rgb, load_rgb_sequences, rgb_size};
+    use crossroom_tools::sequences::{load_rgb, load_rgb_sequences, rgb_size};
     let only = FeatureOptions { rgb_only: true, recovery: false, ..opts.clone() };
     featurise(&b, &only, &|_| {}).expect("rgb only");
     let rgb_path = b.join(crossroom_tools::features::rgb_file(&m.trajectories[0].file));
@@ -241,7 +245,7 @@ fn features_are_rendered_deterministically_and_resume() {
     assert_eq!(images.seqs[0].x[128 * 72 + px], bytes_only[px * 3 + 1] as f32 / 255.0, "channel-major, in [0, 1]");
     assert_eq!(load_rgb_sequences(&b, 2, None, 0).expect("strided").seqs[0].len(), 2);
     assert_eq!(load_rgb_sequences(&b, 1, Some(3), 0).expect("first frames").seqs[0].len(), 3);
-    let e = crossroom_tools::training::load_sequences(&b, crossroom_tools::training::InputKind::Rgb, true, 0)
+    let e = crossroom_tools::sequences::load_sequences(&b, crossroom_tools::sequences::InputKind::Rgb, true, 0)
         .expect_err("no recovery rgb yet");
     assert!(e.to_string().contains("rgb_left") && e.to_string().contains("--rgb-only 128x72 --recovery"), "{e}");
     // With the recovery cameras: the centre-only files are rendered again (not skipped as
@@ -250,10 +254,10 @@ fn features_are_rendered_deterministically_and_resume() {
     let (_, _, _, centre_again) = load_rgb(&b, &m.trajectories[0].file).expect("rgb file");
     assert_eq!(centre_again, bytes_only, "the centre images do not change");
     let (_, _, t_left, left) =
-        crossroom_tools::training::load_rgb_view(&b, &m.trajectories[0].file, "rgb_left").expect("left view");
+        crossroom_tools::sequences::load_rgb_view(&b, &m.trajectories[0].file, "rgb_left").expect("left view");
     assert_eq!(t_left, 4);
     assert_ne!(left, bytes_only, "the left camera looks elsewhere");
-    let views = crossroom_tools::training::load_sequences(&b, crossroom_tools::training::InputKind::Rgb, true, 0)
+    let views = crossroom_tools::sequences::load_sequences(&b, crossroom_tools::sequences::InputKind::Rgb, true, 0)
         .expect("rgb sequences with recovery");
     assert_eq!(views.dim, 3 * 128 * 72);
     assert_eq!(views.seqs.len(), 3 * m.trajectories.len());
@@ -263,7 +267,7 @@ fn features_are_rendered_deterministically_and_resume() {
     assert_eq!(views.seqs[2].y[..6], traj.recovery_right[0]);
     assert_eq!(views.seqs[1].x[px], left[px * 3] as f32 / 255.0);
     assert_eq!(
-        crossroom_tools::training::load_rgb_views(&b, 2, None, 0, true).expect("strided").seqs.len(),
+        crossroom_tools::sequences::load_rgb_views(&b, 2, None, 0, true).expect("strided").seqs.len(),
         3 * m.trajectories.len()
     );
     // A montage of frames with labels, for the eye.
@@ -278,7 +282,7 @@ fn features_are_rendered_deterministically_and_resume() {
 #[test]
 fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
     use crossroom_tools::features::{FeatureOptions, featurise};
-    use crossroom_tools::training::{InputKind, load_sequences};
+    use crossroom_tools::sequences::{InputKind, load_sequences};
     let d = tmp("learn");
     std::fs::create_dir_all(&d).expect("dir");
     let spec = d.join("spec.toml");
@@ -299,8 +303,10 @@ fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
         crossroom_train::SequenceSet { dim: all.dim, seqs: v },
     );
     assert_eq!((train.seqs.len(), val.seqs.len()), (6, 3));
-    let mut cfg =
-        crossroom_train::TrainConfig::new(crossroom_train::NetConfig::paper(crossroom_train::NetKind::Fc, 1280));
+    let mut cfg = crossroom_train::TrainConfig::new(crossroom_train::NetConfig::paper(
+        crossroom_train::Arch::Fc,
+        crossroom_firmware::policy::PolicyInput::POOLED,
+    ));
     cfg.epochs = 10;
     cfg.seed = 1;
     let r = crossroom_train::train(

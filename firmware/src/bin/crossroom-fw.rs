@@ -7,13 +7,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use crossroom_firmware::backbone::{Backbone, load_policy, resize_rgb};
+use crossroom_firmware::frame_policy::{Frame, FramePolicy, Int8Net};
 use crossroom_firmware::host::{StdClock, UdpLink, open_link};
 use crossroom_firmware::link::Link;
 use crossroom_firmware::link::frame::{Endpoint, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, FIRMWARE_COMPONENT};
 use crossroom_firmware::pilot::{PilotConfig, PilotState};
-use crossroom_firmware::policy::{CONTROLS, ConvScratch};
+use crossroom_firmware::policy::CONTROLS;
 use crossroom_firmware::runner::Runner;
 
 /// Largest camera frame accepted (RGB bytes): up to 320 × 240.
@@ -63,31 +63,26 @@ fn run(a: Args) -> Result<()> {
         .filter(|&(w, h)| (8..=1024).contains(&w) && (8..=1024).contains(&h))
         .with_context(|| format!("--input `{}`: expected WxH within 8..1024, e.g. 160x120", a.input))?;
     let blob = std::fs::read(&a.policy).with_context(|| format!("reading policy {}", a.policy.display()))?;
-    // Backbone features of the whole image, or of each of its strips.
-    let (policy, strips) = load_policy(&blob).map_err(|e| anyhow::anyhow!("policy {}: {e}", a.policy.display()))?;
-    let mut policy = Box::new(policy);
-    // An end-to-end policy takes the camera image itself: no backbone.
-    let image = policy.image_size();
-    let backbone = match image {
-        Some(_) => None,
-        None => Some(Backbone::load(&a.backbone, (w / strips).max(1), h)?),
-    };
-    let mut scratch = image.map(|_| Box::new(ConvScratch::new()));
+    let net = Int8Net::load(&blob).with_context(|| format!("policy {}", a.policy.display()))?;
+    let arch = net.policy().arch();
+    if let crossroom_firmware::policy::PolicyInput::Depth { .. } = net.policy().input() {
+        bail!(
+            "policy {} flies on the expert's clean depth image, which only the simulator has: crossroom-fw flies camera policies",
+            a.policy.display()
+        );
+    }
+    let mut policy =
+        Box::new(FramePolicy::new(net, &a.backbone, (w, h)).with_context(|| format!("policy {}", a.policy.display()))?);
     let mut link = open_link(&a.link, Duration::from_millis(2))?;
     let mut gcs = match &a.gcs {
         Some(addr) => Some(UdpLink::connect(addr, Duration::from_millis(1))?),
         None => None,
     };
-    let input = match image {
-        Some((iw, ih)) => format!("end to end on {iw}x{ih} RGB (no backbone)"),
-        None if strips > 1 => format!("backbone {} on {strips} strips of {w}x{h}", a.backbone.display()),
-        None => format!("backbone {} at {w}x{h}", a.backbone.display()),
-    };
     eprintln!(
-        "crossroom-fw: {:?} policy {} ({} bytes), {input}, link {}",
-        policy.arch(),
+        "crossroom-fw: {arch:?} policy {} ({} bytes) taking {}: {policy}, link {}",
         a.policy.display(),
         blob.len(),
+        policy.input(),
         a.link
     );
     let clock = StdClock::default();
@@ -110,20 +105,18 @@ fn run(a: Args) -> Result<()> {
             .poll(link.as_mut(), &clock, |frame| {
                 let t = Instant::now();
                 stepped = true;
-                let (fw, fh) = (frame.width as usize, frame.height as usize);
-                let r = match (&backbone, image, scratch.as_mut()) {
-                    (Some(b), _, _) => b
-                        .strip_features(frame.rgb, fw, fh, strips)
-                        .map_err(|e| e.to_string())
-                        .and_then(|f| policy.step(&f, &mut out).map_err(|e| e.to_string())),
-                    (None, Some((iw, ih)), Some(s)) => resize_rgb(frame.rgb, fw, fh, iw, ih)
-                        .map_err(|e| e.to_string())
-                        .and_then(|img| policy.step_image(&img, iw, ih, s, &mut out).map_err(|e| e.to_string())),
-                    _ => Err("no input path for this policy".to_string()),
-                };
+                let r = policy.control(&Frame {
+                    rgb: frame.rgb,
+                    width: frame.width as usize,
+                    height: frame.height as usize,
+                    depth: None,
+                });
                 busy += t.elapsed();
                 match r {
-                    Ok(()) => out,
+                    Ok(c) => {
+                        out = c;
+                        out
+                    }
                     Err(e) => {
                         failures += 1;
                         eprintln!("crossroom-fw: frame failed: {e}");
@@ -132,7 +125,7 @@ fn run(a: Args) -> Result<()> {
                     }
                 }
             })
-            .map_err(|e| anyhow::anyhow!("link {}: {e}", a.link))?;
+            .with_context(|| format!("link {}", a.link))?;
         if stepped {
             answered += 1;
             last_control = out;

@@ -44,6 +44,8 @@ impl fmt::Display for DropReason {
     }
 }
 
+impl core::error::Error for DropReason {}
+
 /// How many frames were dropped, and why.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct DropCounts {

@@ -50,6 +50,8 @@ impl fmt::Display for LinkError {
     }
 }
 
+impl core::error::Error for LinkError {}
+
 /// Counters of what the parser saw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct LinkStats {

@@ -28,6 +28,8 @@ impl fmt::Display for IoError {
     }
 }
 
+impl core::error::Error for IoError {}
+
 /// A byte transport to the autopilot: a UDP socket, a serial line, or an in-memory fake.
 pub trait Link {
     /// Send bytes (one or more whole MAVLink frames).

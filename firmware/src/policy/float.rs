@@ -1,13 +1,21 @@
-//! (feature `std`) The float reference of the control networks and the quantiser that turns
-//! one into an int8 blob from calibration frames. `crossroom quantize` reads an ONNX policy
-//! into a [`FloatPolicy`] and calls [`FloatPolicy::quantize`]; tests compare the int8
-//! [`super::Policy`] against [`FloatPolicy::step`].
+//! (feature `alloc`) The float reference of the control networks and the quantiser that
+//! turns one into an int8 blob from calibration frames. `crossroom quantize` reads an ONNX
+//! policy into a [`FloatPolicy`] and calls [`FloatPolicy::quantize`], which decides every
+//! layer's int8 tables and hands them to the blob writer ([`blob::write`]); tests compare
+//! the int8 [`super::Policy`] against [`FloatPolicy::step`].
 
 // Weights, scales and biases are parallel per-row arrays: index loops read clearest.
 #![allow(clippy::needless_range_loop)]
 
+use alloc::format;
+use alloc::string::String;
+use alloc::vec;
+use alloc::vec::Vec;
+
 use super::CONTROLS;
-use super::blob::{self, Arch, MAGIC, VERSION, VERSION_IMAGE};
+use super::blob::write::{BlobSpec, DenseOutputSpec, LayerSpec};
+use super::blob::{self, Arch};
+use super::input::PolicyInput;
 use crate::quant::{ConvShape, GATE_FRAC, HIDDEN_SCALE, Multiplier, QParams};
 
 /// A convolution of the end-to-end encoder: stride 1, `same` padding, ReLU, 2×2 max-pool.
@@ -81,7 +89,7 @@ impl FloatEncoder {
         let mut rgb = vec![0u8; 3 * plane];
         for (i, v) in rgb.iter_mut().enumerate() {
             let (p, c) = (i / 3, i % 3);
-            *v = (x.get(c * plane + p).copied().unwrap_or(0.0) * 255.0).round().clamp(0.0, 255.0) as u8;
+            *v = libm::roundf(x.get(c * plane + p).copied().unwrap_or(0.0) * 255.0).clamp(0.0, 255.0) as u8;
         }
         rgb
     }
@@ -178,9 +186,10 @@ pub enum FloatLayer {
 pub struct FloatPolicy {
     /// Architecture.
     pub arch: Arch,
-    /// Inputs per frame: backbone features, or 3 · height · width for an image.
-    pub input_dim: usize,
-    /// The convolution encoder of an end-to-end network (`None`: the input is features).
+    /// What it takes each frame: backbone features, the depth image, or (with an encoder)
+    /// the RGB image.
+    pub input: PolicyInput,
+    /// The convolution encoder of an end-to-end network (`None`: the input is a vector).
     pub encoder: Option<FloatEncoder>,
     /// Layers; the last is dense with 6 outputs.
     pub layers: Vec<FloatLayer>,
@@ -195,7 +204,7 @@ pub struct FloatState {
 }
 
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + libm::expf(-x))
 }
 
 fn dense(l: &FloatDense, x: &[f32]) -> Vec<f32> {
@@ -225,9 +234,14 @@ impl FloatPolicy {
         self.encoder.as_ref().map_or(0, |e| e.convs.len())
     }
 
-    /// Width of the control layers' input per frame: the encoder's output or `input_dim`.
+    /// Values it reads per frame (the input's).
+    pub fn input_dim(&self) -> usize {
+        self.input.dim()
+    }
+
+    /// Width of the control layers' input per frame: the encoder's output or the input's.
     pub fn feature_dim(&self) -> usize {
-        self.encoder.as_ref().map_or(self.input_dim, |e| e.output_len())
+        self.encoder.as_ref().map_or(self.input_dim(), |e| e.output_len())
     }
 
     /// One frame; `trace` sees every layer's output (for calibration): the encoder's
@@ -276,9 +290,9 @@ impl FloatPolicy {
                         .collect();
                     for u in 0..n {
                         let (ig, og, fg, cg) =
-                            (sigmoid(g[u]), sigmoid(g[n + u]), sigmoid(g[2 * n + u]), g[3 * n + u].tanh());
+                            (sigmoid(g[u]), sigmoid(g[n + u]), sigmoid(g[2 * n + u]), libm::tanhf(g[3 * n + u]));
                         c[u] = fg * c[u] + ig * cg;
-                        h[u] = og * c[u].tanh();
+                        h[u] = og * libm::tanhf(c[u]);
                     }
                     k += 1;
                     h.clone()
@@ -302,17 +316,27 @@ impl FloatPolicy {
         if self.layers.is_empty() {
             return Err("policy has no layers".into());
         }
+        if !self.input.is_valid() {
+            return Err(format!("the input {} has a zero size", self.input));
+        }
+        if self.input.image().is_some() != self.encoder.is_some() {
+            return Err(format!(
+                "the input is {} but the network {} a convolution encoder",
+                self.input,
+                if self.encoder.is_some() { "has" } else { "has no" }
+            ));
+        }
         if let Some(e) = &self.encoder {
             if self.arch == Arch::Fc5 {
                 return Err("an fc5 network cannot take images (end-to-end networks are fc or lstm)".into());
             }
-            if self.input_dim != e.input_len() || e.convs.is_empty() {
+            if self.input.image() != Some((e.width, e.height)) || e.convs.is_empty() {
                 return Err(format!(
                     "the encoder takes {}x{} RGB ({} values) but the policy's input is {}",
                     e.width,
                     e.height,
                     e.input_len(),
-                    self.input_dim
+                    self.input
                 ));
             }
             for (i, (l, s)) in e.convs.iter().zip(e.shapes()).enumerate() {
@@ -351,9 +375,16 @@ impl FloatPolicy {
         Ok(())
     }
 
-    /// Quantise to an int8 blob. `calibration` holds sequences of feature frames (each
-    /// sequence run from a fresh state), which set the activation ranges.
+    /// Quantise to an int8 blob. `calibration` holds sequences of frames (each sequence run
+    /// from a fresh state), which set the activation ranges.
     pub fn quantize(&self, calibration: &[Vec<Vec<f32>>]) -> Result<Vec<u8>, String> {
+        let spec = self.quantized(calibration)?;
+        blob::write::write(&spec).map_err(|e| format!("the quantised policy does not fit the firmware: {e}"))
+    }
+
+    /// The int8 tables [`FloatPolicy::quantize`] serialises: per-channel symmetric int8
+    /// weights, activation ranges from `calibration`, Q31 requantisation.
+    pub fn quantized(&self, calibration: &[Vec<Vec<f32>>]) -> Result<BlobSpec, String> {
         self.validate()?;
         let nc = self.conv_count();
         let n = self.layers.len();
@@ -363,11 +394,11 @@ impl FloatPolicy {
         for seq in calibration {
             let mut st = self.new_state();
             for x in seq {
-                if x.len() != self.input_dim {
+                if x.len() != self.input_dim() {
                     return Err(format!(
                         "calibration frame has {} features, the policy takes {}",
                         x.len(),
-                        self.input_dim
+                        self.input_dim()
                     ));
                 }
                 for &v in x {
@@ -390,37 +421,18 @@ impl FloatPolicy {
         } else {
             QParams::from_range(input.0, input.1)
         };
-        let mut out = Vec::new();
-        out.extend_from_slice(&MAGIC);
-        out.extend_from_slice(&(if self.encoder.is_some() { VERSION_IMAGE } else { VERSION }).to_le_bytes());
-        out.push(self.arch as u8);
-        out.push(self.encoder.is_some() as u8);
-        out.extend_from_slice(&(self.input_dim as u32).to_le_bytes());
-        out.extend_from_slice(&(if self.arch == Arch::Fc5 { 5u32 } else { 1 }).to_le_bytes());
-        out.extend_from_slice(&in_q.scale.to_le_bytes());
-        out.extend_from_slice(&in_q.zero_point.to_le_bytes());
-        out.extend_from_slice(&((nc + n) as u32).to_le_bytes());
+        let mut layers = Vec::with_capacity(nc + n);
         let mut q = in_q;
         if let Some(e) = &self.encoder {
             for (i, (l, s)) in e.convs.iter().zip(e.shapes()).enumerate() {
-                header(&mut out, [3, 1, 0, 2], s.input_len(), s.output_len()); // ReLU, 2×2 max-pool
-                for v in [s.in_channels, s.height, s.width, s.kernel] {
-                    out.extend_from_slice(&(v as u32).to_le_bytes());
-                }
                 let per = s.in_channels * s.kernel * s.kernel;
-                let (wq, sw) = per_channel(&l.w, l.out_channels, per);
-                push_padded(&mut out, &wq);
-                for o in 0..l.out_channels {
-                    push_i32(&mut out, round_i32(l.b[o] as f64 / (q.scale as f64 * sw[o])));
-                }
+                let (weights, sw) = per_channel(&l.w, l.out_channels, per);
+                let bias = (0..l.out_channels).map(|o| round_i32(l.b[o] as f64 / (q.scale as f64 * sw[o]))).collect();
                 let oq = QParams::from_range(ranges[i].0, ranges[i].1);
-                let ms: Vec<Multiplier> = (0..l.out_channels)
+                let mult = (0..l.out_channels)
                     .map(|o| mult(q.scale as f64 * sw[o] / oq.scale as f64, i))
                     .collect::<Result<_, _>>()?;
-                ms.iter().for_each(|m| push_i32(&mut out, m.mult));
-                ms.iter().for_each(|m| push_i32(&mut out, m.shift));
-                out.extend_from_slice(&oq.scale.to_le_bytes());
-                push_i32(&mut out, oq.zero_point);
+                layers.push(LayerSpec::Conv { shape: s, weights, bias, mult, q: oq });
                 q = oq;
             }
         }
@@ -429,56 +441,54 @@ impl FloatPolicy {
             let last = j + 1 == n;
             match l {
                 FloatLayer::Dense(d) => {
-                    header(&mut out, [1, d.relu as u8, last as u8, 0], d.inputs, d.outputs);
-                    let (wq, sw) = per_channel(&d.w, d.outputs, d.inputs);
-                    push_padded(&mut out, &wq);
-                    for o in 0..d.outputs {
-                        let b = round_i32(d.b[o] as f64 / (q.scale as f64 * sw[o]));
-                        push_i32(&mut out, b.saturating_sub(q.zero_point.saturating_mul(row_sum(&wq, o, d.inputs))));
-                    }
-                    if last {
-                        for o in 0..d.outputs {
-                            out.extend_from_slice(&((q.scale as f64 * sw[o]) as f32).to_le_bytes());
+                    let (weights, sw) = per_channel(&d.w, d.outputs, d.inputs);
+                    let bias = (0..d.outputs)
+                        .map(|o| {
+                            let b = round_i32(d.b[o] as f64 / (q.scale as f64 * sw[o]));
+                            b.saturating_sub(q.zero_point.saturating_mul(row_sum(&weights, o, d.inputs)))
+                        })
+                        .collect();
+                    let output = if last {
+                        DenseOutputSpec::Float {
+                            scale: (0..d.outputs).map(|o| (q.scale as f64 * sw[o]) as f32).collect(),
                         }
                     } else {
                         let oq = QParams::from_range(ranges[i].0, ranges[i].1);
-                        let ms: Vec<Multiplier> = (0..d.outputs)
+                        let mult = (0..d.outputs)
                             .map(|o| mult(q.scale as f64 * sw[o] / oq.scale as f64, i))
                             .collect::<Result<_, _>>()?;
-                        ms.iter().for_each(|m| push_i32(&mut out, m.mult));
-                        ms.iter().for_each(|m| push_i32(&mut out, m.shift));
-                        out.extend_from_slice(&oq.scale.to_le_bytes());
-                        push_i32(&mut out, oq.zero_point);
                         q = oq;
-                    }
+                        DenseOutputSpec::Int8 { mult, q: oq }
+                    };
+                    layers.push(LayerSpec::Dense {
+                        inputs: d.inputs,
+                        outputs: d.outputs,
+                        relu: d.relu,
+                        weights,
+                        bias,
+                        output,
+                    });
                 }
                 FloatLayer::Lstm(l) => {
-                    header(&mut out, [2, 0, last as u8, 0], l.inputs, l.hidden);
                     let g = 4 * l.hidden;
-                    let (wxq, sx) = per_channel(&l.wx, g, l.inputs);
-                    let (whq, sh) = per_channel(&l.wh, g, l.hidden);
-                    push_padded(&mut out, &wxq);
-                    push_padded(&mut out, &whq);
-                    for r in 0..g {
-                        let b = round_i32(l.b[r] as f64 / (q.scale as f64 * sx[r]));
-                        push_i32(&mut out, b.saturating_sub(q.zero_point.saturating_mul(row_sum(&wxq, r, l.inputs))));
-                    }
+                    let (wx, sx) = per_channel(&l.wx, g, l.inputs);
+                    let (wh, sh) = per_channel(&l.wh, g, l.hidden);
+                    let bias = (0..g)
+                        .map(|r| {
+                            let b = round_i32(l.b[r] as f64 / (q.scale as f64 * sx[r]));
+                            b.saturating_sub(q.zero_point.saturating_mul(row_sum(&wx, r, l.inputs)))
+                        })
+                        .collect();
                     let gate = (1u32 << GATE_FRAC) as f64;
-                    let mx: Vec<Multiplier> =
-                        (0..g).map(|r| mult(q.scale as f64 * sx[r] * gate, i)).collect::<Result<_, _>>()?;
-                    let mh: Vec<Multiplier> =
+                    let mult_x = (0..g).map(|r| mult(q.scale as f64 * sx[r] * gate, i)).collect::<Result<_, _>>()?;
+                    let mult_h =
                         (0..g).map(|r| mult(HIDDEN_SCALE as f64 * sh[r] * gate, i)).collect::<Result<_, _>>()?;
-                    mx.iter().for_each(|m| push_i32(&mut out, m.mult));
-                    mx.iter().for_each(|m| push_i32(&mut out, m.shift));
-                    mh.iter().for_each(|m| push_i32(&mut out, m.mult));
-                    mh.iter().for_each(|m| push_i32(&mut out, m.shift));
+                    layers.push(LayerSpec::Lstm { inputs: l.inputs, hidden: l.hidden, wx, wh, bias, mult_x, mult_h });
                     q = QParams { scale: HIDDEN_SCALE, zero_point: 0 };
                 }
             }
         }
-        let crc = blob::crc32(&out);
-        out.extend_from_slice(&crc.to_le_bytes());
-        Ok(out)
+        Ok(BlobSpec { arch: self.arch, input: self.input, input_q: in_q, layers })
     }
 }
 
@@ -486,29 +496,12 @@ fn mult(real: f64, layer: usize) -> Result<Multiplier, String> {
     Multiplier::from_real(real).ok_or_else(|| format!("layer {layer}: requantisation scale {real} out of range"))
 }
 
-/// A layer header: `flags` are kind, relu, float output, pool.
-fn header(out: &mut Vec<u8>, flags: [u8; 4], inputs: usize, outputs: usize) {
-    out.extend_from_slice(&flags);
-    out.extend_from_slice(&(inputs as u32).to_le_bytes());
-    out.extend_from_slice(&(outputs as u32).to_le_bytes());
-    out.extend_from_slice(&0u32.to_le_bytes());
-}
-
-fn push_i32(out: &mut Vec<u8>, v: i32) {
-    out.extend_from_slice(&v.to_le_bytes());
-}
-
-fn push_padded(out: &mut Vec<u8>, w: &[i8]) {
-    out.extend(w.iter().map(|&v| v as u8));
-    out.extend(std::iter::repeat_n(0u8, (4 - w.len() % 4) % 4));
-}
-
 fn row_sum(w: &[i8], row: usize, cols: usize) -> i32 {
     w[row * cols..(row + 1) * cols].iter().map(|&v| v as i32).sum()
 }
 
 fn round_i32(v: f64) -> i32 {
-    v.round().clamp(i32::MIN as f64, i32::MAX as f64) as i32
+    libm::round(v).clamp(i32::MIN as f64, i32::MAX as f64) as i32
 }
 
 /// Symmetric per-row int8 weights and their scales.
@@ -519,7 +512,7 @@ fn per_channel(w: &[f32], rows: usize, cols: usize) -> (Vec<i8>, Vec<f64>) {
         let row = &w[r * cols..(r + 1) * cols];
         let m = row.iter().fold(0.0f32, |a, v| a.max(v.abs())) as f64;
         let s = if m > 0.0 { m / 127.0 } else { 1.0 };
-        q.extend(row.iter().map(|&v| (v as f64 / s).round().clamp(-127.0, 127.0) as i8));
+        q.extend(row.iter().map(|&v| libm::round(v as f64 / s).clamp(-127.0, 127.0) as i8));
         scales.push(s);
     }
     (q, scales)

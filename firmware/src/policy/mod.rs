@@ -6,13 +6,17 @@
 //! input.
 
 pub mod blob;
-#[cfg(feature = "std")]
+#[cfg(feature = "alloc")]
 pub mod float;
+pub mod input;
+
+pub use blob::Arch;
+pub use input::PolicyInput;
 
 use core::fmt;
 
 use blob::{
-    Arch, BlobError, BlobView, DenseOutput, ENC_MAX_ACC, ENC_MAX_ACT, ENC_MAX_PATCH, LayerView, MAX_HIDDEN, MAX_LAYERS,
+    BlobError, BlobView, DenseOutput, ENC_MAX_ACC, ENC_MAX_ACT, ENC_MAX_PATCH, LayerView, MAX_HIDDEN, MAX_LAYERS,
     MAX_WIDTH, multiplier,
 };
 
@@ -76,7 +80,9 @@ impl fmt::Display for PolicyError {
     }
 }
 
-const FC5_FRAMES: usize = 5;
+impl core::error::Error for PolicyError {}
+
+use blob::FC5_FRAMES;
 
 /// Working memory of the end-to-end policies' convolution encoder (about 160 KB), kept out
 /// of [`Policy`] so that feature policies do not pay for it. Create one per flight loop
@@ -128,13 +134,11 @@ pub struct Policy<'a> {
 }
 
 impl<'a> Policy<'a> {
-    /// Load a blob; `backbone_dim` is the feature size the backbone produces (not checked
-    /// for an end-to-end policy, which takes the camera image instead).
-    pub fn load(bytes: &'a [u8], backbone_dim: usize) -> Result<Self, BlobError> {
+    /// Load a blob (any version the reader takes). What the policy takes each frame is
+    /// [`Policy::input`]; the caller provides it (the frame → control path checks it
+    /// against the backbone).
+    pub fn load(bytes: &'a [u8]) -> Result<Self, BlobError> {
         let blob = BlobView::parse(bytes)?;
-        if blob.image.is_none() && blob.input_dim != backbone_dim {
-            return Err(BlobError::InputMismatch { expected: blob.input_dim, got: backbone_dim });
-        }
         Ok(Policy {
             blob,
             act: [[0; MAX_WIDTH]; 2],
@@ -151,9 +155,19 @@ impl<'a> Policy<'a> {
         self.blob.arch
     }
 
-    /// Features per frame.
+    /// What the policy takes each frame.
+    pub fn input(&self) -> PolicyInput {
+        self.blob.input
+    }
+
+    /// Values per frame ([`Policy::input`]'s size).
     pub fn input_dim(&self) -> usize {
-        self.blob.input_dim
+        self.blob.input_dim()
+    }
+
+    /// The blob's format version.
+    pub fn blob_version(&self) -> u16 {
+        self.blob.version
     }
 
     /// Forget the LSTM state and the fc5 ring (start of a flight).
@@ -165,7 +179,7 @@ impl<'a> Policy<'a> {
 
     /// The camera image an end-to-end policy takes (width, height), `None` for features.
     pub fn image_size(&self) -> Option<(usize, usize)> {
-        self.blob.image
+        self.blob.image()
     }
 
     /// One frame of an end-to-end policy: an RGB8 image (row-major, 3 bytes a pixel, the
@@ -178,7 +192,7 @@ impl<'a> Policy<'a> {
         scratch: &mut ConvScratch,
         out: &mut [f32; CONTROLS],
     ) -> Result<(), PolicyError> {
-        let Some((iw, ih)) = self.blob.image else {
+        let Some((iw, ih)) = self.blob.image() else {
             return Err(PolicyError::WrongInputKind { takes_images: false });
         };
         if (width, height) != (iw, ih) || rgb.len() != width * height * 3 {
@@ -226,10 +240,10 @@ impl<'a> Policy<'a> {
 
     /// One frame: backbone features in, the 6-d control out.
     pub fn step(&mut self, features: &[f32], out: &mut [f32; CONTROLS]) -> Result<(), PolicyError> {
-        if self.blob.image.is_some() {
+        if self.blob.image().is_some() {
             return Err(PolicyError::WrongInputKind { takes_images: true });
         }
-        let d = self.blob.input_dim;
+        let d = self.blob.input_dim();
         if features.len() != d {
             return Err(PolicyError::InputMismatch { expected: d, got: features.len() });
         }

@@ -254,6 +254,14 @@ impl ConvShape {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BufferTooSmall;
 
+impl core::fmt::Display for BufferTooSmall {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("a convolution buffer is shorter than its shape needs")
+    }
+}
+
+impl core::error::Error for BufferTooSmall {}
+
 /// Most terms (`in_channels · k · k`) per convolution output: |q·w| ≤ 2^14 and the
 /// folded zero point at most as much again, so the accumulator stays inside i32.
 pub const MAX_CONV_TERMS: usize = 32_768;

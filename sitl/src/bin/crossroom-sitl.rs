@@ -240,7 +240,7 @@ fn run(cli: Cli) -> Result<()> {
                 Some((set, idx)) => set.spec(idx)?,
                 None => (crossroom_sitl::RoomSpec::load(Path::new(&room))?, 0),
             };
-            crossroom_sitl::outln!("# {room}: resolve with seed {seed}\n{}", toml::to_string(&spec)?)?;
+            crossroom_io::outln!("# {room}: resolve with seed {seed}\n{}", toml::to_string(&spec)?)?;
             Ok(())
         }
         Command::Bench(a) => bench(a),
@@ -284,9 +284,9 @@ fn fly(a: FlyArgs) -> Result<()> {
                         let next = queue.lock().map_err(|_| anyhow::anyhow!("worker panicked"))?.next();
                         let Some((i, (r, start))) = next else { return Ok(()) };
                         let t = fly_expert(&mut sim, rooms[*r].clone(), *start, a.seed, a.max_frames)?;
-                        std::fs::write(
-                            a.out.join(format!("{}-{}.csv", rooms[*r].name.replace(':', "-"), start_label(start))),
-                            t.to_csv(),
+                        crossroom_io::write_atomic(
+                            &a.out.join(format!("{}-{}.csv", rooms[*r].name.replace(':', "-"), start_label(start))),
+                            t.to_csv().as_bytes(),
                         )?;
                         bar.inc(1);
                         results.lock().map_err(|_| anyhow::anyhow!("worker panicked"))?[i] = Some(t);
@@ -317,7 +317,7 @@ fn fly(a: FlyArgs) -> Result<()> {
         for t in flights {
             let ok = t.outcome() == FlightStatus::Crossed;
             crossed += ok as usize;
-            crossroom_sitl::outln!(
+            crossroom_io::outln!(
                 "{:8} {:12} {:>16} max_y {:6.2} frames {:4} digest {}",
                 room.name,
                 start_label(&t.start),
@@ -328,8 +328,8 @@ fn fly(a: FlyArgs) -> Result<()> {
             )?;
         }
     }
-    crossroom_sitl::outln!("plots and trajectories in {}", a.out.display())?;
-    crossroom_sitl::outln!("{crossed}/{} crossed", results.len())?;
+    crossroom_io::outln!("plots and trajectories in {}", a.out.display())?;
+    crossroom_io::outln!("{crossed}/{} crossed", results.len())?;
     if crossed != results.len() && a.max_frames.is_none() {
         std::process::exit(2);
     }
@@ -352,7 +352,7 @@ fn render(a: RenderArgs) -> Result<()> {
             _ => PathBuf::from(format!("{}-right.png", stem.display())),
         };
         img.save_png(&path).with_context(|| format!("writing {}", path.display()))?;
-        crossroom_sitl::outln!("wrote {} ({}x{}, {})", path.display(), img.width, img.height, r.adapter())?;
+        crossroom_io::outln!("wrote {} ({}x{}, {})", path.display(), img.width, img.height, r.adapter())?;
     }
     if let Some(dp) = a.depth_out {
         let cfg = SimConfig::default();
@@ -369,7 +369,7 @@ fn render(a: RenderArgs) -> Result<()> {
         crossroom_sitl::camera::render::RgbImage { width: d.width, height: d.height, data: grey }
             .save_png(&dp)
             .with_context(|| format!("writing {}", dp.display()))?;
-        crossroom_sitl::outln!("wrote {} ({}x{} depth, range {})", dp.display(), d.width, d.height, d.range)?;
+        crossroom_io::outln!("wrote {} ({}x{} depth, range {})", dp.display(), d.width, d.height, d.range)?;
     }
     Ok(())
 }
@@ -416,12 +416,10 @@ fn serve(a: ServeArgs) -> Result<()> {
     let out = server.run(room, start, 0)?;
     let t = &out.trajectory;
     if let Some(path) = &a.log {
-        let tmp = path.with_extension("csv.tmp");
-        std::fs::write(&tmp, t.to_csv()).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+        crossroom_io::write_atomic(path, t.to_csv().as_bytes())?;
     }
     let s = out.stats;
-    crossroom_sitl::outln!(
+    crossroom_io::outln!(
         "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {}",
         t.room,
         format!("{:?}", t.outcome()).to_lowercase(),
@@ -449,7 +447,7 @@ fn bench(a: BenchArgs) -> Result<()> {
             Some(CameraConfig { recovery_yaw_deg: Some(base.recovery_yaw_deg.unwrap_or(30.0)), ..base }),
         ),
     ];
-    crossroom_sitl::outln!(
+    crossroom_io::outln!(
         "room {}, {}x{} RGB, {} simulated s per row, lockstep, one thread",
         room.name,
         base.width,
@@ -461,7 +459,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         let frames = (a.seconds * config.camera_hz as f32) as u64;
         let mut sim = Sim::new(config.clone())?;
         if let Some(r) = sim.renderer() {
-            crossroom_sitl::outln!("  adapter: {}", r.adapter())?;
+            crossroom_io::outln!("  adapter: {}", r.adapter())?;
         }
         let mut done = 0u64;
         let t0 = Instant::now();
@@ -476,7 +474,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         }
         let wall = t0.elapsed().as_secs_f64();
         let sim_s = done as f64 / config.camera_hz as f64;
-        crossroom_sitl::outln!(
+        crossroom_io::outln!(
             "{name:24} {:8.1}x real time  ({:.3} ms per frame, {} frames)",
             sim_s / wall,
             wall * 1e3 / done as f64,

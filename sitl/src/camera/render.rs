@@ -69,19 +69,18 @@ impl RgbImage {
         [self.data[i], self.data[i + 1], self.data[i + 2]]
     }
 
-    /// Write as PNG (atomically: temporary file, then rename).
+    /// Write as PNG (crash-consistently, through [`crossroom_io::write_atomic_with`]).
     pub fn save_png(&self, path: &std::path::Path) -> std::io::Result<()> {
-        let tmp = path.with_extension("png.tmp");
-        {
-            let file = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+        crossroom_io::write_atomic_with(path, |tmp| -> std::io::Result<()> {
+            let file = std::io::BufWriter::new(std::fs::File::create(tmp)?);
             let mut enc = png::Encoder::new(file, self.width, self.height);
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
             let mut w = enc.write_header().map_err(std::io::Error::other)?;
             w.write_image_data(&self.data).map_err(std::io::Error::other)?;
-            w.finish().map_err(std::io::Error::other)?;
-        }
-        std::fs::rename(tmp, path)
+            w.finish().map_err(std::io::Error::other)
+        })
+        .map_err(std::io::Error::other)
     }
 }
 

@@ -1,21 +1,34 @@
-//! `crossroom`: record expert data sets, featurise, train, export, quantise, evaluate.
+//! `crossroom`: the workflow's steps on the command line. Each subcommand maps its
+//! arguments onto a step's options (`crossroom_tools::*`) and prints what the step returns.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
-use clap::{Parser, Subcommand};
-use crossroom_tools::dataset::{FLAG_COLLISION, FLAG_SUCCESS, Manifest, TrajectoryData};
-use crossroom_tools::record::{DatasetSpec, record};
-use indicatif::{ProgressBar, ProgressStyle};
+use clap::{Args, Parser, Subcommand};
+use crossroom_io::{outln, print};
+use crossroom_sitl::room::Start;
+use crossroom_tools::dagger::DaggerOptions;
+use crossroom_tools::eval::EvalRun;
+use crossroom_tools::export::{Checkpoint, ExportOptions};
+use crossroom_tools::features::FeatureOptions;
+use crossroom_tools::golden::GoldenOptions;
+use crossroom_tools::quantize::QuantizeOptions;
+use crossroom_tools::record::DatasetSpec;
+use crossroom_tools::reproduce::{ReproduceOptions, Table};
+use crossroom_tools::sequences::InputKind;
+use crossroom_tools::train::{TrainOptions, TrainSettings};
+use crossroom_train::Scheme;
+use crossroom_train::net::Arch;
 
-#[path = "crossroom/cmd.rs"]
-mod cmd;
+/// The defaults every step shares.
+const D: TrainSettings = TrainSettings::DEFAULT;
+const BACKBONE: &str = "models/mobilenet_v2_features.onnx";
 
 #[derive(Parser)]
 #[command(
     name = "crossroom",
     version,
-    about = "crossroom tools: record expert data, featurise, train, export, quantize, eval"
+    about = "crossroom tools: record expert data, featurise, train, export, quantize, eval, DAgger, reproduce"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -25,75 +38,87 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Fly the expert over a data-set spec and write the data set (resumable).
-    Record {
-        /// rc1 (108 trajectories) or rc2 (5 training rooms, one random start each).
-        #[arg(long)]
-        set: Option<String>,
-        /// A data-set spec file (TOML or JSON) instead of --set.
-        #[arg(long)]
-        spec: Option<PathBuf>,
-        /// Seed.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Output directory.
-        #[arg(long)]
-        out: PathBuf,
-        /// Worker threads (default: all cores).
-        #[arg(long)]
-        jobs: Option<usize>,
-    },
+    Record(RecordArgs),
     /// Render every frame of a data set, run the backbone, write features (resumable).
-    Features {
-        /// The data-set directory (from `crossroom record`).
-        dir: PathBuf,
-        /// Backbone ONNX.
-        #[arg(long, default_value = "models/mobilenet_v2_features.onnx")]
-        backbone: PathBuf,
-        /// Also the left/right recovery cameras.
-        #[arg(long)]
-        recovery: bool,
-        /// Only the first N frames of each trajectory (quick checks).
-        #[arg(long)]
-        limit_frames: Option<usize>,
-        /// Also store the centre image resized to WxH RGB8 (`rgb`), e.g. 128x72 for the
-        /// end-to-end network.
-        #[arg(long)]
-        raw_rgb: Option<String>,
-        /// Only render the centre image resized to WxH RGB8, without the backbone
-        /// (`rgb-NNNN.safetensors`, for `crossroom train --input rgb`), e.g. 128x72. With
-        /// --recovery also the recovery cameras' images (`crossroom train --input rgb
-        /// --recovery`).
-        #[arg(long, conflicts_with_all = ["raw_rgb"])]
-        rgb_only: Option<String>,
-        /// Cut each camera image into K vertical strips before the backbone and keep each
-        /// strip's 1280 features, left to right (K × 1280 a view): where across the image a
-        /// thing is survives the global pool. 1 is the paper's features. Featurise a
-        /// fresh copy of the data set (its manifest and trajectories) to keep both.
-        #[arg(long, default_value_t = 1)]
-        strips: usize,
-        /// Worker threads (default: all cores).
-        #[arg(long)]
-        jobs: Option<usize>,
-    },
+    Features(FeaturesArgs),
     /// Data-set tools.
     Dataset {
         #[command(subcommand)]
         command: DatasetCommand,
     },
     /// Train a control network on featurised data sets (resumable with --resume).
-    Train(cmd::TrainArgs),
+    Train(TrainArgs),
     /// Copy a training checkpoint to an ONNX policy with its model card.
-    Export(cmd::ExportArgs),
+    Export(ExportArgs),
     /// Quantise an ONNX policy to the firmware's int8 blob and report its error.
-    Quantize(cmd::QuantizeArgs),
+    Quantize(QuantizeArgs),
+    /// Rewrite an int8 blob of an older format version in the current one (input recorded).
+    Upgrade {
+        /// The blobs (.q8); each one's model card (NAME.json) is updated too.
+        #[arg(required = true)]
+        blobs: Vec<PathBuf>,
+    },
     /// Fly policies through rooms and report success, imitation loss and max y.
-    Eval(cmd::EvalArgs),
+    Eval(EvalArgs),
     /// Freeze a model's outputs on recorded frames as a golden test set.
-    Golden(cmd::GoldenArgs),
+    Golden(GoldenArgs),
     /// DAgger: fly the student in new rooms with the expert annotating, aggregate, retrain.
-    Dagger(cmd::DaggerArgs),
+    Dagger(DaggerArgs),
     /// The paper's experiments, from recording to markdown tables and figures (resumable).
-    Reproduce(cmd::ReproduceArgs),
+    Reproduce(ReproduceArgs),
+}
+
+#[derive(Args)]
+struct RecordArgs {
+    /// rc1 (108 trajectories) or rc2 (5 training rooms, one random start each).
+    #[arg(long)]
+    set: Option<String>,
+    /// A data-set spec file (TOML or JSON) instead of --set.
+    #[arg(long)]
+    spec: Option<PathBuf>,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+}
+
+#[derive(Args)]
+struct FeaturesArgs {
+    /// The data-set directory (from `crossroom record`).
+    dir: PathBuf,
+    /// Backbone ONNX.
+    #[arg(long, default_value = BACKBONE)]
+    backbone: PathBuf,
+    /// Also the left/right recovery cameras.
+    #[arg(long)]
+    recovery: bool,
+    /// Only the first N frames of each trajectory (quick checks).
+    #[arg(long)]
+    limit_frames: Option<usize>,
+    /// Also store the centre image resized to WxH RGB8 (`rgb`), e.g. 128x72 for the
+    /// end-to-end network.
+    #[arg(long, value_parser = parse_size)]
+    raw_rgb: Option<(usize, usize)>,
+    /// Only render the centre image resized to WxH RGB8, without the backbone
+    /// (`rgb-NNNN.safetensors`, for `crossroom train --input rgb`), e.g. 128x72. With
+    /// --recovery also the recovery cameras' images (`crossroom train --input rgb
+    /// --recovery`).
+    #[arg(long, conflicts_with_all = ["raw_rgb"], value_parser = parse_size)]
+    rgb_only: Option<(usize, usize)>,
+    /// Cut each camera image into K vertical strips before the backbone and keep each
+    /// strip's 1280 features, left to right (K × 1280 a view): where across the image a
+    /// thing is survives the global pool. 1 is the paper's features. Featurise a
+    /// fresh copy of the data set (its manifest and trajectories) to keep both.
+    #[arg(long, default_value_t = 1)]
+    strips: usize,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    jobs: Option<usize>,
 }
 
 #[derive(Subcommand)]
@@ -131,6 +156,263 @@ enum DatasetCommand {
     },
 }
 
+/// The network and its data (shared by `train` and `dagger`).
+#[derive(Args)]
+struct NetArgs {
+    /// Network: fc, fc5 or lstm.
+    #[arg(long, default_value_t = D.net)]
+    net: Arch,
+    /// LSTM scheme: f-bptt, s-tbptt or ww-tbptt.
+    #[arg(long, default_value_t = D.scheme)]
+    scheme: Scheme,
+    /// Window size of the truncated schemes (5, 10, 20, 40 in the paper).
+    #[arg(long, default_value_t = D.window)]
+    window: usize,
+    /// Input: backbone features, the clean depth image, or the RGB image (`rgb`: the
+    /// end-to-end network, the paper's conv encoder before the fc or lstm head).
+    #[arg(long, default_value_t = D.input)]
+    input: InputKind,
+    /// Keep every K-th frame (end-to-end fc only: thins the data set, which is costly to
+    /// train on at 128x72).
+    #[arg(long, default_value_t = D.frame_stride)]
+    frame_stride: usize,
+    /// Image augmentation factor (end-to-end fc only; the paper's "augmented" end FC used 8):
+    /// each frame is trained on K times an epoch, once as recorded and K − 1 times mirrored
+    /// (with the mirrored control) at random and under random exposure, contrast, colour and
+    /// noise. 1 is none.
+    #[arg(long, default_value_t = D.augment)]
+    augment: usize,
+    /// Add the recovery cameras' views and labels.
+    #[arg(long)]
+    recovery: bool,
+    /// Most epochs.
+    #[arg(long, default_value_t = D.epochs)]
+    epochs: usize,
+    /// Initial learning rate.
+    #[arg(long, default_value_t = D.lr)]
+    lr: f64,
+    /// Seed.
+    #[arg(long, default_value_t = D.seed)]
+    seed: u64,
+}
+
+impl NetArgs {
+    fn settings(&self) -> TrainSettings {
+        TrainSettings {
+            net: self.net,
+            scheme: self.scheme,
+            window: self.window,
+            input: self.input,
+            frame_stride: self.frame_stride,
+            augment: self.augment,
+            recovery: self.recovery,
+            epochs: self.epochs,
+            lr: self.lr,
+            seed: self.seed,
+            ..D
+        }
+    }
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Featurised data-set directories (several are aggregated, as DAgger does).
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    #[command(flatten)]
+    net: NetArgs,
+    /// Batch size (frames for fc/fc5, windows for the lstm).
+    #[arg(long, default_value_t = D.batch)]
+    batch: usize,
+    /// Learning-rate factor per epoch.
+    #[arg(long, default_value_t = D.lr_decay)]
+    lr_decay: f64,
+    /// Gradient clipping (L2 norm).
+    #[arg(long, default_value_t = D.clip)]
+    clip: f32,
+    /// Stop after this many epochs without a better validation loss.
+    #[arg(long, default_value_t = D.patience)]
+    patience: usize,
+    /// Hidden width (default: the paper's, 400 for fc, 100 otherwise).
+    #[arg(long)]
+    hidden: Option<usize>,
+    /// Fraction of trajectories held out for validation.
+    #[arg(long, default_value_t = D.val_fraction)]
+    val_fraction: f64,
+    /// Start from this ONNX policy (fine-tuning).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Continue from the checkpoints in OUT.
+    #[arg(long)]
+    resume: bool,
+    /// Output directory: model.onnx, model.json, loss.png, history.csv, checkpoints/.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// A training output directory (from `crossroom train --out`).
+    run: PathBuf,
+    /// Which weights: best (lowest validation loss) or last.
+    #[arg(long, default_value_t = Checkpoint::Best)]
+    checkpoint: Checkpoint,
+    /// Destination ONNX (its model card goes beside it as .json).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct QuantizeArgs {
+    /// The ONNX policy.
+    #[arg(long)]
+    model: PathBuf,
+    /// A featurised data set: calibration and held-out frames come from it.
+    #[arg(long)]
+    data: PathBuf,
+    /// Trajectories used for calibration (the rest, up to --holdout, are held out).
+    #[arg(long, default_value_t = 16)]
+    calibration: usize,
+    /// Held-out trajectories for the error report.
+    #[arg(long, default_value_t = 8)]
+    holdout: usize,
+    /// Output blob (default: the model's path with .q8).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Policies to fly (.q8 int8 blobs or .onnx); each gets its colour in the figure.
+    #[arg(long, required = true)]
+    policy: Vec<PathBuf>,
+    /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, or a comma list of ids (rc1:4,rc2:12,FILE).
+    #[arg(long, default_value = "rc1")]
+    rooms: String,
+    /// Start as X,Z (default: the test start 0,1.5).
+    #[arg(long, value_parser = parse_start)]
+    start: Option<Start>,
+    /// Backbone ONNX.
+    #[arg(long, default_value = BACKBONE)]
+    backbone: PathBuf,
+    /// Fly through the full stack: the SITL server and a crossroom-fw process over MAVLink/UDP
+    /// (needs .q8 policies).
+    #[arg(long)]
+    full_stack: bool,
+    /// The crossroom-fw binary for --full-stack (default: beside this one).
+    #[arg(long)]
+    fw: Option<PathBuf>,
+    /// Worker threads for the in-process path.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Output directory: metrics.md, trajectories.png, flights/.
+    #[arg(long, default_value = "out/eval")]
+    out: PathBuf,
+    /// Record the results in each policy's model card (NAME.json beside it).
+    #[arg(long)]
+    update_card: bool,
+}
+
+#[derive(Args)]
+struct GoldenArgs {
+    /// The ONNX policy (its int8 blob is the same path with .q8).
+    #[arg(long)]
+    model: PathBuf,
+    /// A featurised data set to take the input frames from.
+    #[arg(long)]
+    data: PathBuf,
+    /// Trajectory index in the data set.
+    #[arg(long, default_value_t = 0)]
+    trajectory: usize,
+    /// Frames.
+    #[arg(long, default_value_t = 40)]
+    frames: usize,
+    /// Output (default: models/testdata/NAME.golden.safetensors).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct DaggerArgs {
+    /// The initial data sets (e.g. RC2's 5 training rooms), featurised for `--input`;
+    /// several are aggregated.
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    #[command(flatten)]
+    net: NetArgs,
+    /// Iteration 0's student: this trained ONNX policy (trained on `--data`) instead of
+    /// training one; with `--finetune`, iteration 1 starts from it.
+    #[arg(long)]
+    student: Option<PathBuf>,
+    /// DAgger iterations.
+    #[arg(long, default_value_t = 3)]
+    iterations: usize,
+    /// New rooms flown per iteration, taken in order from --rooms.
+    #[arg(long, default_value_t = 2)]
+    rooms_per_iteration: usize,
+    /// Rooms the student flies for annotation.
+    #[arg(long, default_value = "rc2-dagger")]
+    rooms: String,
+    /// Fine-tune from the previous iteration's network instead of training from scratch.
+    #[arg(long)]
+    finetune: bool,
+    /// Rooms each iteration is evaluated on (known) …
+    #[arg(long, default_value = "rc2-known")]
+    known: String,
+    /// … and never trained on (unknown).
+    #[arg(long, default_value = "rc2-unknown")]
+    unknown: String,
+    /// Appearance augmentation: also train on every data set's flights (the initial one and
+    /// each iteration's) under this many new looks, as `crossroom dataset looks` makes them;
+    /// 0 turns it off.
+    #[arg(long, default_value_t = 0)]
+    looks: usize,
+    /// Backbone ONNX.
+    #[arg(long, default_value = BACKBONE)]
+    backbone: PathBuf,
+    /// Output directory (resumable: finished iterations are kept).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct ReproduceArgs {
+    /// Which of the paper's tables: 1 (RC1) or 2 (RC2).
+    #[arg(long)]
+    table: Table,
+    /// Where data sets, runs, tables and figures go (resumable: finished steps are kept).
+    #[arg(long, default_value = "out/reproduce")]
+    out: PathBuf,
+    /// Epochs per training (the runs stop early on a flat validation loss).
+    #[arg(long, default_value_t = 30)]
+    epochs: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Backbone ONNX.
+    #[arg(long, default_value = BACKBONE)]
+    backbone: PathBuf,
+    /// Only these rows (by name, e.g. lstm-ww20; several allowed).
+    #[arg(long)]
+    only: Vec<String>,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    match s.split_once('x').map(|(w, h)| (w.parse::<usize>(), h.parse::<usize>())) {
+        Some((Ok(w), Ok(h))) if (1..=1024).contains(&w) && (1..=1024).contains(&h) => Ok((w, h)),
+        _ => Err(format!("`{s}`: expected WxH within 1..1024, e.g. 128x72")),
+    }
+}
+
+fn parse_start(s: &str) -> Result<Start, String> {
+    let v: Vec<f32> =
+        s.split(',').map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|e| e.to_string())?;
+    match v[..] {
+        [x, z] if x.is_finite() && z.is_finite() => Ok(Start { x, z, yaw_offset: 0.0 }),
+        _ => Err(format!("`{s}`: expected X,Z")),
+    }
+}
+
 fn main() {
     crossroom_sitl::camera::render::quiet_headless_vulkan();
     if let Err(e) = run(Cli::parse()) {
@@ -140,82 +422,32 @@ fn main() {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    use crossroom_tools as t;
     match cli.command {
-        Command::Train(a) => cmd::train(a),
-        Command::Export(a) => cmd::export(a),
-        Command::Quantize(a) => cmd::quantize(a),
-        Command::Eval(a) => cmd::eval(a).map(|_| ()),
-        Command::Golden(a) => cmd::golden(a),
-        Command::Dagger(a) => cmd::dagger(a).map(|_| ()),
-        Command::Reproduce(a) => cmd::reproduce(a),
-        Command::Record { set, spec, seed, out, jobs } => {
-            let spec = match (set, spec) {
-                (Some(s), None) => DatasetSpec::set(&s, seed),
+        Command::Record(a) => {
+            let spec = match (a.set, a.spec) {
+                (Some(s), None) => DatasetSpec::set(&s, a.seed),
                 (None, Some(p)) => DatasetSpec::load(&p)?,
                 _ => bail!("pass exactly one of --set rc1|rc2 and --spec FILE"),
             };
-            let n = crossroom_tools::record::plan(&spec)?.len();
-            let bar = ProgressBar::new(n as u64).with_style(
-                ProgressStyle::with_template("{bar:40} {pos}/{len} trajectories {elapsed} eta {eta}")
-                    .unwrap_or(ProgressStyle::default_bar()),
-            );
-            let workers = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let m = record(&spec, &out, workers, &|d, _| bar.set_position(d as u64))
-                .with_context(|| format!("recording into {}", out.display()))?;
-            bar.finish_and_clear();
-            let crossed = m.trajectories.iter().filter(|e| e.outcome == "crossed").count();
-            crossroom_sitl::outln!(
-                "{} trajectories, {} frames, {crossed} crossed → {}",
-                m.trajectories.len(),
-                m.frames,
-                out.display()
-            )?;
-            Ok(())
+            let jobs = a.jobs.unwrap_or_else(t::progress::all_cores);
+            outln!("{}", t::record::record_with_progress(&spec, &a.out, jobs)?)?;
         }
-        Command::Features { dir, backbone, recovery, limit_frames, raw_rgb, rgb_only, strips, jobs } => {
-            let only = rgb_only.is_some();
-            let raw_rgb = match raw_rgb.or(rgb_only) {
-                None => None,
-                Some(s) => match s.split_once('x').map(|(w, h)| (w.parse::<usize>(), h.parse::<usize>())) {
-                    Some((Ok(w), Ok(h))) if (1..=1024).contains(&w) && (1..=1024).contains(&h) => Some((w, h)),
-                    _ => bail!("--raw-rgb/--rgb-only `{s}`: expected WxH, e.g. 128x72"),
-                },
+        Command::Features(a) => {
+            let opts = FeatureOptions {
+                recovery: a.recovery,
+                limit_frames: a.limit_frames,
+                raw_rgb: a.raw_rgb.or(a.rgb_only),
+                rgb_only: a.rgb_only.is_some(),
+                strips: a.strips,
+                workers: a.jobs.unwrap_or_else(t::progress::all_cores),
+                ..FeatureOptions::new(a.backbone)
             };
-            let m = Manifest::verify(&dir)?;
-            let total =
-                m.trajectories.iter().map(|e| limit_frames.map_or(e.frames, |l| l.min(e.frames))).sum::<usize>();
-            let bar = ProgressBar::new(m.frames as u64).with_style(
-                ProgressStyle::with_template("{bar:40} {pos}/{len} frames {per_sec} {elapsed} eta {eta}")
-                    .unwrap_or(ProgressStyle::default_bar()),
-            );
-            let opts = crossroom_tools::features::FeatureOptions {
-                backbone,
-                camera: crossroom_sitl::camera::CameraConfig::default(),
-                recovery,
-                limit_frames,
-                raw_rgb,
-                workers: jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-                rgb_only: only,
-                strips,
-            };
-            let t0 = std::time::Instant::now();
-            crossroom_tools::features::featurise(&dir, &opts, &|d| bar.set_position(d as u64))
-                .with_context(|| format!("featurising {}", dir.display()))?;
-            bar.finish_and_clear();
-            let cams = if recovery { 3 } else { 1 };
-            let secs = t0.elapsed().as_secs_f64();
-            crossroom_sitl::outln!(
-                "{} frames × {cams} camera(s) {} in {secs:.1} s ({:.1} images/s) → {}",
-                total,
-                if only { "rendered" } else { "featurised" },
-                (total * cams) as f64 / secs.max(1e-9),
-                dir.join(if only { "rgb.json" } else { "features.json" }).display()
-            )?;
-            Ok(())
+            outln!("{}", t::features::featurise_with_progress(&a.dir, &opts)?)?;
         }
         Command::Dataset { command: DatasetCommand::Looks { dir, out, looks, seed, mirror } } => {
-            let m = crossroom_tools::augment::add_copies(&dir, &out, looks, seed, mirror)?;
-            crossroom_sitl::outln!(
+            let m = t::augment::add_copies(&dir, &out, looks, seed, mirror)?;
+            outln!(
                 "{}: {} trajectories ({looks} looks of each of {}'s), {} frames; featurise it with `crossroom features {}`",
                 out.display(),
                 m.trajectories.len(),
@@ -223,43 +455,97 @@ fn run(cli: Cli) -> Result<()> {
                 m.frames,
                 out.display()
             )?;
-            Ok(())
         }
         Command::Dataset { command: DatasetCommand::Inspect { dir, montage, montage_out } } => {
-            let m = Manifest::verify(&dir)?;
-            let mut report = format!(
-                "{}: {} trajectories, {} frames, all checksums match\n",
-                dir.display(),
-                m.trajectories.len(),
-                m.frames
-            );
-            let mut hist = [[0usize; 10]; 3];
-            let (mut collisions, mut successes) = (0, 0);
-            for e in &m.trajectories {
-                let t = TrajectoryData::load(&dir.join(&e.file))?;
-                for (c, f) in t.control.iter().zip(&t.flags) {
-                    for (h, v) in hist.iter_mut().zip([c[0], c[2], c[5]]) {
-                        h[(((v + 1.0) / 2.0 * 10.0) as usize).min(9)] += 1;
-                    }
-                    collisions += (f & FLAG_COLLISION != 0) as usize;
-                    successes += (f & FLAG_SUCCESS != 0) as usize;
-                }
-            }
-            report += &format!("success frames {successes}, collision frames {collisions}");
-            for (name, h) in ["vx", "vz", "yaw_rate"].iter().zip(hist) {
-                let total: usize = h.iter().sum::<usize>().max(1);
-                let bars: String =
-                    h.iter().map(|&n| [' ', '▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'][(n * 8 / total).min(8)]).collect();
-                report += &format!("\n  {name:9} [-1 {bars} +1]  {h:?}");
-            }
-            if montage > 0 {
-                let out = montage_out.unwrap_or_else(|| dir.join("montage.png"));
-                let n = crossroom_tools::features::montage(&dir, montage, &out)?;
-                report += &format!("\nmontage of {n} frames with their labels: {}", out.display());
-            }
             // Printed once at the end, and quietly into a closed pipe (`inspect DIR | head -1`).
-            crossroom_sitl::stdout::print(&report)?;
-            Ok(())
+            print(&t::dataset::inspect(&dir, montage, montage_out)?)?;
+        }
+        Command::Train(a) => {
+            let settings = TrainSettings {
+                batch: a.batch,
+                lr_decay: a.lr_decay,
+                clip: a.clip,
+                patience: a.patience,
+                hidden: a.hidden,
+                val_fraction: a.val_fraction,
+                ..a.net.settings()
+            };
+            let o = TrainOptions { data: a.data, out: a.out, init: a.init, resume: a.resume, settings };
+            outln!("{}", t::train::train(&o)?)?;
+        }
+        Command::Export(a) => {
+            let o = ExportOptions { run: a.run, checkpoint: a.checkpoint, out: a.out };
+            let from = t::export::export(&o)?;
+            outln!("{} → {} (+ {})", from.display(), o.out.display(), o.out.with_extension("json").display())?;
+        }
+        Command::Quantize(a) => {
+            let o = QuantizeOptions {
+                calibration: a.calibration,
+                holdout: a.holdout,
+                out: a.out,
+                ..QuantizeOptions::new(a.model, a.data)
+            };
+            outln!("{}", t::quantize::quantize_model(&o)?)?;
+        }
+        Command::Upgrade { blobs } => {
+            for b in &blobs {
+                outln!("{}", t::quantize::upgrade_blob(b)?)?;
+            }
+        }
+        Command::Eval(a) => {
+            let o = EvalRun {
+                start: a.start.unwrap_or(Start::TEST),
+                full_stack: a.full_stack,
+                fw: a.fw,
+                workers: a.jobs,
+                out: a.out,
+                update_card: a.update_card,
+                ..EvalRun::new(a.policy, &a.rooms, a.backbone)
+            };
+            t::eval::evaluate(&o, &|table| {
+                let _ = print(table);
+            })?;
+            outln!(
+                "metrics: {}\ntrajectories: {}",
+                o.out.join("metrics.md").display(),
+                o.out.join("trajectories.png").display()
+            )?;
+        }
+        Command::Golden(a) => {
+            let o = GoldenOptions {
+                trajectory: a.trajectory,
+                frames: a.frames,
+                out: a.out,
+                ..GoldenOptions::new(a.model, a.data)
+            };
+            let (out, n) = t::golden::golden(&o)?;
+            outln!("{n} frames of {} → {}", o.data.display(), out.display())?;
+        }
+        Command::Dagger(a) => {
+            let o = DaggerOptions {
+                student: a.student,
+                iterations: a.iterations,
+                rooms_per_iteration: a.rooms_per_iteration,
+                rooms: a.rooms,
+                finetune: a.finetune,
+                known: a.known,
+                unknown: a.unknown,
+                looks: a.looks,
+                train: a.net.settings(),
+                ..DaggerOptions::new(a.data, a.out, a.backbone)
+            };
+            outln!("{}", t::dagger::dagger(&o)?)?;
+        }
+        Command::Reproduce(a) => {
+            let o = ReproduceOptions {
+                epochs: a.epochs,
+                seed: a.seed,
+                only: a.only,
+                ..ReproduceOptions::new(a.table, a.out, a.backbone)
+            };
+            let r = t::reproduce::reproduce(&o).with_context(|| format!("reproducing into {}", o.out.display()))?;
+            outln!("{r}")?;
         }
     }
+    Ok(())
 }

@@ -3,8 +3,9 @@
 //! float reference agrees too.
 
 use burn::tensor::{Device, Tensor, TensorData};
+use crossroom_firmware::policy::PolicyInput;
 use crossroom_firmware::policy::float::FloatPolicy;
-use crossroom_train::net::{ControlNet, LayerState, NetConfig, NetKind, values};
+use crossroom_train::net::{Arch, ControlNet, LayerState, NetConfig, values};
 use crossroom_train::onnx;
 use crossroom_train::runtime::OnnxPolicy;
 use rand::{Rng, SeedableRng};
@@ -24,8 +25,8 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
-fn net(kind: NetKind, d: usize, seed: u64) -> (NetConfig, ControlNet, Vec<u8>) {
-    let cfg = NetConfig::paper(kind, d);
+fn net(kind: Arch, d: usize, seed: u64) -> (NetConfig, ControlNet, Vec<u8>) {
+    let cfg = NetConfig::paper(kind, PolicyInput::Features { strips: 1, features: d as u16 });
     let n = ControlNet::init(&cfg, seed, &Device::flex());
     let bytes = onnx::export(&n.to_float(&cfg), &BTreeMap::new()).expect("export");
     (cfg, n, bytes)
@@ -34,7 +35,7 @@ fn net(kind: NetKind, d: usize, seed: u64) -> (NetConfig, ControlNet, Vec<u8>) {
 /// The small image the end-to-end parity tests use (the paper's encoder, fewer pixels).
 const E2E_TEST_IMAGE: (usize, usize) = (32, 16);
 
-fn e2e_net(kind: NetKind, seed: u64) -> (NetConfig, ControlNet, Vec<u8>) {
+fn e2e_net(kind: Arch, seed: u64) -> (NetConfig, ControlNet, Vec<u8>) {
     let (w, h) = E2E_TEST_IMAGE;
     let cfg = NetConfig::end_to_end(kind, w, h).expect("config");
     let n = ControlNet::init(&cfg, seed, &Device::flex());
@@ -71,7 +72,7 @@ fn flat(s: &[LayerState]) -> (Vec<f32>, Vec<f32>) {
 #[test]
 fn frame_networks_match_tract() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    for kind in [NetKind::Fc, NetKind::Fc5] {
+    for kind in [Arch::Fc, Arch::Fc5] {
         let d = 1280;
         let (cfg, n, bytes) = net(kind, d, 3);
         let batch = 4;
@@ -91,7 +92,7 @@ fn frame_networks_match_tract() {
 fn lstm_matches_tract_whole_window_and_step_by_step() {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let d = 1280;
-    let (cfg, n, bytes) = net(NetKind::Lstm, d, 4);
+    let (cfg, n, bytes) = net(Arch::Lstm, d, 4);
     let (s, b, h, layers) = (7, 3, cfg.hidden, cfg.layers);
     let x = rand_vec(&mut rng, s * b * d);
     let h0: Vec<f32> = rand_vec(&mut rng, layers * b * h).iter().map(|v| v * 0.5).collect();
@@ -141,8 +142,8 @@ fn lstm_matches_tract_whole_window_and_step_by_step() {
 fn end_to_end_networks_match_tract_and_the_float_reference() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     // fc: a batch of frames.
-    let (cfg, n, bytes) = e2e_net(NetKind::Fc, 21);
-    let d = cfg.input_dim;
+    let (cfg, n, bytes) = e2e_net(Arch::Fc, 21);
+    let d = cfg.input_dim();
     assert_eq!(cfg.feature_dim(), 64 * 2);
     let b = 3;
     let x = rand_image(&mut rng, b * d);
@@ -156,7 +157,7 @@ fn end_to_end_networks_match_tract_and_the_float_reference() {
     assert!(max_diff(&fy, &burn_y[..6]) < PARITY_TOL, "float reference differs from burn");
 
     // lstm: a window from a non-zero state, then step by step.
-    let (cfg, n, bytes) = e2e_net(NetKind::Lstm, 22);
+    let (cfg, n, bytes) = e2e_net(Arch::Lstm, 22);
     let (s, b, h, layers) = (4, 2, cfg.hidden, cfg.layers);
     let x = rand_image(&mut rng, s * b * d);
     let h0: Vec<f32> = rand_vec(&mut rng, layers * b * h).iter().map(|v| v * 0.5).collect();
@@ -179,14 +180,14 @@ fn end_to_end_networks_match_tract_and_the_float_reference() {
     assert_eq!(onnx::import(&bytes).expect("import"), n.to_float(&cfg), "e2e lstm import round trip");
 
     // fc5 cannot be end to end; a too-small image is refused.
-    assert!(NetConfig::end_to_end(NetKind::Fc5, 32, 16).is_err());
-    assert!(NetConfig::end_to_end(NetKind::Fc, 8, 8).expect_err("small").to_string().contains("too small"));
+    assert!(NetConfig::end_to_end(Arch::Fc5, 32, 16).is_err());
+    assert!(NetConfig::end_to_end(Arch::Fc, 8, 8).expect_err("small").to_string().contains("too small"));
 }
 
 fn python() -> PathBuf {
     std::env::var_os("CROSSROOM_PYTHON")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"))
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python"))
 }
 
 #[test]
@@ -201,21 +202,15 @@ fn onnxruntime_gives_the_same_outputs() {
     let mut expected: Vec<(String, Vec<f32>)> = Vec::new();
     let mut paths = Vec::new();
     // Feature networks, then the end-to-end ones (images in [0, 1]).
-    let cases = [
-        (NetKind::Fc, false),
-        (NetKind::Fc5, false),
-        (NetKind::Lstm, false),
-        (NetKind::Fc, true),
-        (NetKind::Lstm, true),
-    ];
+    let cases = [(Arch::Fc, false), (Arch::Fc5, false), (Arch::Lstm, false), (Arch::Fc, true), (Arch::Lstm, true)];
     for (i, (kind, e2e)) in cases.into_iter().enumerate() {
         let (cfg, n, bytes) = if e2e { e2e_net(kind, 10 + i as u64) } else { net(kind, d, 10 + i as u64) };
-        let d = cfg.input_dim;
+        let d = cfg.input_dim();
         let input = |rng: &mut ChaCha8Rng, len: usize| if e2e { rand_image(rng, len) } else { rand_vec(rng, len) };
         let p = dir.join(format!("{}{kind}.onnx", if e2e { "e2e-" } else { "" }));
         std::fs::write(&p, &bytes).expect("write");
         paths.push(p);
-        if kind == NetKind::Lstm {
+        if kind == Arch::Lstm {
             let (s, b, h) = (if e2e { 3 } else { 5 }, 2, cfg.hidden);
             let x = input(&mut rng, s * b * d);
             let h0 = rand_vec(&mut rng, 2 * b * h);
@@ -246,7 +241,7 @@ fn onnxruntime_gives_the_same_outputs() {
     let inp = dir.join("in.safetensors");
     let outp = dir.join("out.safetensors");
     std::fs::write(&inp, safetensors::serialize(views, None).expect("serialize")).expect("write");
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/onnx_run.py");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/onnx_run.py");
     let out = std::process::Command::new(&py).arg(script).arg(&inp).arg(&outp).args(&paths).output().expect("python");
     assert!(out.status.success(), "onnxruntime failed: {}", String::from_utf8_lossy(&out.stderr));
     let bytes = std::fs::read(&outp).expect("outputs");

@@ -13,10 +13,8 @@ pub mod onnx;
 pub mod runtime;
 pub mod trainer;
 
-pub use net::{ControlNet, NetConfig, NetKind};
+pub use net::{Arch, ControlNet, NetConfig};
 pub use trainer::{Checkpoints, EpochStats, Scheme, Sequence, SequenceSet, TrainConfig, TrainReport, train};
-
-use std::path::Path;
 
 /// Flush denormal floats to zero on this thread (x86-64: MXCSR FTZ and DAZ; elsewhere a
 /// no-op).
@@ -67,24 +65,10 @@ pub enum TrainError {
     /// Reading or writing files.
     #[error("io: {0}")]
     Io(String),
+    /// Writing a file (checkpoint, history).
+    #[error(transparent)]
+    Write(#[from] crossroom_io::WriteError),
     /// The loss became non-finite.
     #[error("training diverged in epoch {0} (non-finite loss); lower the learning rate")]
     Diverged(usize),
-}
-
-/// Write `bytes` to `path` atomically: a temporary name in the same directory, synced, then
-/// renamed, so a crash leaves the old file or the new one, never half of one.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    use std::io::Write;
-    let io = |p: &Path| {
-        let p = p.display().to_string();
-        move |e: std::io::Error| TrainError::Io(format!("{p}: {e}"))
-    };
-    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-        f.write_all(bytes).map_err(io(&tmp))?;
-        f.sync_all().map_err(io(&tmp))?;
-    }
-    std::fs::rename(&tmp, path).map_err(io(path))
 }

@@ -13,18 +13,19 @@
 //!   both kinds); Reshape to `[·, 3, H, W]` → (Conv `same` → Relu → MaxPool 2×2) per encoder
 //!   layer → Reshape to `[N, F]` or (Shape/Slice/Concat) `[S, N, F]` → the head above.
 //!
-//! Metadata (`metadata_props`) names the architecture and the per-frame input size (and the
-//! image size of an end-to-end network), so [`import`] can rebuild the [`FloatPolicy`] that
-//! `crossroom quantize` and `--init` need.
+//! Metadata (`metadata_props`) names the architecture, what the policy takes
+//! (`crossroom.input`, e.g. `features:1280` or `rgb:128x72`), the per-frame input size and
+//! the image size of an end-to-end network, so [`import`] can rebuild the [`FloatPolicy`]
+//! that `crossroom quantize` and `--init` need. Files written before `crossroom.input`
+//! existed get [`PolicyInput::legacy`]'s rule.
 
-use crossroom_firmware::policy::CONTROLS;
 use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::{Arch, CONTROLS, PolicyInput};
 use prost::Message;
 use std::collections::BTreeMap;
 use tract_onnx::pb;
 
 use crate::TrainError;
-use crate::net::NetKind;
 
 /// The opset the exported graphs use.
 pub const OPSET: i64 = 14;
@@ -36,6 +37,8 @@ pub const META_ARCH: &str = "crossroom.arch";
 pub const META_INPUT_DIM: &str = "crossroom.input_dim";
 /// Metadata key: `WxH` of an end-to-end network's image.
 pub const META_IMAGE: &str = "crossroom.image";
+/// Metadata key: what the policy takes each frame ([`PolicyInput`]'s text form).
+pub const META_INPUT: &str = "crossroom.input";
 
 const FLOAT: i32 = pb::tensor_proto::DataType::Float as i32;
 const INT64: i32 = pb::tensor_proto::DataType::Int64 as i32;
@@ -157,7 +160,7 @@ enum Dim {
 /// Export `policy` to ONNX bytes; `meta` adds metadata entries (the model card's summary).
 pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<Vec<u8>, TrainError> {
     policy.validate().map_err(TrainError::Model)?;
-    let kind = NetKind::from_arch(policy.arch);
+    let kind = policy.arch;
     let mut nodes = Vec::new();
     let mut inits = Vec::new();
     let mut inputs = Vec::new();
@@ -170,7 +173,7 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
     if let Some(e) = &policy.encoder {
         encoder_nodes(e, "x", &mut nodes, &mut inits);
         cur = "enc.out".into();
-        if kind == NetKind::Lstm {
+        if kind == Arch::Lstm {
             // Back to [S, N, F]: S and N from x's shape.
             inits.push(i64_tensor("enc.sn_start", &[0]));
             inits.push(i64_tensor("enc.sn_end", &[2]));
@@ -188,13 +191,13 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
             cur = "enc.seq".into();
         }
     }
-    if kind == NetKind::Lstm {
+    if kind == Arch::Lstm {
         let h = lstms[0].hidden;
         if lstms.iter().any(|l| l.hidden != h) {
             return Err(TrainError::Model("LSTM layers of different widths cannot share h0/c0".into()));
         }
         let layers = lstms.len();
-        inputs.push(value_info("x", &[Dim::Sym("S"), Dim::Sym("N"), Dim::Fixed(policy.input_dim)]));
+        inputs.push(value_info("x", &[Dim::Sym("S"), Dim::Sym("N"), Dim::Fixed(policy.input_dim())]));
         inputs.push(value_info("h0", &[Dim::Fixed(layers), Dim::Sym("N"), Dim::Fixed(h)]));
         inputs.push(value_info("c0", &[Dim::Fixed(layers), Dim::Sym("N"), Dim::Fixed(h)]));
         inits.push(i64_tensor("axis0", &[0]));
@@ -236,7 +239,7 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
         outputs.push(value_info("hn", &[Dim::Fixed(layers), Dim::Sym("N"), Dim::Fixed(h)]));
         outputs.push(value_info("cn", &[Dim::Fixed(layers), Dim::Sym("N"), Dim::Fixed(h)]));
     } else {
-        inputs.push(value_info("x", &[Dim::Sym("N"), Dim::Fixed(policy.input_dim * kind.frames())]));
+        inputs.push(value_info("x", &[Dim::Sym("N"), Dim::Fixed(policy.input_dim() * kind.frames())]));
         outputs.push(value_info("y", &[Dim::Sym("N"), Dim::Fixed(CONTROLS)]));
     }
     for (i, d) in denses.iter().enumerate() {
@@ -260,7 +263,8 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
     }
     let mut props = vec![
         pb::StringStringEntryProto { key: META_ARCH.into(), value: kind.to_string() },
-        pb::StringStringEntryProto { key: META_INPUT_DIM.into(), value: policy.input_dim.to_string() },
+        pb::StringStringEntryProto { key: META_INPUT_DIM.into(), value: policy.input_dim().to_string() },
+        pb::StringStringEntryProto { key: META_INPUT.into(), value: policy.input.to_string() },
     ];
     if let Some(e) = &policy.encoder {
         props.push(pb::StringStringEntryProto { key: META_IMAGE.into(), value: format!("{}x{}", e.width, e.height) });
@@ -308,11 +312,11 @@ fn floats(t: &pb::TensorProto) -> Result<Vec<f32>, TrainError> {
 pub fn import(bytes: &[u8]) -> Result<FloatPolicy, TrainError> {
     let model = pb::ModelProto::decode(bytes).map_err(|e| TrainError::Onnx(format!("not an ONNX model: {e}")))?;
     let meta: BTreeMap<_, _> = model.metadata_props.iter().map(|p| (p.key.as_str(), p.value.as_str())).collect();
-    let kind: NetKind = meta
+    let kind: Arch = meta
         .get(META_ARCH)
         .ok_or_else(|| TrainError::Onnx(format!("not a crossroom policy: metadata `{META_ARCH}` missing")))?
         .parse()
-        .map_err(TrainError::Onnx)?;
+        .map_err(|e| TrainError::Onnx(format!("metadata `{META_ARCH}`: {e}")))?;
     let input_dim: usize = meta
         .get(META_INPUT_DIM)
         .and_then(|v| v.parse().ok())
@@ -388,9 +392,24 @@ pub fn import(bytes: &[u8]) -> Result<FloatPolicy, TrainError> {
             "expected a dense head with a ReLU between layers; found {i} dense layers and {relus} ReLUs"
         )));
     }
-    let policy = FloatPolicy { arch: kind.arch(), input_dim, encoder, layers };
+    let image = encoder.as_ref().map(|e| (e.width, e.height));
+    let input = match meta.get(META_INPUT) {
+        Some(v) => {
+            let input: PolicyInput =
+                v.parse().map_err(|e| TrainError::Onnx(format!("metadata `{META_INPUT}` is `{v}`: {e}")))?;
+            if input.dim() != input_dim || input.image() != image {
+                return Err(TrainError::Onnx(format!(
+                    "metadata `{META_INPUT}` is {input} ({} values), but the network takes {input_dim}",
+                    input.dim()
+                )));
+            }
+            input
+        }
+        None => PolicyInput::legacy(input_dim, image),
+    };
+    let policy = FloatPolicy { arch: kind, input, encoder, layers };
     policy.validate().map_err(|e| TrainError::Onnx(format!("inconsistent network: {e}")))?;
-    if (kind == NetKind::Lstm) != (k > 0) {
+    if (kind == Arch::Lstm) != (k > 0) {
         return Err(TrainError::Onnx(format!("a {kind} network with {k} LSTM layers")));
     }
     Ok(policy)

@@ -2,9 +2,9 @@
 //! `crossroom features` wrote (backbone features or the clean depth image) and the expert's
 //! labels, one [`Sequence`] per trajectory and, with recovery cameras, one per recovery view.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use crossroom_firmware::policy::CONTROLS;
+use crossroom_firmware::policy::{CONTROLS, PolicyInput};
 use crossroom_train::{Sequence, SequenceSet};
 use safetensors::{Dtype, SafeTensors};
 
@@ -231,20 +231,75 @@ pub fn load_sequences(
 
 /// The frames a trained `policy` takes, from a data set: RGB images for an end-to-end
 /// network (the first `image_frames` of each trajectory), the depth image for a depth
-/// network (768 inputs), backbone features otherwise.
+/// network, backbone features otherwise.
 pub fn load_for_policy(
     dir: &Path,
     policy: &crossroom_firmware::policy::float::FloatPolicy,
     image_frames: Option<usize>,
 ) -> Result<SequenceSet, DatasetError> {
-    if policy.encoder.is_some() {
-        load_rgb_sequences(dir, 1, image_frames, 0)
-    } else if policy.input_dim == DEPTH_INPUTS {
-        load_sequences(dir, InputKind::Depth, false, 0)
-    } else {
-        load_sequences(dir, InputKind::Features, false, 0)
+    match policy.input {
+        PolicyInput::Rgb { .. } => load_rgb_sequences(dir, 1, image_frames, 0),
+        PolicyInput::Depth { .. } => load_sequences(dir, InputKind::Depth, false, 0),
+        PolicyInput::Features { .. } => load_sequences(dir, InputKind::Features, false, 0),
     }
 }
 
-/// Inputs of a depth network: the expert's clean 32 × 24 depth image.
-pub const DEPTH_INPUTS: usize = 32 * 24;
+/// Several data sets as one training set (DAgger aggregates its iterations' this way):
+/// RGB images (every `stride`-th frame) for `InputKind::Rgb`, else features or depth;
+/// the recovery views too with `recovery`. Trajectory ids stay distinct across data sets.
+pub fn load_data_sets(
+    dirs: &[PathBuf],
+    input: InputKind,
+    recovery: bool,
+    stride: usize,
+) -> Result<SequenceSet, DatasetError> {
+    let mut all = SequenceSet::default();
+    for d in dirs {
+        let s = if input == InputKind::Rgb {
+            load_rgb_views(d, stride, None, 0, recovery)
+        } else {
+            load_sequences(d, input, recovery, 0)
+        }?;
+        if all.dim != 0 && s.dim != all.dim {
+            return Err(corrupt(d, format!("has {} values per frame, the other data sets {}", s.dim, all.dim)));
+        }
+        all.dim = s.dim;
+        let base = all.seqs.iter().map(|q| q.source + 1).max().unwrap_or(0);
+        all.seqs.extend(s.seqs.into_iter().map(|mut q| {
+            q.source += base;
+            q
+        }));
+    }
+    Ok(all)
+}
+
+/// What a network trained on `dir` with `input` takes each frame: the images' size, the
+/// depth image, or the backbone features of as many strips as `crossroom features --strips`
+/// cut (its `features.json`; one for data sets featurised before it said).
+pub fn data_input(dir: &Path, input: InputKind) -> Result<PolicyInput, DatasetError> {
+    match input {
+        InputKind::Rgb => {
+            let (w, h) = rgb_size(dir)?;
+            match (u16::try_from(w), u16::try_from(h)) {
+                (Ok(width), Ok(height)) => Ok(PolicyInput::Rgb { width, height }),
+                _ => Err(corrupt(dir, format!("{w}x{h} images are too large"))),
+            }
+        }
+        InputKind::Depth => Ok(PolicyInput::DEPTH),
+        InputKind::Features => {
+            #[derive(serde::Deserialize)]
+            struct Index {
+                #[serde(default = "one_strip")]
+                strips: u16,
+            }
+            fn one_strip() -> u16 {
+                1
+            }
+            let p = dir.join("features.json");
+            let text = std::fs::read(&p)
+                .map_err(|_| corrupt(&p, "missing: run `crossroom features` on the data set first"))?;
+            let index: Index = serde_json::from_slice(&text).map_err(|e| corrupt(&p, e))?;
+            Ok(PolicyInput::strips(index.strips.max(1)))
+        }
+    }
+}

@@ -3,7 +3,8 @@
 //! an empty one, and a checkpoint of another architecture are clear errors.
 
 use burn::tensor::Device;
-use crossroom_train::net::{ControlNet, NetConfig, NetKind};
+use crossroom_firmware::policy::PolicyInput;
+use crossroom_train::net::{Arch, ControlNet, NetConfig};
 use crossroom_train::{Checkpoints, Scheme, Sequence, SequenceSet, TrainConfig, TrainError, train};
 use std::ops::Range;
 
@@ -35,8 +36,13 @@ fn synthetic(seqs: usize, len: usize, seed: u64) -> SequenceSet {
     SequenceSet { dim: DIM, seqs }
 }
 
-fn config(kind: NetKind) -> TrainConfig {
-    let mut c = TrainConfig::new(NetConfig { kind, input_dim: DIM, hidden: 32, layers: 2, image: None });
+fn config(kind: Arch) -> TrainConfig {
+    let mut c = TrainConfig::new(NetConfig {
+        kind,
+        input: PolicyInput::Features { strips: 1, features: DIM as u16 },
+        hidden: 32,
+        layers: 2,
+    });
     c.epochs = 25;
     c.lr = 5e-3;
     c.lr_decay = 0.95;
@@ -55,7 +61,7 @@ fn lstm_beats_fc5_beats_fc_when_the_target_needs_memory() {
     let val = synthetic(8, 120, 2);
     let dev = Device::flex();
     let mut losses = Vec::new();
-    for kind in [NetKind::Fc, NetKind::Fc5, NetKind::Lstm] {
+    for kind in [Arch::Fc, Arch::Fc5, Arch::Lstm] {
         let r = train(&config(kind), &train_set, &val, None, &Checkpoints::default(), &dev).expect("train");
         losses.push(r.best_val);
         assert!(
@@ -76,7 +82,7 @@ fn every_lstm_scheme_learns() {
     let train_set = synthetic(24, 80, 4);
     let val = synthetic(4, 80, 5);
     for scheme in [Scheme::FBptt, Scheme::STbptt, Scheme::WwTbptt] {
-        let mut c = config(NetKind::Lstm);
+        let mut c = config(Arch::Lstm);
         c.scheme = scheme;
         c.epochs = 6;
         let r = train(&c, &train_set, &val, None, &Checkpoints::default(), &Device::flex()).expect("train");
@@ -90,18 +96,18 @@ fn bad_input_is_refused_clearly() {
     let dev = Device::flex();
     let data = synthetic(4, 20, 6);
     // Feature size that does not match the network.
-    let mut wrong = config(NetKind::Fc);
-    wrong.net.input_dim = 1280;
+    let mut wrong = config(Arch::Fc);
+    wrong.net.input = PolicyInput::POOLED;
     let e =
         train(&wrong, &data, &SequenceSet::default(), None, &Checkpoints::default(), &dev).expect_err("wrong width");
     assert!(matches!(e, TrainError::Data(_)) && e.to_string().contains("1280"), "{e}");
     // Empty data set.
     let empty = SequenceSet { dim: DIM, seqs: vec![] };
-    let e = train(&config(NetKind::Fc), &empty, &empty, None, &Checkpoints::default(), &dev).expect_err("empty");
+    let e = train(&config(Arch::Fc), &empty, &empty, None, &Checkpoints::default(), &dev).expect_err("empty");
     assert!(e.to_string().contains("empty"), "{e}");
     // A checkpoint of another architecture.
-    let fc = ControlNet::init(&config(NetKind::Fc).net, 0, &dev).to_float(&config(NetKind::Fc).net);
-    let e = train(&config(NetKind::Lstm), &data, &SequenceSet::default(), Some(&fc), &Checkpoints::default(), &dev)
+    let fc = ControlNet::init(&config(Arch::Fc).net, 0, &dev).to_float(&config(Arch::Fc).net);
+    let e = train(&config(Arch::Lstm), &data, &SequenceSet::default(), Some(&fc), &Checkpoints::default(), &dev)
         .expect_err("other architecture");
     assert!(matches!(e, TrainError::Model(_)) && e.to_string().contains("fc"), "{e}");
     // A corrupt ONNX file.
@@ -113,7 +119,7 @@ fn bad_input_is_refused_clearly() {
 fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
     let data = synthetic(8, 40, 7);
     let val = synthetic(2, 40, 8);
-    let mut c = config(NetKind::Lstm);
+    let mut c = config(Arch::Lstm);
     c.epochs = 4;
     let dev = Device::flex();
     let whole = train(&c, &data, &val, None, &Checkpoints::default(), &dev).expect("train");
@@ -144,7 +150,7 @@ fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
 fn the_same_seed_trains_the_same_network() {
     let data = synthetic(8, 40, 9);
     let val = synthetic(2, 40, 10);
-    let mut c = config(NetKind::Lstm);
+    let mut c = config(Arch::Lstm);
     c.epochs = 3;
     let dev = Device::flex();
     let a = train(&c, &data, &val, None, &Checkpoints::default(), &dev).expect("train");
@@ -194,7 +200,7 @@ fn bar_images(n: usize, seed: u64, (w, h): (usize, usize), target: usize, cols: 
 
 /// A small end-to-end fc for [`bar_images`].
 fn bar_config((w, h): (usize, usize)) -> TrainConfig {
-    let mut c = TrainConfig::new(NetConfig::end_to_end(NetKind::Fc, w, h).expect("config"));
+    let mut c = TrainConfig::new(NetConfig::end_to_end(Arch::Fc, w, h).expect("config"));
     c.net.hidden = 64;
     c.epochs = 8;
     c.lr = 2e-3;
@@ -246,13 +252,13 @@ fn augmented_training_mirrors_the_label_with_the_image() {
     assert!(r.history.iter().all(|e| (e.samples_per_s * (e.seconds - e.replay_s) - 4.0 * frames).abs() < 0.5));
     // Augmentation is refused where it cannot apply: on features, on an lstm, or as 0.
     let features = synthetic(4, 20, 6);
-    let mut on_features = config(NetKind::Fc);
+    let mut on_features = config(Arch::Fc);
     on_features.augment = 2;
     let e = train(&on_features, &features, &SequenceSet::default(), None, &Checkpoints::default(), &dev)
         .expect_err("features");
     assert!(matches!(e, TrainError::Config(_)) && e.to_string().contains("mirrored"), "{e}");
     let mut lstm = c.clone();
-    lstm.net = NetConfig::end_to_end(NetKind::Lstm, size.0, size.1).expect("config");
+    lstm.net = NetConfig::end_to_end(Arch::Lstm, size.0, size.1).expect("config");
     let e = train(&lstm, &train_set, &val, None, &Checkpoints::default(), &dev).expect_err("lstm");
     assert!(e.to_string().contains("end-to-end fc"), "{e}");
     let mut zero = c.clone();

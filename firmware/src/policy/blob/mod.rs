@@ -27,20 +27,43 @@
 //!         mult i32[out_c], shift i32[out_c], out scale f32, out zero point i32
 //! ```
 //!
-//! Version 1 blobs (no image input) are still read.
+//! Version 3, the one written now, says what the policy takes: an 8-byte input record sits
+//! between the input zero point and the layer count (which moves to offset 32), so the
+//! layers start at 36:
+//!
+//! ```text
+//! 24  input kind u8 (1 backbone features, 2 depth image, 3 RGB image)   25  reserved u8 (0)
+//! 26  a u16 (strips | width)   28  b u16 (features per strip | height)   30  reserved u16 (0)
+//! ```
+//!
+//! `input_dim` must equal what the record describes (strips × features, width × height,
+//! 3 × width × height), byte 7 is 1 exactly for an RGB input, and an RGB input's size is
+//! its first convolution's. Versions 1 and 2 (no record) are still read; their input is
+//! [`PolicyInput::legacy`]'s rule, and [`write::upgrade`] (feature `alloc`) rewrites them as
+//! version 3.
 
 use core::fmt;
 
+use super::input::PolicyInput;
 use crate::quant::{ConvShape, MAX_CONV_TERMS, Multiplier, QParams, conv_patch_stride};
+
+#[cfg(feature = "alloc")]
+pub mod write;
 
 /// Magic bytes.
 pub const MAGIC: [u8; 4] = *b"CRQ8";
-/// Format version written for feature-input policies (read: 1 and 2).
-pub const VERSION: u16 = 1;
-/// Format version written for image-input (end-to-end) policies.
+/// The format version written: 3, the input recorded (read: 1, 2 and 3).
+pub const VERSION: u16 = 3;
+/// The first version, feature-input policies only.
+pub const VERSION_FEATURES: u16 = 1;
+/// The version that added image-input (end-to-end) policies.
 pub const VERSION_IMAGE: u16 = 2;
-/// Header length before the layers.
+/// Header length before the layers in versions 1 and 2 (version 3 adds [`INPUT_RECORD_LEN`]).
 pub const HEADER_LEN: usize = 28;
+/// Length of version 3's input record.
+pub const INPUT_RECORD_LEN: usize = 8;
+/// Offset of the input record (version 3).
+pub const INPUT_RECORD_AT: usize = 24;
 /// Layer header length.
 pub const LAYER_HEADER_LEN: usize = 16;
 /// Most layers a blob may have.
@@ -54,8 +77,11 @@ pub const ENC_MAX_PATCH: usize = 32_768;
 /// Largest accumulator block (2 rows × out_channels × width) of an encoder layer.
 pub const ENC_MAX_ACC: usize = 8_192;
 
-/// Network architecture.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Network architecture: the one enum of the control networks, used by the blob, the
+/// trainer, the ONNX export and the model card (`fc`, `fc5`, `lstm`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
 pub enum Arch {
     /// Fully connected on one frame's features.
     Fc = 1,
@@ -63,6 +89,53 @@ pub enum Arch {
     Fc5 = 2,
     /// Recurrent (LSTM layers, then dense).
     Lstm = 3,
+}
+
+/// Frames an [`Arch::Fc5`] network sees at once.
+pub const FC5_FRAMES: usize = 5;
+
+impl Arch {
+    /// Frames concatenated at the input (5 for fc5, else 1).
+    pub const fn frames(self) -> usize {
+        match self {
+            Arch::Fc5 => FC5_FRAMES,
+            Arch::Fc | Arch::Lstm => 1,
+        }
+    }
+
+    /// Its name on the command line and in model cards.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Arch::Fc => "fc",
+            Arch::Fc5 => "fc5",
+            Arch::Lstm => "lstm",
+        }
+    }
+}
+
+impl fmt::Display for Arch {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// An architecture name that is not `fc`, `fc5` or `lstm`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ParseArchError;
+
+impl fmt::Display for ParseArchError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("unknown network (expected fc, fc5 or lstm)")
+    }
+}
+
+impl core::error::Error for ParseArchError {}
+
+impl core::str::FromStr for Arch {
+    type Err = ParseArchError;
+    fn from_str(s: &str) -> Result<Self, ParseArchError> {
+        [Arch::Fc, Arch::Fc5, Arch::Lstm].into_iter().find(|a| a.name() == s).ok_or(ParseArchError)
+    }
 }
 
 /// Why a blob was refused.
@@ -94,13 +167,8 @@ pub enum BlobError {
     TooLarge(usize),
     /// Quantisation parameters out of range (layer index, or usize::MAX for the input).
     BadQuant(usize),
-    /// The blob expects a different input size than the backbone gives.
-    InputMismatch {
-        /// What the blob expects.
-        expected: usize,
-        /// What is given.
-        got: usize,
-    },
+    /// The input record is malformed, or does not match the input size or the encoder.
+    BadInput,
     /// Bytes left over after the last layer.
     TrailingBytes(usize),
 }
@@ -111,7 +179,7 @@ impl fmt::Display for BlobError {
             BlobError::Truncated { needed, len } => write!(f, "policy blob truncated: needs {needed} bytes, has {len}"),
             BlobError::BadMagic => write!(f, "not a crossroom int8 policy blob (bad magic)"),
             BlobError::UnsupportedVersion(v) => {
-                write!(f, "policy blob version {v} is not supported (this firmware reads {VERSION})")
+                write!(f, "policy blob version {v} is not supported (this firmware reads 1 to {VERSION})")
             }
             BlobError::BadCrc { stored, computed } => {
                 write!(f, "policy blob CRC mismatch: stored {stored:08x}, computed {computed:08x}")
@@ -120,12 +188,37 @@ impl fmt::Display for BlobError {
             BlobError::BadLayer(i) => write!(f, "policy layer {i} is malformed or does not fit its neighbours"),
             BlobError::TooLarge(i) => write!(f, "policy layer {i} exceeds the firmware's buffers"),
             BlobError::BadQuant(i) => write!(f, "policy layer {i} has invalid quantisation parameters"),
-            BlobError::InputMismatch { expected, got } => {
-                write!(f, "policy expects {expected} input features, the backbone gives {got}")
+            BlobError::BadInput => {
+                write!(f, "policy blob's input record is malformed or does not match its input size")
             }
             BlobError::TrailingBytes(n) => write!(f, "policy blob has {n} unexpected trailing bytes"),
         }
     }
+}
+
+impl core::error::Error for BlobError {}
+
+/// The input record of version 3 (see the module docs).
+pub fn input_record(input: PolicyInput) -> [u8; INPUT_RECORD_LEN] {
+    let (kind, a, b) = match input {
+        PolicyInput::Features { strips, features } => (1, strips, features),
+        PolicyInput::Depth { width, height } => (2, width, height),
+        PolicyInput::Rgb { width, height } => (3, width, height),
+    };
+    let (a, b) = (a.to_le_bytes(), b.to_le_bytes());
+    [kind, 0, a[0], a[1], b[0], b[1], 0, 0]
+}
+
+fn parse_input_record(r: &[u8]) -> Result<PolicyInput, BlobError> {
+    let &[kind, 0, a0, a1, b0, b1, 0, 0] = r else { return Err(BlobError::BadInput) };
+    let (a, b) = (u16::from_le_bytes([a0, a1]), u16::from_le_bytes([b0, b1]));
+    let input = match kind {
+        1 => PolicyInput::Features { strips: a, features: b },
+        2 => PolicyInput::Depth { width: a, height: b },
+        3 => PolicyInput::Rgb { width: a, height: b },
+        _ => return Err(BlobError::BadInput),
+    };
+    if input.is_valid() { Ok(input) } else { Err(BlobError::BadInput) }
 }
 
 /// CRC-32 (IEEE 802.3, as zlib) of `bytes`.
@@ -247,16 +340,17 @@ pub enum LayerView<'a> {
 /// A parsed, validated blob; borrows the bytes.
 #[derive(Debug, Clone, Copy)]
 pub struct BlobView<'a> {
+    /// Format version of the bytes (1 to [`VERSION`]).
+    pub version: u16,
     /// Architecture.
     pub arch: Arch,
-    /// Features per frame.
-    pub input_dim: usize,
+    /// What the policy takes each frame (recorded from version 3, else
+    /// [`PolicyInput::legacy`]).
+    pub input: PolicyInput,
     /// Frames concatenated at the input (5 for fc5).
     pub frames: usize,
     /// Input quantisation.
     pub input_q: QParams,
-    /// The image an end-to-end policy takes (width, height; RGB8), `None` for features.
-    pub image: Option<(usize, usize)>,
     layers: [Option<LayerView<'a>>; MAX_LAYERS],
     n_layers: usize,
 }
@@ -302,7 +396,7 @@ impl<'a> BlobView<'a> {
             return Err(BlobError::BadMagic);
         }
         let version = u16::from_le_bytes([bytes[4], bytes[5]]);
-        if version != VERSION && version != VERSION_IMAGE {
+        if !(VERSION_FEATURES..=VERSION).contains(&version) {
             return Err(BlobError::UnsupportedVersion(version));
         }
         let (body, tail) = bytes.split_at(bytes.len() - 4);
@@ -328,10 +422,19 @@ impl<'a> BlobView<'a> {
         }
         let image_input = match body[7] {
             0 => false,
-            1 if version == VERSION_IMAGE && arch != Arch::Fc5 => true,
+            1 if version >= VERSION_IMAGE && arch != Arch::Fc5 => true,
             _ => return Err(BlobError::BadArch(body[7])),
         };
-        let expect_frames = if arch == Arch::Fc5 { 5 } else { 1 };
+        let recorded = if version >= VERSION {
+            let input = parse_input_record(r.take(INPUT_RECORD_LEN)?)?;
+            if input.dim() != input_dim || input.image().is_some() != image_input {
+                return Err(BlobError::BadInput);
+            }
+            Some(input)
+        } else {
+            None
+        };
+        let expect_frames = arch.frames();
         let max_input = if image_input { ENC_MAX_ACT } else { MAX_WIDTH };
         if frames != expect_frames || input_dim == 0 || input_dim.saturating_mul(frames) > max_input {
             return Err(BlobError::TooLarge(0));
@@ -466,7 +569,22 @@ impl<'a> BlobView<'a> {
         if r.at != body.len() {
             return Err(BlobError::TrailingBytes(body.len() - r.at));
         }
-        Ok(BlobView { arch, input_dim, frames, input_q, image, layers, n_layers })
+        let input = match recorded {
+            Some(input) if input.image().is_some() && input.image() != image => return Err(BlobError::BadInput),
+            Some(input) => input,
+            None => PolicyInput::legacy(input_dim, image),
+        };
+        Ok(BlobView { version, arch, input, frames, input_q, layers, n_layers })
+    }
+
+    /// Values the policy reads per frame.
+    pub fn input_dim(&self) -> usize {
+        self.input.dim()
+    }
+
+    /// The image an end-to-end policy takes (width, height; RGB8), `None` otherwise.
+    pub fn image(&self) -> Option<(usize, usize)> {
+        self.input.image()
     }
 
     /// The layers in order.

@@ -8,7 +8,8 @@
 //! `cargo bench -p crossroom-train --bench train` (`-- e2e` for the end-to-end network only)
 
 use burn::tensor::Device;
-use crossroom_train::net::{E2E_IMAGE, NetConfig, NetKind};
+use crossroom_firmware::policy::PolicyInput;
+use crossroom_train::net::{Arch, E2E_IMAGE, NetConfig};
 use crossroom_train::{Checkpoints, Scheme, Sequence, SequenceSet, TrainConfig, train};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -36,24 +37,24 @@ fn main() {
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     println!("training throughput, D = {d}, batch 32, window 20, {} frames per epoch", set.frames());
     for (kind, scheme) in [
-        (NetKind::Fc, Scheme::WwTbptt),
-        (NetKind::Fc5, Scheme::WwTbptt),
-        (NetKind::Lstm, Scheme::WwTbptt),
-        (NetKind::Lstm, Scheme::STbptt),
-        (NetKind::Lstm, Scheme::FBptt),
+        (Arch::Fc, Scheme::WwTbptt),
+        (Arch::Fc5, Scheme::WwTbptt),
+        (Arch::Lstm, Scheme::WwTbptt),
+        (Arch::Lstm, Scheme::STbptt),
+        (Arch::Lstm, Scheme::FBptt),
     ] {
-        let what = if kind == NetKind::Lstm { format!("{kind} {scheme}") } else { kind.to_string() };
+        let what = if kind == Arch::Lstm { format!("{kind} {scheme}") } else { kind.to_string() };
         if filter.as_ref().is_some_and(|f| !what.contains(f.as_str())) {
             continue;
         }
-        let mut cfg = TrainConfig::new(NetConfig::paper(kind, d));
+        let mut cfg = TrainConfig::new(NetConfig::paper(kind, PolicyInput::Features { strips: 1, features: d as u16 }));
         cfg.scheme = scheme;
         cfg.epochs = 2;
         let r = train(&cfg, &set, &empty, None, &Checkpoints::default(), &dev).expect("train");
         let e = r.history.last().expect("an epoch");
         let unit = match (kind, scheme) {
-            (NetKind::Lstm, Scheme::FBptt) => "trajectories/s",
-            (NetKind::Lstm, _) => "windows/s",
+            (Arch::Lstm, Scheme::FBptt) => "trajectories/s",
+            (Arch::Lstm, _) => "windows/s",
             _ => "samples/s",
         };
         println!(
@@ -64,7 +65,7 @@ fn main() {
     if filter.as_ref().is_none_or(|f| "e2e fc".contains(f.as_str())) {
         let (w, h) = E2E_IMAGE;
         let images = data(4, 64, 3 * w * h);
-        let mut cfg = TrainConfig::new(NetConfig::end_to_end(NetKind::Fc, w, h).expect("config"));
+        let mut cfg = TrainConfig::new(NetConfig::end_to_end(Arch::Fc, w, h).expect("config"));
         cfg.epochs = 2;
         let r = train(&cfg, &images, &empty, None, &Checkpoints::default(), &dev).expect("train");
         let e = r.history.last().expect("an epoch");

@@ -4,8 +4,8 @@
 use tract_onnx::prelude::*;
 
 use crate::TrainError;
-use crate::net::NetKind;
 use crate::onnx;
+use crossroom_firmware::policy::{Arch, PolicyInput};
 
 type Plan = std::sync::Arc<TypedRunnableModel>;
 
@@ -14,11 +14,9 @@ type Plan = std::sync::Arc<TypedRunnableModel>;
 pub struct OnnxPolicy {
     plan: Plan,
     /// Which network.
-    pub kind: NetKind,
-    /// Inputs per frame (features, or 3·H·W for an end-to-end network).
-    pub input_dim: usize,
-    /// An end-to-end network's image (width, height).
-    pub image: Option<(usize, usize)>,
+    pub kind: Arch,
+    /// What it takes each frame.
+    pub input: PolicyInput,
     /// Window length the plan takes (1 for the frame-wise networks).
     pub steps: usize,
     /// Batch.
@@ -48,7 +46,7 @@ impl OnnxPolicy {
     /// Load `bytes` for windows of `steps` frames and batches of `batch`.
     pub fn load(bytes: &[u8], steps: usize, batch: usize) -> Result<Self, TrainError> {
         let policy = onnx::import(bytes)?;
-        let kind = NetKind::from_arch(policy.arch);
+        let kind = policy.arch;
         let (layers, hidden) = policy
             .layers
             .iter()
@@ -56,9 +54,9 @@ impl OnnxPolicy {
                 if let crossroom_firmware::policy::float::FloatLayer::Lstm(l) = l { Some(l.hidden) } else { None }
             })
             .fold((0, 0), |(n, _), h| (n + 1, h));
-        let d = policy.input_dim;
+        let d = policy.input_dim();
         let mut model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).map_err(err)?;
-        if kind == NetKind::Lstm {
+        if kind == Arch::Lstm {
             model = model
                 .with_input_fact(0, f32::fact([steps, batch, d]).into())
                 .map_err(err)?
@@ -70,9 +68,18 @@ impl OnnxPolicy {
             model = model.with_input_fact(0, f32::fact([batch, d * kind.frames()]).into()).map_err(err)?;
         }
         let plan = model.into_optimized().map_err(err)?.into_runnable().map_err(err)?;
-        let steps = if kind == NetKind::Lstm { steps } else { 1 };
-        let image = policy.encoder.as_ref().map(|e| (e.width, e.height));
-        Ok(OnnxPolicy { plan, kind, input_dim: d, image, steps, batch, layers, hidden })
+        let steps = if kind == Arch::Lstm { steps } else { 1 };
+        Ok(OnnxPolicy { plan, kind, input: policy.input, steps, batch, layers, hidden })
+    }
+
+    /// Values per frame.
+    pub fn input_dim(&self) -> usize {
+        self.input.dim()
+    }
+
+    /// An end-to-end network's image (width, height).
+    pub fn image(&self) -> Option<(usize, usize)> {
+        self.input.image()
     }
 
     /// Run: `x` `[S, N, D]` (LSTM) or `[N, frames·D]`; `h0`/`c0` `[layers, N, H]` for the LSTM.
@@ -83,13 +90,13 @@ impl OnnxPolicy {
             }
             Ok(Tensor::from_shape(shape, v).map_err(err)?.into())
         };
-        let out = if self.kind == NetKind::Lstm {
+        let out = if self.kind == Arch::Lstm {
             let st = [self.layers, self.batch, self.hidden];
             self.plan
-                .run(tvec!(t(&[self.steps, self.batch, self.input_dim], x)?, t(&st, h0)?, t(&st, c0)?))
+                .run(tvec!(t(&[self.steps, self.batch, self.input_dim()], x)?, t(&st, h0)?, t(&st, c0)?))
                 .map_err(err)?
         } else {
-            self.plan.run(tvec!(t(&[self.batch, self.input_dim * self.kind.frames()], x)?)).map_err(err)?
+            self.plan.run(tvec!(t(&[self.batch, self.input_dim() * self.kind.frames()], x)?)).map_err(err)?
         };
         let take = |i: usize| -> Result<Vec<f32>, TrainError> {
             match out.get(i) {

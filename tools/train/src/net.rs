@@ -15,17 +15,15 @@ use burn::tensor::module::{conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use crossroom_firmware::policy::CONTROLS;
-use crossroom_firmware::policy::blob::Arch;
+use crossroom_firmware::policy::PolicyInput;
 use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::fmt;
-use std::str::FromStr;
 
 use crate::TrainError;
 
 /// Frames an `fc5` network sees at once.
-pub const FC5_FRAMES: usize = 5;
+pub use crossroom_firmware::policy::blob::FC5_FRAMES;
 
 /// The end-to-end encoder of the paper's figure, as (output channels, kernel side): 5×5×12,
 /// 5×5×24, 5×5×48, 3×3×64; on 128 × 72 it leaves 64 × 4 × 8 = 2048 features.
@@ -33,100 +31,76 @@ pub const E2E_CONVS: [(usize, usize); 4] = [(12, 5), (24, 5), (48, 5), (64, 3)];
 /// The end-to-end networks' image size (width, height).
 pub const E2E_IMAGE: (usize, usize) = (128, 72);
 
-/// Which control network.
+/// Which control network: the firmware's architecture enum, the one the blob, the ONNX
+/// export and the model card name.
+pub use crossroom_firmware::policy::Arch;
+
+/// Hidden width of the paper's network of `arch`: 400 for fc, 100 for fc5 and lstm.
+pub fn paper_hidden(arch: Arch) -> usize {
+    match arch {
+        Arch::Fc => 400,
+        Arch::Fc5 | Arch::Lstm => 100,
+    }
+}
+
+/// The shape of a control network. Reads also the layout written before the input was
+/// recorded (`input_dim` and `image`; checkpoints and model cards of that time), through
+/// [`PolicyInput::legacy`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum NetKind {
-    /// Two dense layers of 400 on one frame.
-    Fc,
-    /// Two dense layers of 100 on five consecutive frames.
-    Fc5,
-    /// Two LSTM layers of 100.
-    Lstm,
-}
-
-impl NetKind {
-    /// The firmware blob's architecture byte.
-    pub fn arch(self) -> Arch {
-        match self {
-            NetKind::Fc => Arch::Fc,
-            NetKind::Fc5 => Arch::Fc5,
-            NetKind::Lstm => Arch::Lstm,
-        }
-    }
-
-    /// From the firmware's architecture.
-    pub fn from_arch(arch: Arch) -> Self {
-        match arch {
-            Arch::Fc => NetKind::Fc,
-            Arch::Fc5 => NetKind::Fc5,
-            Arch::Lstm => NetKind::Lstm,
-        }
-    }
-
-    /// Hidden width of the paper's network.
-    pub fn default_hidden(self) -> usize {
-        match self {
-            NetKind::Fc => 400,
-            NetKind::Fc5 | NetKind::Lstm => 100,
-        }
-    }
-
-    /// Frames concatenated at the input.
-    pub fn frames(self) -> usize {
-        if self == NetKind::Fc5 { FC5_FRAMES } else { 1 }
-    }
-}
-
-impl fmt::Display for NetKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            NetKind::Fc => "fc",
-            NetKind::Fc5 => "fc5",
-            NetKind::Lstm => "lstm",
-        })
-    }
-}
-
-impl FromStr for NetKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "fc" => Ok(NetKind::Fc),
-            "fc5" => Ok(NetKind::Fc5),
-            "lstm" => Ok(NetKind::Lstm),
-            _ => Err(format!("unknown network `{s}` (expected fc, fc5 or lstm)")),
-        }
-    }
-}
-
-/// The shape of a control network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(from = "NetConfigRepr")]
 pub struct NetConfig {
     /// Which network.
-    pub kind: NetKind,
-    /// Features per frame (1280 for the backbone, 768 for 32×24 depth).
-    pub input_dim: usize,
+    pub kind: Arch,
+    /// What it takes each frame: backbone features (1280 a strip), the 32×24 depth image,
+    /// or (end to end) the RGB image the [`E2E_CONVS`] encoder reads.
+    pub input: PolicyInput,
     /// Hidden width.
     pub hidden: usize,
     /// Hidden layers (dense or LSTM).
     pub layers: usize,
-    /// End-to-end: the RGB image (width, height) the [`E2E_CONVS`] encoder takes;
-    /// `input_dim` is then 3 · width · height.
-    #[serde(default)]
-    pub image: Option<(usize, usize)>,
+}
+
+/// The layouts of [`NetConfig`] that deserialise.
+#[derive(serde::Deserialize)]
+#[serde(untagged)]
+enum NetConfigRepr {
+    Current {
+        kind: Arch,
+        input: PolicyInput,
+        hidden: usize,
+        layers: usize,
+    },
+    Legacy {
+        kind: Arch,
+        input_dim: usize,
+        hidden: usize,
+        layers: usize,
+        #[serde(default)]
+        image: Option<(usize, usize)>,
+    },
+}
+
+impl From<NetConfigRepr> for NetConfig {
+    fn from(r: NetConfigRepr) -> Self {
+        match r {
+            NetConfigRepr::Current { kind, input, hidden, layers } => NetConfig { kind, input, hidden, layers },
+            NetConfigRepr::Legacy { kind, input_dim, hidden, layers, image } => {
+                NetConfig { kind, input: PolicyInput::legacy(input_dim, image), hidden, layers }
+            }
+        }
+    }
 }
 
 impl NetConfig {
-    /// The paper's network of `kind` on `input_dim` features.
-    pub fn paper(kind: NetKind, input_dim: usize) -> Self {
-        NetConfig { kind, input_dim, hidden: kind.default_hidden(), layers: 2, image: None }
+    /// The paper's network of `kind` on a vector `input` (features or depth).
+    pub fn paper(kind: Arch, input: PolicyInput) -> Self {
+        NetConfig { kind, input, hidden: paper_hidden(kind), layers: 2 }
     }
 
     /// The paper's end-to-end network: the [`E2E_CONVS`] encoder on a `width` × `height`
     /// RGB image, then the `kind` head (fc or lstm).
-    pub fn end_to_end(kind: NetKind, width: usize, height: usize) -> Result<Self, TrainError> {
-        if kind == NetKind::Fc5 {
+    pub fn end_to_end(kind: Arch, width: usize, height: usize) -> Result<Self, TrainError> {
+        if kind == Arch::Fc5 {
             return Err(TrainError::Model("end-to-end networks are fc or lstm, not fc5".into()));
         }
         if width >> E2E_CONVS.len() == 0 || height >> E2E_CONVS.len() == 0 {
@@ -135,12 +109,25 @@ impl NetConfig {
                 E2E_CONVS.len()
             )));
         }
-        Ok(NetConfig { image: Some((width, height)), ..NetConfig::paper(kind, 3 * width * height) })
+        let (Ok(w), Ok(h)) = (u16::try_from(width), u16::try_from(height)) else {
+            return Err(TrainError::Model(format!("a {width}x{height} image is too large")));
+        };
+        Ok(NetConfig::paper(kind, PolicyInput::Rgb { width: w, height: h }))
+    }
+
+    /// Values per frame at the input.
+    pub fn input_dim(&self) -> usize {
+        self.input.dim()
+    }
+
+    /// The end-to-end network's image (width, height).
+    pub fn image(&self) -> Option<(usize, usize)> {
+        self.input.image()
     }
 
     /// Features the control layers see per frame (the encoder's output for end-to-end).
     pub fn feature_dim(&self) -> usize {
-        match self.image {
+        match self.image() {
             Some((w, h)) => {
                 let (mut w, mut h) = (w, h);
                 for _ in E2E_CONVS {
@@ -148,7 +135,7 @@ impl NetConfig {
                 }
                 E2E_CONVS[E2E_CONVS.len() - 1].0 * w * h
             }
-            None => self.input_dim,
+            None => self.input_dim(),
         }
     }
 }
@@ -283,7 +270,7 @@ impl ControlNet {
     pub fn init(cfg: &NetConfig, seed: u64, device: &Device) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut conv = Vec::new();
-        if cfg.image.is_some() {
+        if cfg.image().is_some() {
             let mut c = 3;
             for (k, &(o, ks)) in E2E_CONVS.iter().enumerate() {
                 // He-uniform for ReLU layers.
@@ -300,7 +287,7 @@ impl ControlNet {
         let mut width = cfg.feature_dim() * cfg.kind.frames();
         let h = cfg.hidden;
         for _ in 0..cfg.layers {
-            if cfg.kind == NetKind::Lstm {
+            if cfg.kind == Arch::Lstm {
                 let bound = 1.0 / (h as f32).sqrt();
                 let mut b = uniform(&mut rng, 4 * h, bound);
                 b[2 * h..3 * h].iter_mut().for_each(|v| *v = FORGET_BIAS);
@@ -326,7 +313,7 @@ impl ControlNet {
             weight: param(uniform(&mut rng, width * CONTROLS, bound), [width, CONTROLS], device, dense_id(k, 0)),
             bias: param(vec![0.0; CONTROLS], [CONTROLS], device, dense_id(k, 1)),
         });
-        ControlNet { conv, image: cfg.image, lstm, dense }
+        ControlNet { conv, image: cfg.image(), lstm, dense }
     }
 
     /// The encoder on `x` `[N, 3·H·W]` (channel-major images) → `[N, features]`; the
@@ -390,7 +377,7 @@ impl ControlNet {
 
     /// The weights as the firmware's float reference (what export writes and quantize reads).
     pub fn to_float(&self, cfg: &NetConfig) -> FloatPolicy {
-        let encoder = cfg.image.map(|(width, height)| FloatEncoder {
+        let encoder = cfg.image().map(|(width, height)| FloatEncoder {
             width,
             height,
             convs: self
@@ -433,13 +420,13 @@ impl ControlNet {
                 relu: i < last,
             }));
         }
-        FloatPolicy { arch: cfg.kind.arch(), input_dim: cfg.input_dim, encoder, layers }
+        FloatPolicy { arch: cfg.kind, input: cfg.input, encoder, layers }
     }
 
     /// A network holding `policy`'s weights (fine-tuning, `--init`), and its shape.
     pub fn from_float(policy: &FloatPolicy, device: &Device) -> Result<(NetConfig, Self), TrainError> {
         policy.validate().map_err(TrainError::Model)?;
-        let kind = NetKind::from_arch(policy.arch);
+        let kind = policy.arch;
         let mut conv = Vec::new();
         let image = policy.encoder.as_ref().map(|e| (e.width, e.height));
         if let Some(e) = &policy.encoder {
@@ -466,7 +453,7 @@ impl ControlNet {
         for l in &policy.layers {
             match l {
                 FloatLayer::Lstm(l) => {
-                    if kind != NetKind::Lstm {
+                    if kind != Arch::Lstm {
                         return Err(TrainError::Model(format!("{kind} network with an LSTM layer")));
                     }
                     let g = 4 * l.hidden;
@@ -479,7 +466,7 @@ impl ControlNet {
                     });
                 }
                 FloatLayer::Dense(d) => {
-                    if dense.is_empty() && kind != NetKind::Lstm {
+                    if dense.is_empty() && kind != Arch::Lstm {
                         hidden = d.outputs;
                     }
                     let k = dense.len();
@@ -495,14 +482,11 @@ impl ControlNet {
                 }
             }
         }
-        let layers = if kind == NetKind::Lstm { lstm.len() } else { dense.len() - 1 };
-        if kind == NetKind::Lstm && dense.len() != 1 {
+        let layers = if kind == Arch::Lstm { lstm.len() } else { dense.len() - 1 };
+        if kind == Arch::Lstm && dense.len() != 1 {
             return Err(TrainError::Model("an lstm network must end in exactly one dense layer".into()));
         }
-        Ok((
-            NetConfig { kind, input_dim: policy.input_dim, hidden, layers, image },
-            ControlNet { conv, image, lstm, dense },
-        ))
+        Ok((NetConfig { kind, input: policy.input, hidden, layers }, ControlNet { conv, image, lstm, dense }))
     }
 }
 

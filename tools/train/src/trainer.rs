@@ -17,8 +17,9 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Instant;
 
-use crate::net::{ControlNet, LayerState, NetConfig, NetKind, NetState};
-use crate::{TrainError, onnx, write_atomic};
+use crate::net::{Arch, ControlNet, LayerState, NetConfig, NetState};
+use crate::{TrainError, onnx};
+use crossroom_io::write_atomic;
 
 /// One trajectory's inputs and targets.
 #[derive(Debug, Clone, PartialEq)]
@@ -215,10 +216,12 @@ impl TrainConfig {
     }
 
     fn check(&self, data: &SequenceSet) -> Result<(), TrainError> {
-        if data.dim != self.net.input_dim {
+        if data.dim != self.net.input_dim() {
             return Err(TrainError::Data(format!(
                 "the data set has {} features per frame, the {} network takes {}",
-                data.dim, self.net.kind, self.net.input_dim
+                data.dim,
+                self.net.kind,
+                self.net.input_dim()
             )));
         }
         if self.batch == 0 || self.window == 0 || self.epochs == 0 {
@@ -230,11 +233,11 @@ impl TrainConfig {
         if self.augment == 0 {
             return Err(TrainError::Config("the augmentation factor must be at least 1 (1: none)".into()));
         }
-        if self.augment > 1 && (self.net.image.is_none() || self.net.kind != NetKind::Fc) {
+        if self.augment > 1 && (self.net.image().is_none() || self.net.kind != Arch::Fc) {
             return Err(TrainError::Config(format!(
                 "image augmentation is for the end-to-end fc, not a {} on {}",
                 self.net.kind,
-                if self.net.image.is_some() { "images" } else { "features, which cannot be mirrored" }
+                if self.net.image().is_some() { "images" } else { "features, which cannot be mirrored" }
             )));
         }
         Ok(())
@@ -327,15 +330,8 @@ pub fn train(
             let (c, n) = ControlNet::from_float(p, &ad)?;
             if c != cfg.net {
                 return Err(TrainError::Model(format!(
-                    "the initial network is {} ({} inputs, {}×{}), the run trains {} ({} inputs, {}×{})",
-                    c.kind,
-                    c.input_dim,
-                    c.layers,
-                    c.hidden,
-                    cfg.net.kind,
-                    cfg.net.input_dim,
-                    cfg.net.layers,
-                    cfg.net.hidden
+                    "the initial network is {} on {}, {}×{}; the run trains {} on {}, {}×{}",
+                    c.kind, c.input, c.layers, c.hidden, cfg.net.kind, cfg.net.input, cfg.net.layers, cfg.net.hidden
                 )));
             }
             n
@@ -636,7 +632,7 @@ fn run_epoch(
         v
     };
     match cfg.net.kind {
-        NetKind::Fc | NetKind::Fc5 => {
+        Arch::Fc | Arch::Fc5 => {
             let frames = cfg.net.kind.frames();
             // Every frame `augment` times (copy 0 as recorded); `check` allows more than one
             // copy only for the end-to-end fc.
@@ -646,7 +642,7 @@ fn run_epoch(
             idx.shuffle(rng);
             let pb = bar(idx.len().div_ceil(cfg.batch), 0);
             for chunk in idx.chunks(cfg.batch) {
-                let (x, y) = match cfg.net.image {
+                let (x, y) = match cfg.net.image() {
                     Some(image) if copies > 1 => augmented_batch(data, chunk, image, rng, ad),
                     _ => {
                         let plain: Vec<(usize, usize)> = chunk.iter().map(|&(i, t, _)| (i, t)).collect();
@@ -660,7 +656,7 @@ fn run_epoch(
             }
             pb.finish_and_clear();
         }
-        NetKind::Lstm => match cfg.scheme {
+        Arch::Lstm => match cfg.scheme {
             Scheme::FBptt => {
                 let mut order: Vec<usize> = (0..data.seqs.len()).collect();
                 order.shuffle(rng);
@@ -751,7 +747,7 @@ pub fn evaluate(cfg: &TrainConfig, net: &ControlNet, data: &SequenceSet, device:
     let mut sum = 0.0f64;
     let mut frames = 0usize;
     match cfg.net.kind {
-        NetKind::Fc | NetKind::Fc5 => {
+        Arch::Fc | Arch::Fc5 => {
             for chunk in frame_index(data).chunks(1024) {
                 let (x, y) = frame_batch(data, chunk, cfg.net.kind.frames(), device);
                 let l = loss_2norm(net.forward_frames(x), y, None);
@@ -759,7 +755,7 @@ pub fn evaluate(cfg: &TrainConfig, net: &ControlNet, data: &SequenceSet, device:
                 frames += chunk.len();
             }
         }
-        NetKind::Lstm => {
+        Arch::Lstm => {
             let order: Vec<usize> = (0..data.seqs.len()).collect();
             for group in order.chunks(16) {
                 let windows: Vec<Window> = group.iter().map(|&i| (i, 0, data.seqs[i].len())).collect();

@@ -1,0 +1,351 @@
+//! `crossroom reproduce`: the paper's experiments, from recording to markdown tables and
+//! figures — Table 1 (RC1: the fc, depth and LSTM rows, the window sweep, the end-to-end fc)
+//! and Table 2 (RC2: known and unknown rooms, with and without recovery cameras, and
+//! DAgger). Resumable: data sets, trained runs and DAgger iterations that exist are kept.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use crossroom_sitl::room::Start;
+use crossroom_train::Scheme;
+use crossroom_train::net::Arch;
+
+use crate::card::ModelCard;
+use crate::dagger::{DaggerOptions, Prep, dagger, ensure_looks, looks_seed};
+use crate::eval::{FlightEval, Summary, eval_rooms, plot_flights};
+use crate::record::{DatasetSpec, record};
+use crate::rooms::room_list;
+use crate::sequences::InputKind;
+use crate::train::{TrainOptions, TrainSettings, train};
+
+/// Most epochs of the f-bptt lstm (whole trajectories of ~875 frames: about 80 s an epoch
+/// here).
+pub const FBPTT_EPOCHS: usize = 12;
+/// Looks per trajectory of the appearance-augmented Table 2 rows.
+pub const RC2_LOOKS: usize = 3;
+/// Frame stride of the end-to-end fc.
+pub const E2E_FRAME_STRIDE: usize = 8;
+/// Most epochs of the end-to-end fc: what a 2-core CPU trains in about 20 minutes (the
+/// paper: 6.5 h on a GPU).
+pub const E2E_EPOCHS: usize = 8;
+/// Image augmentation factor of the augmented end-to-end fc (the paper's 8).
+pub const E2E_AUGMENT: usize = 8;
+/// Most epochs of the augmented end-to-end fc: each is eight plain epochs' worth of steps,
+/// about 20 minutes here (2 epochs fly 8/18, 4 fly 16/18).
+pub const E2E_AUGMENTED_EPOCHS: usize = 4;
+
+/// Which of the paper's tables.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Table {
+    /// RC1.
+    One,
+    /// RC2.
+    Two,
+}
+
+impl std::str::FromStr for Table {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "1" => Ok(Table::One),
+            "2" => Ok(Table::Two),
+            _ => Err(format!("`{s}`: the paper's tables are 1 (RC1) and 2 (RC2)")),
+        }
+    }
+}
+
+/// What `crossroom reproduce` does.
+#[derive(Debug, Clone)]
+pub struct ReproduceOptions {
+    /// Which table.
+    pub table: Table,
+    /// Where data sets, runs, tables and figures go (resumable).
+    pub out: PathBuf,
+    /// Most epochs per training (30; the runs stop early on a flat validation loss).
+    pub epochs: usize,
+    /// Seed (0).
+    pub seed: u64,
+    /// Backbone ONNX.
+    pub backbone: PathBuf,
+    /// The data set recorded (default: the table's, `rc1` or `rc2`).
+    pub data: Option<DatasetSpec>,
+    /// Only the rows of these names (default: all).
+    pub only: Vec<String>,
+    /// The rooms flown (default: the table's: `rc1`; `rc2-known` and `rc2-unknown`).
+    pub rooms: Option<[String; 2]>,
+}
+
+impl ReproduceOptions {
+    /// All of `table` into `out`, at most 30 epochs a training, seed 0.
+    pub fn new(table: Table, out: PathBuf, backbone: PathBuf) -> Self {
+        ReproduceOptions { table, out, epochs: 30, seed: 0, backbone, data: None, only: Vec::new(), rooms: None }
+    }
+}
+
+/// One trained row of a table.
+#[derive(Debug, Clone)]
+pub struct Variant {
+    /// Its name (the run's directory).
+    pub name: String,
+    /// The network's settings.
+    pub settings: TrainSettings,
+    /// The paper's number for it.
+    pub paper: &'static str,
+    /// Appearance augmentation: also train on the flights under this many new looks (0).
+    pub looks: usize,
+    /// Its own epoch budget, where it is not the run's (the costly rows); the run's is the
+    /// most either way.
+    pub epochs: Option<usize>,
+}
+
+fn variant(name: &str, net: Arch, scheme: Scheme, window: usize, input: InputKind, paper: &'static str) -> Variant {
+    Variant {
+        name: name.into(),
+        settings: TrainSettings { net, scheme, window, input, ..TrainSettings::DEFAULT },
+        paper,
+        looks: 0,
+        epochs: None,
+    }
+}
+
+/// The rows of Table 1, in the paper's order.
+pub fn table1_variants() -> Vec<Variant> {
+    use Arch::{Fc, Lstm};
+    use InputKind::{Depth, Features, Rgb};
+    use Scheme::{FBptt, STbptt, WwTbptt};
+    let with = |mut v: Variant, f: &dyn Fn(&mut TrainSettings)| {
+        f(&mut v.settings);
+        v
+    };
+    vec![
+        variant("fc-features", Fc, WwTbptt, 20, Features, "inception FC 18/18"),
+        variant("fc-depth", Fc, WwTbptt, 20, Depth, "depth FC 2/18"),
+        variant("lstm-depth-ww20", Lstm, WwTbptt, 20, Depth, "depth LSTM 3/18"),
+        Variant { epochs: Some(FBPTT_EPOCHS), ..variant("lstm-fbptt", Lstm, FBptt, 20, Features, "LSTM F-BPTT 0/18") },
+        variant("lstm-stbptt20", Lstm, STbptt, 20, Features, "LSTM S-TBPTT 18/18"),
+        variant("lstm-ww5", Lstm, WwTbptt, 5, Features, "w=5 18/18"),
+        variant("lstm-ww10", Lstm, WwTbptt, 10, Features, "w=10 17/18"),
+        variant("lstm-ww20", Lstm, WwTbptt, 20, Features, "WW-TBPTT w=20 18/18"),
+        variant("lstm-ww40", Lstm, WwTbptt, 40, Features, "w=40 18/18"),
+        Variant {
+            epochs: Some(E2E_EPOCHS),
+            ..with(variant("e2e-fc", Fc, WwTbptt, 20, Rgb, "end FC 4/18"), &|s| s.frame_stride = E2E_FRAME_STRIDE)
+        },
+        // The same frames, each seen 8 times an epoch (mirrored and photometric changes).
+        Variant {
+            epochs: Some(E2E_AUGMENTED_EPOCHS),
+            ..with(variant("e2e-fc-augmented", Fc, WwTbptt, 20, Rgb, "end FC augmented 12/18"), &|s| {
+                s.frame_stride = E2E_FRAME_STRIDE;
+                s.augment = E2E_AUGMENT;
+            })
+        },
+    ]
+}
+
+/// The rows of Table 2 before DAgger: without and with recovery cameras, and (not in the
+/// paper) with new looks.
+pub fn table2_variants() -> Vec<Variant> {
+    use Arch::{Fc, Fc5, Lstm};
+    use Scheme::{STbptt, WwTbptt};
+    let rows: [(&str, Arch, Scheme, [&'static str; 2]); 4] = [
+        ("fc", Fc, WwTbptt, ["FC 1/5 (0/4)", "FC with recovery 3/5 (1/4)"]),
+        ("fc5", Fc5, WwTbptt, ["5-FC 1/5 (0/4)", "5-FC with recovery 2/5 (0/4)"]),
+        ("lstm-stbptt", Lstm, STbptt, ["S-TBPTT 2/5 (0/4)", "S-TBPTT with recovery 2/5 (2/4)"]),
+        ("lstm-ww", Lstm, WwTbptt, ["WW-TBPTT 2/5 (0/4)", "WW-TBPTT with recovery 2/5 (1/4)"]),
+    ];
+    let mut v = Vec::new();
+    for recovery in [false, true] {
+        let r = if recovery { "-recovery" } else { "" };
+        for (name, net, scheme, paper) in rows {
+            let mut x = variant(&format!("{name}{r}"), net, scheme, 20, InputKind::Features, paper[recovery as usize]);
+            x.settings.recovery = recovery;
+            v.push(x);
+        }
+    }
+    for (name, net) in [("fc-recovery", Fc), ("lstm-ww-recovery", Lstm)] {
+        let mut x =
+            variant(&format!("{name}-looks{RC2_LOOKS}"), net, WwTbptt, 20, InputKind::Features, "— (not in the paper)");
+        x.settings.recovery = true;
+        x.looks = RC2_LOOKS;
+        v.push(x);
+    }
+    v
+}
+
+/// A finished table.
+#[derive(Debug, Clone)]
+pub struct Reproduced {
+    /// `table1.md` or `table2.md`.
+    pub path: PathBuf,
+    /// Its markdown.
+    pub markdown: String,
+}
+
+impl fmt::Display for Reproduced {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.markdown.trim_end())
+    }
+}
+
+/// Record `spec` into `dir` and prepare it (features; with `prep`'s recovery cameras), unless
+/// done.
+fn ensure_data(spec: &DatasetSpec, dir: &Path, prep: &Prep) -> Result<()> {
+    if !dir.join("manifest.json").exists() {
+        eprintln!("recording into {}", dir.display());
+        record(spec, dir, crate::progress::all_cores(), &|_, _| {})?;
+    }
+    if !prep.done(dir) {
+        eprintln!("featurising {}", dir.display());
+        prep.run(dir)?;
+    }
+    Ok(())
+}
+
+/// Train a row (kept when its model exists); returns the model and its validation loss.
+fn train_variant(v: &Variant, data: &Path, o: &ReproduceOptions, val_fraction: f64) -> Result<(PathBuf, f64)> {
+    let run = o.out.join(&v.name);
+    let model = run.join("model.onnx");
+    if !model.exists() {
+        let mut dirs = vec![data.to_path_buf()];
+        if v.looks > 0 {
+            let name = format!("{}-looks{}", data.file_name().and_then(|n| n.to_str()).unwrap_or("data"), v.looks);
+            let prep = Prep { input: InputKind::Features, backbone: &o.backbone, recovery: v.settings.recovery };
+            dirs.push(ensure_looks(data, &o.out.join(name), v.looks, looks_seed(o.seed, 0), &prep)?);
+        }
+        let epochs = v.epochs.map_or(o.epochs, |e| e.min(o.epochs));
+        let settings = TrainSettings { epochs, val_fraction, seed: o.seed, ..v.settings };
+        train(&TrainOptions { data: dirs, out: run.clone(), init: None, resume: true, settings })?;
+    }
+    let card = ModelCard::load(&ModelCard::path_of(&model))?;
+    Ok((model, card.metrics.val_loss.unwrap_or(f64::NAN)))
+}
+
+fn selected(o: &ReproduceOptions, all: Vec<Variant>) -> Result<Vec<Variant>> {
+    if o.only.is_empty() {
+        return Ok(all);
+    }
+    for name in &o.only {
+        if !all.iter().any(|v| &v.name == name) {
+            let names: Vec<&str> = all.iter().map(|v| v.name.as_str()).collect();
+            bail!("--only {name}: no such row (the table's rows: {})", names.join(", "));
+        }
+    }
+    Ok(all.into_iter().filter(|v| o.only.contains(&v.name)).collect())
+}
+
+/// `crossroom reproduce`.
+pub fn reproduce(o: &ReproduceOptions) -> Result<Reproduced> {
+    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    match o.table {
+        Table::One => table1(o),
+        Table::Two => table2(o),
+    }
+}
+
+fn table1(o: &ReproduceOptions) -> Result<Reproduced> {
+    let t0 = Instant::now();
+    let variants = selected(o, table1_variants())?;
+    let rooms = o.rooms.as_ref().map_or("rc1", |r| r[0].as_str());
+    let data = o.out.join("data-rc1");
+    let spec = o.data.clone().unwrap_or_else(|| DatasetSpec::set("rc1", o.seed));
+    let needs = |k: InputKind| variants.iter().any(|v| v.settings.input == k);
+    if needs(InputKind::Features) || needs(InputKind::Depth) {
+        ensure_data(&spec, &data, &Prep { input: InputKind::Features, backbone: &o.backbone, recovery: false })?;
+    }
+    if needs(InputKind::Rgb) {
+        // The end-to-end networks' 128 × 72 RGB images.
+        ensure_data(&spec, &data, &Prep { input: InputKind::Rgb, backbone: &o.backbone, recovery: false })?;
+    }
+    let path = o.out.join("table1.md");
+    let mut md = format!(
+        "# Table 1 — RC1, {rooms} from x = 0, z = 1.5 (float ONNX in process)\n\n| network | validation loss | success | imitation loss | max y | paper |\n|---|---|---|---|---|---|\n"
+    );
+    let mut all = Vec::new();
+    for v in &variants {
+        let (model, val) = train_variant(v, &data, o, 0.1)?;
+        let flights = eval_rooms(&model, rooms, &o.backbone)?;
+        let t = Summary::of(&flights);
+        md += &format!(
+            "| {} | {val:.4} | {} | {:.3} | {:.1} | {} |\n",
+            v.name,
+            t.success(),
+            t.imitation_loss,
+            t.max_y,
+            v.paper
+        );
+        crossroom_io::write_atomic(&path, md.as_bytes())?;
+        all.push((v.name.clone(), flights));
+    }
+    md += &format!(
+        "\nThe end-to-end fc trains on every {E2E_FRAME_STRIDE}th frame for at most {E2E_EPOCHS} epochs; augmented, each of those frames {E2E_AUGMENT} times an epoch (at random mirrored, and under random exposure, contrast, colour and noise) for at most {E2E_AUGMENTED_EPOCHS} epochs. Wall time {:.0} s on {}.\n",
+        t0.elapsed().as_secs_f64(),
+        crate::progress::machine()
+    );
+    crossroom_io::write_atomic(&path, md.as_bytes())?;
+    plot_flights("Table 1 networks on RC1", &room_list(rooms)?, Start::TEST, &all, &o.out.join("table1.png"))?;
+    Ok(Reproduced { path, markdown: md })
+}
+
+fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
+    let t0 = Instant::now();
+    let variants = selected(o, table2_variants())?;
+    let [known, unknown] = o.rooms.clone().unwrap_or_else(|| ["rc2-known".into(), "rc2-unknown".into()]);
+    let data = o.out.join("data-rc2");
+    let spec = o.data.clone().unwrap_or_else(|| DatasetSpec::set("rc2", o.seed));
+    ensure_data(&spec, &data, &Prep { input: InputKind::Features, backbone: &o.backbone, recovery: true })?;
+    let path = o.out.join("table2.md");
+    let mut md = format!(
+        "# Table 2 — RC2, known ({known}) and unknown ({unknown}) rooms from x = 0, z = 1.5 (float ONNX in process)\n\n| network | known | unknown | imitation loss known | unknown | paper known (unknown) |\n|---|---|---|---|---|---|\n"
+    );
+    let row = |name: &str, k: &[FlightEval], u: &[FlightEval], paper: &str| {
+        let (k, u) = (Summary::of(k), Summary::of(u));
+        format!(
+            "| {name} | {} | {} | {:.3} | {:.3} | {paper} |\n",
+            k.success(),
+            u.success(),
+            k.imitation_loss,
+            u.imitation_loss
+        )
+    };
+    for v in &variants {
+        // Five training rooms: no room is held out; the lowest training loss is kept.
+        let (model, _) = train_variant(v, &data, o, 0.0)?;
+        md += &row(
+            &v.name,
+            &eval_rooms(&model, &known, &o.backbone)?,
+            &eval_rooms(&model, &unknown, &o.backbone)?,
+            v.paper,
+        );
+        crossroom_io::write_atomic(&path, md.as_bytes())?;
+    }
+    // DAgger on the lstm with recovery cameras, retrained and fine-tuned (when asked for).
+    let dagger_rows = ["dagger-scratch", "dagger-finetune"];
+    for (name, finetune) in dagger_rows.iter().zip([false, true]) {
+        if !o.only.is_empty() && !o.only.iter().any(|n| n == name) {
+            continue;
+        }
+        let mut d = DaggerOptions::new(vec![data.clone()], o.out.join(name), o.backbone.clone());
+        d.finetune = finetune;
+        d.known = known.clone();
+        d.unknown = unknown.clone();
+        d.train = TrainSettings { recovery: true, epochs: o.epochs, seed: o.seed, ..TrainSettings::DEFAULT };
+        let run = dagger(&d)?;
+        for (i, it) in run.iterations.iter().enumerate().skip(1) {
+            // The paper ran DAgger 1–4 from scratch and DAgger 2 with fine-tuning.
+            let paper = match (i, finetune) {
+                (1, false) => "LSTM DAgger 1 2/5 (1/4)",
+                (2, false) => "LSTM DAgger 2 4/5 (0/4)",
+                (3, false) => "LSTM DAgger 3 2/5 (1/4)",
+                (2, true) => "LSTM DAgger 2 with fine-tuning 4/5 (1/4)",
+                _ => "—",
+            };
+            md += &row(&format!("lstm-ww-recovery DAgger {i} ({name})"), &it.known, &it.unknown, paper);
+        }
+        crossroom_io::write_atomic(&path, md.as_bytes())?;
+    }
+    md += &format!("\nWall time {:.0} s on {}.\n", t0.elapsed().as_secs_f64(), crate::progress::machine());
+    crossroom_io::write_atomic(&path, md.as_bytes())?;
+    Ok(Reproduced { path, markdown: md })
+}

@@ -1,0 +1,284 @@
+//! `crossroom train`: a control network on featurised data sets → `model.onnx` with its
+//! model card `model.json`, `loss.png` (train, validation, predict-the-mean), `history.csv`
+//! and `checkpoints/` (resumable).
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use crossroom_sitl::plot::plot_lines;
+use crossroom_train::net::{Arch, NetConfig};
+use crossroom_train::{Checkpoints, Scheme, TrainConfig, TrainReport, onnx};
+use plotters::style::RGBColor;
+
+use crate::card::{DataRecord, Metrics, ModelCard, TrainingRecord, finite};
+use crate::dataset::Manifest;
+use crate::progress::machine;
+use crate::sequences::{InputKind, data_input, load_data_sets};
+
+/// Every setting of a training run but its data and output (all `Copy`, so that other steps
+/// — DAgger, reproduce — and the command line share one set of defaults, [`Self::DEFAULT`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainSettings {
+    /// Network (lstm).
+    pub net: Arch,
+    /// LSTM scheme (ww-tbptt).
+    pub scheme: Scheme,
+    /// Window of the truncated schemes (20; the paper's 5, 10, 20, 40).
+    pub window: usize,
+    /// What the network sees (backbone features).
+    pub input: InputKind,
+    /// Keep every K-th frame (1; the end-to-end fc only).
+    pub frame_stride: usize,
+    /// Image augmentation factor (1: none; the end-to-end fc only).
+    pub augment: usize,
+    /// Add the recovery cameras' views and labels (no).
+    pub recovery: bool,
+    /// Most epochs (30).
+    pub epochs: usize,
+    /// Frames (fc, fc5) or windows (lstm) per batch (32).
+    pub batch: usize,
+    /// Initial learning rate (1e-3).
+    pub lr: f64,
+    /// Learning-rate factor per epoch (0.9).
+    pub lr_decay: f64,
+    /// Gradient clipping, L2 norm (5).
+    pub clip: f32,
+    /// Stop after this many epochs without a better validation loss (5).
+    pub patience: usize,
+    /// Hidden width (the paper's: 400 for fc, 100 otherwise).
+    pub hidden: Option<usize>,
+    /// Fraction of trajectories held out for validation (0.1).
+    pub val_fraction: f64,
+    /// Seed (0).
+    pub seed: u64,
+}
+
+impl TrainSettings {
+    /// The defaults: the paper's networks, Adam at lr 1e-3 ×0.9 per epoch, clip 5 (the
+    /// authors used lr 1e-4 ×0.87; the larger rate converges in far fewer epochs here).
+    pub const DEFAULT: TrainSettings = TrainSettings {
+        net: Arch::Lstm,
+        scheme: Scheme::WwTbptt,
+        window: 20,
+        input: InputKind::Features,
+        frame_stride: 1,
+        augment: 1,
+        recovery: false,
+        epochs: 30,
+        batch: 32,
+        lr: 1e-3,
+        lr_decay: 0.9,
+        clip: 5.0,
+        patience: 5,
+        hidden: None,
+        val_fraction: 0.1,
+        seed: 0,
+    };
+}
+
+impl Default for TrainSettings {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// What `crossroom train` does.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// Featurised data sets (several are aggregated).
+    pub data: Vec<PathBuf>,
+    /// Output directory.
+    pub out: PathBuf,
+    /// Start from this ONNX policy (fine-tuning).
+    pub init: Option<PathBuf>,
+    /// Continue from the checkpoints in `out`.
+    pub resume: bool,
+    /// The rest.
+    pub settings: TrainSettings,
+}
+
+impl TrainOptions {
+    /// Train on `data` into `out` with the default settings, from scratch.
+    pub fn new(data: Vec<PathBuf>, out: PathBuf) -> Self {
+        TrainOptions { data, out, init: None, resume: false, settings: TrainSettings::DEFAULT }
+    }
+}
+
+/// What a training run produced.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    /// `model.onnx`.
+    pub model: PathBuf,
+    /// Its card.
+    pub card: ModelCard,
+    /// Losses per epoch and the kept weights.
+    pub report: TrainReport,
+    /// Whether anything was held out for validation.
+    pub validated: bool,
+    /// Wall time (s).
+    pub wall_s: f64,
+}
+
+impl fmt::Display for TrainOutcome {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let r = &self.report;
+        write!(
+            f,
+            "{}: best {} loss {:.4} (epoch {}, predict-the-mean {:.4}); {} epochs in {:.0} s, {:.0} samples/s → {}",
+            self.card.architecture.kind,
+            if self.validated { "validation" } else { "training" },
+            r.best_val,
+            r.best_epoch,
+            r.baseline_val,
+            r.history.len(),
+            self.wall_s,
+            r.history.last().map_or(0.0, |e| e.samples_per_s),
+            self.model.display()
+        )
+    }
+}
+
+/// The data sets as the card records them (from their typed manifests).
+fn data_records(dirs: &[PathBuf]) -> Result<Vec<DataRecord>> {
+    dirs.iter()
+        .map(|d| {
+            let m = Manifest::read(d)?;
+            Ok(DataRecord {
+                dir: d.display().to_string(),
+                spec: Some(m.spec),
+                spec_hash: Some(m.spec_hash),
+                frames: Some(m.frames),
+                trajectories: Some(m.trajectories.len()),
+            })
+        })
+        .collect()
+}
+
+/// The network a run trains on `data` with `s`.
+fn net_config(data: &[PathBuf], s: &TrainSettings) -> Result<NetConfig> {
+    let first = data.first().context("no data set (--data)")?;
+    let input = data_input(first, s.input)?;
+    for d in &data[1..] {
+        let other = data_input(d, s.input)?;
+        if other != input {
+            bail!("{} holds {other}, {} holds {input}: train on data sets of one input", d.display(), first.display());
+        }
+    }
+    let mut net = match input.image() {
+        Some((w, h)) => NetConfig::end_to_end(s.net, w, h)?,
+        None => NetConfig::paper(s.net, input),
+    };
+    if let Some(h) = s.hidden {
+        net.hidden = h;
+    }
+    Ok(net)
+}
+
+/// `crossroom train`.
+pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
+    let s = &o.settings;
+    if !(0.0..1.0).contains(&s.val_fraction) {
+        bail!("--val-fraction must be in [0, 1), got {}", s.val_fraction);
+    }
+    if s.frame_stride == 0 || (s.frame_stride > 1 && (s.input != InputKind::Rgb || s.net == Arch::Lstm)) {
+        bail!("--frame-stride {} is for the end-to-end fc (--input rgb --net fc) only, and at least 1", s.frame_stride);
+    }
+    if s.augment == 0 || (s.augment > 1 && (s.input != InputKind::Rgb || s.net != Arch::Fc)) {
+        bail!("--augment {} is for the end-to-end fc (--input rgb --net fc) only, and at least 1", s.augment);
+    }
+    let t0 = Instant::now();
+    let net = net_config(&o.data, s)?;
+    let all = load_data_sets(&o.data, s.input, s.recovery, s.frame_stride)?;
+    let (train_set, val) = all.split(s.val_fraction, s.seed);
+    let cfg = TrainConfig {
+        net,
+        scheme: s.scheme,
+        window: s.window,
+        batch: s.batch,
+        epochs: s.epochs,
+        lr: s.lr,
+        lr_decay: s.lr_decay,
+        clip: s.clip,
+        patience: s.patience,
+        seed: s.seed,
+        augment: s.augment,
+    };
+    let init = match &o.init {
+        Some(p) => Some(
+            onnx::import(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)
+                .with_context(|| format!("--init {}", p.display()))?,
+        ),
+        None => None,
+    };
+    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    eprintln!(
+        "training {} ({}) on {} sequences / {} frames of {}, validating on {} / {} frames",
+        cfg.net.kind,
+        if cfg.net.kind == Arch::Lstm { cfg.scheme.to_string() } else { "frames".into() },
+        train_set.seqs.len(),
+        train_set.frames(),
+        cfg.net.input,
+        val.seqs.len(),
+        val.frames()
+    );
+    let ck = Checkpoints { dir: Some(o.out.join("checkpoints")), resume: o.resume };
+    let report = crossroom_train::train(&cfg, &train_set, &val, init.as_ref(), &ck, &Device::flex())?;
+    let wall_s = t0.elapsed().as_secs_f64();
+    write_history(&o.out, &report, &cfg, !val.seqs.is_empty())?;
+    let mut card = ModelCard::new(cfg.net);
+    card.frame_stride = s.frame_stride;
+    card.recovery_cameras = s.recovery;
+    card.training = Some(TrainingRecord {
+        config: cfg.clone(),
+        data: data_records(&o.data)?,
+        train_sequences: train_set.seqs.len(),
+        train_frames: train_set.frames(),
+        val_sequences: val.seqs.len(),
+        val_frames: val.frames(),
+        init: o.init.as_ref().map(|p| p.display().to_string()),
+        epochs_run: report.history.len(),
+        stopped_early: report.stopped_early,
+        wall_s,
+        machine: machine(),
+    });
+    card.metrics = Metrics {
+        best_epoch: Some(report.best_epoch),
+        val_loss: finite(report.best_val),
+        val_loss_predict_mean: finite(report.baseline_val),
+        ..Metrics::default()
+    };
+    let model = o.out.join("model.onnx");
+    let card = crate::export::write_policy(&model, &report.policy, card)?;
+    Ok(TrainOutcome { model, card, report, validated: !val.seqs.is_empty(), wall_s })
+}
+
+/// `loss.png` and `history.csv`.
+fn write_history(out: &Path, report: &TrainReport, cfg: &TrainConfig, validated: bool) -> Result<()> {
+    let curve = |f: fn(&crossroom_train::EpochStats) -> f64| {
+        report.history.iter().map(|e| (e.epoch as f32 + 1.0, f(e) as f32)).collect::<Vec<_>>()
+    };
+    let mut series = vec![("train".to_string(), RGBColor(30, 90, 220), curve(|e| e.train_loss))];
+    if validated {
+        series.push(("validation".into(), RGBColor(220, 60, 40), curve(|e| e.val_loss)));
+        let b = report.baseline_val as f32;
+        series.push((
+            "predict the mean".into(),
+            RGBColor(120, 120, 120),
+            vec![(0.0, b), (report.history.len() as f32, b)],
+        ));
+    }
+    let title = format!("{} {} — loss (mean ‖target − prediction‖)", cfg.net.kind, cfg.scheme);
+    plot_lines(&title, "epoch", "loss", &series, &out.join("loss.png")).context("writing loss.png")?;
+    let mut csv = String::from("epoch,train_loss,val_loss,lr,samples_per_s,replay_s,seconds\n");
+    for e in &report.history {
+        csv += &format!(
+            "{},{:.6},{:.6},{:.3e},{:.1},{:.2},{:.2}\n",
+            e.epoch, e.train_loss, e.val_loss, e.lr, e.samples_per_s, e.replay_s, e.seconds
+        );
+    }
+    crossroom_io::write_atomic(&out.join("history.csv"), csv.as_bytes())?;
+    Ok(())
+}

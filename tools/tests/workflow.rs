@@ -1,0 +1,143 @@
+//! The workflow's loops on a tiny data set, checked by what they write: DAgger (one room,
+//! one iteration, the end-to-end fc) and `reproduce --table 1` (one room, two depth rows).
+//! Both resume without redoing finished work.
+
+use std::path::{Path, PathBuf};
+use std::time::SystemTime;
+
+use crossroom_tools::card::ModelCard;
+use crossroom_tools::dagger::{DaggerOptions, Prep, random_starts};
+use crossroom_tools::dataset::{Manifest, TrajectoryData};
+use crossroom_tools::eval::{EvalOptions, StudentModel, Summary, eval_in_process, eval_rooms};
+use crossroom_tools::record::{DatasetSpec, record};
+use crossroom_tools::reproduce::{ReproduceOptions, Table, reproduce};
+use crossroom_tools::sequences::InputKind;
+use crossroom_tools::train::TrainSettings;
+use crossroom_train::net::Arch;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("crossroom-workflow-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn backbone() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx")
+}
+
+fn one_room(room: &str) -> DatasetSpec {
+    DatasetSpec { set: None, rooms: vec![room.into()], starts: vec![[0.0, 1.5]], ..DatasetSpec::set("rc1", 0) }
+}
+
+fn modified(p: &Path) -> SystemTime {
+    std::fs::metadata(p).and_then(|m| m.modified()).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn dagger_flies_the_student_labels_its_flight_with_the_expert_and_retrains_on_both() {
+    let out = tmp("dagger");
+    let data = out.join("data-rc2-0");
+    record(&one_room("rc2:0"), &data, 2, &|_, _| {}).expect("record");
+    let prep = Prep { input: InputKind::Rgb, backbone: &backbone(), recovery: false };
+    prep.run(&data).expect("render");
+    let mut o = DaggerOptions::new(vec![data.clone()], out.join("run"), backbone());
+    o.iterations = 1;
+    o.rooms_per_iteration = 1;
+    o.rooms = "rc2:20".into();
+    o.known = "rc2:0".into();
+    o.unknown = "rc2:12".into();
+    o.train =
+        TrainSettings { net: Arch::Fc, input: InputKind::Rgb, frame_stride: 16, epochs: 1, ..TrainSettings::DEFAULT };
+    let run = crossroom_tools::dagger::dagger(&o).expect("dagger");
+    assert_eq!(run.iterations.len(), 2, "iteration 0 and one DAgger iteration");
+
+    // The iteration's data set is the iteration-0 student's flight in rc2:20 from DAgger's
+    // start, labelled by the expert.
+    let d1 = o.out.join("data-1");
+    let m = Manifest::verify(&d1).expect("data-1");
+    assert_eq!(m.trajectories.len(), 1);
+    assert_eq!(m.trajectories[0].room, "rc2:20");
+    let mut opts = EvalOptions::new(vec!["rc2:20".into()], backbone());
+    opts.starts = random_starts(1, o.train.seed + 1);
+    let student = StudentModel::load(&run.iterations[0].model).expect("student");
+    let flight = eval_in_process(&student, &opts, &|_| {}).expect("flight").remove(0);
+    let t = TrajectoryData::load(&d1.join(&m.trajectories[0].file)).expect("trajectory");
+    assert_eq!(t.len(), flight.expert.len(), "every annotated frame of the student's flight");
+    let poses: Vec<[f32; 6]> = flight.trajectory.rows[..t.len()]
+        .iter()
+        .map(|r| {
+            let p = r.pose;
+            [p.position[0], p.position[1], p.position[2], p.roll, p.pitch, p.yaw]
+        })
+        .collect();
+    assert_eq!(t.pose, poses, "the student's poses");
+    assert_eq!(t.control, flight.expert, "the expert's labels");
+    assert!(d1.join("rgb.json").exists(), "the flight's images were rendered");
+
+    // Iteration 1 trained on both data sets.
+    let card = ModelCard::load(&ModelCard::path_of(&run.iterations[1].model)).expect("card");
+    let tr = card.training.expect("training record");
+    let dirs: Vec<&str> = tr.data.iter().map(|d| d.dir.as_str()).collect();
+    assert_eq!(dirs, [data.display().to_string(), d1.display().to_string()]);
+    assert_eq!((tr.config.net.kind, tr.config.epochs, tr.val_sequences), (Arch::Fc, 1, 0));
+
+    // The table reports each iteration's flights.
+    let md = std::fs::read_to_string(o.out.join("dagger.md")).expect("dagger.md");
+    for (i, it) in run.iterations.iter().enumerate() {
+        let (k, u) = (Summary::of(&it.known), Summary::of(&it.unknown));
+        let row =
+            format!("| {i} | {} | {} | {:.3} | {:.3} |", k.success(), u.success(), k.imitation_loss, u.imitation_loss);
+        assert!(md.contains(&row), "{row} not in\n{md}");
+        assert_eq!((it.known.len(), it.unknown.len()), (1, 1));
+    }
+    assert!(o.out.join("dagger-rc2_0.png").exists() && o.out.join("dagger-rc2_12.png").exists());
+
+    // A rerun resumes: nothing is retrained or re-flown, the same table comes out.
+    let stamps: Vec<SystemTime> = run.iterations.iter().map(|i| modified(&i.model)).collect();
+    let again = crossroom_tools::dagger::dagger(&o).expect("rerun");
+    assert_eq!(again.table, run.table);
+    assert_eq!(again.iterations.iter().map(|i| modified(&i.model)).collect::<Vec<_>>(), stamps);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn reproduce_table_1_trains_each_row_and_reports_its_flights() {
+    let out = tmp("reproduce");
+    let mut o = ReproduceOptions::new(Table::One, out.clone(), backbone());
+    o.data = Some(one_room("rc1:0"));
+    o.only = vec!["fc-depth".into(), "lstm-depth-ww20".into()];
+    o.rooms = Some(["rc1:0".into(), String::new()]);
+    o.epochs = 2;
+    let r = reproduce(&o).expect("reproduce");
+    assert_eq!(r.path, out.join("table1.md"));
+    let md = std::fs::read_to_string(&r.path).expect("table1.md");
+    assert_eq!(md, r.markdown);
+    let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| network")).collect();
+    assert_eq!(rows.len(), 2, "{md}");
+    for (row, name, paper) in [(rows[0], "fc-depth", "depth FC 2/18"), (rows[1], "lstm-depth-ww20", "depth LSTM 3/18")]
+    {
+        let model = out.join(name).join("model.onnx");
+        let card = ModelCard::load(&ModelCard::path_of(&model)).expect("card");
+        assert_eq!(card.input(), crossroom_firmware::policy::PolicyInput::DEPTH, "{name}");
+        let tr = card.training.as_ref().expect("training");
+        assert_eq!(tr.config.epochs, 2, "{name}: the run's epoch budget");
+        assert!(tr.epochs_run <= 2);
+        let t = Summary::of(&eval_rooms(&model, "rc1:0", &backbone()).expect("flight"));
+        let val = card.metrics.val_loss.unwrap_or(f64::NAN);
+        let want =
+            format!("| {name} | {val:.4} | {} | {:.3} | {:.1} | {paper} |", t.success(), t.imitation_loss, t.max_y);
+        assert_eq!(row, want);
+    }
+    assert!(out.join("table1.png").exists());
+    // A row that is not in the table is refused, naming the table's rows.
+    let e = reproduce(&ReproduceOptions { only: vec!["lstm-ww99".into()], ..o.clone() }).expect_err("no such row");
+    assert!(e.to_string().contains("lstm-ww99") && e.to_string().contains("lstm-ww20"), "{e}");
+    // Resumed: no retraining, the same rows.
+    let stamp = modified(&out.join("fc-depth/model.onnx"));
+    let again = reproduce(&o).expect("rerun");
+    assert_eq!(modified(&out.join("fc-depth/model.onnx")), stamp);
+    let rows2: Vec<&str> =
+        again.markdown.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| network")).collect();
+    assert_eq!(rows2, rows);
+    let _ = std::fs::remove_dir_all(&out);
+}
