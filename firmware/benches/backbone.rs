@@ -1,6 +1,6 @@
 //! Benchmark: MobileNetV2 features through tract-onnx on one core, at 224 × 224, 160 × 120
 //! (the default camera) and 128 × 128, including the shared preprocessing. Run:
-//! `cargo bench -p crossroom-firmware --features std --bench backbone`.
+//! `cargo bench -p crossroom-firmware --features backbone --bench backbone`.
 
 use std::path::Path;
 use std::time::Instant;

@@ -3,7 +3,7 @@
 //! policy's RAM (size of `Policy`) and blob sizes; and the end-to-end fc (the paper's conv
 //! encoder on a 128 × 72 RGB image, 2 × 400 head) through the int8 encoder, with the size
 //! of its `ConvScratch`. Run:
-//! `cargo bench -p crossroom-firmware --features std --bench policy`.
+//! `cargo bench -p crossroom-firmware --features alloc --bench policy`.
 
 use std::hint::black_box;
 use std::time::Instant;

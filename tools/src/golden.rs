@@ -15,9 +15,9 @@ pub const GOLDEN_TENSORS: [&str; 3] = ["features", "float", "int8"];
 
 /// Run both models over the frames of `set`'s first sequence and serialise the inputs and
 /// both outputs (safetensors: `features` [T, D], `float` [T, 6], `int8` [T, 6]).
-pub fn golden_set(blob: &[u8], onnx: &[u8], set: &SequenceSet) -> Result<Vec<u8>, String> {
+pub fn golden_set(blob: &[u8], onnx: &[u8], set: &SequenceSet) -> Result<Vec<u8>> {
     let (float, int8) = run_both(blob, onnx, set, 0)?;
-    let s = set.seqs.first().ok_or("no sequence for the golden set")?;
+    let s = set.seqs.first().context("no sequence for the golden set")?;
     let t = s.len();
     let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let bufs = [(bytes(&s.x), vec![t, set.dim]), (bytes(&float), vec![t, CONTROLS]), (bytes(&int8), vec![t, CONTROLS])];
@@ -25,12 +25,10 @@ pub fn golden_set(blob: &[u8], onnx: &[u8], set: &SequenceSet) -> Result<Vec<u8>
         .iter()
         .zip(&bufs)
         .map(|(n, (b, shape))| {
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), b)
-                .map(|v| (n.to_string(), v))
-                .map_err(|e| e.to_string())
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), b).map(|v| (n.to_string(), v))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    safetensors::serialize(views, None).map_err(|e| e.to_string())
+    Ok(safetensors::serialize(views, None)?)
 }
 
 /// What `crossroom golden` does.
@@ -69,7 +67,7 @@ pub fn golden(o: &GoldenOptions) -> Result<(PathBuf, usize)> {
         dim: all.dim,
         seqs: vec![Sequence { x: s.x[..n * all.dim].to_vec(), y: s.y[..n * CONTROLS].to_vec(), source: 0 }],
     };
-    let g = golden_set(&blob, &onnx_bytes, &set).map_err(anyhow::Error::msg)?;
+    let g = golden_set(&blob, &onnx_bytes, &set)?;
     let name = o.model.file_stem().map_or("policy".into(), |s| s.to_string_lossy().to_string());
     let out =
         o.out.clone().unwrap_or_else(|| PathBuf::from("models/testdata").join(format!("{name}.golden.safetensors")));

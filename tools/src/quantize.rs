@@ -37,23 +37,23 @@ fn frames_of(set: &SequenceSet, i: usize) -> Vec<Vec<f32>> {
 }
 
 /// Quantise `onnx` (bytes of an export) with the sequences of `calibration`.
-pub fn quantize(onnx: &[u8], calibration: &SequenceSet) -> Result<Vec<u8>, String> {
-    let policy: FloatPolicy = crossroom_train::onnx::import(onnx).map_err(|e| e.to_string())?;
+pub fn quantize(onnx: &[u8], calibration: &SequenceSet) -> Result<Vec<u8>> {
+    let policy: FloatPolicy = crossroom_train::onnx::import(onnx)?;
     if calibration.dim != policy.input_dim() {
-        return Err(format!(
+        bail!(
             "calibration frames have {} values, the policy takes {} ({})",
             calibration.dim,
             policy.input_dim(),
             policy.input
-        ));
+        );
     }
     let seqs: Vec<Vec<Vec<f32>>> = (0..calibration.seqs.len()).map(|i| frames_of(calibration, i)).collect();
-    policy.quantize(&seqs)
+    policy.quantize(&seqs).map_err(anyhow::Error::msg)
 }
 
 /// Run the int8 `blob` and the float `onnx` side by side over every sequence of `holdout`
 /// (each from a fresh state, one frame at a time as in flight) and compare the controls.
-pub fn compare(blob: &[u8], onnx: &[u8], holdout: &SequenceSet) -> Result<QuantReport, String> {
+pub fn compare(blob: &[u8], onnx: &[u8], holdout: &SequenceSet) -> Result<QuantReport> {
     let (mut sq, mut fsq, mut max_abs, mut values) = (0.0f64, 0.0f64, 0.0f64, 0usize);
     for i in 0..holdout.seqs.len() {
         let (f, q) = run_both(blob, onnx, holdout, i)?;
@@ -66,7 +66,7 @@ pub fn compare(blob: &[u8], onnx: &[u8], holdout: &SequenceSet) -> Result<QuantR
         }
     }
     if values == 0 {
-        return Err("no held-out frames".into());
+        bail!("no held-out frames");
     }
     let n = values as f64;
     Ok(QuantReport { frames: values / CONTROLS, rms: (sq / n).sqrt(), max_abs, float_rms: (fsq / n).sqrt() })
@@ -74,9 +74,9 @@ pub fn compare(blob: &[u8], onnx: &[u8], holdout: &SequenceSet) -> Result<QuantR
 
 /// The float (tract, step by step) and int8 outputs `[T·6]` over sequence `i` of `set`,
 /// both networks stepped as in flight.
-pub fn run_both(blob: &[u8], onnx: &[u8], set: &SequenceSet, i: usize) -> Result<(Vec<f32>, Vec<f32>), String> {
-    let mut q = Int8Net::load(blob).map_err(|e| e.to_string())?;
-    let mut f = OnnxNet::load(onnx).map_err(|e| e.to_string())?;
+pub fn run_both(blob: &[u8], onnx: &[u8], set: &SequenceSet, i: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+    let mut q = Int8Net::load(blob)?;
+    let mut f = OnnxNet::load(onnx)?;
     let (mut fo, mut qo) = (Vec::new(), Vec::new());
     for x in frames_of(set, i) {
         let (qy, fy) = match q.input() {
@@ -87,8 +87,8 @@ pub fn run_both(blob: &[u8], onnx: &[u8], set: &SequenceSet, i: usize) -> Result
             }
             _ => (q.step(&x), f.step(&x)),
         };
-        qo.extend_from_slice(&qy.map_err(|e| e.to_string())?);
-        fo.extend_from_slice(&fy.map_err(|e| e.to_string())?);
+        qo.extend_from_slice(&qy.map_err(anyhow::Error::from_boxed)?);
+        fo.extend_from_slice(&fy.map_err(anyhow::Error::from_boxed)?);
     }
     Ok((fo, qo))
 }
@@ -176,9 +176,7 @@ pub fn quantize_model(o: &QuantizeOptions) -> Result<QuantizeOutcome> {
     if cal.seqs.is_empty() {
         bail!("{} has no trajectories to calibrate on", o.data.display());
     }
-    let blob = quantize(&onnx_bytes, &cal)
-        .map_err(anyhow::Error::msg)
-        .with_context(|| format!("quantising {}", o.model.display()))?;
+    let blob = quantize(&onnx_bytes, &cal).with_context(|| format!("quantising {}", o.model.display()))?;
     let out = o.out.clone().unwrap_or_else(|| o.model.with_extension("q8"));
     crossroom_io::write_atomic(&out, &blob)?;
     let report =
