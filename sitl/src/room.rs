@@ -758,6 +758,34 @@ pub mod rc2_group {
     pub const DAGGER: Range<usize> = 5..11;
     /// The four unknown test rooms.
     pub const UNKNOWN: Range<usize> = 11..15;
+    /// `rc2-val`: fifty rooms kept for every choice (epochs, iterations, settings, which
+    /// checkpoint ships). Nothing trains on them (not in the paper).
+    pub const VALIDATION: Range<usize> = 2000..2050;
+    /// `rc2-test100`: a hundred rooms flown once per shipped policy and never used to
+    /// choose (not in the paper).
+    pub const TEST: Range<usize> = 3000..3100;
+
+    /// The reserved set an RC2 room id (`rc2:2003`, `rc2:3012+look4`, `rc2:2001+mirror`)
+    /// falls in: `rc2-val` or `rc2-test100`; `None` for any other room.
+    pub fn held_out(id: &str) -> Option<&'static str> {
+        let index = rc2_index(id)?;
+        if VALIDATION.contains(&index) {
+            Some("rc2-val")
+        } else if TEST.contains(&index) {
+            Some("rc2-test100")
+        } else {
+            None
+        }
+    }
+
+    /// The RC2 index of a room id, through its look and mirror suffixes (as
+    /// [`super::resolve_room`] reads them).
+    pub fn rc2_index(id: &str) -> Option<usize> {
+        let base = super::base_room_id(id);
+        let (set, idx) = base.split_once(':')?;
+        (super::RoomSet::parse(set)? == super::RoomSet::Rc2).then_some(())?;
+        idx.parse().ok()
+    }
 }
 
 impl RoomSet {
@@ -930,6 +958,23 @@ impl Room {
         self.lighting.sun_direction[0] = -self.lighting.sun_direction[0];
         self.lighting.lamp_position[0] = -self.lighting.lamp_position[0];
         self.name = format!("{}{MIRROR_SUFFIX}", self.name);
+    }
+}
+
+/// The room an id draws its geometry from: the id without its look (`+lookN`) and mirror
+/// (`+mirror`) suffixes.
+pub fn base_room_id(id: &str) -> &str {
+    let mut id = id;
+    loop {
+        if let Some(base) = id.strip_suffix(MIRROR_SUFFIX) {
+            id = base;
+        } else if let Some((base, look)) = id.rsplit_once(LOOK_SUFFIX)
+            && look.parse::<u64>().is_ok()
+        {
+            id = base;
+        } else {
+            return id;
+        }
     }
 }
 

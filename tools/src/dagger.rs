@@ -208,6 +208,7 @@ impl fmt::Display for DaggerOutcome {
 /// `crossroom dagger`.
 pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
     let pool = room_list(&o.rooms)?;
+    crate::rooms::refuse_held_out(pool.iter().map(String::as_str), "dagger")?;
     if pool.len() < o.iterations * o.rooms_per_iteration {
         bail!("--rooms has {} rooms, {} iterations × {} need more", pool.len(), o.iterations, o.rooms_per_iteration);
     }

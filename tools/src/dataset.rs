@@ -54,6 +54,9 @@ pub enum DatasetError {
     /// Writing a file.
     #[error(transparent)]
     Write(#[from] crossroom_io::WriteError),
+    /// A room that may not be used so (a reserved room in a recording).
+    #[error(transparent)]
+    Rooms(#[from] crate::rooms::RoomsError),
     /// A file's checksum differs from the manifest's.
     #[error("{path}: sha256 {actual} does not match the manifest's {expected}")]
     Checksum {

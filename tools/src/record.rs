@@ -126,7 +126,8 @@ pub struct Job {
     pub seed: u64,
 }
 
-/// Expand a spec into flights; an unknown room is an error naming it.
+/// Expand a spec into flights; an unknown room is an error naming it, and so is a room of
+/// `rc2-val` or `rc2-test100` (nothing is recorded there).
 pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
     let bad = |m: String| DatasetError::Manifest { path: "spec".into(), message: m };
     if let Some(l) = &spec.looks {
@@ -165,6 +166,7 @@ pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
             if spec.rooms.is_empty() || spec.starts.is_empty() {
                 return Err(bad("a custom spec needs `rooms` and `starts`".into()));
             }
+            crate::rooms::refuse_held_out(spec.rooms.iter().map(String::as_str), "record")?;
             for room in &spec.rooms {
                 resolve_room(room, spec.seed).map_err(|e| bad(format!("rooms: {e}")))?;
                 for &[x, z] in &spec.starts {

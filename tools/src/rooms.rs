@@ -1,4 +1,7 @@
-//! Named room sets, as every tool that takes rooms reads them.
+//! Named room sets, as every tool that takes rooms reads them, and the two reserved sets
+//! that keep scores honest: `rc2-val` (rc2:2000–2049), on which every choice is made, and
+//! `rc2-test100` (rc2:3000–3099), flown once per shipped policy. Recording, training and
+//! DAgger refuse their rooms ([`refuse_held_out`]); evaluation flies them.
 
 use crossroom_sitl::room::{RoomSet, rc2_group, resolve_room};
 
@@ -8,6 +11,20 @@ pub enum RoomsError {
     /// Nothing named.
     #[error("`{0}` names no room")]
     Empty(String),
+    /// A reserved room where a step would train on it.
+    #[error(
+        "{step} refuses {id}: it is in {set}, the rooms kept for {purpose}; nothing records, trains or runs DAgger on them"
+    )]
+    HeldOut {
+        /// The step (`record`, `train`, `dagger`).
+        step: &'static str,
+        /// The room.
+        id: String,
+        /// `rc2-val` or `rc2-test100`.
+        set: &'static str,
+        /// What the set is for.
+        purpose: &'static str,
+    },
     /// An id that is no room.
     #[error("room {id}: {message}")]
     Unknown {
@@ -19,7 +36,7 @@ pub enum RoomsError {
 }
 
 /// The room ids of `s`: a set name (`rc1`, `rc2`, `rc2-known`, `rc2-dagger`,
-/// `rc2-unknown`) or a comma list of ids (`rc1:4,rc2:12,my-room.toml`). Every id is
+/// `rc2-unknown`, `rc2-val`, `rc2-test100`) or a comma list of ids (`rc1:4,rc2:12,my-room.toml`). Every id is
 /// resolved, so a bad one is an error naming it.
 pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
     let ids: Vec<String> = match s {
@@ -28,6 +45,8 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
         "rc2-known" => rc2_group::TRAINING.map(|i| format!("rc2:{i}")).collect(),
         "rc2-dagger" => rc2_group::DAGGER.map(|i| format!("rc2:{i}")).collect(),
         "rc2-unknown" => rc2_group::UNKNOWN.map(|i| format!("rc2:{i}")).collect(),
+        "rc2-val" => rc2_group::VALIDATION.map(|i| format!("rc2:{i}")).collect(),
+        "rc2-test100" => rc2_group::TEST.map(|i| format!("rc2:{i}")).collect(),
         list => list.split(',').map(|x| x.trim().to_string()).filter(|x| !x.is_empty()).collect(),
     };
     if ids.is_empty() {
@@ -37,4 +56,46 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
         resolve_room(id, 0).map_err(|e| RoomsError::Unknown { id: id.clone(), message: e.to_string() })?;
     }
     Ok(ids)
+}
+
+/// Refuse, for `step`, any of `ids` in `rc2-val` or `rc2-test100` (looks and mirrored copies
+/// of them included).
+pub fn refuse_held_out<'a>(ids: impl IntoIterator<Item = &'a str>, step: &'static str) -> Result<(), RoomsError> {
+    for id in ids {
+        if let Some(set) = rc2_group::held_out(id) {
+            let purpose = if set == "rc2-val" {
+                "choosing epochs, iterations, settings and the shipped checkpoint (rc2:2000–2049)"
+            } else {
+                "scoring shipped policies once (rc2:3000–3099)"
+            };
+            return Err(RoomsError::HeldOut { step, id: id.into(), set, purpose });
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reserved_sets_are_named_and_refused_for_training() {
+        let val = room_list("rc2-val").expect("rc2-val");
+        let test = room_list("rc2-test100").expect("rc2-test100");
+        assert_eq!((val.len(), test.len()), (50, 100));
+        assert_eq!((val[0].as_str(), test[99].as_str()), ("rc2:2000", "rc2:3099"));
+        for id in
+            ["rc2:2000", "rc2:2049", "rc2:3000", "rc2:3099", "rc2:2003+look7", "rc2:3050+mirror+look2", "RC2:02001"]
+        {
+            let e = refuse_held_out([id], "record").expect_err(id);
+            assert!(e.to_string().contains(id) && e.to_string().contains("record refuses"), "{e}");
+        }
+        let e = refuse_held_out(["rc2:1", "rc2:2010"], "train").expect_err("rc2:2010");
+        assert!(e.to_string().contains("rc2-val"), "{e}");
+        let e = refuse_held_out(["rc2:3001"], "dagger").expect_err("rc2:3001");
+        assert!(e.to_string().contains("rc2-test100"), "{e}");
+        // Their neighbours, the paper's rooms and RC1 are anyone's.
+        refuse_held_out(["rc2:1999", "rc2:2050", "rc2:2999", "rc2:3100", "rc2:12", "rc1:3", "rc2:40+look3"], "train")
+            .expect("not reserved");
+    }
 }

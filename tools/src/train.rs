@@ -141,11 +141,14 @@ impl fmt::Display for TrainOutcome {
     }
 }
 
-/// The data sets as the card records them (from their typed manifests).
+/// The data sets as the card records them (from their typed manifests). A data set with a
+/// flight in `rc2-val` or `rc2-test100` is refused: nothing trains on those rooms.
 fn data_records(dirs: &[PathBuf]) -> Result<Vec<DataRecord>> {
     dirs.iter()
         .map(|d| {
             let m = Manifest::read(d)?;
+            crate::rooms::refuse_held_out(m.trajectories.iter().map(|e| e.room.as_str()), "train")
+                .with_context(|| format!("data set {}", d.display()))?;
             Ok(DataRecord {
                 dir: d.display().to_string(),
                 spec: Some(m.spec),
@@ -190,6 +193,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         bail!("--augment {} is for the end-to-end fc (--input rgb --net fc) only, and at least 1", s.augment);
     }
     let t0 = Instant::now();
+    let records = data_records(&o.data)?;
     let net = net_config(&o.data, s)?;
     let all = load_data_sets(&o.data, s.input, s.recovery, s.frame_stride)?;
     let (train_set, val) = all.split(s.val_fraction, s.seed);
@@ -233,7 +237,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
     card.recovery_cameras = s.recovery;
     card.training = Some(TrainingRecord {
         config: cfg.clone(),
-        data: data_records(&o.data)?,
+        data: records,
         train_sequences: train_set.seqs.len(),
         train_frames: train_set.frames(),
         val_sequences: val.seqs.len(),

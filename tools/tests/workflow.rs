@@ -141,3 +141,34 @@ fn reproduce_table_1_trains_each_row_and_reports_its_flights() {
     assert_eq!(rows2, rows);
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn record_train_and_dagger_refuse_the_reserved_rooms() {
+    use crossroom_sitl::room::resolve_room;
+    use crossroom_sitl::sim::{Sim, SimConfig, fly_expert};
+    use crossroom_tools::eval::FlightEval;
+    // Recording a validation room.
+    let e = crossroom_tools::record::plan(&one_room("rc2:2005")).expect_err("rc2-val");
+    assert!(e.to_string().contains("record refuses rc2:2005") && e.to_string().contains("rc2-val"), "{e}");
+    // Training on a data set with a flight in a test room (written as DAgger writes one).
+    let dir = tmp("held-out");
+    let start = random_starts(1, 0)[0];
+    let mut sim = Sim::new(SimConfig::default()).expect("sim");
+    let t = fly_expert(&mut sim, resolve_room("rc2:3005+look2", 0).expect("room"), start, 0, Some(4)).expect("flight");
+    let n = t.rows.len() - 1;
+    let labels: Vec<[f32; 6]> = t.rows[..n].iter().map(|r| r.control.to_array()).collect();
+    let f = FlightEval { room: "rc2:3005+look2".into(), trajectory: t, expert: labels.clone(), student: labels };
+    crossroom_tools::dagger::write_annotated(&dir, &[f], &[start]).expect("write");
+    let o = crossroom_tools::train::TrainOptions::new(vec![dir.clone()], dir.join("run"));
+    let e = crossroom_tools::train::train(&o).expect_err("rc2-test100");
+    let msg = format!("{e:#}");
+    assert!(msg.contains("train refuses rc2:3005+look2") && msg.contains("rc2-test100"), "{msg}");
+    assert!(!dir.join("run/model.onnx").exists());
+    // DAgger flying a validation room for annotation.
+    let mut d = DaggerOptions::new(vec![dir.clone()], dir.join("dagger"), backbone());
+    d.rooms = "rc2:40,rc2:2049".into();
+    d.iterations = 1;
+    let e = crossroom_tools::dagger::dagger(&d).expect_err("rc2-val");
+    assert!(e.to_string().contains("dagger refuses rc2:2049"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -286,7 +286,8 @@ struct EvalArgs {
     /// Policies to fly (.q8 int8 blobs or .onnx); each gets its colour in the figure.
     #[arg(long, required = true)]
     policy: Vec<PathBuf>,
-    /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, or a comma list of ids (rc1:4,rc2:12,FILE).
+    /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, rc2-val, rc2-test100, or a comma list of
+    /// ids (rc1:4,rc2:12,FILE).
     #[arg(long, default_value = "rc1")]
     rooms: String,
     /// Start as X,Z (default: the test start 0,1.5).
