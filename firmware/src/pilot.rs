@@ -12,11 +12,19 @@
 //! The pilot is pure: it sees messages, camera-frame events and policy outputs with a
 //! timestamp, and queues the messages to send in a fixed-capacity outbox. Every transition
 //! is reported as a STATUSTEXT. No allocation, no panics.
+//!
+//! It trusts one autopilot: system [`PilotConfig::autopilot_system`], component 1, whose
+//! heartbeat names an autopilot (not a ground station's `MAV_AUTOPILOT_INVALID`). Heartbeats,
+//! acknowledgements, status texts and telemetry from anyone else are ignored, so a second
+//! vehicle or a ground station on the link cannot keep the heartbeat-loss failsafe from
+//! firing or move the pilot along.
 
 use core::fmt::Write as _;
 
 use heapless::{String, Vec};
-use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState};
+use mavlink::dialects::common::{
+    COMMAND_LONG_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState,
+};
 
 use crate::link::messages::{self, AUTOPILOT_COMPONENT, AUTOPILOT_SYSTEM, BodyVelocity, PX4_OFFBOARD_CUSTOM_MODE};
 
@@ -69,6 +77,9 @@ pub struct PilotConfig {
     pub max_step: f32,
     /// A policy output beyond this magnitude counts as saturated (the training range is ±1).
     pub saturation: f32,
+    /// The system id of the autopilot flown with (the vehicle's); every other system is
+    /// ignored.
+    pub autopilot_system: u8,
 }
 
 impl Default for PilotConfig {
@@ -83,6 +94,7 @@ impl Default for PilotConfig {
             command_retry_ms: 500,
             max_step: 0.5,
             saturation: 1.5,
+            autopilot_system: AUTOPILOT_SYSTEM,
         }
     }
 }
@@ -219,7 +231,7 @@ impl Pilot {
                 param1: p1,
                 param2: p2,
                 command,
-                target_system: AUTOPILOT_SYSTEM,
+                target_system: self.cfg.autopilot_system,
                 target_component: AUTOPILOT_COMPONENT,
                 ..Default::default()
             }));
@@ -238,10 +250,13 @@ impl Pilot {
         self.last_setpoint_sent = Some(now_ms);
     }
 
-    /// A message from the autopilot.
-    pub fn on_message(&mut self, now_ms: u64, component: u8, msg: &MavMessage) {
+    /// A message from `system`/`component`; only the autopilot's are acted on.
+    pub fn on_message(&mut self, now_ms: u64, system: u32, component: u8, msg: &MavMessage) {
+        if system != u32::from(self.cfg.autopilot_system) || component != AUTOPILOT_COMPONENT {
+            return;
+        }
         match msg {
-            MavMessage::HEARTBEAT(hb) if component == AUTOPILOT_COMPONENT => {
+            MavMessage::HEARTBEAT(hb) if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
                 self.last_autopilot_ms = Some(now_ms);
                 let armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                 let offboard = hb.custom_mode == PX4_OFFBOARD_CUSTOM_MODE;
@@ -263,7 +278,7 @@ impl Pilot {
                     _ => {}
                 }
             }
-            MavMessage::STATUSTEXT(t) if component == AUTOPILOT_COMPONENT => {
+            MavMessage::STATUSTEXT(t) => {
                 let text = messages::text_of(t);
                 if text.starts_with("goal reached") || text.starts_with("crash") || text.starts_with("time limit") {
                     self.enter(PilotState::Done, now_ms);

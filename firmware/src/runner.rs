@@ -5,7 +5,7 @@
 
 use crate::link::camera::{CameraFrame, FrameAssembler};
 use crate::link::frame::{Endpoint, FrameParser, LinkStats, MAX_FRAME};
-use crate::link::messages::FIRMWARE_COMPONENT;
+use crate::link::messages::{CAMERA_COMPONENT, FIRMWARE_COMPONENT};
 use crate::link::{Clock, IoError, Link};
 use crate::pilot::{Pilot, PilotConfig};
 
@@ -23,12 +23,14 @@ pub struct Runner<const CAP: usize> {
 }
 
 impl<const CAP: usize> Runner<CAP> {
-    /// A runner for system `system_id` (component 191, onboard computer).
+    /// A runner for system `system_id` (component 191, onboard computer), the vehicle's:
+    /// its autopilot is that system's component 1 and its camera component 100; messages of
+    /// other systems are ignored.
     pub fn new(system_id: u8, cfg: PilotConfig) -> Self {
         Runner {
             parser: FrameParser::new(),
             assembler: FrameAssembler::new(),
-            pilot: Pilot::new(cfg),
+            pilot: Pilot::new(PilotConfig { autopilot_system: system_id, ..cfg }),
             me: Endpoint::new(system_id, FIRMWARE_COMPONENT),
             rx: [0; RX_CHUNK],
             tx: [0; MAX_FRAME],
@@ -60,15 +62,19 @@ impl<const CAP: usize> Runner<CAP> {
     ) -> Result<(), IoError> {
         let n = link.recv(&mut self.rx)?;
         let now = clock.now_ms();
+        let system = u32::from(self.me.system_id);
         let (parser, assembler, pilot) = (&mut self.parser, &mut self.assembler, &mut self.pilot);
         parser.feed(&self.rx[..n], |r| {
             let Ok((h, m)) = r else { return };
             use mavlink::dialects::common::MavMessage as M;
+            // The camera is this vehicle's (its component 100); frames from anyone else are
+            // not flown on.
+            let camera = h.system_id == system && h.component_id == CAMERA_COMPONENT;
             match &m {
-                M::DATA_TRANSMISSION_HANDSHAKE(hs) => {
+                M::DATA_TRANSMISSION_HANDSHAKE(hs) if camera => {
                     let _ = assembler.on_handshake(hs);
                 }
-                M::ENCAPSULATED_DATA(chunk) => {
+                M::ENCAPSULATED_DATA(chunk) if camera => {
                     if let Ok(Some(frame)) = assembler.on_chunk(chunk) {
                         pilot.on_frame(now);
                         if pilot.wants_control() {
@@ -77,7 +83,7 @@ impl<const CAP: usize> Runner<CAP> {
                         }
                     }
                 }
-                other => pilot.on_message(now, h.component_id, other),
+                other => pilot.on_message(now, h.system_id, h.component_id, other),
             }
         });
         self.pilot.tick(now);

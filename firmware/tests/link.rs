@@ -45,8 +45,22 @@ proptest! {
     }
 
     #[test]
-    fn random_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..2000), chunk in 1usize..64) {
-        let _ = parse_all(&bytes, chunk);
+    fn random_bytes_never_panic_and_every_frame_is_counted(
+        bytes in proptest::collection::vec(any::<u8>(), 0..2000),
+        chunk in 1usize..64,
+    ) {
+        let mut p = FrameParser::new();
+        let (mut ok, mut bad) = (0u32, 0u32);
+        for c in bytes.chunks(chunk) {
+            p.feed(c, |r| if r.is_ok() { ok += 1 } else { bad += 1 });
+        }
+        let s = p.stats();
+        // What the parser reports to its caller and what it counts agree, and no frame is
+        // conjured from fewer bytes than a MAVLink 2 frame has (12).
+        prop_assert_eq!(s.frames, ok);
+        prop_assert_eq!(s.bad_crc + s.unknown_message + s.malformed + s.unsupported_flags, bad);
+        prop_assert!((ok + bad) as usize * 12 <= bytes.len(), "{} frames from {} bytes", ok + bad, bytes.len());
+        prop_assert!(s.skipped_bytes as usize <= bytes.len());
     }
 
     #[test]

@@ -8,7 +8,7 @@ use crossroom_firmware::link::frame::{Endpoint, FrameParser, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, PX4_OFFBOARD_CUSTOM_MODE};
 use crossroom_firmware::link::{Clock, MemoryLink};
 use crossroom_firmware::mavlink::dialects::common::{
-    ATTITUDE_DATA, COMMAND_ACK_DATA, HEARTBEAT_DATA, MavCmd, MavMessage, MavModeFlag, MavResult,
+    ATTITUDE_DATA, COMMAND_ACK_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult,
 };
 use crossroom_firmware::pilot::{HoldReason, PilotConfig, PilotState};
 use crossroom_firmware::runner::Runner;
@@ -236,4 +236,62 @@ fn goal_reached_ends_the_flight() {
     let out = r.run(10);
     assert_eq!(r.state(), PilotState::Done);
     assert!(texts(&out).iter().any(|t| t == "pilot: done"));
+}
+
+/// What another system on the link sends: a second vehicle's autopilot (system 2) or a
+/// ground station (system 255, autopilot INVALID), its heartbeats saying armed and OFFBOARD.
+fn stranger_heartbeat(r: &mut Rig, system: u8, component: u8, autopilot: MavAutopilot) {
+    let hb = HEARTBEAT_DATA {
+        custom_mode: PX4_OFFBOARD_CUSTOM_MODE,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        autopilot,
+        ..Default::default()
+    };
+    let mut ep = Endpoint::new(system, component);
+    let mut b = [0u8; MAX_FRAME];
+    let n = ep.encode(&MavMessage::HEARTBEAT(hb), &mut b).expect("encode");
+    for &x in &b[..n] {
+        r.link.incoming.push_back(x).expect("room in the fake link");
+    }
+}
+
+#[test]
+fn only_the_vehicles_autopilot_keeps_the_pilot_going() {
+    // Strangers' heartbeats do not wake the pilot …
+    let mut r = Rig::new();
+    stranger_heartbeat(&mut r, 2, 1, MavAutopilot::MAV_AUTOPILOT_PX4);
+    stranger_heartbeat(&mut r, 1, 1, MavAutopilot::MAV_AUTOPILOT_INVALID);
+    stranger_heartbeat(&mut r, 255, 190, MavAutopilot::MAV_AUTOPILOT_INVALID);
+    r.run(50);
+    assert_eq!(r.state(), PilotState::WaitAutopilot);
+    // … nor keep the heartbeat-loss failsafe from firing once its own autopilot is gone.
+    r.enter_crossing();
+    for _ in 0..40 {
+        stranger_heartbeat(&mut r, 2, 1, MavAutopilot::MAV_AUTOPILOT_PX4);
+        stranger_heartbeat(&mut r, 255, 190, MavAutopilot::MAV_AUTOPILOT_INVALID);
+        r.run(100);
+    }
+    assert_eq!(r.state(), PilotState::Landing, "a second vehicle's heartbeat must not count");
+    // A stranger's acknowledgement does not end the landing either.
+    let mut ep = Endpoint::new(2, 1);
+    let mut b = [0u8; MAX_FRAME];
+    let ack = COMMAND_ACK_DATA { command: MavCmd::MAV_CMD_NAV_LAND, result: MavResult::MAV_RESULT_ACCEPTED };
+    let n = ep.encode(&MavMessage::COMMAND_ACK(ack), &mut b).expect("encode");
+    b[..n].iter().for_each(|&x| r.link.incoming.push_back(x).expect("room"));
+    r.run(10);
+    assert_eq!(r.state(), PilotState::Landing);
+}
+
+#[test]
+fn camera_frames_from_another_system_are_not_flown() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    r.camera = Endpoint::new(7, 100);
+    r.frame(1000);
+    r.run(10);
+    assert_eq!(r.policy_calls, 0, "a frame from system 7's camera was flown");
+    r.camera = Endpoint::new(1, 100);
+    r.frame(1100);
+    r.run(10);
+    assert_eq!(r.policy_calls, 1);
 }

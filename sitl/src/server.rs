@@ -16,6 +16,14 @@
 //!   (zero velocity) with a STATUSTEXT.
 //! * **Camera**: each frame as DATA_TRANSMISSION_HANDSHAKE then ENCAPSULATED_DATA chunks, to
 //!   the API peer only (see `crossroom_firmware::link::camera` for the format).
+//! * **Who may command it** ([`ServeConfig::allow`]): only messages from the allowed
+//!   system/component ids are handled (by default this vehicle's onboard computer, 1/191,
+//!   and ground stations, system 255); the rest are dropped and counted. The API peer is
+//!   pinned to the first address that sends a valid frame from an allowed id, so garbage or
+//!   a stranger's frames never take the camera stream; it moves only after the pinned peer
+//!   has been silent for [`PEER_STALE`]. The ground-station socket binds the API's
+//!   interface unless told otherwise, and parameter lists are answered at most once a
+//!   second (a list request is 20 bytes, the answer 10 messages).
 //! * **Clocks**: lockstep (frame k+1 is simulated only once a setpoint stamped ≥ frame k's
 //!   time arrived, or after `lockstep_timeout` of wall time) or real time (one frame per
 //!   camera period of wall time) with injected latency and loss.
@@ -47,6 +55,54 @@ pub const BOOT_OFFSET_MS: u32 = 1000;
 
 /// Largest UDP datagram the camera stream sends: five ENCAPSULATED_DATA frames.
 pub const DATAGRAM_BUDGET: usize = 1400;
+
+/// How long the pinned API peer may be silent before another allowed sender may take its
+/// place (a firmware restarted on a new port).
+pub const PEER_STALE: Duration = Duration::from_secs(3);
+
+/// A sender allowed to command the vehicle: a system id and one of its components, or all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sender {
+    /// System id.
+    pub system: u8,
+    /// Component id; `None` is any.
+    pub component: Option<u8>,
+}
+
+impl Sender {
+    /// Whether a message with this header's ids comes from the sender.
+    pub fn matches(&self, system: u32, component: u8) -> bool {
+        u32::from(self.system) == system && self.component.is_none_or(|c| c == component)
+    }
+}
+
+impl std::str::FromStr for Sender {
+    type Err = String;
+    /// `SYSTEM` or `SYSTEM:COMPONENT`, e.g. `255` or `1:191`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let id = |v: &str| {
+            v.trim().parse::<u8>().map_err(|_| format!("`{s}`: expected SYSTEM or SYSTEM:COMPONENT, ids 0–255"))
+        };
+        match s.split_once(':') {
+            Some((sys, comp)) => Ok(Sender { system: id(sys)?, component: Some(id(comp)?) }),
+            None => Ok(Sender { system: id(s)?, component: None }),
+        }
+    }
+}
+
+impl std::fmt::Display for Sender {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.component {
+            Some(c) => write!(f, "{}:{c}", self.system),
+            None => write!(f, "{}", self.system),
+        }
+    }
+}
+
+/// The senders allowed by default: this vehicle's onboard computer (1/191, `crossroom-fw`)
+/// and ground stations (system 255: QGroundControl, MAVProxy, pymavlink).
+pub const DEFAULT_ALLOW: [Sender; 2] =
+    [Sender { system: 1, component: Some(fwmsg::FIRMWARE_COMPONENT) }, Sender { system: 255, component: None }];
 
 /// PX4 custom_mode for AUTO.LOITER (hold): main mode 4, sub mode 3.
 pub const PX4_HOLD_CUSTOM_MODE: u32 = (4 << 16) | (3 << 24);
@@ -87,6 +143,10 @@ pub struct ServeConfig {
     pub max_wall: Option<Duration>,
     /// Stop serving when this flag is set (from another thread).
     pub stop: Option<Arc<AtomicBool>>,
+    /// Who may command the vehicle (see [`DEFAULT_ALLOW`]).
+    pub allow: Vec<Sender>,
+    /// Where the ground-station socket binds (default: the API's address, any port).
+    pub gcs_bind: Option<SocketAddr>,
 }
 
 impl Default for ServeConfig {
@@ -99,6 +159,8 @@ impl Default for ServeConfig {
             linger_after_end: Some(Duration::from_secs(2)),
             max_wall: None,
             stop: None,
+            allow: DEFAULT_ALLOW.to_vec(),
+            gcs_bind: None,
         }
     }
 }
@@ -148,6 +210,11 @@ pub struct ServeStats {
     pub answer_rtt_us_sum: u64,
     /// Largest such round trip (µs).
     pub answer_rtt_us_max: u64,
+    /// Messages dropped: from a sender not allowed, or from another address than the
+    /// pinned API peer.
+    pub foreign: u64,
+    /// Parameter-list requests not answered (within a second of the last one).
+    pub rate_limited: u64,
 }
 
 /// What a session produced.
@@ -179,6 +246,12 @@ pub struct Server {
     api: UdpSocket,
     gcs: UdpSocket,
     api_peer: Option<SocketAddr>,
+    /// When the pinned API peer last sent an allowed frame.
+    api_peer_seen: Instant,
+    /// When a parameter list was last sent.
+    last_param_list: Option<Instant>,
+    /// Whether the ground station was told about a refused sender already (once a session).
+    told_foreign: bool,
     autopilot: Endpoint,
     camera: Endpoint,
     parser: FrameParser,
@@ -209,8 +282,8 @@ impl Server {
         // Non-blocking: socket read timeouts round up to a kernel tick (4–10 ms), which would
         // cap lockstep at a few tens of frames per second; the loop sleeps 100 µs instead.
         api.set_nonblocking(true).map_err(io("socket option"))?;
-        let gcs = UdpSocket::bind(if config.api.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" })
-            .map_err(io("binding the ground-station socket"))?;
+        let gcs_bind = config.gcs_bind.unwrap_or(SocketAddr::new(config.api.ip(), 0));
+        let gcs = UdpSocket::bind(gcs_bind).map_err(io(format!("binding the ground-station socket {gcs_bind}")))?;
         gcs.set_nonblocking(true).map_err(io("socket option"))?;
         let seed = match config.clock {
             ClockMode::RealTime { seed, .. } => seed,
@@ -235,6 +308,9 @@ impl Server {
             api,
             gcs,
             api_peer: None,
+            api_peer_seen: Instant::now(),
+            last_param_list: None,
+            told_foreign: false,
             autopilot: Endpoint::new(fwmsg::AUTOPILOT_SYSTEM, fwmsg::AUTOPILOT_COMPONENT),
             camera: Endpoint::new(fwmsg::AUTOPILOT_SYSTEM, fwmsg::CAMERA_COMPONENT),
             parser: FrameParser::new(),
@@ -619,14 +695,37 @@ impl Server {
                     continue;
                 }
                 count += 1;
-                if !gcs {
-                    self.api_peer = Some(from);
-                }
+                let mut frames = Vec::new();
                 self.parser.feed(&buf[..n], |r| {
-                    if let Ok((_, m)) = r {
-                        msgs.push(m);
+                    if let Ok((h, m)) = r {
+                        frames.push((h, m));
                     }
                 });
+                let allow = &self.config.allow;
+                let (ok, refused): (Vec<_>, Vec<_>) =
+                    frames.into_iter().partition(|(h, _)| allow.iter().any(|a| a.matches(h.system_id, h.component_id)));
+                if let Some((h, _)) = refused.first()
+                    && !self.told_foreign
+                {
+                    self.told_foreign = true;
+                    let t = format!("ignoring system {} component {}: not allowed", h.system_id, h.component_id);
+                    self.statustext(MavSeverity::MAV_SEVERITY_WARNING, &t)?;
+                }
+                self.stats.foreign += refused.len() as u64;
+                if !gcs {
+                    // The API peer: pinned to the first address with an allowed frame; another
+                    // takes its place only once it has been silent for PEER_STALE.
+                    let pinned = self.api_peer == Some(from);
+                    let free = self.api_peer.is_none() || self.api_peer_seen.elapsed() > PEER_STALE;
+                    if !ok.is_empty() && (pinned || free) {
+                        self.api_peer = Some(from);
+                        self.api_peer_seen = Instant::now();
+                    } else if !pinned {
+                        self.stats.foreign += ok.len() as u64;
+                        continue;
+                    }
+                }
+                msgs.extend(ok.into_iter().map(|(_, m)| m));
             }
         }
         for m in msgs {
@@ -644,8 +743,14 @@ impl Server {
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.setpoint(&sp)?,
             MavMessage::PARAM_REQUEST_LIST(_) => {
-                for i in 0..self.params.len() {
-                    self.send_param(i)?;
+                // At most one list a second: a small request must not buy a flood of replies.
+                if self.last_param_list.is_some_and(|t| t.elapsed() < Duration::from_secs(1)) {
+                    self.stats.rate_limited += 1;
+                } else {
+                    self.last_param_list = Some(Instant::now());
+                    for i in 0..self.params.len() {
+                        self.send_param(i)?;
+                    }
                 }
             }
             MavMessage::PARAM_REQUEST_READ(r) => {

@@ -47,7 +47,9 @@ fn the_float_policy_ends_the_flight_as_the_int8_one_does() {
     // Not the same numbers: the two flights take their own lines across the room.
     let end =
         |f: &crossroom_tools::eval::FlightEval| f.trajectory.rows.last().map(|r| r.pose.position).unwrap_or_default();
-    eprintln!("int8 and float flights end {:.2} m apart across the room", (end(&int8)[0] - end(&float)[0]).abs());
+    let apart = (end(&int8)[0] - end(&float)[0]).abs();
+    // Measured 2.58 m here (2026-12-15); the room is 20 m wide and its opening 5–10 m.
+    assert!(apart < 5.0, "the int8 and float flights end {apart:.2} m apart across the room");
 }
 
 #[test]

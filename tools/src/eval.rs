@@ -17,7 +17,9 @@ use std::time::Duration;
 
 use crossroom_firmware::frame_policy::{Frame, FrameError, FramePolicy, Int8Net, NetError, StepNet};
 use crossroom_firmware::link::messages::{AUTOPILOT_COMPONENT, PX4_OFFBOARD_CUSTOM_MODE};
-use crossroom_firmware::mavlink::dialects::common::{ATTITUDE_DATA, HEARTBEAT_DATA, MavMessage, MavModeFlag};
+use crossroom_firmware::mavlink::dialects::common::{
+    ATTITUDE_DATA, HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag,
+};
 use crossroom_firmware::pilot::{Pilot, PilotConfig, PilotState};
 use crossroom_firmware::policy::float::FloatEncoder;
 use crossroom_firmware::policy::{CONTROLS, Policy, PolicyInput};
@@ -252,11 +254,15 @@ struct InProcessPilot {
     pilot: Pilot,
 }
 
+/// The autopilot's system id, as the pilot's default configuration expects it.
+const AUTOPILOT_SYS: u32 = crossroom_firmware::link::messages::AUTOPILOT_SYSTEM as u32;
+
 impl InProcessPilot {
     fn autopilot_heartbeat() -> MavMessage {
         MavMessage::HEARTBEAT(HEARTBEAT_DATA {
             custom_mode: PX4_OFFBOARD_CUSTOM_MODE,
             base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
             ..Default::default()
         })
     }
@@ -266,7 +272,7 @@ impl InProcessPilot {
         let mut pilot = Pilot::new(cfg);
         // Waiting → arming → offboard → crossing, one heartbeat each.
         for _ in 0..3 {
-            pilot.on_message(0, AUTOPILOT_COMPONENT, &Self::autopilot_heartbeat());
+            pilot.on_message(0, AUTOPILOT_SYS, AUTOPILOT_COMPONENT, &Self::autopilot_heartbeat());
         }
         pilot.drain().for_each(drop);
         if pilot.state() != PilotState::Crossing {
@@ -281,9 +287,10 @@ impl InProcessPilot {
     fn frame(&mut self, now_ms: u32, yaw: f32, control: &[f32; CONTROLS]) -> Setpoint {
         let now = u64::from(now_ms);
         let p = &mut self.pilot;
-        p.on_message(now, AUTOPILOT_COMPONENT, &Self::autopilot_heartbeat());
+        p.on_message(now, AUTOPILOT_SYS, AUTOPILOT_COMPONENT, &Self::autopilot_heartbeat());
         p.on_message(
             now,
+            AUTOPILOT_SYS,
             AUTOPILOT_COMPONENT,
             &MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms: now_ms, ..Default::default() }),
         );

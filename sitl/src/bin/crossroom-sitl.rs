@@ -59,6 +59,13 @@ struct ServeArgs {
     /// Do not stream to a ground station.
     #[arg(long)]
     no_gcs: bool,
+    /// Who may command the vehicle: SYSTEM or SYSTEM:COMPONENT ids, comma-separated (this
+    /// vehicle's onboard computer and ground stations by default); others are ignored.
+    #[arg(long, value_delimiter = ',', default_value = "1:191,255")]
+    allow: Vec<crossroom_sitl::server::Sender>,
+    /// Bind the ground-station socket here (default: the API's interface, any port).
+    #[arg(long)]
+    gcs_bind: Option<std::net::SocketAddr>,
     /// lockstep (deterministic, the default) or realtime.
     #[arg(long, default_value = "lockstep")]
     clock: String,
@@ -404,6 +411,8 @@ fn serve(a: ServeArgs) -> Result<()> {
         linger_after_end: Some(Duration::from_secs_f32(a.linger_s.max(0.0))),
         max_wall: a.max_wall_s.map(|s| Duration::from_secs_f32(s.max(0.0))),
         stop: None,
+        allow: a.allow,
+        gcs_bind: a.gcs_bind,
     };
     let mut server = Server::bind(sim, config)?;
     eprintln!(
@@ -420,7 +429,7 @@ fn serve(a: ServeArgs) -> Result<()> {
     }
     let s = out.stats;
     crossroom_io::outln!(
-        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {}",
+        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {} foreign {} rate_limited {}",
         t.room,
         format!("{:?}", t.outcome()).to_lowercase(),
         t.max_y(),
@@ -431,7 +440,9 @@ fn serve(a: ServeArgs) -> Result<()> {
         s.setpoints_refused,
         s.lockstep_timeouts,
         s.failsafes,
-        s.injected_drops
+        s.injected_drops,
+        s.foreign,
+        s.rate_limited
     )?;
     Ok(())
 }
