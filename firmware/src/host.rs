@@ -144,3 +144,17 @@ impl Clock for StdClock {
         self.0.elapsed().as_millis() as u64
     }
 }
+
+/// Read an int8 policy blob, refusing files over [`MAX_BLOB_BYTES`] before reading them
+/// whole (`--policy /dev/zero` must not exhaust memory).
+///
+/// [`MAX_BLOB_BYTES`]: crate::policy::blob::MAX_BLOB_BYTES
+pub fn read_blob(path: &std::path::Path) -> std::io::Result<Vec<u8>> {
+    let max = crate::policy::blob::MAX_BLOB_BYTES;
+    let mut out = Vec::new();
+    std::fs::File::open(path)?.take(max + 1).read_to_end(&mut out)?;
+    if out.len() as u64 > max {
+        return Err(std::io::Error::other(format!("larger than {max} bytes: not a policy blob")));
+    }
+    Ok(out)
+}

@@ -283,9 +283,23 @@ pub const START_ZONE: f32 = 1.5;
 /// The drone needs this much free height above/below an obstacle to pass (hull + margin).
 pub const MIN_PASSAGE: f32 = 0.6;
 
+/// Most obstacles a room spec may list (RC1 and RC2 have three; validation compares every
+/// pair, so a spec of 100 000 would take hours).
+pub const MAX_OBSTACLES: usize = 64;
+
+/// Largest room-spec file read (a spec is a few hundred bytes).
+pub const MAX_SPEC_BYTES: u64 = 1 << 20;
+
 impl RoomSpec {
     /// Parse a spec from TOML text.
     pub fn from_toml(text: &str, path: &str) -> Result<Self, RoomError> {
+        if text.trim().is_empty() {
+            return Err(RoomError::Parse {
+                path: path.into(),
+                message: "the spec is empty: list at least the room's obstacles (`crossroom-sitl spec` prints one)"
+                    .into(),
+            });
+        }
         let spec: RoomSpec =
             toml::from_str(text).map_err(|e| RoomError::Parse { path: path.into(), message: e.to_string() })?;
         spec.validate()?;
@@ -294,6 +308,9 @@ impl RoomSpec {
 
     /// Parse a spec from JSON text.
     pub fn from_json(text: &str, path: &str) -> Result<Self, RoomError> {
+        if text.trim().is_empty() {
+            return Err(RoomError::Parse { path: path.into(), message: "the spec is empty".into() });
+        }
         let spec: RoomSpec =
             serde_json::from_str(text).map_err(|e| RoomError::Parse { path: path.into(), message: e.to_string() })?;
         spec.validate()?;
@@ -303,7 +320,13 @@ impl RoomSpec {
     /// Load a spec file; `.json` is JSON, anything else TOML.
     pub fn load(path: &Path) -> Result<Self, RoomError> {
         let shown = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| RoomError::Io { path: shown.clone(), source })?;
+        let io = |source| RoomError::Io { path: shown.clone(), source };
+        let mut text = String::new();
+        use std::io::Read;
+        std::fs::File::open(path).map_err(io)?.take(MAX_SPEC_BYTES + 1).read_to_string(&mut text).map_err(io)?;
+        if text.len() as u64 > MAX_SPEC_BYTES {
+            return Err(RoomError::Parse { path: shown, message: format!("larger than {MAX_SPEC_BYTES} bytes") });
+        }
         if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("json")) {
             Self::from_json(&text, &shown)
         } else {
@@ -313,6 +336,9 @@ impl RoomSpec {
 
     /// Check sizes, ranges and placement for every value the spec can produce.
     pub fn validate(&self) -> Result<(), RoomError> {
+        if self.obstacles.len() > MAX_OBSTACLES {
+            return Err(invalid("obstacles", format!("{} obstacles: at most {MAX_OBSTACLES}", self.obstacles.len())));
+        }
         for (name, v) in [("width", self.width), ("length", self.length), ("height", self.height)] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(name, format!("must be a positive size, got {v}")));
@@ -1076,6 +1102,13 @@ mod tests {
         assert!(e.contains("bad.toml") && e.contains("tree"), "{e}");
         let e = err_of("widht = 3.0");
         assert!(e.contains("widht"), "{e}");
+        // An empty spec is refused, not read as a default room.
+        let e = err_of("  \n");
+        assert!(e.contains("empty"), "{e}");
+        // A hundred thousand obstacles are refused at once, not compared pair by pair.
+        let many = "[[obstacle]]\nkind = \"block\"\ny = 0.0\nheight = 1.0\n".repeat(100_000);
+        let e = err_of(&many);
+        assert!(e.contains("100000 obstacles") && e.contains("at most"), "{e}");
     }
 
     #[test]

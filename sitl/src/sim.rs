@@ -150,6 +150,23 @@ impl Sim {
 
     /// Start a flight in `room` from `start`; `seed` drives the expert's noise.
     pub fn reset(&mut self, room: Room, start: Start, seed: u64) -> Result<Observation, SimError> {
+        // The hull must fit where the flight starts.
+        let he = self.config.vehicle.half_extents;
+        let fits_z = start.z > he[2] && start.z < room.height - he[2];
+        let fits_x = start.x.abs() < room.width / 2.0 - he[0].max(he[1]);
+        if !(fits_z && fits_x && start.yaw_offset.is_finite()) {
+            return Err(SimError::Config(format!(
+                "start x = {}, z = {} (yaw offset {}) does not fit room {} ({} m wide, {} m high) with the {}×{} m hull",
+                start.x,
+                start.z,
+                start.yaw_offset,
+                room.name,
+                room.width,
+                room.height,
+                2.0 * he[0],
+                2.0 * he[2]
+            )));
+        }
         let yaw = std::f32::consts::FRAC_PI_2 + start.yaw_offset;
         let physics = Physics::new(
             &room,
@@ -177,11 +194,18 @@ impl Sim {
     pub fn step_setpoint(&mut self, sp: Setpoint) -> Result<Observation, SimError> {
         let ticks = self.config.physics_hz / self.config.camera_hz;
         let limit = (self.config.time_limit_s * self.config.camera_hz as f32).round() as u64;
+        // Whatever is asked (a setpoint of 1e20 m/s once froze the physics), the vehicle flies
+        // within its advertised limits.
+        let sp = self.config.vehicle.limit(sp);
         let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
         if !f.status.is_over() {
             for _ in 0..ticks {
                 if let Some(s) = f.physics.step(sp) {
                     f.status = FlightStatus::Crashed(s);
+                    break;
+                }
+                if !f.physics.pose().is_finite() {
+                    f.status = FlightStatus::Crashed(Surface::Diverged);
                     break;
                 }
             }

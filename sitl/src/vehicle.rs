@@ -120,6 +120,18 @@ impl Default for VehicleParams {
 }
 
 impl VehicleParams {
+    /// `sp` within the autopilot's advertised limits (`max_speed`, `max_vertical_speed`,
+    /// `max_yaw_rate`, the MPC_*_MAX parameters); a non-finite value is 0.
+    pub fn limit(&self, sp: Setpoint) -> Setpoint {
+        let lim = |v: f32, max: f32| if v.is_finite() { v.clamp(-max, max) } else { 0.0 };
+        Setpoint {
+            forward: lim(sp.forward, self.max_speed),
+            left: lim(sp.left, self.max_speed),
+            up: lim(sp.up, self.max_vertical_speed),
+            yaw_rate: lim(sp.yaw_rate, self.max_yaw_rate),
+        }
+    }
+
     /// The physical setpoint a normalised control asks for.
     pub fn setpoint(&self, c: Control) -> Setpoint {
         let c = c.clamped();
@@ -129,6 +141,18 @@ impl VehicleParams {
             up: c.vz * self.max_vertical_speed,
             yaw_rate: c.yaw_rate * self.max_yaw_rate,
         }
+    }
+}
+
+impl Pose {
+    /// Whether every value is finite.
+    pub fn is_finite(&self) -> bool {
+        self.position
+            .iter()
+            .chain(&[self.roll, self.pitch, self.yaw])
+            .chain(&self.velocity)
+            .chain(&self.body_rates)
+            .all(|v| v.is_finite())
     }
 }
 
@@ -161,6 +185,9 @@ pub enum Surface {
     Wall,
     /// Obstacle number n (index into `Room::obstacles`).
     Obstacle(usize),
+    /// Nothing was hit, but the vehicle's state became non-finite: the flight ends as a
+    /// crash rather than freezing.
+    Diverged,
 }
 
 /// The physics world: the room's static boxes and the quadrotor.

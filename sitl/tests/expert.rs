@@ -70,3 +70,47 @@ fn step_before_reset_is_an_error() {
     let e = Sim::new(bad).err().expect("250 is not a multiple of 7");
     assert!(e.to_string().contains("camera_hz"), "{e}");
 }
+
+#[test]
+fn absurd_setpoints_fly_within_the_limits_and_never_freeze_the_physics() {
+    use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig};
+    use crossroom_sitl::vehicle::Setpoint;
+    let mut sim = Sim::new(SimConfig::default()).expect("sim");
+    let room = RoomSet::Rc1.room(0).expect("room");
+    let mut reference = Sim::new(SimConfig::default()).expect("sim");
+    let full = Setpoint { forward: 1.0, left: 0.0, up: 0.0, yaw_rate: 0.0 };
+    for absurd in [1e20, f32::MAX, 3.0] {
+        let mut a = sim.reset(room.clone(), Start::TEST, 0).expect("reset");
+        let mut b = reference.reset(room.clone(), Start::TEST, 0).expect("reset");
+        for _ in 0..20 {
+            a = sim.step_setpoint(Setpoint { forward: absurd, ..full }).expect("step");
+            b = reference.step_setpoint(full).expect("step");
+        }
+        // A setpoint beyond the limit flies as the limit (1 m/s forward), not as 1e20.
+        assert_eq!(a.pose, b.pose, "{absurd}");
+        assert!(a.pose.position[1] > b.pose.position[1] - 1e-3 && a.status == FlightStatus::Flying);
+    }
+    // Non-finite values are no command at all.
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut a = sim.reset(room.clone(), Start::TEST, 0).expect("reset");
+        let mut b = reference.reset(room.clone(), Start::TEST, 0).expect("reset");
+        for _ in 0..10 {
+            a = sim.step_setpoint(Setpoint { forward: bad, left: bad, up: bad, yaw_rate: bad }).expect("step");
+            b = reference.step_setpoint(Setpoint::default()).expect("step");
+        }
+        assert_eq!(a.pose, b.pose, "{bad}");
+        assert!(a.pose.is_finite() && a.status == FlightStatus::Flying);
+    }
+}
+
+#[test]
+fn a_start_outside_the_room_is_refused() {
+    use crossroom_sitl::sim::{Sim, SimConfig};
+    let mut sim = Sim::new(SimConfig::default()).expect("sim");
+    let room = RoomSet::Rc1.room(0).expect("room");
+    for (x, z) in [(0.0, 4.5), (0.0, 0.0), (0.0, -1.0), (11.0, 1.5), (f32::NAN, 1.5), (0.0, f32::INFINITY)] {
+        let e = sim.reset(room.clone(), Start { x, z, yaw_offset: 0.0 }, 0).expect_err("outside");
+        assert!(e.to_string().contains("does not fit room rc1:0"), "{e}");
+    }
+    sim.reset(room, Start { x: 0.5, z: 2.0, yaw_offset: 0.0 }, 0).expect("inside");
+}

@@ -168,3 +168,26 @@ fn fly_25_frames(blob: &[u8], room: usize, backbone: &std::path::Path) -> (std::
     std::fs::remove_dir_all(&dir).ok();
     (out, served)
 }
+
+#[test]
+fn crossroom_fw_refuses_bad_policies_with_a_clear_error() {
+    let dir = std::env::temp_dir().join(format!("crossroom-fw-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    let garbage = dir.join("garbage.q8");
+    std::fs::write(&garbage, b"CRQ8 but not really a policy blob").expect("write");
+    for (policy, says) in [
+        (std::path::PathBuf::from("/dev/zero"), "larger than"),
+        (garbage, "policy blob"),
+        (dir.join("missing.q8"), "No such file"),
+    ] {
+        let out = Command::new(crossroom_tests::fw_binary())
+            .args(["--link", "udp:127.0.0.1:9", "--max-wall-s", "5"])
+            .arg("--policy")
+            .arg(&policy)
+            .output()
+            .expect("run crossroom-fw");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(says), "{}: {err}", policy.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

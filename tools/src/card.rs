@@ -256,7 +256,8 @@ impl ModelCard {
 
     /// Read a card (any schema this build reads; older ones are migrated).
     pub fn load(path: &Path) -> Result<Self, CardError> {
-        let bytes = std::fs::read(path).map_err(|source| CardError::Io { path: path.display().to_string(), source })?;
+        let bytes = crossroom_io::read_capped(path, 16 << 20)
+            .map_err(|source| CardError::Io { path: path.display().to_string(), source })?;
         Self::from_json(&bytes, &path.display().to_string())
     }
 

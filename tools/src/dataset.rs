@@ -73,6 +73,15 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
     move |source| DatasetError::Io { path: path.display().to_string(), source }
 }
 
+/// Whether `name` is a plain file name: not empty, no path separator, not `.` or `..`, not
+/// hidden, and no NUL.
+pub fn is_plain_file_name(name: &str) -> bool {
+    !name.is_empty()
+        && !name.starts_with('.')
+        && !name.contains(['/', '\\', '\0'])
+        && Path::new(name).file_name().is_some_and(|f| f == std::ffi::OsStr::new(name))
+}
+
 /// SHA-256 hex of bytes.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
@@ -259,6 +268,14 @@ impl Manifest {
             return Err(DatasetError::Manifest {
                 path: mp.display().to_string(),
                 message: format!("format `{}`, expected `{FORMAT}`", m.format),
+            });
+        }
+        // Every file is a plain name inside the data set: a manifest must not send a reader
+        // (or `crossroom features`, which writes beside them) anywhere else.
+        if let Some(e) = m.trajectories.iter().find(|e| !is_plain_file_name(&e.file)) {
+            return Err(DatasetError::Manifest {
+                path: mp.display().to_string(),
+                message: format!("`{}` is not a file name inside the data set (no paths, no `..`)", e.file),
             });
         }
         Ok(m)

@@ -83,7 +83,7 @@ pub enum StudentModel {
 impl StudentModel {
     /// Load by extension: `.q8` is int8, anything else ONNX.
     pub fn load(path: &Path) -> Result<Self, EvalError> {
-        let bytes = std::fs::read(path)
+        let bytes = crate::export::read_model_file(path)
             .map_err(|e| EvalError::File { path: path.display().to_string(), message: e.to_string() })?;
         let perr = |m: String| EvalError::Policy { path: path.display().to_string(), message: m };
         let m = if path.extension().is_some_and(|e| e == "q8") {

@@ -13,6 +13,16 @@ use crossroom_train::onnx;
 use crate::card::{ExportRecord, FileRecord, ModelCard};
 use crate::dataset::sha256_hex;
 
+/// Largest policy file (ONNX or int8 blob) the tools read: far above any control network's
+/// (the shipped ones are under 5 MB), so that a wrong path (`/dev/zero`) is an error, not an
+/// exhausted memory.
+pub const MAX_MODEL_BYTES: u64 = 256 << 20;
+
+/// Read a policy file (ONNX or int8 blob), at most [`MAX_MODEL_BYTES`].
+pub fn read_model_file(path: &Path) -> std::io::Result<Vec<u8>> {
+    crossroom_io::read_capped(path, MAX_MODEL_BYTES)
+}
+
 /// ONNX metadata key holding the card's summary (as it was before the file was written).
 pub const META_CARD: &str = "crossroom.card";
 
@@ -77,7 +87,7 @@ pub struct ExportOptions {
 /// `crossroom export`: returns the checkpoint read.
 pub fn export(o: &ExportOptions) -> Result<PathBuf> {
     let ck = o.run.join("checkpoints").join(format!("{}.onnx", o.checkpoint));
-    let bytes = std::fs::read(&ck).with_context(|| format!("reading {}", ck.display()))?;
+    let bytes = read_model_file(&ck).with_context(|| format!("reading {}", ck.display()))?;
     let policy = onnx::import(&bytes).with_context(|| ck.display().to_string())?;
     let card_path = o.run.join("model.json");
     let mut card = ModelCard::load(&card_path).with_context(|| format!("the run's card, {}", card_path.display()))?;

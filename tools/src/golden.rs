@@ -55,10 +55,11 @@ impl GoldenOptions {
 
 /// `crossroom golden`: writes the set; returns its path and the frames in it.
 pub fn golden(o: &GoldenOptions) -> Result<(PathBuf, usize)> {
-    let onnx_bytes = std::fs::read(&o.model).with_context(|| format!("reading {}", o.model.display()))?;
+    let onnx_bytes =
+        crate::export::read_model_file(&o.model).with_context(|| format!("reading {}", o.model.display()))?;
     let q8 = o.model.with_extension("q8");
-    let blob =
-        std::fs::read(&q8).with_context(|| format!("reading {} (run crossroom quantize first)", q8.display()))?;
+    let blob = crate::export::read_model_file(&q8)
+        .with_context(|| format!("reading {} (run crossroom quantize first)", q8.display()))?;
     let float = crossroom_train::onnx::import(&onnx_bytes).with_context(|| o.model.display().to_string())?;
     let all = crate::sequences::load_for_policy(&o.data, &float, Some(o.frames))?;
     let s = all.seqs.get(o.trajectory).with_context(|| format!("the data set has no trajectory {}", o.trajectory))?;

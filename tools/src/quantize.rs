@@ -169,7 +169,8 @@ impl fmt::Display for QuantizeOutcome {
 
 /// `crossroom quantize`: write the blob and record it in the model card (when there is one).
 pub fn quantize_model(o: &QuantizeOptions) -> Result<QuantizeOutcome> {
-    let onnx_bytes = std::fs::read(&o.model).with_context(|| format!("reading {}", o.model.display()))?;
+    let onnx_bytes =
+        crate::export::read_model_file(&o.model).with_context(|| format!("reading {}", o.model.display()))?;
     let float = crossroom_train::onnx::import(&onnx_bytes).with_context(|| o.model.display().to_string())?;
     let all = crate::sequences::load_for_policy(&o.data, &float, Some(IMAGE_QUANT_FRAMES))?;
     let (cal, hold) = calibration_split(&all, o.calibration, o.holdout);
@@ -234,7 +235,7 @@ impl fmt::Display for UpgradeOutcome {
 /// recording its input (the model card's when there is one), weights and tables unchanged;
 /// the card's checksum follows.
 pub fn upgrade_blob(path: &Path) -> Result<UpgradeOutcome> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = crate::export::read_model_file(path).with_context(|| format!("reading {}", path.display()))?;
     let view = BlobView::parse(&bytes).with_context(|| path.display().to_string())?;
     let card_path = ModelCard::path_of(path);
     let mut card = if card_path.exists() { Some(ModelCard::load(&card_path)?) } else { None };

@@ -212,7 +212,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
     };
     let init = match &o.init {
         Some(p) => Some(
-            onnx::import(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)
+            onnx::import(&crate::export::read_model_file(p).with_context(|| format!("reading {}", p.display()))?)
                 .with_context(|| format!("--init {}", p.display()))?,
         ),
         None => None,

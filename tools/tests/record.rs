@@ -115,6 +115,18 @@ fn bad_data_sets_and_specs_are_clear_errors() {
     std::fs::write(&f, &bytes[..bytes.len() / 2]).expect("write");
     let e = TrajectoryData::load(&f).expect_err("truncated");
     assert!(e.to_string().contains(&m.trajectories[1].file) && e.to_string().contains("not a valid trajectory"), "{e}");
+    // A manifest naming a file outside the data set is refused before anything is read.
+    std::fs::write(&f, &bytes).expect("restore");
+    let manifest = std::fs::read_to_string(Manifest::path(&d)).expect("manifest");
+    for outside in ["/etc/passwd", "../traj-0000.safetensors", "sub/traj-0000.safetensors", ".."] {
+        let evil = manifest.replacen(&format!("\"{}\"", m.trajectories[0].file), &format!("{outside:?}"), 1);
+        assert_ne!(evil, manifest);
+        std::fs::write(Manifest::path(&d), &evil).expect("write");
+        let e = Manifest::verify(&d).expect_err(outside);
+        assert!(e.to_string().contains(outside) && e.to_string().contains("not a file name inside"), "{e}");
+    }
+    std::fs::write(Manifest::path(&d), &manifest).expect("restore");
+    Manifest::verify(&d).expect("restored");
     // A spec naming a room that does not exist.
     let spec =
         DatasetSpec { set: None, rooms: vec!["rc1:42".into()], starts: vec![[0.0, 1.5]], ..DatasetSpec::set("rc1", 0) };

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use crossroom_firmware::frame_policy::{Frame, FramePolicy, Int8Net};
-use crossroom_firmware::host::{StdClock, UdpLink, open_link};
+use crossroom_firmware::host::{StdClock, UdpLink, open_link, read_blob};
 use crossroom_firmware::link::Link;
 use crossroom_firmware::link::frame::{Endpoint, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, FIRMWARE_COMPONENT};
@@ -62,7 +62,7 @@ fn run(a: Args) -> Result<()> {
         .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
         .filter(|&(w, h)| (8..=1024).contains(&w) && (8..=1024).contains(&h))
         .with_context(|| format!("--input `{}`: expected WxH within 8..1024, e.g. 160x120", a.input))?;
-    let blob = std::fs::read(&a.policy).with_context(|| format!("reading policy {}", a.policy.display()))?;
+    let blob = read_blob(&a.policy).with_context(|| format!("reading policy {}", a.policy.display()))?;
     let net = Int8Net::load(&blob).with_context(|| format!("policy {}", a.policy.display()))?;
     let arch = net.policy().arch();
     if let crossroom_firmware::policy::PolicyInput::Depth { .. } = net.policy().input() {

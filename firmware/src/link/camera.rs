@@ -159,9 +159,13 @@ impl<const CAP: usize> FrameAssembler<CAP> {
             Ok(())
         };
         let size = hs.size as usize;
-        let px = hs.width as usize * hs.height as usize * CHANNELS;
+        // Checked: on a 32-bit target 65535 × 65535 × 3 does not fit a usize.
+        let px = (hs.width as usize).checked_mul(hs.height as usize).and_then(|p| p.checked_mul(CHANNELS));
         let packets_ok = hs.payload as usize == CHUNK && hs.packets as usize == size.div_ceil(CHUNK);
-        if hs.mavtype != MavlinkDataStreamType::MAVLINK_DATA_STREAM_IMG_RAW8U || size == 0 || size != px || !packets_ok
+        if hs.mavtype != MavlinkDataStreamType::MAVLINK_DATA_STREAM_IMG_RAW8U
+            || size == 0
+            || px != Some(size)
+            || !packets_ok
         {
             return Err(self.drop_frame(DropReason::BadHandshake));
         }

@@ -18,6 +18,9 @@ use super::blob::{self, Arch};
 use super::input::PolicyInput;
 use crate::quant::{ConvShape, GATE_FRAC, HIDDEN_SCALE, Multiplier, QParams};
 
+/// Largest layer dimension the float reference takes (far above any control network's).
+pub const MAX_DIM: usize = 1 << 20;
+
 /// A convolution of the end-to-end encoder: stride 1, `same` padding, ReLU, 2×2 max-pool.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FloatConv {
@@ -310,8 +313,18 @@ impl FloatPolicy {
         self.step_traced(state, x, |_, _| {})
     }
 
-    /// Check the structure: sizes chain and the output is 6 controls.
+    /// Check the structure: sizes chain and the output is 6 controls; no dimension is 0 or
+    /// above [`MAX_DIM`].
     pub fn validate(&self) -> Result<(), String> {
+        let dims =
+            self.encoder.iter().flat_map(|e| e.convs.iter().flat_map(|c| [c.in_channels, c.out_channels, c.kernel]));
+        let dims = dims.chain(self.layers.iter().flat_map(|l| match l {
+            FloatLayer::Dense(d) => [d.inputs, d.outputs],
+            FloatLayer::Lstm(l) => [l.inputs, l.hidden],
+        }));
+        if let Some(d) = dims.into_iter().find(|&d| d == 0 || d > MAX_DIM) {
+            return Err(format!("a layer has a dimension of {d} (1 to {MAX_DIM})"));
+        }
         let mut width = self.feature_dim() * if self.arch == Arch::Fc5 { 5 } else { 1 };
         if self.layers.is_empty() {
             return Err("policy has no layers".into());

@@ -79,6 +79,18 @@ pub fn write_atomic_with<E: Into<Box<dyn std::error::Error + Send + Sync>>>(
     sync_dir(dir).map_err(fail)
 }
 
+/// Read a file of at most `max` bytes: a larger one (or an endless one, `/dev/zero`) is an
+/// error naming it, before it is read whole.
+pub fn read_capped(path: &Path, max: u64) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    let mut out = Vec::new();
+    std::fs::File::open(path)?.take(max + 1).read_to_end(&mut out)?;
+    if out.len() as u64 > max {
+        return Err(std::io::Error::other(format!("{} is larger than {max} bytes", path.display())));
+    }
+    Ok(out)
+}
+
 /// Write `text` and a newline to standard output. A closed pipe is not an error: it only
 /// means nobody reads the rest (`crossroom-sitl spec --room rc2:3 | head`), where
 /// `println!` would panic; any other write error is returned.
@@ -136,6 +148,18 @@ mod tests {
         assert!(e.to_string().contains("fig.png") && e.to_string().contains("encoder failed"), "{e}");
         assert_eq!(std::fs::read(&p)?, b"old");
         assert_eq!(leftovers(d.path()), ["fig.png"]);
+        Ok(())
+    }
+
+    #[test]
+    fn an_endless_file_is_refused_at_the_cap() -> Result<(), Box<dyn std::error::Error>> {
+        let e = read_capped(Path::new("/dev/zero"), 1 << 20).err().ok_or("/dev/zero was read")?;
+        assert!(e.to_string().contains("/dev/zero") && e.to_string().contains("larger than"), "{e}");
+        let d = tempfile::tempdir()?;
+        let p = d.path().join("small");
+        std::fs::write(&p, b"12345")?;
+        assert_eq!(read_capped(&p, 5)?, b"12345");
+        assert!(read_capped(&p, 4).is_err());
         Ok(())
     }
 

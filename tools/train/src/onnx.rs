@@ -37,6 +37,8 @@ pub const META_ARCH: &str = "crossroom.arch";
 pub const META_INPUT_DIM: &str = "crossroom.input_dim";
 /// Metadata key: `WxH` of an end-to-end network's image.
 pub const META_IMAGE: &str = "crossroom.image";
+/// Largest dimension an initializer may have: the float reference's.
+pub use crossroom_firmware::policy::float::MAX_DIM;
 /// Metadata key: what the policy takes each frame ([`PolicyInput`]'s text form).
 pub const META_INPUT: &str = "crossroom.input";
 
@@ -325,9 +327,16 @@ pub fn import(bytes: &[u8]) -> Result<FloatPolicy, TrainError> {
     let inits: BTreeMap<&str, &pb::TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
     let get = |name: &str, dims: Option<&[usize]>| -> Result<(Vec<usize>, Vec<f32>), TrainError> {
         let t = inits.get(name).ok_or_else(|| TrainError::Onnx(format!("initializer `{name}` missing")))?;
-        let shape: Vec<usize> = t.dims.iter().map(|&d| d.max(0) as usize).collect();
+        let shape: Vec<usize> = t
+            .dims
+            .iter()
+            .map(|&d| usize::try_from(d).ok().filter(|&d| d <= MAX_DIM))
+            .collect::<Option<_>>()
+            .ok_or_else(|| TrainError::Onnx(format!("initializer `{name}` has dimensions {:?}", t.dims)))?;
         let v = floats(t)?;
-        if v.len() != shape.iter().product::<usize>() || dims.is_some_and(|d| d != shape.as_slice()) {
+        // Checked: a crafted file's dimensions must not wrap into a small product.
+        let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        if n != Some(v.len()) || dims.is_some_and(|d| d != shape.as_slice()) {
             return Err(TrainError::Onnx(format!("initializer `{name}` has shape {shape:?} and {} values", v.len())));
         }
         Ok((shape, v))

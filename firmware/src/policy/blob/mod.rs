@@ -62,6 +62,9 @@ pub const VERSION_IMAGE: u16 = 2;
 pub const HEADER_LEN: usize = 28;
 /// Length of version 3's input record.
 pub const INPUT_RECORD_LEN: usize = 8;
+/// Largest blob the host tools and `crossroom-fw` read (the largest a firmware's buffers
+/// take is far smaller; the shipped ones are 0.6–1.1 MB).
+pub const MAX_BLOB_BYTES: u64 = 64 << 20;
 /// Offset of the input record (version 3).
 pub const INPUT_RECORD_AT: usize = 24;
 /// Layer header length.
