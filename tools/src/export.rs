@@ -86,7 +86,7 @@ pub struct ExportOptions {
 
 /// `crossroom export`: returns the checkpoint read.
 pub fn export(o: &ExportOptions) -> Result<PathBuf> {
-    let ck = o.run.join("checkpoints").join(format!("{}.onnx", o.checkpoint));
+    let ck = crossroom_train::checkpoint::weights_file(&o.run.join("checkpoints"), o.checkpoint == Checkpoint::Best)?;
     let bytes = read_model_file(&ck).with_context(|| format!("reading {}", ck.display()))?;
     let policy = onnx::import(&bytes).with_context(|| ck.display().to_string())?;
     let card_path = o.run.join("model.json");

@@ -172,3 +172,76 @@ fn record_train_and_dagger_refuse_the_reserved_rooms() {
     assert!(e.to_string().contains("dagger refuses rc2:2049"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_run_killed_in_the_middle_of_a_checkpoint_resumes_to_the_uninterrupted_result() {
+    use std::process::Command;
+    let out = tmp("kill");
+    let data = out.join("data");
+    record(&one_room("rc1:0"), &data, 2, &|_, _| {}).expect("record");
+    Prep { input: InputKind::Rgb, backbone: &backbone(), recovery: false }.run(&data).expect("render");
+    let train = |run: &Path, extra: &[&str], abort_in: Option<usize>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_crossroom"));
+        c.args(["train", "--input", "rgb", "--net", "fc", "--frame-stride", "16", "--epochs", "3"])
+            .args(["--val-fraction", "0", "--patience", "9", "--data"])
+            .arg(&data)
+            .arg("--out")
+            .arg(run)
+            .args(extra);
+        if let Some(e) = abort_in {
+            c.env(crossroom_train::checkpoint::ABORT_IN_CHECKPOINT_ENV, e.to_string());
+        }
+        c.output().expect("run crossroom train")
+    };
+    let whole = out.join("whole");
+    assert!(train(&whole, &[], None).status.success());
+    // Killed after epoch 1's files were written and before its state.json was.
+    let killed = out.join("killed");
+    let crash = train(&killed, &[], Some(1));
+    assert!(!crash.status.success(), "the fault hook did not fire");
+    assert!(!killed.join("model.onnx").exists());
+    let resumed = train(&killed, &["--resume"], None);
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    // The same weights and the same losses as the uninterrupted run.
+    let weights = |run: &Path| {
+        let p = crossroom_train::onnx::import(&std::fs::read(run.join("model.onnx")).expect("model")).expect("onnx");
+        p.layers
+            .iter()
+            .flat_map(|l| match l {
+                crossroom_firmware::policy::float::FloatLayer::Dense(d) => d.w.clone(),
+                crossroom_firmware::policy::float::FloatLayer::Lstm(l) => l.wx.clone(),
+            })
+            .collect::<Vec<f32>>()
+    };
+    let (a, b) = (weights(&whole), weights(&killed));
+    assert_eq!(a.len(), b.len());
+    let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(diff <= 1e-6, "resumed weights differ by {diff}");
+    let losses = |run: &Path| {
+        std::fs::read_to_string(run.join("history.csv"))
+            .expect("history")
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').take(2).collect::<Vec<_>>().join(","))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(losses(&whole), losses(&killed));
+    // Only the committed set's files are left.
+    let mut names: Vec<String> = std::fs::read_dir(killed.join("checkpoints"))
+        .expect("checkpoints")
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["best-0002.onnx", "last-0002.onnx", "optimizer-0002.bin", "state.json"], "{names:?}");
+    // A set whose file does not match its state is refused, not trusted.
+    let last = killed.join("checkpoints/last-0002.onnx");
+    let mut bytes = std::fs::read(&last).expect("last");
+    let n = bytes.len();
+    bytes[n - 5] ^= 1;
+    std::fs::write(&last, &bytes).expect("corrupt");
+    let refused = train(&killed, &["--resume"], None);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && err.contains("inconsistent"), "{err}");
+    let _ = std::fs::remove_dir_all(&out);
+}

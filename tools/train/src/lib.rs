@@ -8,6 +8,7 @@
 //! the int8 blob.
 
 pub mod augment;
+pub mod checkpoint;
 pub mod net;
 pub mod onnx;
 pub mod runtime;

@@ -13,13 +13,13 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::fmt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::str::FromStr;
 use std::time::Instant;
 
+use crate::checkpoint::{self, CheckpointState};
 use crate::net::{Arch, ControlNet, LayerState, NetConfig, NetState};
 use crate::{TrainError, onnx};
-use crossroom_io::write_atomic;
 
 /// One trajectory's inputs and targets.
 #[derive(Debug, Clone, PartialEq)]
@@ -251,7 +251,9 @@ pub struct EpochStats {
     pub epoch: usize,
     /// Mean training loss over the epoch's steps.
     pub train_loss: f64,
-    /// Validation loss (NaN without a validation set).
+    /// Validation loss (NaN without a validation set; JSON has no NaN, so it is written as
+    /// null and read back as NaN).
+    #[serde(deserialize_with = "crate::checkpoint::nan_if_null")]
     pub val_loss: f64,
     /// Learning rate used.
     pub lr: f64,
@@ -280,14 +282,6 @@ pub struct TrainReport {
     pub stopped_early: bool,
 }
 
-#[derive(serde::Serialize, serde::Deserialize)]
-struct CheckpointState {
-    config: TrainConfig,
-    history: Vec<EpochStats>,
-    best_epoch: usize,
-    best_val: f64,
-}
-
 /// Where checkpoints go and whether to pick up from them.
 #[derive(Debug, Clone, Default)]
 pub struct Checkpoints {
@@ -295,15 +289,6 @@ pub struct Checkpoints {
     pub dir: Option<PathBuf>,
     /// Continue from the last checkpoint in `dir` if there is one.
     pub resume: bool,
-}
-
-const LAST: &str = "last.onnx";
-const BEST: &str = "best.onnx";
-const OPTIM: &str = "optimizer.bin";
-const STATE: &str = "state.json";
-
-fn ckpt_err(p: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
-    move |e| TrainError::Io(format!("{}: {e}", p.display()))
 }
 
 /// Train a network on `train`, keep the weights with the best loss on `val`.
@@ -344,32 +329,27 @@ pub fn train(
     let mut best_epoch = 0;
     let mut best_val = f64::INFINITY;
     let mut best: Option<FloatPolicy> = None;
-    if let (Some(dir), true) = (&ckpt.dir, ckpt.resume) {
-        let state_path = dir.join(STATE);
-        if state_path.exists() {
-            let s: CheckpointState =
-                serde_json::from_slice(&std::fs::read(&state_path).map_err(ckpt_err(&state_path))?)
-                    .map_err(|e| TrainError::Io(format!("{}: {e}", state_path.display())))?;
-            // More epochs may be asked for on resume; everything else must match.
-            if (TrainConfig { epochs: cfg.epochs, ..s.config.clone() }) != *cfg {
-                return Err(TrainError::Config(format!(
-                    "{} was written by a run with other settings; use a new checkpoint directory or the same settings",
-                    state_path.display()
-                )));
-            }
-            let last = std::fs::read(dir.join(LAST)).map_err(ckpt_err(&dir.join(LAST)))?;
-            net = ControlNet::from_float(&onnx::import(&last)?, &ad)?.1;
-            let ob = std::fs::read(dir.join(OPTIM)).map_err(ckpt_err(&dir.join(OPTIM)))?;
-            optim = optim
-                .from_bytes(burn::tensor::Bytes::from_bytes_vec(ob))
-                .map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
-            if dir.join(BEST).exists() {
-                best = Some(onnx::import(&std::fs::read(dir.join(BEST)).map_err(ckpt_err(&dir.join(BEST)))?)?);
-            }
-            history = s.history;
-            best_epoch = s.best_epoch;
-            best_val = s.best_val;
+    if let (Some(dir), true) = (&ckpt.dir, ckpt.resume)
+        && let Some(set) = checkpoint::load(dir)?
+    {
+        let s = set.state;
+        // More epochs may be asked for on resume; everything else must match.
+        if (TrainConfig { epochs: cfg.epochs, ..s.config.clone() }) != *cfg {
+            return Err(TrainError::Config(format!(
+                "{} was written by a run with other settings; use a new checkpoint directory or the same settings",
+                dir.join("state.json").display()
+            )));
         }
+        net = ControlNet::from_float(&onnx::import(&set.last)?, &ad)?.1;
+        optim = optim
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(set.optimizer))
+            .map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
+        if let Some(b) = &set.best {
+            best = Some(onnx::import(b)?);
+        }
+        history = s.history;
+        best_epoch = s.best_epoch;
+        best_val = s.best_val;
     }
     let baseline_val = if val.seqs.is_empty() { f64::NAN } else { val.constant_loss(&train.mean_target()) };
     let mut stopped_early = false;
@@ -404,19 +384,16 @@ pub fn train(
             seconds,
         });
         if let Some(dir) = &ckpt.dir {
-            std::fs::create_dir_all(dir).map_err(ckpt_err(dir))?;
             let meta = Default::default();
-            write_atomic(&dir.join(LAST), &onnx::export(&net.valid().to_float(&cfg.net), &meta)?)?;
-            if let (true, Some(b)) = (best_epoch == epoch, &best) {
-                write_atomic(&dir.join(BEST), &onnx::export(b, &meta)?)?;
-            }
+            let last = onnx::export(&net.valid().to_float(&cfg.net), &meta)?;
+            let new_best = match (best_epoch == epoch, &best) {
+                (true, Some(b)) => Some(onnx::export(b, &meta)?),
+                _ => None,
+            };
             let ob = optim.clone().into_bytes().map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
-            write_atomic(&dir.join(OPTIM), &ob[..])?;
-            let state = CheckpointState { config: cfg.clone(), history: history.clone(), best_epoch, best_val };
-            write_atomic(
-                &dir.join(STATE),
-                &serde_json::to_vec_pretty(&state).map_err(|e| TrainError::Io(e.to_string()))?,
-            )?;
+            let state =
+                CheckpointState { config: cfg.clone(), history: history.clone(), best_epoch, best_val, files: None };
+            checkpoint::save(dir, epoch, &last, new_best.as_deref(), &ob[..], state)?;
         }
     }
     let policy = best.ok_or_else(|| TrainError::Config("no epoch was run".into()))?;
