@@ -179,11 +179,6 @@ impl<N: StepNet> FramePolicy<N> {
         self.net.input()
     }
 
-    /// The network.
-    pub fn net(&self) -> &N {
-        &self.net
-    }
-
     /// Start of a flight.
     pub fn reset(&mut self) {
         self.net.reset()

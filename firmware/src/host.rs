@@ -146,7 +146,8 @@ impl Clock for StdClock {
 }
 
 /// Read an int8 policy blob, refusing files over [`MAX_BLOB_BYTES`] before reading them
-/// whole (`--policy /dev/zero` must not exhaust memory).
+/// whole (`--policy /dev/zero` must not exhaust memory). The tools' `crossroom_io::read_capped`
+/// does the same for them; the firmware depends on no crate of ours, so it has its own.
 ///
 /// [`MAX_BLOB_BYTES`]: crate::policy::blob::MAX_BLOB_BYTES
 pub fn read_blob(path: &std::path::Path) -> std::io::Result<Vec<u8>> {

@@ -104,11 +104,6 @@ impl StudentModel {
             StudentModel::Onnx(b) => Box::new(OnnxNet::load(b).map_err(|e| perr(e.to_string()))?),
         })
     }
-
-    /// What the student takes each frame.
-    pub fn input(&self) -> Result<PolicyInput, EvalError> {
-        Ok(self.net()?.input())
-    }
 }
 
 /// An ONNX policy on tract, stepped one frame at a time as the firmware steps its int8
@@ -194,7 +189,7 @@ impl EvalOptions {
             backbone,
             camera: CameraConfig::default(),
             pilot: PilotConfig::default(),
-            workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            workers: crate::progress::all_cores(),
         }
     }
 }

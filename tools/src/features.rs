@@ -63,7 +63,7 @@ impl FeatureOptions {
             recovery: false,
             limit_frames: None,
             raw_rgb: None,
-            workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            workers: crate::progress::all_cores(),
             rgb_only: false,
             strips: 1,
         }

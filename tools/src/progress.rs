@@ -20,7 +20,7 @@ pub fn spinner(message: String) -> ProgressBar {
 
 /// The machine, for records of where a figure was measured.
 pub fn machine() -> String {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cores = all_cores();
     format!("{} {}, {cores} cores", std::env::consts::OS, std::env::consts::ARCH)
 }
 

@@ -61,7 +61,7 @@ struct ServeArgs {
     no_gcs: bool,
     /// Who may command the vehicle: SYSTEM or SYSTEM:COMPONENT ids, comma-separated (this
     /// vehicle's onboard computer and ground stations by default); others are ignored.
-    #[arg(long, value_delimiter = ',', default_value = "1:191,255")]
+    #[arg(long, value_delimiter = ',', default_values_t = crossroom_sitl::server::DEFAULT_ALLOW)]
     allow: Vec<crossroom_sitl::server::Sender>,
     /// Bind the ground-station socket here (default: the API's interface, any port).
     #[arg(long)]
