@@ -108,6 +108,10 @@ pub struct TrainingRecord {
     pub val_frames: usize,
     /// The ONNX policy fine-tuned from.
     pub init: Option<String>,
+    /// The end-to-end policy whose encoder was frozen (only the head was trained; `config`
+    /// is the head's, on the encoder's features).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frozen_encoder: Option<String>,
     /// Epochs run.
     pub epochs_run: usize,
     /// Stopped by early stopping.

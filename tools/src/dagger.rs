@@ -153,6 +153,9 @@ pub struct DaggerOptions {
     pub looks: usize,
     /// Backbone ONNX.
     pub backbone: PathBuf,
+    /// Train only a head on the frozen encoder of this end-to-end policy
+    /// ([`TrainOptions::encoder`]; RGB data sets).
+    pub encoder: Option<PathBuf>,
     /// Each training's settings; DAgger holds nothing out (`val_fraction` is ignored: five
     /// rooms are too few to hold one out, so the lowest training loss is kept).
     pub train: TrainSettings,
@@ -174,6 +177,7 @@ impl DaggerOptions {
             unknown: "rc2-unknown".into(),
             looks: 0,
             backbone,
+            encoder: None,
             train: TrainSettings::DEFAULT,
         }
     }
@@ -273,6 +277,7 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
                 out: run.clone(),
                 init,
                 resume: true,
+                encoder: o.encoder.clone(),
                 settings: TrainSettings { val_fraction: 0.0, ..*s },
             })?;
         }

@@ -91,6 +91,20 @@ pub fn export(o: &ExportOptions) -> Result<PathBuf> {
     let policy = onnx::import(&bytes).with_context(|| ck.display().to_string())?;
     let card_path = o.run.join("model.json");
     let mut card = ModelCard::load(&card_path).with_context(|| format!("the run's card, {}", card_path.display()))?;
+    // A head trained on a frozen encoder (`train --encoder`) is checkpointed alone: the
+    // policy is the encoder with it, taken from the run's model.onnx (or, for a run that did
+    // not finish, the encoder file it names).
+    let policy = match card.training.as_ref().and_then(|t| t.frozen_encoder.clone()) {
+        Some(encoder) => {
+            let model = o.run.join("model.onnx");
+            let src = if model.is_file() { model } else { PathBuf::from(encoder) };
+            let bytes = read_model_file(&src).with_context(|| format!("reading the encoder, {}", src.display()))?;
+            let outer = onnx::import(&bytes).with_context(|| src.display().to_string())?;
+            let frozen = crossroom_train::net::FrozenEncoder::of(&outer, &burn::tensor::Device::flex())?;
+            frozen.compose(&policy).with_context(|| format!("{} on the encoder of {}", ck.display(), src.display()))?
+        }
+        None => policy,
+    };
     card.exported_from = Some(ExportRecord { run: o.run.display().to_string(), checkpoint: o.checkpoint.to_string() });
     // The run's card describes its model.onnx: the exported weights get their own files.
     card.int8 = None;

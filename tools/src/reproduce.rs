@@ -216,7 +216,7 @@ fn train_variant(v: &Variant, data: &Path, o: &ReproduceOptions, val_fraction: f
         }
         let epochs = v.epochs.map_or(o.epochs, |e| e.min(o.epochs));
         let settings = TrainSettings { epochs, val_fraction, seed: o.seed, ..v.settings };
-        train(&TrainOptions { data: dirs, out: run.clone(), init: None, resume: true, settings })?;
+        train(&TrainOptions { data: dirs, out: run.clone(), init: None, resume: true, encoder: None, settings })?;
     }
     let card = ModelCard::load(&ModelCard::path_of(&model))?;
     Ok((model, card.metrics.val_loss.unwrap_or(f64::NAN)))

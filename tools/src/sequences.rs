@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use crossroom_firmware::policy::{CONTROLS, PolicyInput};
+use crossroom_train::net::FrozenEncoder;
 use crossroom_train::{Sequence, SequenceSet};
 use safetensors::{Dtype, SafeTensors};
 
@@ -134,6 +135,29 @@ pub fn load_rgb_views(
     source_offset: usize,
     recovery: bool,
 ) -> Result<SequenceSet, DatasetError> {
+    load_views(dir, stride, max_frames, source_offset, recovery, None)
+}
+
+/// [`load_rgb_views`] of every frame through a frozen `encoder`: the sequences hold its
+/// features, not the images, so a data set far larger than memory as f32 images fits (an
+/// RC2 room's 870 frames × 3 cameras take 21 MB as features, 290 MB as images).
+pub fn load_encoded_views(
+    dir: &Path,
+    source_offset: usize,
+    recovery: bool,
+    encoder: &FrozenEncoder,
+) -> Result<SequenceSet, DatasetError> {
+    load_views(dir, 1, None, source_offset, recovery, Some(encoder))
+}
+
+fn load_views(
+    dir: &Path,
+    stride: usize,
+    max_frames: Option<usize>,
+    source_offset: usize,
+    recovery: bool,
+    encoder: Option<&FrozenEncoder>,
+) -> Result<SequenceSet, DatasetError> {
     let m = Manifest::verify(dir)?;
     let stride = stride.max(1);
     let views = if recovery { &RGB_VIEWS[..] } else { &RGB_VIEWS[..1] };
@@ -142,10 +166,32 @@ pub fn load_rgb_views(
         let traj = TrajectoryData::load(&dir.join(&e.file))?;
         // One read of the file for all its cameras.
         let (path, bytes) = read_rgb_file(dir, &e.file, recovery)?;
+        let cache = encoder.map(|enc| EncodedCache::new(dir, &path, &bytes, enc));
+        if let Some(c) = &cache
+            && let Some(cached) = c.load(views, traj.len())
+        {
+            for (view, x) in views.iter().zip(cached) {
+                let labels = labels_of(&traj, view);
+                let frames = x.len() / c.features;
+                set.dim = c.features;
+                let y = labels[..frames].iter().flat_map(|r| r.iter().copied()).collect();
+                set.seqs.push(Sequence { x, y, source: source_offset + i });
+            }
+            continue;
+        }
+        let mut encoded = Vec::new();
         let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
         for &view in views {
             let (w, h, frames, rgb) = rgb_view(&st, view, &path)?;
-            let dim = 3 * w * h;
+            if let Some(e) = encoder
+                && (e.float.width, e.float.height) != (w, h)
+            {
+                return Err(corrupt(
+                    &path,
+                    format!("{w}x{h} images, the encoder takes {}x{}", e.float.width, e.float.height),
+                ));
+            }
+            let dim = encoder.map_or(3 * w * h, FrozenEncoder::features);
             if frames > traj.len() {
                 return Err(corrupt(&dir.join(&e.file), format!("{frames} `{view}` images for {} frames", traj.len())));
             }
@@ -153,21 +199,95 @@ pub fn load_rgb_views(
                 return Err(corrupt(&dir.join(&e.file), format!("{w}x{h} images, earlier files {} values", set.dim)));
             }
             set.dim = dim;
-            let labels = match view {
-                "rgb_left" => &traj.recovery_left,
-                "rgb_right" => &traj.recovery_right,
-                _ => &traj.control,
-            };
+            let labels = labels_of(&traj, view);
             let keep: Vec<usize> = (0..max_frames.map_or(frames, |m| m.min(frames))).step_by(stride).collect();
             let mut x = Vec::with_capacity(keep.len() * dim);
-            for &t in &keep {
-                x.extend(FloatEncoder::image_input(&rgb[t * w * h * 3..(t + 1) * w * h * 3], w, h));
+            // A few hundred images at a time through the encoder, so that only features stay.
+            for part in keep.chunks(256) {
+                let mut images = Vec::with_capacity(part.len() * 3 * w * h);
+                for &t in part {
+                    images.extend(FloatEncoder::image_input(&rgb[t * w * h * 3..(t + 1) * w * h * 3], w, h));
+                }
+                match encoder {
+                    Some(e) => x.extend(e.encode(&images)),
+                    None => x.extend(images),
+                }
             }
             let y = keep.iter().flat_map(|&t| labels[t].iter().copied()).collect();
+            if cache.is_some() {
+                encoded.push(x.clone());
+            }
             set.seqs.push(Sequence { x, y, source: source_offset + i });
+        }
+        if let Some(c) = &cache {
+            c.store(views, &encoded)?;
         }
     }
     Ok(set)
+}
+
+/// A camera's labels: the expert's controls, or a recovery camera's turn back.
+fn labels_of<'a>(traj: &'a TrajectoryData, view: &str) -> &'a [[f32; CONTROLS]] {
+    match view {
+        "rgb_left" => &traj.recovery_left,
+        "rgb_right" => &traj.recovery_right,
+        _ => &traj.control,
+    }
+}
+
+/// Where a frozen encoder's features of one RGB file are kept, so that DAgger's iterations
+/// and reruns encode each image once: `DIR/encoded/<encoder sha256>/<rgb file>`, one f32
+/// tensor `[T, features]` per camera, valid while the RGB file's sha256 (in its metadata)
+/// matches.
+struct EncodedCache {
+    path: PathBuf,
+    rgb_sha256: String,
+    features: usize,
+}
+
+impl EncodedCache {
+    fn new(dir: &Path, rgb_path: &Path, rgb_bytes: &[u8], encoder: &FrozenEncoder) -> Self {
+        let name = rgb_path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        EncodedCache {
+            path: dir.join("encoded").join(encoder.sha256()).join(name),
+            rgb_sha256: crate::dataset::sha256_hex(rgb_bytes),
+            features: encoder.features(),
+        }
+    }
+
+    /// The cached features of `views`, if they are there and of these images; a stale or
+    /// damaged cache is ignored (and rewritten), never trusted.
+    fn load(&self, views: &[&str], frames: usize) -> Option<Vec<Vec<f32>>> {
+        let bytes = std::fs::read(&self.path).ok()?;
+        let (_, meta) = SafeTensors::read_metadata(&bytes).ok()?;
+        if meta.metadata().as_ref()?.get("rgb_sha256") != Some(&self.rgb_sha256) {
+            return None;
+        }
+        let st = SafeTensors::deserialize(&bytes).ok()?;
+        views
+            .iter()
+            .map(|v| {
+                let (shape, x) = f32s(&st, v, &self.path).ok()?;
+                (shape.len() == 2 && shape[1] == self.features && shape[0] <= frames).then_some(x)
+            })
+            .collect()
+    }
+
+    fn store(&self, views: &[&str], encoded: &[Vec<f32>]) -> Result<(), DatasetError> {
+        let bufs: Vec<Vec<u8>> = encoded.iter().map(|x| x.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
+        let mut tensors = Vec::new();
+        for ((view, b), x) in views.iter().zip(&bufs).zip(encoded) {
+            let t = safetensors::tensor::TensorView::new(Dtype::F32, vec![x.len() / self.features, self.features], b)
+                .map_err(|e| corrupt(&self.path, e))?;
+            tensors.push((view.to_string(), t));
+        }
+        let meta = std::collections::HashMap::from([("rgb_sha256".to_string(), self.rgb_sha256.clone())]);
+        let bytes = safetensors::serialize(tensors, Some(meta)).map_err(|e| corrupt(&self.path, e))?;
+        if let Some(parent) = self.path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| corrupt(parent, e))?;
+        }
+        crossroom_io::write_atomic(&self.path, &bytes).map_err(|e| corrupt(&self.path, e))
+    }
 }
 
 /// Load a data set's features and labels. `recovery` adds the left/right recovery views
@@ -264,6 +384,25 @@ pub fn load_data_sets(
             return Err(corrupt(d, format!("has {} values per frame, the other data sets {}", s.dim, all.dim)));
         }
         all.dim = s.dim;
+        let base = all.seqs.iter().map(|q| q.source + 1).max().unwrap_or(0);
+        all.seqs.extend(s.seqs.into_iter().map(|mut q| {
+            q.source += base;
+            q
+        }));
+    }
+    Ok(all)
+}
+
+/// Several RGB data sets through a frozen `encoder` as one training set of its features, as
+/// [`load_data_sets`] aggregates them.
+pub fn load_encoded_data_sets(
+    dirs: &[PathBuf],
+    recovery: bool,
+    encoder: &FrozenEncoder,
+) -> Result<SequenceSet, DatasetError> {
+    let mut all = SequenceSet { dim: encoder.features(), seqs: Vec::new() };
+    for d in dirs {
+        let s = load_encoded_views(d, 0, recovery, encoder)?;
         let base = all.seqs.iter().map(|q| q.source + 1).max().unwrap_or(0);
         all.seqs.extend(s.seqs.into_iter().map(|mut q| {
             q.source += base;

@@ -9,14 +9,14 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use crossroom_sitl::plot::plot_lines;
-use crossroom_train::net::{Arch, NetConfig};
+use crossroom_train::net::{Arch, FrozenEncoder, NetConfig};
 use crossroom_train::{Checkpoints, Scheme, TrainConfig, TrainReport, onnx};
 use plotters::style::RGBColor;
 
 use crate::card::{DataRecord, Metrics, ModelCard, TrainingRecord, finite};
 use crate::dataset::Manifest;
 use crate::progress::machine;
-use crate::sequences::{InputKind, data_input, load_data_sets};
+use crate::sequences::{InputKind, data_input, load_data_sets, load_encoded_data_sets};
 
 /// Every setting of a training run but its data and output (all `Copy`, so that other steps
 /// — DAgger, reproduce — and the command line share one set of defaults, [`Self::DEFAULT`]).
@@ -96,6 +96,10 @@ pub struct TrainOptions {
     pub init: Option<PathBuf>,
     /// Continue from the checkpoints in `out`.
     pub resume: bool,
+    /// Freeze the convolution encoder of this end-to-end ONNX policy and train only a new
+    /// head (`settings.net`) on its features (the data sets hold RGB images, `--input rgb`);
+    /// the shipped policy is that encoder with the head.
+    pub encoder: Option<PathBuf>,
     /// The rest.
     pub settings: TrainSettings,
 }
@@ -103,7 +107,7 @@ pub struct TrainOptions {
 impl TrainOptions {
     /// Train on `data` into `out` with the default settings, from scratch.
     pub fn new(data: Vec<PathBuf>, out: PathBuf) -> Self {
-        TrainOptions { data, out, init: None, resume: false, settings: TrainSettings::DEFAULT }
+        TrainOptions { data, out, init: None, resume: false, encoder: None, settings: TrainSettings::DEFAULT }
     }
 }
 
@@ -194,8 +198,20 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
     }
     let t0 = Instant::now();
     let records = data_records(&o.data)?;
-    let net = net_config(&o.data, s)?;
-    let all = load_data_sets(&o.data, s.input, s.recovery, s.frame_stride)?;
+    let mut net = net_config(&o.data, s)?;
+    let frozen = match &o.encoder {
+        Some(p) => Some(frozen_encoder(p, &net, s)?),
+        None => None,
+    };
+    let all = match &frozen {
+        Some(e) => {
+            let head = NetConfig::paper(s.net, e.head_input()?);
+            net = NetConfig { hidden: s.hidden.unwrap_or(head.hidden), ..head };
+            eprintln!("encoding the data sets' images with the frozen encoder ({} features an image)", e.features());
+            load_encoded_data_sets(&o.data, s.recovery, e)?
+        }
+        None => load_data_sets(&o.data, s.input, s.recovery, s.frame_stride)?,
+    };
     let (train_set, val) = all.split(s.val_fraction, s.seed);
     let cfg = TrainConfig {
         net,
@@ -211,10 +227,15 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         augment: s.augment,
     };
     let init = match &o.init {
-        Some(p) => Some(
-            onnx::import(&crate::export::read_model_file(p).with_context(|| format!("reading {}", p.display()))?)
-                .with_context(|| format!("--init {}", p.display()))?,
-        ),
+        Some(p) => {
+            let policy =
+                onnx::import(&crate::export::read_model_file(p).with_context(|| format!("reading {}", p.display()))?)
+                    .with_context(|| format!("--init {}", p.display()))?;
+            Some(match &frozen {
+                Some(e) => e.head_of(&policy).with_context(|| format!("--init {}", p.display()))?,
+                None => policy,
+            })
+        }
         None => None,
     };
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
@@ -232,7 +253,15 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
     let report = crossroom_train::train(&cfg, &train_set, &val, init.as_ref(), &ck, &Device::flex())?;
     let wall_s = t0.elapsed().as_secs_f64();
     write_history(&o.out, &report, &cfg, !val.seqs.is_empty())?;
-    let mut card = ModelCard::new(cfg.net);
+    let (policy, architecture) = match &frozen {
+        Some(e) => {
+            let p = e.compose(&report.policy)?;
+            let arch = NetConfig { input: p.input, ..cfg.net };
+            (p, arch)
+        }
+        None => (report.policy.clone(), cfg.net),
+    };
+    let mut card = ModelCard::new(architecture);
     card.frame_stride = s.frame_stride;
     card.recovery_cameras = s.recovery;
     card.training = Some(TrainingRecord {
@@ -243,6 +272,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         val_sequences: val.seqs.len(),
         val_frames: val.frames(),
         init: o.init.as_ref().map(|p| p.display().to_string()),
+        frozen_encoder: o.encoder.as_ref().map(|p| p.display().to_string()),
         epochs_run: report.history.len(),
         stopped_early: report.stopped_early,
         wall_s,
@@ -255,8 +285,22 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         ..Metrics::default()
     };
     let model = o.out.join("model.onnx");
-    let card = crate::export::write_policy(&model, &report.policy, card)?;
+    let card = crate::export::write_policy(&model, &policy, card)?;
     Ok(TrainOutcome { model, card, report, validated: !val.seqs.is_empty(), wall_s })
+}
+
+/// The encoder of the end-to-end policy at `path`, frozen, checked against the data sets'
+/// images (`net`, the network their input would make).
+fn frozen_encoder(path: &Path, net: &NetConfig, s: &TrainSettings) -> Result<FrozenEncoder> {
+    if s.input != InputKind::Rgb || s.frame_stride != 1 || s.augment != 1 {
+        bail!("--encoder trains a head on the images of RGB data sets (--input rgb), every frame, not augmented");
+    }
+    let bytes = crate::export::read_model_file(path).with_context(|| format!("reading {}", path.display()))?;
+    let policy = onnx::import(&bytes).with_context(|| format!("--encoder {}", path.display()))?;
+    if policy.input != net.input {
+        bail!("--encoder {} takes {}, the data sets hold {}", path.display(), policy.input, net.input);
+    }
+    FrozenEncoder::of(&policy, &Device::flex()).with_context(|| format!("--encoder {}", path.display()))
 }
 
 /// `loss.png` and `history.csv`.

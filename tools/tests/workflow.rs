@@ -245,3 +245,91 @@ fn a_run_killed_in_the_middle_of_a_checkpoint_resumes_to_the_uninterrupted_resul
     assert!(!refused.status.success() && err.contains("inconsistent"), "{err}");
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn a_head_trained_on_a_frozen_encoder_keeps_the_encoder_and_learns() {
+    use crossroom_firmware::policy::PolicyInput;
+    use crossroom_tools::train::{TrainOptions, train};
+    use crossroom_train::net::FrozenEncoder;
+    let out = tmp("frozen");
+    let data = out.join("data");
+    // Two flights, both trained on.
+    let spec = DatasetSpec { starts: vec![[0.0, 1.5], [0.3, 1.3]], ..one_room("rc1:0") };
+    record(&spec, &data, 2, &|_, _| {}).expect("record");
+    Prep { input: InputKind::Rgb, backbone: &backbone(), recovery: false }.run(&data).expect("render");
+    // The shipped RC2 end-to-end fc's encoder, under an lstm head.
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let encoder = models.join("policy_rc2_e2e_fc.onnx");
+    let mut head = TrainOptions::new(vec![data.clone()], out.join("lstm"));
+    head.encoder = Some(encoder.clone());
+    head.settings = TrainSettings {
+        net: Arch::Lstm,
+        input: InputKind::Rgb,
+        // Two flights make 88 windows: small batches for enough steps.
+        epochs: 20,
+        batch: 8,
+        lr: 3e-3,
+        patience: 20,
+        val_fraction: 0.0,
+        ..TrainSettings::DEFAULT
+    };
+    let lstm = train(&head).expect("lstm head");
+
+    // The shipped policy is the fc's encoder, bit for bit, with an lstm head.
+    let import = |p: &Path| crossroom_train::onnx::import(&std::fs::read(p).expect("model")).expect("onnx");
+    let (enc_policy, policy) = (import(&encoder), import(&lstm.model));
+    assert_eq!(policy.arch, Arch::Lstm);
+    assert_eq!(policy.input, PolicyInput::Rgb { width: 128, height: 72 });
+    assert_eq!(policy.encoder, enc_policy.encoder, "the encoder changed");
+    let tr = lstm.card.training.as_ref().expect("training record");
+    assert_eq!(tr.frozen_encoder.as_deref(), Some(encoder.display().to_string().as_str()));
+    assert_eq!(tr.config.net.input, PolicyInput::Features { strips: 1, features: 2048 }, "the head's input");
+    assert_eq!(lstm.card.architecture.input, policy.input);
+
+    // The composed policy is the encoder then the head, frame for frame.
+    let frozen = FrozenEncoder::of(&enc_policy, &burn::tensor::Device::flex()).expect("encoder");
+    let cached = data.join("encoded").join(frozen.sha256()).join("rgb-0000.safetensors");
+    assert!(cached.is_file(), "the features were not kept for the next run: {}", cached.display());
+    let head_only = frozen.head_of(&policy).expect("head");
+    let seqs = crossroom_tools::sequences::load_rgb_sequences(&data, 1, Some(5), 0).expect("images");
+    let flights = crossroom_tools::sequences::load_rgb_sequences(&data, 1, None, 0).expect("flights");
+    let (mut s_full, mut s_head) = (policy.new_state(), head_only.new_state());
+    for img in seqs.seqs[0].x.chunks(seqs.dim) {
+        let features = frozen.encode(img);
+        let (a, b) = (policy.step(&mut s_full, img), head_only.step(&mut s_head, &features));
+        let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-4, "composed {a:?} against encoder + head {b:?}");
+    }
+
+    // The head learns on the frozen features: the training loss falls, below that of
+    // predicting the mean control of the training flights.
+    let h = &lstm.report.history;
+    let last = h.last().expect("epochs").train_loss;
+    assert!(last < h[0].train_loss, "{h:?}");
+    let mean_loss = flights.constant_loss(&flights.mean_target());
+    assert!(last < mean_loss, "training loss {last} against predicting the mean {mean_loss}");
+
+    // Exporting the run's best checkpoint (the head alone) gives the composed policy.
+    let exported = out.join("exported.onnx");
+    let o = crossroom_tools::export::ExportOptions {
+        run: out.join("lstm"),
+        checkpoint: crossroom_tools::export::Checkpoint::Best,
+        out: exported.clone(),
+    };
+    crossroom_tools::export::export(&o).expect("export");
+    assert_eq!(import(&exported), policy, "the exported policy is not the run's model.onnx");
+
+    // Fine-tuning takes the head of a policy on the same encoder, and refuses another.
+    let mut again = head.clone();
+    again.out = out.join("lstm-finetuned");
+    again.init = Some(lstm.model.clone());
+    again.settings.epochs = 1;
+    train(&again).expect("fine-tune on the same encoder");
+    let mut other = again.clone();
+    other.out = out.join("other");
+    // The RC1 end-to-end fc's encoder is another one.
+    other.encoder = Some(models.join("policy_e2e_fc.onnx"));
+    let e = train(&other).expect_err("fine-tuning a head of another encoder");
+    assert!(format!("{e:#}").contains("not the frozen one"), "{e:#}");
+    let _ = std::fs::remove_dir_all(&out);
+}

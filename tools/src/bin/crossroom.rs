@@ -236,6 +236,11 @@ struct TrainArgs {
     /// Hidden width (default: the paper's, 400 for fc, 100 otherwise).
     #[arg(long)]
     hidden: Option<usize>,
+    /// Freeze the convolution encoder of this end-to-end ONNX policy and train only a new
+    /// `--net` head on its features (`--input rgb` data sets); the result is that encoder
+    /// with the new head.
+    #[arg(long)]
+    encoder: Option<PathBuf>,
     /// Fraction of trajectories held out for validation.
     #[arg(long, default_value_t = D.val_fraction)]
     val_fraction: f64,
@@ -371,6 +376,10 @@ struct DaggerArgs {
     /// Backbone ONNX.
     #[arg(long, default_value = BACKBONE)]
     backbone: PathBuf,
+    /// Train only a head on the frozen encoder of this end-to-end ONNX policy (as `train
+    /// --encoder`).
+    #[arg(long)]
+    encoder: Option<PathBuf>,
     /// Output directory (resumable: finished iterations are kept).
     #[arg(long)]
     out: PathBuf,
@@ -471,7 +480,8 @@ fn run(cli: Cli) -> Result<()> {
                 val_fraction: a.val_fraction,
                 ..a.net.settings()
             };
-            let o = TrainOptions { data: a.data, out: a.out, init: a.init, resume: a.resume, settings };
+            let o =
+                TrainOptions { data: a.data, out: a.out, init: a.init, resume: a.resume, encoder: a.encoder, settings };
             outln!("{}", t::train::train(&o)?)?;
         }
         Command::Export(a) => {
@@ -532,6 +542,7 @@ fn run(cli: Cli) -> Result<()> {
                 known: a.known,
                 unknown: a.unknown,
                 looks: a.looks,
+                encoder: a.encoder,
                 train: a.net.settings(),
                 ..DaggerOptions::new(a.data, a.out, a.backbone)
             };

@@ -505,3 +505,120 @@ pub fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     }
     out
 }
+
+/// The convolution encoder of a trained end-to-end policy, frozen: it turns camera images
+/// into the features a new head trains on. The features are computed once, before training,
+/// instead of in every window of every epoch (and every `ww-tbptt` replay): a head trains
+/// on them at the speed of a feature network.
+#[derive(Debug)]
+pub struct FrozenEncoder {
+    /// The weights, as the policy file holds them.
+    pub float: FloatEncoder,
+    net: ControlNet,
+    device: Device,
+}
+
+/// Images encoded per call (bounds the im2col buffers: 64 images of 128 × 72 take ~90 MB).
+const ENCODE_BATCH: usize = 64;
+
+impl FrozenEncoder {
+    /// The encoder of `policy` (an end-to-end policy), on `device`.
+    pub fn of(policy: &FloatPolicy, device: &Device) -> Result<Self, TrainError> {
+        policy.validate().map_err(TrainError::Model)?;
+        let Some(e) = &policy.encoder else {
+            return Err(TrainError::Model(format!(
+                "the policy takes {}, not camera images: it has no encoder to freeze",
+                policy.input
+            )));
+        };
+        let conv = e
+            .convs
+            .iter()
+            .enumerate()
+            .map(|(k, c)| ConvLayer {
+                weight: param(c.w.clone(), [c.out_channels, c.in_channels, c.kernel, c.kernel], device, conv_id(k, 0)),
+                bias: param(c.b.clone(), [c.out_channels], device, conv_id(k, 1)),
+            })
+            .collect();
+        let net = ControlNet { conv, image: Some((e.width, e.height)), lstm: Vec::new(), dense: Vec::new() };
+        Ok(FrozenEncoder { float: e.clone(), net, device: device.clone() })
+    }
+
+    /// Features per image.
+    pub fn features(&self) -> usize {
+        self.float.output_len()
+    }
+
+    /// The hex sha256 of the encoder's shapes and weights: which encoder made a set of
+    /// features.
+    pub fn sha256(&self) -> String {
+        use sha2::Digest;
+        let mut h = sha2::Sha256::new();
+        for v in [self.float.width, self.float.height] {
+            h.update((v as u64).to_le_bytes());
+        }
+        for c in &self.float.convs {
+            for v in [c.in_channels, c.out_channels, c.kernel] {
+                h.update((v as u64).to_le_bytes());
+            }
+            for v in c.w.iter().chain(&c.b) {
+                h.update(v.to_le_bytes());
+            }
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// What a head on these features takes: one strip of [`Self::features`].
+    pub fn head_input(&self) -> Result<PolicyInput, TrainError> {
+        u16::try_from(self.features())
+            .map(|features| PolicyInput::Features { strips: 1, features })
+            .map_err(|_| TrainError::Model(format!("{} encoder features do not fit a policy input", self.features())))
+    }
+
+    /// Encode images (each [`FloatEncoder::input_len`] values, channel-major, as
+    /// [`FloatEncoder::image_input`] makes them) → `[N, features]`, row-major.
+    pub fn encode(&self, images: &[f32]) -> Vec<f32> {
+        let d = self.float.input_len();
+        let mut out = Vec::with_capacity(images.len() / d.max(1) * self.features());
+        for chunk in images.chunks(ENCODE_BATCH * d) {
+            let n = chunk.len() / d;
+            let x = Tensor::<2>::from_data(TensorData::new(chunk[..n * d].to_vec(), [n, d]), &self.device);
+            out.extend(values(&self.net.encode(x)));
+        }
+        out
+    }
+
+    /// The end-to-end policy made of this encoder and `head`, a policy trained on its
+    /// features (what `crossroom train --encoder` ships).
+    pub fn compose(&self, head: &FloatPolicy) -> Result<FloatPolicy, TrainError> {
+        if head.encoder.is_some() || head.input != self.head_input()? {
+            return Err(TrainError::Model(format!(
+                "the head takes {}, the encoder gives {} features",
+                head.input,
+                self.features()
+            )));
+        }
+        let (Ok(width), Ok(height)) = (u16::try_from(self.float.width), u16::try_from(self.float.height)) else {
+            return Err(TrainError::Model("the encoder's image is too large".into()));
+        };
+        let p = FloatPolicy {
+            arch: head.arch,
+            input: PolicyInput::Rgb { width, height },
+            encoder: Some(self.float.clone()),
+            layers: head.layers.clone(),
+        };
+        p.validate().map_err(TrainError::Model)?;
+        Ok(p)
+    }
+
+    /// The head of `policy` (an end-to-end policy whose encoder is this one, e.g. the last
+    /// DAgger student), as a policy on this encoder's features: fine-tuning starts there.
+    pub fn head_of(&self, policy: &FloatPolicy) -> Result<FloatPolicy, TrainError> {
+        if policy.encoder.as_ref() != Some(&self.float) {
+            return Err(TrainError::Model(
+                "the policy's encoder is not the frozen one: fine-tune a policy trained on the same --encoder".into(),
+            ));
+        }
+        Ok(FloatPolicy { arch: policy.arch, input: self.head_input()?, encoder: None, layers: policy.layers.clone() })
+    }
+}

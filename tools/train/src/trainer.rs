@@ -582,6 +582,38 @@ fn detach(state: NetState) -> NetState {
     state.into_iter().map(|s| LayerState { h: s.h.detach(), c: s.c.detach() }).collect()
 }
 
+/// S-TBPTT over one group of sequences: windows of `w` frames in time order, each starting
+/// from the state the previous one ended in, detached, so that no gradient crosses a window
+/// boundary. `step` gets each window's loss, its live sequences and the state it started
+/// from, and may update the network before the next window.
+fn stbptt_group(
+    net: &mut ControlNet,
+    data: &SequenceSet,
+    group: &[usize],
+    w: usize,
+    ad: &Device,
+    mut step: impl FnMut(&mut ControlNet, Tensor<1>, usize, &NetState),
+) {
+    let maxlen = group.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);
+    let mut state = net.zero_state(group.len(), ad);
+    let mut t0 = 0;
+    while t0 < maxlen {
+        let windows: Vec<Window> = group
+            .iter()
+            .map(|&i| {
+                let len = data.seqs[i].len();
+                (i, t0.min(len), w.min(len.saturating_sub(t0)))
+            })
+            .collect();
+        let (x, y, m) = window_batch(data, &windows, ad);
+        let (pred, next) = net.forward_seq(x, state.clone());
+        let live = windows.iter().filter(|w| w.2 > 0).count();
+        step(net, loss_2norm(pred, y, Some(m)), live, &state);
+        state = detach(next);
+        t0 += w;
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn run_epoch(
     cfg: &TrainConfig,
@@ -659,26 +691,11 @@ fn run_epoch(
                     .sum();
                 let pb = bar(total, 0);
                 for group in order.chunks(cfg.batch) {
-                    let maxlen = group.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);
-                    let mut state = net.zero_state(group.len(), ad);
-                    let mut t0 = 0;
-                    while t0 < maxlen {
-                        let windows: Vec<Window> = group
-                            .iter()
-                            .map(|&i| {
-                                let len = data.seqs[i].len();
-                                (i, t0.min(len), w.min(len.saturating_sub(t0)))
-                            })
-                            .collect();
-                        let (x, y, m) = window_batch(data, &windows, ad);
-                        let (pred, next) = net.forward_seq(x, state);
-                        let live = windows.iter().filter(|w| w.2 > 0).count();
-                        let v = step(net, loss_2norm(pred, y, Some(m)), live);
-                        state = detach(next);
-                        t0 += w;
+                    stbptt_group(net, data, group, w, ad, |net, loss, live, _| {
+                        let v = step(net, loss, live);
                         pb.inc(1);
                         pb.set_message(format!("loss {v:.4}"));
-                    }
+                    });
                 }
                 pb.finish_and_clear();
             }
@@ -745,4 +762,123 @@ pub fn evaluate(cfg: &TrainConfig, net: &ControlNet, data: &SequenceSet, device:
         }
     }
     sum / frames.max(1) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    //! The schemes' state handling against the network's own forward pass over whole
+    //! sequences (issue 23), on a 2-unit lstm.
+
+    use super::*;
+    use crate::net::values;
+    use crossroom_firmware::policy::PolicyInput;
+
+    /// Two computations of the same f32 values in a different grouping agree to this.
+    const SAME: f32 = 1e-5;
+
+    fn data() -> SequenceSet {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let seqs = [10usize, 7]
+            .iter()
+            .enumerate()
+            .map(|(i, &n)| Sequence {
+                x: (0..n * 3).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+                y: (0..n * CONTROLS).map(|_| rng.random_range(-0.5f32..0.5)).collect(),
+                source: i,
+            })
+            .collect();
+        SequenceSet { dim: 3, seqs }
+    }
+
+    fn net(device: &Device) -> ControlNet {
+        let cfg = NetConfig {
+            kind: Arch::Lstm,
+            input: PolicyInput::Features { strips: 1, features: 3 },
+            hidden: 2,
+            layers: 2,
+        };
+        ControlNet::init(&cfg, 4, device)
+    }
+
+    /// The state (h, c of every layer) after `frames` frames of sequence `i` from zero.
+    fn forward_state(net: &ControlNet, data: &SequenceSet, i: usize, frames: usize, d: &Device) -> Vec<f32> {
+        if frames == 0 {
+            return vec![0.0; net.lstm.len() * 4];
+        }
+        let (x, _, _) = window_batch(data, &[(i, 0, frames)], d);
+        let (_, s) = net.forward_seq(x, net.zero_state(1, d));
+        s.iter().flat_map(|l| [values(&l.h), values(&l.c)].concat()).collect()
+    }
+
+    fn diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn ww_tbptt_replays_the_state_the_forward_pass_reaches() {
+        let d = Device::flex();
+        let (net, data) = (net(&d), data());
+        let cache = StateCache::build(&net, &data, &d);
+        for (i, s) in data.seqs.iter().enumerate() {
+            for t in 0..s.len() {
+                let init = cache.initial(&[(i, t, 1)], &d);
+                let got: Vec<f32> = init.iter().flat_map(|l| [values(&l.h), values(&l.c)].concat()).collect();
+                let want = forward_state(&net, &data, i, t, &d);
+                assert!(diff(&got, &want) <= SAME, "sequence {i}, frame {t}: replayed {got:?}, forward {want:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn s_tbptt_carries_the_forward_state_and_cuts_the_gradient_at_each_window() {
+        let ad = Device::autodiff(Device::flex());
+        let (mut net, data) = (net(&ad), data());
+        let w = 3;
+        let mut windows = 0;
+        // The network is not updated here, so that every window's start state must be the
+        // forward pass's over the frames before it.
+        stbptt_group(&mut net, &data, &[0, 1], w, &ad, |net, loss, _, start| {
+            let t0 = windows * w;
+            // (A sequence that has ended is padded, and its state no longer matters.)
+            for (n, _) in data.seqs.iter().enumerate().filter(|(_, s)| t0 < s.len()) {
+                let got: Vec<f32> = start
+                    .iter()
+                    .flat_map(|l| [values(&l.h.clone().narrow(0, n, 1)), values(&l.c.clone().narrow(0, n, 1))].concat())
+                    .collect();
+                let want = forward_state(&net.valid(), &data, n, t0, &Device::flex());
+                assert!(diff(&got, &want) <= SAME, "window {windows}, sequence {n}: {got:?} against {want:?}");
+            }
+            // The window's gradient equals that of the same window started from a constant
+            // state of the same values: nothing flows back into the earlier windows.
+            let grads = GradientsParams::from_grads(loss.backward(), &*net);
+            let constant: NetState = start
+                .iter()
+                .map(|l| LayerState {
+                    h: tensor2(values(&l.h), l.h.dims(), &ad),
+                    c: tensor2(values(&l.c), l.c.dims(), &ad),
+                })
+                .collect();
+            let spans: Vec<Window> = data
+                .seqs
+                .iter()
+                .enumerate()
+                .map(|(i, s)| (i, t0.min(s.len()), w.min(s.len().saturating_sub(t0))))
+                .collect();
+            let (x, y, m) = window_batch(&data, &spans, &ad);
+            let (pred, _) = net.forward_seq(x, constant);
+            let reference = GradientsParams::from_grads(loss_2norm(pred, y, Some(m)).backward(), &*net);
+            for l in &net.lstm {
+                for p in [&l.wx, &l.wh] {
+                    let (a, b) = (grads.get::<2>(p.id), reference.get::<2>(p.id));
+                    let (a, b) = (a.map(|g| values(&g)), b.map(|g| values(&g)));
+                    let (a, b) = (a.expect("a gradient"), b.expect("a reference gradient"));
+                    assert!(diff(&a, &b) <= SAME, "window {windows}: gradient {a:?} against {b:?}");
+                    assert!(a.iter().any(|v| *v != 0.0), "window {windows}: no gradient at all");
+                }
+            }
+            windows += 1;
+        });
+        assert_eq!(windows, 4, "10 frames in windows of 3");
+    }
 }
