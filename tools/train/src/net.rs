@@ -518,7 +518,8 @@ pub struct FrozenEncoder {
     device: Device,
 }
 
-/// Images encoded per call (bounds the im2col buffers: 64 images of 128 × 72 take ~90 MB).
+/// Images encoded per call (bounds the im2col buffers: the first convolution's patches of 64
+/// images of 128 × 72 take about 180 MB).
 const ENCODE_BATCH: usize = 64;
 
 impl FrozenEncoder {
