@@ -142,8 +142,14 @@ fn bad_data_sets_and_specs_are_clear_errors() {
 #[test]
 fn the_extra_rc2_rooms_specs_plan_one_flight_in_each_new_room() {
     // rc2:15–39 and rc2:60–159: none of the paper's training, DAgger or unknown rooms, and not
-    // rc2:40–59, where the networks trained on them are flown as further unknown rooms.
-    for (file, first, end) in [("rc2-extra25.toml", 15, 40), ("rc2-extra100.toml", 60, 160)] {
+    // rc2:40–59, where the networks trained on them are flown as further unknown rooms;
+    // rc2:4000–4099 (the frozen-encoder heads' rooms): outside rc2-val and rc2-test100.
+    for (file, first, end) in [
+        ("rc2-extra25.toml", 15, 40),
+        ("rc2-extra100.toml", 60, 160),
+        ("rc2-4000a.toml", 4000, 4050),
+        ("rc2-4000b.toml", 4050, 4100),
+    ] {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs").join(file);
         let jobs = plan(&DatasetSpec::load(&path).expect(file)).expect("plan");
         let rooms: Vec<&str> = jobs.iter().map(|j| j.room.as_str()).collect();
