@@ -162,11 +162,13 @@ fn load_views(
     let stride = stride.max(1);
     let views = if recovery { &RGB_VIEWS[..] } else { &RGB_VIEWS[..1] };
     let mut set = SequenceSet { dim: 0, seqs: Vec::new() };
+    // Which encoder, hashed once for the data set's cache files.
+    let encoder_id = encoder.map(FrozenEncoder::sha256);
     for (i, e) in m.trajectories.iter().enumerate() {
         let traj = TrajectoryData::load(&dir.join(&e.file))?;
         // One read of the file for all its cameras.
         let (path, bytes) = read_rgb_file(dir, &e.file, recovery)?;
-        let cache = encoder.map(|enc| EncodedCache::new(dir, &path, &bytes, enc));
+        let cache = encoder.zip(encoder_id.as_deref()).map(|(enc, id)| EncodedCache::new(dir, &path, &bytes, enc, id));
         if let Some(c) = &cache
             && let Some(cached) = c.load(views, traj.len())
         {
@@ -246,10 +248,10 @@ struct EncodedCache {
 }
 
 impl EncodedCache {
-    fn new(dir: &Path, rgb_path: &Path, rgb_bytes: &[u8], encoder: &FrozenEncoder) -> Self {
+    fn new(dir: &Path, rgb_path: &Path, rgb_bytes: &[u8], encoder: &FrozenEncoder, encoder_id: &str) -> Self {
         let name = rgb_path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
         EncodedCache {
-            path: dir.join("encoded").join(encoder.sha256()).join(name),
+            path: dir.join("encoded").join(encoder_id).join(name),
             rgb_sha256: crate::dataset::sha256_hex(rgb_bytes),
             features: encoder.features(),
         }
@@ -373,24 +375,13 @@ pub fn load_data_sets(
     recovery: bool,
     stride: usize,
 ) -> Result<SequenceSet, DatasetError> {
-    let mut all = SequenceSet::default();
-    for d in dirs {
-        let s = if input == InputKind::Rgb {
+    aggregate(dirs, |d| {
+        if input == InputKind::Rgb {
             load_rgb_views(d, stride, None, 0, recovery)
         } else {
             load_sequences(d, input, recovery, 0)
-        }?;
-        if all.dim != 0 && s.dim != all.dim {
-            return Err(corrupt(d, format!("has {} values per frame, the other data sets {}", s.dim, all.dim)));
         }
-        all.dim = s.dim;
-        let base = all.seqs.iter().map(|q| q.source + 1).max().unwrap_or(0);
-        all.seqs.extend(s.seqs.into_iter().map(|mut q| {
-            q.source += base;
-            q
-        }));
-    }
-    Ok(all)
+    })
 }
 
 /// Several RGB data sets through a frozen `encoder` as one training set of its features, as
@@ -400,9 +391,21 @@ pub fn load_encoded_data_sets(
     recovery: bool,
     encoder: &FrozenEncoder,
 ) -> Result<SequenceSet, DatasetError> {
-    let mut all = SequenceSet { dim: encoder.features(), seqs: Vec::new() };
+    aggregate(dirs, |d| load_encoded_views(d, 0, recovery, encoder))
+}
+
+/// One set of the data sets `load` reads, trajectory ids kept distinct across them.
+fn aggregate(
+    dirs: &[PathBuf],
+    load: impl Fn(&Path) -> Result<SequenceSet, DatasetError>,
+) -> Result<SequenceSet, DatasetError> {
+    let mut all = SequenceSet::default();
     for d in dirs {
-        let s = load_encoded_views(d, 0, recovery, encoder)?;
+        let s = load(d)?;
+        if all.dim != 0 && s.dim != all.dim {
+            return Err(corrupt(d, format!("has {} values per frame, the other data sets {}", s.dim, all.dim)));
+        }
+        all.dim = s.dim;
         let base = all.seqs.iter().map(|q| q.source + 1).max().unwrap_or(0);
         all.seqs.extend(s.seqs.into_iter().map(|mut q| {
             q.source += base;
