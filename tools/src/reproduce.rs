@@ -8,9 +8,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use crossroom_sitl::plot::plot_lines;
 use crossroom_sitl::room::Start;
 use crossroom_train::Scheme;
 use crossroom_train::net::Arch;
+use plotters::style::RGBColor;
 
 use crate::card::ModelCard;
 use crate::dagger::{DaggerOptions, Prep, dagger, ensure_looks, looks_seed};
@@ -18,7 +20,7 @@ use crate::eval::{FlightEval, Summary, eval_rooms, plot_flights};
 use crate::record::{DatasetSpec, record};
 use crate::rooms::room_list;
 use crate::sequences::InputKind;
-use crate::train::{TrainOptions, TrainSettings, train};
+use crate::train::{Preset, TrainOptions, TrainSettings, train};
 
 /// Most epochs of the f-bptt lstm (whole trajectories of ~875 frames: about 80 s an epoch
 /// here).
@@ -63,10 +65,16 @@ pub struct ReproduceOptions {
     pub table: Table,
     /// Where data sets, runs, tables and figures go (resumable).
     pub out: PathBuf,
-    /// Most epochs per training (30; the runs stop early on a flat validation loss).
-    pub epochs: usize,
-    /// Seed (0).
+    /// Most epochs per training (None: the preset's, 30 or 100; the runs stop early on a
+    /// flat validation loss).
+    pub epochs: Option<usize>,
+    /// Seed of the recorded data and, unless `seeds` says otherwise, of the training (0).
     pub seed: u64,
+    /// Training seeds: every row is trained and flown once for each (default: `seed`);
+    /// with more than one, the table gives each seed's success and the mean ± spread.
+    pub seeds: Vec<u64>,
+    /// The optimisation settings of every training (crossroom's).
+    pub preset: Preset,
     /// Backbone ONNX.
     pub backbone: PathBuf,
     /// The data set recorded (default: the table's, `rc1` or `rc2`).
@@ -80,7 +88,45 @@ pub struct ReproduceOptions {
 impl ReproduceOptions {
     /// All of `table` into `out`, at most 30 epochs a training, seed 0.
     pub fn new(table: Table, out: PathBuf, backbone: PathBuf) -> Self {
-        ReproduceOptions { table, out, epochs: 30, seed: 0, backbone, data: None, only: Vec::new(), rooms: None }
+        ReproduceOptions {
+            table,
+            out,
+            epochs: None,
+            seed: 0,
+            seeds: Vec::new(),
+            preset: Preset::Crossroom,
+            backbone,
+            data: None,
+            only: Vec::new(),
+            rooms: None,
+        }
+    }
+
+    /// The training seeds.
+    fn training_seeds(&self) -> Vec<u64> {
+        if self.seeds.is_empty() { vec![self.seed] } else { self.seeds.clone() }
+    }
+
+    /// The settings of row `v` trained with seed `seed`.
+    fn settings_of(&self, v: &Variant, seed: u64, val_fraction: f64) -> TrainSettings {
+        let s = v.settings.with_preset(self.preset);
+        let most = self.epochs.unwrap_or(s.epochs);
+        let epochs = v.epochs.map_or(most, |e| e.min(most));
+        TrainSettings { epochs, val_fraction, seed, ..s }
+    }
+
+    /// Row `v`'s run directory for `seed`: its name, then `-paper` under the paper preset
+    /// and `-seedN` for seeds other than 0 (so runs of other settings never resume each
+    /// other).
+    fn run_dir(&self, v: &Variant, seed: u64) -> PathBuf {
+        let mut name = v.name.clone();
+        if self.preset != Preset::Crossroom {
+            name += &format!("-{}", self.preset);
+        }
+        if seed != 0 {
+            name += &format!("-seed{seed}");
+        }
+        self.out.join(name)
     }
 }
 
@@ -204,8 +250,14 @@ fn ensure_data(spec: &DatasetSpec, dir: &Path, prep: &Prep) -> Result<()> {
 }
 
 /// Train a row (kept when its model exists); returns the model and its validation loss.
-fn train_variant(v: &Variant, data: &Path, o: &ReproduceOptions, val_fraction: f64) -> Result<(PathBuf, f64)> {
-    let run = o.out.join(&v.name);
+fn train_variant(
+    v: &Variant,
+    data: &Path,
+    o: &ReproduceOptions,
+    val_fraction: f64,
+    seed: u64,
+) -> Result<(PathBuf, f64)> {
+    let run = o.run_dir(v, seed);
     let model = run.join("model.onnx");
     if !model.exists() {
         let mut dirs = vec![data.to_path_buf()];
@@ -214,8 +266,7 @@ fn train_variant(v: &Variant, data: &Path, o: &ReproduceOptions, val_fraction: f
             let prep = Prep { input: InputKind::Features, backbone: &o.backbone, recovery: v.settings.recovery };
             dirs.push(ensure_looks(data, &o.out.join(name), v.looks, looks_seed(o.seed, 0), &prep)?);
         }
-        let epochs = v.epochs.map_or(o.epochs, |e| e.min(o.epochs));
-        let settings = TrainSettings { epochs, val_fraction, seed: o.seed, ..v.settings };
+        let settings = o.settings_of(v, seed, val_fraction);
         train(&TrainOptions { data: dirs, out: run.clone(), init: None, resume: true, encoder: None, settings })?;
     }
     let card = ModelCard::load(&ModelCard::path_of(&model))?;
@@ -262,21 +313,39 @@ fn table1(o: &ReproduceOptions) -> Result<Reproduced> {
     let mut md = format!(
         "# Table 1 — RC1, {rooms} from x = 0, z = 1.5 (float ONNX in process)\n\n| network | validation loss | success | imitation loss | max y | paper |\n|---|---|---|---|---|---|\n"
     );
-    let mut all = Vec::new();
-    for v in &variants {
-        let (model, val) = train_variant(v, &data, o, 0.1)?;
-        let flights = eval_rooms(&model, rooms, &o.backbone)?;
-        let t = Summary::of(&flights);
-        md += &format!(
-            "| {} | {val:.4} | {} | {:.3} | {:.1} | {} |\n",
-            v.name,
-            t.success(),
-            t.imitation_loss,
-            t.max_y,
-            v.paper
+    let seeds = o.training_seeds();
+    if seeds.len() > 1 {
+        md = format!(
+            "# Table 1 — RC1, {rooms} from x = 0, z = 1.5 (float ONNX in process), seeds {}\n\n| network | validation loss | success per seed | mean success ± sd | imitation loss | max y | paper |\n|---|---|---|---|---|---|---|\n",
+            seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")
         );
+    }
+    let mut all = Vec::new();
+    let mut curves = Vec::new();
+    for (row, v) in variants.iter().enumerate() {
+        let mut runs = Vec::new();
+        for &seed in &seeds {
+            let (model, val) = train_variant(v, &data, o, 0.1, seed)?;
+            let flights = eval_rooms(&model, rooms, &o.backbone)?;
+            let t = Summary::of(&flights);
+            eprintln!(
+                "{} seed {seed}: validation loss {val:.4}, {} crossed, imitation loss {:.3}, max y {:.1}",
+                v.name,
+                t.success(),
+                t.imitation_loss,
+                t.max_y
+            );
+            runs.push((val, t));
+            if seed == seeds[0] {
+                all.push((v.name.clone(), flights));
+            }
+        }
+        md += &table1_row(&v.name, v.paper, &runs);
         crossroom_io::write_atomic(&path, md.as_bytes())?;
-        all.push((v.name.clone(), flights));
+        for &seed in &seeds {
+            let label = if seeds.len() > 1 { format!("{} seed {seed}", v.name) } else { v.name.clone() };
+            curves.push((label, PALETTE[row % PALETTE.len()], validation_curve(&o.run_dir(v, seed))?));
+        }
     }
     md += &format!(
         "\nThe end-to-end fc trains on every {E2E_FRAME_STRIDE}th frame for at most {E2E_EPOCHS} epochs; augmented, each of those frames {E2E_AUGMENT} times an epoch (at random mirrored, and under random exposure, contrast, colour and noise) for at most {E2E_AUGMENTED_EPOCHS} epochs. Wall time {:.0} s on {}.\n",
@@ -285,7 +354,78 @@ fn table1(o: &ReproduceOptions) -> Result<Reproduced> {
     );
     crossroom_io::write_atomic(&path, md.as_bytes())?;
     plot_flights("Table 1 networks on RC1", &room_list(rooms)?, Start::TEST, &all, &o.out.join("table1.png"))?;
+    plot_lines(
+        "Table 1 — validation loss per epoch",
+        "epoch",
+        "validation loss",
+        &curves,
+        &o.out.join("table1-curves.png"),
+    )
+    .context("writing table1-curves.png")?;
     Ok(Reproduced { path, markdown: md })
+}
+
+/// A row of Table 1 from one run, or several seeds' (`(validation loss, flights)` each):
+/// then each seed's successes and the mean ± standard deviation of every figure.
+fn table1_row(name: &str, paper: &str, runs: &[(f64, Summary)]) -> String {
+    if let [(val, t)] = runs {
+        return format!(
+            "| {name} | {val:.4} | {} | {:.3} | {:.1} | {paper} |\n",
+            t.success(),
+            t.imitation_loss,
+            t.max_y
+        );
+    }
+    let rooms = runs.first().map_or(0, |r| r.1.flights);
+    let per_seed: Vec<String> = runs.iter().map(|r| r.1.crossed.to_string()).collect();
+    let (val, val_sd) = mean_sd(runs.iter().map(|r| r.0));
+    let (ok, ok_sd) = mean_sd(runs.iter().map(|r| r.1.crossed as f64));
+    let (il, il_sd) = mean_sd(runs.iter().map(|r| r.1.imitation_loss));
+    let (y, y_sd) = mean_sd(runs.iter().map(|r| r.1.max_y));
+    format!(
+        "| {name} | {val:.4} ± {val_sd:.4} | {} (of {rooms}) | {ok:.1} ± {ok_sd:.1} | {il:.3} ± {il_sd:.3} | {y:.1} ± {y_sd:.1} | {paper} |\n",
+        per_seed.join(", ")
+    )
+}
+
+/// Line colours of the rows in the curves figure.
+const PALETTE: [RGBColor; 11] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+    RGBColor(0, 0, 0),
+];
+
+/// `(epoch, validation loss)` of a run, from its `history.csv` (epochs from 1).
+fn validation_curve(run: &Path) -> Result<Vec<(f32, f32)>> {
+    let path = run.join("history.csv");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            match (f.first().map(|v| v.parse::<f32>()), f.get(2).map(|v| v.parse::<f32>())) {
+                (Some(Ok(e)), Some(Ok(v))) => Ok((e + 1.0, v)),
+                _ => bail!("{}: `{l}` is not epoch,train_loss,val_loss,…", path.display()),
+            }
+        })
+        .collect()
+}
+
+/// Mean and sample standard deviation (0 for one value).
+fn mean_sd(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    let v: Vec<f64> = v.collect();
+    let n = v.len().max(1) as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 { v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (mean, var.sqrt())
 }
 
 fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
@@ -311,7 +451,7 @@ fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
     };
     for v in &variants {
         // Five training rooms: no room is held out; the lowest training loss is kept.
-        let (model, _) = train_variant(v, &data, o, 0.0)?;
+        let (model, _) = train_variant(v, &data, o, 0.0, o.seed)?;
         md += &row(
             &v.name,
             &eval_rooms(&model, &known, &o.backbone)?,
@@ -330,7 +470,8 @@ fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
         d.finetune = finetune;
         d.known = known.clone();
         d.unknown = unknown.clone();
-        d.train = TrainSettings { recovery: true, epochs: o.epochs, seed: o.seed, ..TrainSettings::DEFAULT };
+        let lstm = TrainSettings { recovery: true, seed: o.seed, ..TrainSettings::DEFAULT }.with_preset(o.preset);
+        d.train = TrainSettings { epochs: o.epochs.unwrap_or(lstm.epochs), ..lstm };
         let run = dagger(&d)?;
         for (i, it) in run.iterations.iter().enumerate().skip(1) {
             // The paper ran DAgger 1–4 from scratch and DAgger 2 with fine-tuning.
@@ -348,4 +489,47 @@ fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
     md += &format!("\nWall time {:.0} s on {}.\n", t0.elapsed().as_secs_f64(), crate::progress::machine());
     crossroom_io::write_atomic(&path, md.as_bytes())?;
     Ok(Reproduced { path, markdown: md })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary(crossed: usize, imitation_loss: f64, max_y: f64) -> Summary {
+        Summary { crossed, flights: 18, imitation_loss, max_y }
+    }
+
+    #[test]
+    fn a_row_over_seeds_gives_each_seed_and_the_mean_and_spread() {
+        let one = table1_row("lstm-ww20", "w=20 18/18", &[(0.0392, summary(16, 0.66, 14.2))]);
+        assert_eq!(one, "| lstm-ww20 | 0.0392 | 16/18 | 0.660 | 14.2 | w=20 18/18 |\n");
+        let runs = [(0.04, summary(18, 0.3, 16.0)), (0.05, summary(15, 0.5, 13.0)), (0.06, summary(12, 0.7, 10.0))];
+        let row = table1_row("lstm-stbptt20", "S-TBPTT 18/18", &runs);
+        assert_eq!(
+            row,
+            "| lstm-stbptt20 | 0.0500 ± 0.0100 | 18, 15, 12 (of 18) | 15.0 ± 3.0 | 0.500 ± 0.200 | 13.0 ± 3.0 | S-TBPTT 18/18 |\n"
+        );
+    }
+
+    #[test]
+    fn runs_of_other_presets_and_seeds_never_share_a_directory() {
+        let mut o = ReproduceOptions::new(Table::One, PathBuf::from("out"), PathBuf::from("b.onnx"));
+        let v = &table1_variants()[4];
+        assert_eq!(v.name, "lstm-stbptt20");
+        assert_eq!(o.run_dir(v, 0), Path::new("out/lstm-stbptt20"), "the runs made before seeds keep their place");
+        assert_eq!(o.run_dir(v, 2), Path::new("out/lstm-stbptt20-seed2"));
+        o.preset = Preset::Paper;
+        assert_eq!(o.run_dir(v, 0), Path::new("out/lstm-stbptt20-paper"));
+        assert_eq!(o.run_dir(v, 1), Path::new("out/lstm-stbptt20-paper-seed1"));
+        // The preset's budget unless --epochs says less; the costly rows keep their own cap.
+        let s = o.settings_of(v, 1, 0.1);
+        assert_eq!((s.epochs, s.lr, s.batch, s.seed, s.scheme), (100, 1e-4, 5, 1, Scheme::STbptt));
+        o.epochs = Some(12);
+        assert_eq!(o.settings_of(v, 1, 0.1).epochs, 12);
+        let fbptt = &table1_variants()[3];
+        assert_eq!(o.settings_of(fbptt, 0, 0.1).epochs, FBPTT_EPOCHS.min(12));
+        assert_eq!(o.training_seeds(), [0]);
+        o.seeds = vec![0, 1, 2];
+        assert_eq!(o.training_seeds(), [0, 1, 2]);
+    }
 }

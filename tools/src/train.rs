@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use crossroom_sitl::plot::plot_lines;
 use crossroom_train::net::{Arch, FrozenEncoder, NetConfig};
-use crossroom_train::{Checkpoints, Scheme, TrainConfig, TrainReport, onnx};
+use crossroom_train::{Checkpoints, ClipScope, Sampling, Scheme, TrainConfig, TrainReport, onnx};
 use plotters::style::RGBColor;
 
 use crate::card::{DataRecord, Metrics, ModelCard, TrainingRecord, finite};
@@ -54,6 +54,14 @@ pub struct TrainSettings {
     pub val_fraction: f64,
     /// Seed (0).
     pub seed: u64,
+    /// How the truncated schemes draw their windows (crossroom's).
+    pub sampling: Sampling,
+    /// Epochs at the initial learning rate before it decays (0).
+    pub lr_hold: usize,
+    /// What the gradient clipping bounds (each tensor's norm).
+    pub clip_scope: ClipScope,
+    /// Initial weights uniform in ± this (None: ±1/√fan-in).
+    pub init_scale: Option<f32>,
 }
 
 impl TrainSettings {
@@ -76,7 +84,95 @@ impl TrainSettings {
         hidden: None,
         val_fraction: 0.1,
         seed: 0,
+        sampling: Sampling::Crossroom,
+        lr_hold: 0,
+        clip_scope: ClipScope::PerTensor,
+        init_scale: None,
     };
+
+    /// The authors' settings, as far as the paper and their code (`kkelchte/autopilot_p2_t7`
+    /// at 97d8c70: `pilot_model.py`, `pilot_train.py`, `pilot_data.py`, `pilot_settings.py`,
+    /// `condor_task.sh`) say: Adam at lr 1e-4, held for 50 epochs (`max_epoch`) and then
+    /// divided by 1.15 an epoch up to 100 (`max_max_epoch`); gradients clipped to a global
+    /// norm of 5; weights uniform in ±0.1, forget bias 0.9; windows of 20 in batches of 5
+    /// (their "hard" lstm runs) drawn as their code draws them ([`Sampling::Paper`]). Early
+    /// stopping is ours (their code trains to the last epoch): 20 epochs without a better
+    /// validation loss. Their fc batch is not in the code; it keeps ours (32).
+    pub const PAPER: TrainSettings = TrainSettings {
+        epochs: 100,
+        batch: PAPER_LSTM_BATCH,
+        lr: 1e-4,
+        lr_decay: 1.0 / 1.15,
+        clip: 5.0,
+        patience: 20,
+        sampling: Sampling::Paper,
+        lr_hold: 50,
+        clip_scope: ClipScope::Global,
+        init_scale: Some(0.1),
+        ..TrainSettings::DEFAULT
+    };
+
+    /// `self` with the optimisation settings of `preset` (the network, its input, scheme,
+    /// window and seed stay).
+    pub fn with_preset(self, preset: Preset) -> TrainSettings {
+        let p = match preset {
+            Preset::Crossroom => TrainSettings::DEFAULT,
+            Preset::Paper => TrainSettings::PAPER,
+        };
+        let batch = if self.net == Arch::Lstm { p.batch } else { TrainSettings::DEFAULT.batch };
+        TrainSettings {
+            epochs: p.epochs,
+            batch,
+            lr: p.lr,
+            lr_decay: p.lr_decay,
+            clip: p.clip,
+            patience: p.patience,
+            sampling: p.sampling,
+            lr_hold: p.lr_hold,
+            clip_scope: p.clip_scope,
+            init_scale: p.init_scale,
+            ..self
+        }
+    }
+
+    /// Which preset these optimisation settings are, if any.
+    pub fn preset(&self) -> Option<Preset> {
+        [Preset::Crossroom, Preset::Paper].into_iter().find(|&p| self.with_preset(p) == *self)
+    }
+}
+
+/// The batch of the authors' lstm runs (`condor_task.sh`: `bsize='5'`).
+pub const PAPER_LSTM_BATCH: usize = 5;
+
+/// A named set of optimisation settings; options given beside it win.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Preset {
+    /// crossroom's defaults: lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32, early stopping
+    /// after 5 (they converge in far fewer epochs here).
+    #[default]
+    Crossroom,
+    /// The authors' ([`TrainSettings::PAPER`]).
+    Paper,
+}
+
+impl fmt::Display for Preset {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Preset::Crossroom => "crossroom",
+            Preset::Paper => "paper",
+        })
+    }
+}
+
+impl std::str::FromStr for Preset {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "crossroom" => Ok(Preset::Crossroom),
+            "paper" => Ok(Preset::Paper),
+            _ => Err(format!("unknown preset `{s}` (expected crossroom or paper)")),
+        }
+    }
 }
 
 impl Default for TrainSettings {
@@ -225,6 +321,10 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         patience: s.patience,
         seed: s.seed,
         augment: s.augment,
+        sampling: s.sampling,
+        lr_hold: s.lr_hold,
+        clip_scope: s.clip_scope,
+        init_scale: s.init_scale,
     };
     let init = match &o.init {
         Some(p) => {

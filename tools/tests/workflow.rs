@@ -107,7 +107,7 @@ fn reproduce_table_1_trains_each_row_and_reports_its_flights() {
     o.data = Some(one_room("rc1:0"));
     o.only = vec!["fc-depth".into(), "lstm-depth-ww20".into()];
     o.rooms = Some(["rc1:0".into(), String::new()]);
-    o.epochs = 2;
+    o.epochs = Some(2);
     let r = reproduce(&o).expect("reproduce");
     assert_eq!(r.path, out.join("table1.md"));
     let md = std::fs::read_to_string(&r.path).expect("table1.md");
@@ -129,6 +129,7 @@ fn reproduce_table_1_trains_each_row_and_reports_its_flights() {
         assert_eq!(row, want);
     }
     assert!(out.join("table1.png").exists());
+    assert!(out.join("table1-curves.png").exists());
     // A row that is not in the table is refused, naming the table's rows.
     let e = reproduce(&ReproduceOptions { only: vec!["lstm-ww99".into()], ..o.clone() }).expect_err("no such row");
     assert!(e.to_string().contains("lstm-ww99") && e.to_string().contains("lstm-ww20"), "{e}");
@@ -331,5 +332,44 @@ fn a_head_trained_on_a_frozen_encoder_keeps_the_encoder_and_learns() {
     other.encoder = Some(models.join("policy_e2e_fc.onnx"));
     let e = train(&other).expect_err("fine-tuning a head of another encoder");
     assert!(format!("{e:#}").contains("not the frozen one"), "{e:#}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn the_paper_preset_trains_with_the_authors_settings_and_explicit_options_win() {
+    use crossroom_train::{ClipScope, Sampling, Scheme};
+    use std::process::Command;
+    let out = tmp("preset");
+    let data = out.join("data");
+    // Two flights of one room, the clean depth input (of the features files).
+    let spec = DatasetSpec { starts: vec![[0.0, 1.5], [0.3, 1.3]], ..one_room("rc1:0") };
+    record(&spec, &data, 2, &|_, _| {}).expect("record");
+    Prep { input: InputKind::Features, backbone: &backbone(), recovery: false }.run(&data).expect("features");
+    let train = |run: &Path, scheme: &str, extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_crossroom"))
+            .args(["train", "--input", "depth", "--net", "lstm", "--scheme", scheme, "--preset", "paper"])
+            .args(["--val-fraction", "0", "--data"])
+            .arg(&data)
+            .arg("--out")
+            .arg(run)
+            .args(extra)
+            .output()
+            .expect("run crossroom train");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let card = ModelCard::load(&ModelCard::path_of(&run.join("model.onnx"))).expect("card");
+        card.training.expect("a training record").config
+    };
+    // The preset's optimisation settings, with --lr and --epochs given beside it.
+    let c = train(&out.join("s"), "s-tbptt", &["--lr", "3e-4", "--epochs", "2"]);
+    assert_eq!((c.scheme, c.sampling, c.clip_scope), (Scheme::STbptt, Sampling::Paper, ClipScope::Global));
+    assert_eq!((c.lr, c.epochs), (3e-4, 2), "explicit options win over the preset");
+    let p = TrainSettings::PAPER;
+    assert_eq!((c.lr_decay, c.lr_hold, c.batch, c.clip, c.init_scale), (p.lr_decay, 50, 5, 5.0, Some(0.1)));
+    assert_eq!((p.lr, p.epochs, p.lr_decay), (1e-4, 100, 1.0 / 1.15), "the authors' code's numbers");
+    // WW-TBPTT with the authors' sampling, and crossroom's sampling under the preset when asked.
+    let c = train(&out.join("ww"), "ww-tbptt", &["--epochs", "1", "--batch", "8", "--sampling", "crossroom"]);
+    assert_eq!((c.sampling, c.batch, c.lr, c.epochs), (Sampling::Crossroom, 8, 1e-4, 1));
+    let c = train(&out.join("ww-paper"), "ww-tbptt", &["--epochs", "1"]);
+    assert_eq!((c.sampling, c.batch, c.lr), (Sampling::Paper, 5, 1e-4));
     let _ = std::fs::remove_dir_all(&out);
 }

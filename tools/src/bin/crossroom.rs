@@ -16,9 +16,9 @@ use crossroom_tools::quantize::QuantizeOptions;
 use crossroom_tools::record::DatasetSpec;
 use crossroom_tools::reproduce::{ReproduceOptions, Table};
 use crossroom_tools::sequences::InputKind;
-use crossroom_tools::train::{TrainOptions, TrainSettings};
-use crossroom_train::Scheme;
+use crossroom_tools::train::{Preset, TrainOptions, TrainSettings};
 use crossroom_train::net::Arch;
+use crossroom_train::{Sampling, Scheme};
 
 /// The defaults every step shares.
 const D: TrainSettings = TrainSettings::DEFAULT;
@@ -185,12 +185,24 @@ struct NetArgs {
     /// Add the recovery cameras' views and labels.
     #[arg(long)]
     recovery: bool,
-    /// Most epochs.
-    #[arg(long, default_value_t = D.epochs)]
-    epochs: usize,
-    /// Initial learning rate.
-    #[arg(long, default_value_t = D.lr)]
-    lr: f64,
+    /// Optimisation settings: crossroom (lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32, early
+    /// stop after 5) or paper (the authors' code: lr 1e-4 held 50 epochs then ÷1.15 an
+    /// epoch, 100 epochs, lstm batch 5, global-norm clip 5, init ±0.1, their window
+    /// sampling; early stop after 20). Options given beside it win.
+    #[arg(long, default_value_t = Preset::Crossroom)]
+    preset: Preset,
+    /// Window sampling of the truncated schemes: crossroom (S-TBPTT: consecutive windows,
+    /// the state carried; WW-TBPTT: frames/w windows of w/2..w frames) or paper (S-TBPTT:
+    /// a window sliding one frame at a time over `batch` trajectories; WW-TBPTT: at most 500
+    /// windows of w frames). Default: the preset's.
+    #[arg(long)]
+    sampling: Option<Sampling>,
+    /// Most epochs (default: the preset's, 30 or 100).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Initial learning rate (default: the preset's, 1e-3 or 1e-4).
+    #[arg(long)]
+    lr: Option<f64>,
     /// Seed.
     #[arg(long, default_value_t = D.seed)]
     seed: u64,
@@ -198,7 +210,7 @@ struct NetArgs {
 
 impl NetArgs {
     fn settings(&self) -> TrainSettings {
-        TrainSettings {
+        let s = TrainSettings {
             net: self.net,
             scheme: self.scheme,
             window: self.window,
@@ -206,10 +218,15 @@ impl NetArgs {
             frame_stride: self.frame_stride,
             augment: self.augment,
             recovery: self.recovery,
-            epochs: self.epochs,
-            lr: self.lr,
             seed: self.seed,
             ..D
+        }
+        .with_preset(self.preset);
+        TrainSettings {
+            sampling: self.sampling.unwrap_or(s.sampling),
+            epochs: self.epochs.unwrap_or(s.epochs),
+            lr: self.lr.unwrap_or(s.lr),
+            ..s
         }
     }
 }
@@ -221,18 +238,20 @@ struct TrainArgs {
     data: Vec<PathBuf>,
     #[command(flatten)]
     net: NetArgs,
-    /// Batch size (frames for fc/fc5, windows for the lstm).
-    #[arg(long, default_value_t = D.batch)]
-    batch: usize,
-    /// Learning-rate factor per epoch.
-    #[arg(long, default_value_t = D.lr_decay)]
-    lr_decay: f64,
-    /// Gradient clipping (L2 norm).
-    #[arg(long, default_value_t = D.clip)]
-    clip: f32,
-    /// Stop after this many epochs without a better validation loss.
-    #[arg(long, default_value_t = D.patience)]
-    patience: usize,
+    /// Batch size: frames for fc/fc5, windows (trajectories for s-tbptt) for the lstm
+    /// (default: the preset's, 32; the paper's lstm 5).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Learning-rate factor per epoch (default: the preset's, 0.9 or 1/1.15).
+    #[arg(long)]
+    lr_decay: Option<f64>,
+    /// Gradient clipping, L2 norm (default: the preset's, 5).
+    #[arg(long)]
+    clip: Option<f32>,
+    /// Stop after this many epochs without a better validation loss (default: the
+    /// preset's, 5 or 20).
+    #[arg(long)]
+    patience: Option<usize>,
     /// Hidden width (default: the paper's, 400 for fc, 100 otherwise).
     #[arg(long)]
     hidden: Option<usize>,
@@ -393,12 +412,20 @@ struct ReproduceArgs {
     /// Where data sets, runs, tables and figures go (resumable: finished steps are kept).
     #[arg(long, default_value = "out/reproduce")]
     out: PathBuf,
-    /// Epochs per training (the runs stop early on a flat validation loss).
-    #[arg(long, default_value_t = 30)]
-    epochs: usize,
-    /// Seed.
+    /// Most epochs per training (default: the preset's, 30 or 100; the runs stop early on a
+    /// flat validation loss).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Seed of the recorded data and of the training.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Train and fly every row once per seed (comma list, e.g. 0,1,2); the table gives the
+    /// mean ± spread. Default: --seed.
+    #[arg(long, value_delimiter = ',')]
+    seeds: Vec<u64>,
+    /// Optimisation settings of every training: crossroom or paper (as `train --preset`).
+    #[arg(long, default_value_t = Preset::Crossroom)]
+    preset: Preset,
     /// Backbone ONNX.
     #[arg(long, default_value = BACKBONE)]
     backbone: PathBuf,
@@ -471,14 +498,15 @@ fn run(cli: Cli) -> Result<()> {
             print(&t::dataset::inspect(&dir, montage, montage_out)?)?;
         }
         Command::Train(a) => {
+            let s = a.net.settings();
             let settings = TrainSettings {
-                batch: a.batch,
-                lr_decay: a.lr_decay,
-                clip: a.clip,
-                patience: a.patience,
+                batch: a.batch.unwrap_or(s.batch),
+                lr_decay: a.lr_decay.unwrap_or(s.lr_decay),
+                clip: a.clip.unwrap_or(s.clip),
+                patience: a.patience.unwrap_or(s.patience),
                 hidden: a.hidden,
                 val_fraction: a.val_fraction,
-                ..a.net.settings()
+                ..s
             };
             let o =
                 TrainOptions { data: a.data, out: a.out, init: a.init, resume: a.resume, encoder: a.encoder, settings };
@@ -552,6 +580,8 @@ fn run(cli: Cli) -> Result<()> {
             let o = ReproduceOptions {
                 epochs: a.epochs,
                 seed: a.seed,
+                seeds: a.seeds,
+                preset: a.preset,
                 only: a.only,
                 ..ReproduceOptions::new(a.table, a.out, a.backbone)
             };

@@ -15,7 +15,10 @@ pub mod runtime;
 pub mod trainer;
 
 pub use net::{Arch, ControlNet, NetConfig};
-pub use trainer::{Checkpoints, EpochStats, Scheme, Sequence, SequenceSet, TrainConfig, TrainReport, train};
+pub use trainer::{
+    Checkpoints, ClipScope, EpochStats, PAPER_WINDOWS_PER_EPOCH, Sampling, Scheme, Sequence, SequenceSet, TrainConfig,
+    TrainReport, train,
+};
 
 /// Flush denormal floats to zero on this thread (x86-64: MXCSR FTZ and DAZ; elsewhere a
 /// no-op).

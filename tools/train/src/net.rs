@@ -268,6 +268,13 @@ impl ControlNet {
     /// A freshly initialised network (uniform ±1/√fan-in, forget bias [`FORGET_BIAS`]),
     /// deterministic in `seed`.
     pub fn init(cfg: &NetConfig, seed: u64, device: &Device) -> Self {
+        Self::init_scaled(cfg, seed, None, device)
+    }
+
+    /// [`Self::init`], or with `scale`, the LSTM and dense weights uniform in ±scale and
+    /// their biases 0 but the forget gate's (the authors' TensorFlow initialiser; the
+    /// convolutions stay He-uniform).
+    pub fn init_scaled(cfg: &NetConfig, seed: u64, scale: Option<f32>, device: &Device) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut conv = Vec::new();
         if cfg.image().is_some() {
@@ -288,8 +295,8 @@ impl ControlNet {
         let h = cfg.hidden;
         for _ in 0..cfg.layers {
             if cfg.kind == Arch::Lstm {
-                let bound = 1.0 / (h as f32).sqrt();
-                let mut b = uniform(&mut rng, 4 * h, bound);
+                let bound = scale.unwrap_or(1.0 / (h as f32).sqrt());
+                let mut b = if scale.is_some() { vec![0.0; 4 * h] } else { uniform(&mut rng, 4 * h, bound) };
                 b[2 * h..3 * h].iter_mut().for_each(|v| *v = FORGET_BIAS);
                 let k = lstm.len();
                 lstm.push(LstmLayer {
@@ -298,7 +305,7 @@ impl ControlNet {
                     bias: param(b, [4 * h], device, lstm_id(k, 2)),
                 });
             } else {
-                let bound = (6.0 / width as f32).sqrt() / 2.0;
+                let bound = scale.unwrap_or((6.0 / width as f32).sqrt() / 2.0);
                 let k = dense.len();
                 dense.push(Dense {
                     weight: param(uniform(&mut rng, width * h, bound), [width, h], device, dense_id(k, 0)),
@@ -307,7 +314,7 @@ impl ControlNet {
             }
             width = h;
         }
-        let bound = 1.0 / (width as f32).sqrt();
+        let bound = scale.unwrap_or(1.0 / (width as f32).sqrt());
         let k = dense.len();
         dense.push(Dense {
             weight: param(uniform(&mut rng, width * CONTROLS, bound), [width, CONTROLS], device, dense_id(k, 0)),

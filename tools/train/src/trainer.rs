@@ -3,7 +3,7 @@
 //! trajectory, early stopping, resumable checkpoints, and the three LSTM schemes.
 
 use burn::grad_clipping::GradientClippingConfig;
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use crossroom_firmware::policy::CONTROLS;
@@ -161,6 +161,60 @@ impl FromStr for Scheme {
     }
 }
 
+/// How the truncated schemes draw their windows in an epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Sampling {
+    /// crossroom's: S-TBPTT cuts every trajectory into consecutive windows of `w` frames,
+    /// each starting in the state the previous one ended in; WW-TBPTT draws frames / `w`
+    /// windows of a random length in [w/2, w] at random frames (so trajectories weigh by
+    /// their length).
+    #[default]
+    Crossroom,
+    /// The authors' code (`kkelchte/autopilot_p2_t7`, `pilot_data.py`, `pick_sliding_windows`
+    /// and `pick_random_windows`): S-TBPTT draws `batch` trajectories at the start of the
+    /// epoch (with replacement) and slides a window of `w` frames over them **one frame at
+    /// a time**, every window starting in the state replayed with the epoch's starting
+    /// weights; WW-TBPTT draws windows of exactly `w` frames, each of a trajectory chosen
+    /// uniformly and at a uniform start, at most [`PAPER_WINDOWS_PER_EPOCH`] an epoch.
+    Paper,
+}
+
+/// The most windows an epoch of the authors' WW-TBPTT draws (their `max_num_windows`).
+pub const PAPER_WINDOWS_PER_EPOCH: usize = 500;
+
+impl fmt::Display for Sampling {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Sampling::Crossroom => "crossroom",
+            Sampling::Paper => "paper",
+        })
+    }
+}
+
+impl FromStr for Sampling {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "crossroom" => Ok(Sampling::Crossroom),
+            "paper" => Ok(Sampling::Paper),
+            _ => Err(format!("unknown window sampling `{s}` (expected crossroom or paper)")),
+        }
+    }
+}
+
+/// What gradient clipping bounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClipScope {
+    /// The L2 norm of each parameter tensor's gradient (burn's `GradientClipping::Norm`).
+    #[default]
+    PerTensor,
+    /// The L2 norm of all gradients together (TensorFlow's `clip_by_global_norm`, as the
+    /// authors' code).
+    Global,
+}
+
 /// Everything that shapes a training run.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {
@@ -189,6 +243,20 @@ pub struct TrainConfig {
     /// [`augment_frame`](crate::augment::augment_frame). 1 is none.
     #[serde(default = "no_augmentation")]
     pub augment: usize,
+    /// How the truncated schemes draw their windows.
+    #[serde(default)]
+    pub sampling: Sampling,
+    /// Epochs at the initial learning rate before the decay starts (0: from the first; the
+    /// authors' `max_epoch`, 50).
+    #[serde(default)]
+    pub lr_hold: usize,
+    /// What `clip` bounds.
+    #[serde(default)]
+    pub clip_scope: ClipScope,
+    /// Initialise the LSTM and dense weights uniformly in ±this (biases 0, forget bias
+    /// [`FORGET_BIAS`](crate::net::FORGET_BIAS); the authors' 0.1) instead of ±1/√fan-in.
+    #[serde(default)]
+    pub init_scale: Option<f32>,
 }
 
 fn no_augmentation() -> usize {
@@ -212,7 +280,17 @@ impl TrainConfig {
             patience: 5,
             seed: 0,
             augment: 1,
+            sampling: Sampling::Crossroom,
+            lr_hold: 0,
+            clip_scope: ClipScope::PerTensor,
+            init_scale: None,
         }
+    }
+
+    /// The learning rate of `epoch` (from 0): the initial one for `lr_hold` epochs, then
+    /// decayed by `lr_decay` an epoch.
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        self.lr * self.lr_decay.powi(epoch.saturating_sub(self.lr_hold) as i32)
     }
 
     fn check(&self, data: &SequenceSet) -> Result<(), TrainError> {
@@ -229,6 +307,11 @@ impl TrainConfig {
         }
         if !(self.lr > 0.0 && self.lr.is_finite() && self.lr_decay > 0.0 && self.clip > 0.0) {
             return Err(TrainError::Config("lr, lr decay and clip must be positive".into()));
+        }
+        if let Some(k) = self.init_scale
+            && !(k > 0.0 && k.is_finite())
+        {
+            return Err(TrainError::Config(format!("the initialisation scale must be positive, not {k}")));
         }
         if self.augment == 0 {
             return Err(TrainError::Config("the augmentation factor must be at least 1 (1: none)".into()));
@@ -321,10 +404,13 @@ pub fn train(
             }
             n
         }
-        None => ControlNet::init(&cfg.net, cfg.seed, &ad),
+        None => ControlNet::init_scaled(&cfg.net, cfg.seed, cfg.init_scale, &ad),
     };
-    let mut optim: ModuleOptimizer =
-        AdamConfig::new().with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.clip))).init();
+    let per_tensor = match cfg.clip_scope {
+        ClipScope::PerTensor => Some(GradientClippingConfig::Norm(cfg.clip)),
+        ClipScope::Global => None,
+    };
+    let mut optim: ModuleOptimizer = AdamConfig::new().with_grad_clipping(per_tensor).init();
     let mut history = Vec::new();
     let mut best_epoch = 0;
     let mut best_val = f64::INFINITY;
@@ -359,7 +445,7 @@ pub fn train(
             stopped_early = true;
             break;
         }
-        let lr = cfg.lr * cfg.lr_decay.powi(epoch as i32);
+        let lr = cfg.lr_at(epoch);
         let t0 = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(0x9e37_79b9).wrapping_add(epoch as u64));
         let (train_loss, samples, replay_s) = run_epoch(cfg, &mut net, &mut optim, train, lr, &mut rng, device, &ad)?;
@@ -484,6 +570,62 @@ fn augmented_batch(
     (tensor2(x, [chunk.len(), dim], d), tensor2(y, [chunk.len(), CONTROLS], d))
 }
 
+/// The indices of the sequences with at least one frame (`validate` ensures there is one).
+fn nonempty_sequences(data: &SequenceSet) -> Vec<usize> {
+    (0..data.seqs.len()).filter(|&i| !data.seqs[i].is_empty()).collect()
+}
+
+/// The authors' S-TBPTT batches over `movies` (side by side): a window of `w` frames at
+/// every start frame in turn, cut short where a trajectory ends (empty past its end).
+fn paper_sliding_windows(data: &SequenceSet, movies: &[usize], w: usize) -> Vec<Vec<Window>> {
+    let maxlen = movies.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);
+    (0..maxlen.saturating_sub(w) + 1)
+        .map(|start| {
+            movies
+                .iter()
+                .map(|&i| {
+                    let len = data.seqs[i].len();
+                    (i, start.min(len), w.min(len.saturating_sub(start)))
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// crossroom's WW-TBPTT windows: frames / `w` of them, each at a random frame of the data
+/// set with a random length in [w/2, w] that fits its trajectory.
+fn crossroom_random_windows(data: &SequenceSet, w: usize, rng: &mut ChaCha8Rng) -> Vec<Window> {
+    let total = data.frames();
+    (0..total.div_ceil(w).max(1))
+        .map(|_| {
+            let mut f = rng.random_range(0..total);
+            let mut si = 0;
+            while f >= data.seqs[si].len() {
+                f -= data.seqs[si].len();
+                si += 1;
+            }
+            let len_max = w.min(data.seqs[si].len() - f);
+            let len = rng.random_range((w / 2).clamp(1, len_max)..=len_max);
+            (si, f, len)
+        })
+        .collect()
+}
+
+/// The authors' WW-TBPTT windows: frames / `w` of them, at most
+/// [`PAPER_WINDOWS_PER_EPOCH`], each of `w` frames (its trajectory's length if shorter) in
+/// a trajectory chosen uniformly, at a uniform start.
+fn paper_random_windows(data: &SequenceSet, w: usize, rng: &mut ChaCha8Rng) -> Vec<Window> {
+    let nonempty = nonempty_sequences(data);
+    (0..(data.frames() / w).clamp(1, PAPER_WINDOWS_PER_EPOCH))
+        .map(|_| {
+            let si = nonempty[rng.random_range(0..nonempty.len())];
+            let len = data.seqs[si].len();
+            let l = w.min(len);
+            (si, rng.random_range(0..=len - l), l)
+        })
+        .collect()
+}
+
 /// A batch of windows: `(sequence, start, length)`.
 type Window = (usize, usize, usize);
 
@@ -517,13 +659,24 @@ struct StateCache {
 
 impl StateCache {
     fn build(net: &ControlNet, data: &SequenceSet, device: &Device) -> Self {
+        let all: Vec<usize> = (0..data.seqs.len()).collect();
+        Self::build_for(net, data, &all, device)
+    }
+
+    /// The states of the sequences in `which` only (the others' stay empty).
+    fn build_for(net: &ControlNet, data: &SequenceSet, which: &[usize], device: &Device) -> Self {
         let layers = net.lstm.len();
         let hidden = net.lstm.first().map(|l| l.wh.val().dims()[0]).unwrap_or(0);
         let per = layers * 2 * hidden;
-        let mut states: Vec<Vec<f32>> = data.seqs.iter().map(|s| vec![0.0; s.len() * per]).collect();
-        // Replay all sequences side by side, a chunk of frames at a time.
+        let mut order: Vec<usize> = which.to_vec();
+        order.sort_unstable();
+        order.dedup();
+        let mut states: Vec<Vec<f32>> = vec![Vec::new(); data.seqs.len()];
+        for &i in &order {
+            states[i] = vec![0.0; data.seqs[i].len() * per];
+        }
+        // Replay the sequences side by side, a chunk of frames at a time.
         const CHUNK: usize = 64;
-        let order: Vec<usize> = (0..data.seqs.len()).collect();
         for group in order.chunks(64) {
             let maxlen = group.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);
             let mut state = net.zero_state(group.len(), device);
@@ -567,14 +720,50 @@ impl StateCache {
             .map(|k| {
                 let mut h = Vec::with_capacity(b * self.hidden);
                 let mut c = Vec::with_capacity(b * self.hidden);
-                for &(si, start, _) in windows {
+                for &(si, start, len) in windows {
                     let base = start * per + k * 2 * self.hidden;
-                    h.extend_from_slice(&self.states[si][base..base + self.hidden]);
-                    c.extend_from_slice(&self.states[si][base + self.hidden..base + 2 * self.hidden]);
+                    match self.states[si].get(base..base + 2 * self.hidden) {
+                        Some(st) if len > 0 => {
+                            h.extend_from_slice(&st[..self.hidden]);
+                            c.extend_from_slice(&st[self.hidden..]);
+                        }
+                        // An empty window past its sequence's end: masked, any state does.
+                        _ => {
+                            h.extend(std::iter::repeat_n(0.0, self.hidden));
+                            c.extend(std::iter::repeat_n(0.0, self.hidden));
+                        }
+                    }
                 }
                 LayerState { h: tensor2(h, [b, self.hidden], device), c: tensor2(c, [b, self.hidden], device) }
             })
             .collect()
+    }
+}
+
+/// Scale every gradient by `max / ‖all gradients‖₂` when that norm exceeds `max`, as
+/// TensorFlow's `clip_by_global_norm` (burn's clipping bounds each tensor on its own).
+fn clip_global_norm(grads: &mut GradientsParams, net: &ControlNet, max: f32) {
+    struct SquaredNorm<'a>(&'a GradientsParams, f64);
+    impl ModuleVisitor for SquaredNorm<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.0.get::<D>(param.id) {
+                self.1 += g.powi_scalar(2).sum().into_scalar::<f32>() as f64;
+            }
+        }
+    }
+    struct Scale<'a>(&'a mut GradientsParams, f32);
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.0.remove::<D>(param.id) {
+                self.0.register::<D>(param.id, g.mul_scalar(self.1));
+            }
+        }
+    }
+    let mut norm = SquaredNorm(grads, 0.0);
+    net.visit(&mut norm);
+    let norm = norm.1.sqrt();
+    if norm > max as f64 {
+        net.visit(&mut Scale(grads, (max as f64 / norm) as f32));
     }
 }
 
@@ -631,7 +820,10 @@ fn run_epoch(
     let mut replay_s = 0.0;
     let mut step = |net: &mut ControlNet, loss: Tensor<1>, n: usize| -> f64 {
         let v = loss.clone().into_scalar::<f32>() as f64;
-        let grads = GradientsParams::from_grads(loss.backward(), &*net);
+        let mut grads = GradientsParams::from_grads(loss.backward(), &*net);
+        if cfg.clip_scope == ClipScope::Global {
+            clip_global_norm(&mut grads, net, cfg.clip);
+        }
         let taken =
             std::mem::replace(net, ControlNet { conv: Vec::new(), image: None, lstm: Vec::new(), dense: Vec::new() });
         *net = optim.step(lr, taken, grads);
@@ -681,6 +873,25 @@ fn run_epoch(
                 }
                 pb.finish_and_clear();
             }
+            Scheme::STbptt if cfg.sampling == Sampling::Paper => {
+                let nonempty = nonempty_sequences(data);
+                let movies: Vec<usize> =
+                    (0..cfg.batch).map(|_| nonempty[rng.random_range(0..nonempty.len())]).collect();
+                let t = Instant::now();
+                let cache = StateCache::build_for(&net.valid(), data, &movies, device);
+                replay_s = t.elapsed().as_secs_f64();
+                let batches = paper_sliding_windows(data, &movies, cfg.window);
+                let pb = bar(batches.len(), 0);
+                for windows in &batches {
+                    let live = windows.iter().filter(|w| w.2 > 0).count();
+                    let (x, y, m) = window_batch(data, windows, ad);
+                    let (pred, _) = net.forward_seq(x, cache.initial(windows, ad));
+                    let v = step(net, loss_2norm(pred, y, Some(m)), live);
+                    pb.inc(1);
+                    pb.set_message(format!("loss {v:.4}"));
+                }
+                pb.finish_and_clear();
+            }
             Scheme::STbptt => {
                 let mut order: Vec<usize> = (0..data.seqs.len()).collect();
                 order.shuffle(rng);
@@ -704,21 +915,10 @@ fn run_epoch(
                 let cache = StateCache::build(&net.valid(), data, device);
                 replay_s = t.elapsed().as_secs_f64();
                 let w = cfg.window;
-                let n_windows = data.frames().div_ceil(w).max(1);
-                let total: usize = data.frames();
-                let mut windows: Vec<Window> = Vec::with_capacity(n_windows);
-                for _ in 0..n_windows {
-                    // A random frame, then a random length in [w/2, w] that fits the sequence.
-                    let mut f = rng.random_range(0..total);
-                    let mut si = 0;
-                    while f >= data.seqs[si].len() {
-                        f -= data.seqs[si].len();
-                        si += 1;
-                    }
-                    let len_max = w.min(data.seqs[si].len() - f);
-                    let len = rng.random_range((w / 2).clamp(1, len_max)..=len_max);
-                    windows.push((si, f, len));
-                }
+                let windows = match cfg.sampling {
+                    Sampling::Crossroom => crossroom_random_windows(data, w, rng),
+                    Sampling::Paper => paper_random_windows(data, w, rng),
+                };
                 let pb = bar(windows.len().div_ceil(cfg.batch), 0);
                 for group in windows.chunks(cfg.batch) {
                     let (x, y, m) = window_batch(data, group, ad);
@@ -790,14 +990,12 @@ mod tests {
         SequenceSet { dim: 3, seqs }
     }
 
+    fn cfg() -> NetConfig {
+        NetConfig { kind: Arch::Lstm, input: PolicyInput::Features { strips: 1, features: 3 }, hidden: 2, layers: 2 }
+    }
+
     fn net(device: &Device) -> ControlNet {
-        let cfg = NetConfig {
-            kind: Arch::Lstm,
-            input: PolicyInput::Features { strips: 1, features: 3 },
-            hidden: 2,
-            layers: 2,
-        };
-        ControlNet::init(&cfg, 4, device)
+        ControlNet::init(&cfg(), 4, device)
     }
 
     /// The state (h, c of every layer) after `frames` frames of sequence `i` from zero.
@@ -880,5 +1078,123 @@ mod tests {
             windows += 1;
         });
         assert_eq!(windows, 4, "10 frames in windows of 3");
+    }
+
+    #[test]
+    fn the_authors_s_tbptt_slides_one_frame_at_a_time_from_the_replayed_state() {
+        let d = Device::flex();
+        let (net, data) = (net(&d), data());
+        let w = 3;
+        let batches = paper_sliding_windows(&data, &[0, 1], w);
+        // Starts 0..=7 over the 10-frame sequence; the 7-frame one ends early.
+        assert_eq!(batches.len(), 10 - w + 1);
+        let cache = StateCache::build_for(&net, &data, &[0, 1], &d);
+        for (k, windows) in batches.iter().enumerate() {
+            assert_eq!(windows[0], (0, k, w), "batch {k}");
+            assert_eq!(windows[1], (1, k.min(7), w.min(7usize.saturating_sub(k))), "batch {k}");
+            let init = cache.initial(windows, &d);
+            for (n, &(i, start, len)) in windows.iter().enumerate().filter(|(_, w)| w.2 > 0) {
+                let got: Vec<f32> = init
+                    .iter()
+                    .flat_map(|l| [values(&l.h.clone().narrow(0, n, 1)), values(&l.c.clone().narrow(0, n, 1))].concat())
+                    .collect();
+                let want = forward_state(&net, &data, i, start, &d);
+                assert!(diff(&got, &want) <= SAME, "batch {k}, window {n} ({len} frames): {got:?} against {want:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_authors_ww_tbptt_draws_whole_windows_and_at_most_500() {
+        let data = data();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let w = 3;
+        let windows = paper_random_windows(&data, w, &mut rng);
+        assert_eq!(windows.len(), 17 / w);
+        for &(i, start, len) in &windows {
+            assert_eq!(len, w);
+            assert!(start + len <= data.seqs[i].len(), "{:?}", (i, start, len));
+        }
+        // Starts cover the trajectory, first and last included, over many draws.
+        let starts: std::collections::BTreeSet<usize> =
+            (0..200).flat_map(|_| paper_random_windows(&data, w, &mut rng)).filter(|w| w.0 == 0).map(|w| w.1).collect();
+        assert_eq!(starts.into_iter().collect::<Vec<_>>(), (0..=10 - w).collect::<Vec<_>>());
+        let long = SequenceSet {
+            dim: 1,
+            seqs: vec![Sequence { x: vec![0.0; 20_000], y: vec![0.0; 20_000 * CONTROLS], source: 0 }],
+        };
+        assert_eq!(paper_random_windows(&long, 5, &mut rng).len(), PAPER_WINDOWS_PER_EPOCH);
+        // A trajectory shorter than the window gives one window of its whole length.
+        for (i, start, len) in paper_random_windows(&data, 9, &mut rng) {
+            assert!(if i == 1 { (start, len) == (0, 7) } else { start <= 1 && len == 9 }, "{:?}", (i, start, len));
+        }
+    }
+
+    #[test]
+    fn global_norm_clipping_scales_every_gradient_by_one_factor() {
+        let ad = Device::autodiff(Device::flex());
+        let (net, data) = (net(&ad), data());
+        let grads_of = || {
+            let (x, y, m) = window_batch(&data, &[(0, 0, 10), (1, 0, 7)], &ad);
+            let (pred, _) = net.forward_seq(x, net.zero_state(2, &ad));
+            GradientsParams::from_grads((loss_2norm(pred, y, Some(m)) * 100.0).backward(), &net)
+        };
+        let ids: Vec<(burn::module::ParamId, bool)> = net
+            .lstm
+            .iter()
+            .flat_map(|l| [(l.wx.id, true), (l.wh.id, true), (l.bias.id, false)])
+            .chain(net.dense.iter().flat_map(|d| [(d.weight.id, true), (d.bias.id, false)]))
+            .collect();
+        let flat = |g: &GradientsParams| -> Vec<f32> {
+            ids.iter()
+                .flat_map(|&(id, two)| {
+                    if two {
+                        values(&g.get::<2>(id).expect("a 2-d gradient"))
+                    } else {
+                        values(&g.get::<1>(id).expect("a bias gradient"))
+                    }
+                })
+                .collect()
+        };
+        let raw = flat(&grads_of());
+        let norm = raw.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
+        assert!(norm > 1.0, "a test gradient this small says nothing: {norm}");
+        let mut clipped = grads_of();
+        clip_global_norm(&mut clipped, &net, norm / 4.0);
+        let clipped = flat(&clipped);
+        let quarter: Vec<f32> = raw.iter().map(|v| v / 4.0).collect();
+        assert!(diff(&clipped, &quarter) <= SAME * norm, "clipped gradients are not the raw ones / 4");
+        let mut kept = grads_of();
+        clip_global_norm(&mut kept, &net, norm * 2.0);
+        assert!(diff(&flat(&kept), &raw) <= SAME * norm, "a gradient under the bound was changed");
+    }
+
+    #[test]
+    fn the_learning_rate_holds_then_decays() {
+        let mut cfg = TrainConfig::new(cfg());
+        (cfg.lr, cfg.lr_decay, cfg.lr_hold) = (1e-4, 0.5, 2);
+        let lrs: Vec<f64> = (0..5).map(|e| cfg.lr_at(e)).collect();
+        assert_eq!(lrs, [1e-4, 1e-4, 1e-4, 0.5e-4, 0.25e-4]);
+        cfg.lr_hold = 0;
+        assert_eq!(cfg.lr_at(1), 0.5e-4);
+    }
+
+    #[test]
+    fn the_authors_initialisation_is_uniform_in_a_tenth_with_the_forget_bias() {
+        let n = ControlNet::init_scaled(&cfg(), 3, Some(0.1), &Device::flex());
+        for l in &n.lstm {
+            let (wx, wh) = (values(&l.wx.val()), values(&l.wh.val()));
+            assert!(wx.iter().chain(&wh).all(|v| v.abs() <= 0.1) && wx.iter().any(|v| v.abs() > 0.05));
+            let b = values(&l.bias.val());
+            let hidden = b.len() / 4;
+            for (k, v) in b.iter().enumerate() {
+                let forget = (2 * hidden..3 * hidden).contains(&k);
+                assert_eq!(*v, if forget { crate::net::FORGET_BIAS } else { 0.0 }, "bias {k}");
+            }
+        }
+        for dl in &n.dense {
+            assert!(values(&dl.weight.val()).iter().all(|v| v.abs() <= 0.1));
+            assert!(values(&dl.bias.val()).iter().all(|v| *v == 0.0));
+        }
     }
 }
