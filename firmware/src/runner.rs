@@ -4,7 +4,7 @@
 //! [`Clock`].
 
 use crate::link::camera::{CameraFrame, FrameAssembler};
-use crate::link::frame::{Endpoint, FrameParser, LinkStats, MAX_FRAME};
+use crate::link::frame::{Endpoint, FrameParser, FrameSigning, LinkStats, MAX_FRAME, Unsigned};
 use crate::link::messages::{CAMERA_COMPONENT, FIRMWARE_COMPONENT};
 use crate::link::{Clock, IoError, Link};
 use crate::pilot::{Pilot, PilotConfig};
@@ -12,9 +12,11 @@ use crate::pilot::{Pilot, PilotConfig};
 /// Bytes read from the link per poll.
 pub const RX_CHUNK: usize = 2048;
 
-/// Parser, assembler, pilot and encoder, with fixed buffers; `CAP` bytes of camera frame.
-pub struct Runner<const CAP: usize> {
+/// Parser, assembler, pilot and encoder, with fixed buffers; `CAP` bytes of camera frame;
+/// the link's MAVLink 2 signing policy `S` (none by default).
+pub struct Runner<const CAP: usize, S: FrameSigning = Unsigned> {
     parser: FrameParser,
+    signing: S,
     assembler: FrameAssembler<CAP>,
     pilot: Pilot,
     me: Endpoint,
@@ -27,14 +29,29 @@ impl<const CAP: usize> Runner<CAP> {
     /// its autopilot is that system's component 1 and its camera component 100; messages of
     /// other systems are ignored.
     pub fn new(system_id: u8, cfg: PilotConfig) -> Self {
+        Runner::with_signing(system_id, cfg, Unsigned)
+    }
+}
+
+impl<const CAP: usize, S: FrameSigning> Runner<CAP, S> {
+    /// [`Runner::new`] on a link with the signing policy `signing`: frames it does not admit
+    /// are dropped (and counted in [`LinkStats::bad_signature`]), what the runner sends is
+    /// encoded by it.
+    pub fn with_signing(system_id: u8, cfg: PilotConfig, signing: S) -> Self {
         Runner {
             parser: FrameParser::new(),
+            signing,
             assembler: FrameAssembler::new(),
             pilot: Pilot::new(PilotConfig { autopilot_system: system_id, ..cfg }),
             me: Endpoint::new(system_id, FIRMWARE_COMPONENT),
             rx: [0; RX_CHUNK],
             tx: [0; MAX_FRAME],
         }
+    }
+
+    /// The link's signing policy (a host moves a signed link's clock with it).
+    pub fn signing_mut(&mut self) -> &mut S {
+        &mut self.signing
     }
 
     /// The pilot.
@@ -64,7 +81,7 @@ impl<const CAP: usize> Runner<CAP> {
         let now = clock.now_ms();
         let system = u32::from(self.me.system_id);
         let (parser, assembler, pilot) = (&mut self.parser, &mut self.assembler, &mut self.pilot);
-        parser.feed(&self.rx[..n], |r| {
+        parser.feed_with(&self.rx[..n], &mut self.signing, |r| {
             let Ok((h, m)) = r else { return };
             use mavlink::dialects::common::MavMessage as M;
             // The camera is this vehicle's (its component 100); frames from anyone else are
@@ -88,7 +105,7 @@ impl<const CAP: usize> Runner<CAP> {
         });
         self.pilot.tick(now);
         for m in self.pilot.drain() {
-            if let Ok(k) = self.me.encode(&m, &mut self.tx) {
+            if let Ok(k) = self.me.encode_with(&mut self.signing, &m, &mut self.tx) {
                 link.send(&self.tx[..k])?;
             }
         }

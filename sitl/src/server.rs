@@ -35,8 +35,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crossroom_firmware::link::camera as cam;
-use crossroom_firmware::link::frame::{Endpoint, FrameParser, MAX_FRAME};
+use crossroom_firmware::link::frame::{Endpoint, FrameParser, LinkError, MAX_FRAME};
 use crossroom_firmware::link::messages as fwmsg;
+use crossroom_firmware::link::signing::{self, SignedLink};
 use crossroom_firmware::mavlink::dialects::common::{
     ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavCmd,
     MavFrame, MavMessage, MavModeFlag, MavParamType, MavResult, MavSeverity, MavState, MavSysStatusSensor, MavType,
@@ -147,6 +148,10 @@ pub struct ServeConfig {
     pub allow: Vec<Sender>,
     /// Where the ground-station socket binds (default: the API's address, any port).
     pub gcs_bind: Option<SocketAddr>,
+    /// MAVLink 2 signing key: when set, every frame received on either socket must be
+    /// signed with it (unsigned, badly signed and replayed frames are dropped) and every
+    /// frame sent is signed.
+    pub signing_key: Option<[u8; signing::KEY_LEN]>,
 }
 
 impl Default for ServeConfig {
@@ -161,6 +166,7 @@ impl Default for ServeConfig {
             stop: None,
             allow: DEFAULT_ALLOW.to_vec(),
             gcs_bind: None,
+            signing_key: None,
         }
     }
 }
@@ -215,6 +221,8 @@ pub struct ServeStats {
     pub foreign: u64,
     /// Parameter-list requests not answered (within a second of the last one).
     pub rate_limited: u64,
+    /// Frames dropped on a signed link: unsigned, badly signed or replayed.
+    pub bad_signature: u64,
 }
 
 /// What a session produced.
@@ -255,6 +263,10 @@ pub struct Server {
     autopilot: Endpoint,
     camera: Endpoint,
     parser: FrameParser,
+    /// The signed link, with a key.
+    signing: Option<SignedLink>,
+    /// Whether the ground station was told about refused signatures already.
+    told_unsigned: bool,
     armed: bool,
     mode: Mode,
     last_setpoint: Option<(Instant, u32, Setpoint)>,
@@ -302,7 +314,10 @@ impl Server {
             ("COM_OF_LOSS_T", config.setpoint_timeout.as_secs_f32()),
             ("SIM_TIME_LIMIT", sc.time_limit_s),
         ];
+        let signing = config.signing_key.map(|k| SignedLink::new(k, 0));
         Ok(Server {
+            signing,
+            told_unsigned: false,
             config,
             sim,
             api,
@@ -498,7 +513,11 @@ impl Server {
         let mut buf = [0u8; MAX_FRAME];
         let ep = if from_camera { &mut self.camera } else { &mut self.autopilot };
         // Our buffers always fit a frame: encoding cannot fail here.
-        let n = ep.encode(msg, &mut buf).unwrap_or(0);
+        let n = match &mut self.signing {
+            Some(s) => ep.encode_with(s, msg, &mut buf),
+            None => ep.encode(msg, &mut buf),
+        }
+        .unwrap_or(0);
         let bytes = &buf[..n];
         if to_api && let Some(peer) = self.api_peer {
             self.emit(bytes, peer, false)?;
@@ -621,8 +640,12 @@ impl Server {
             let mut batch = Vec::with_capacity(DATAGRAM_BUDGET);
             let mut buf = [0u8; MAX_FRAME];
             for i in 0..hs.packets {
-                let n =
-                    self.camera.encode(&MavMessage::ENCAPSULATED_DATA(cam::chunk(&img.data, i)), &mut buf).unwrap_or(0);
+                let chunk = MavMessage::ENCAPSULATED_DATA(cam::chunk(&img.data, i));
+                let n = match &mut self.signing {
+                    Some(s) => self.camera.encode_with(s, &chunk, &mut buf),
+                    None => self.camera.encode(&chunk, &mut buf),
+                }
+                .unwrap_or(0);
                 if batch.len() + n > DATAGRAM_BUDGET {
                     self.emit_api(&batch)?;
                     batch.clear();
@@ -696,11 +719,24 @@ impl Server {
                 }
                 count += 1;
                 let mut frames = Vec::new();
-                self.parser.feed(&buf[..n], |r| {
-                    if let Ok((h, m)) = r {
-                        frames.push((h, m));
+                let mut unsigned = 0u64;
+                let keep = |r: Result<_, LinkError>| match r {
+                    Ok((h, m)) => frames.push((h, m)),
+                    Err(LinkError::BadSignature(_)) => unsigned += 1,
+                    Err(_) => {}
+                };
+                match &mut self.signing {
+                    Some(s) => {
+                        s.set_time(signing::wall_timestamp());
+                        self.parser.feed_with(&buf[..n], s, keep);
                     }
-                });
+                    None => self.parser.feed(&buf[..n], keep),
+                }
+                self.stats.bad_signature += unsigned;
+                if unsigned > 0 && !self.told_unsigned {
+                    self.told_unsigned = true;
+                    self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "ignoring unsigned or badly signed frames")?;
+                }
                 let allow = &self.config.allow;
                 let (ok, refused): (Vec<_>, Vec<_>) =
                     frames.into_iter().partition(|(h, _)| allow.iter().any(|a| a.matches(h.system_id, h.component_id)));

@@ -60,7 +60,7 @@ fn crossroom_fw_flies_the_sitl_over_udp() {
     };
     let blob = net.quantize(&[frames]).expect("quantize");
     let (out, served) =
-        fly_25_frames(&blob, 0, &crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx"));
+        fly_25_frames(&blob, 0, &crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx"), Keys::None);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("answered 25") && stdout.contains("failures 0"), "{stdout}");
@@ -125,19 +125,43 @@ fn crossroom_fw_flies_an_end_to_end_policy_without_a_backbone() {
         obs = sim.step(Control { vx: 0.5, ..Control::default() }).expect("step");
     }
     let blob = net.quantize(&[frames]).expect("quantize");
-    // No backbone file: an end-to-end policy must not need one.
-    let (out, served) = fly_25_frames(&blob, 2, std::path::Path::new("/nonexistent/backbone.onnx"));
+    // No backbone file: an end-to-end policy must not need one. The link is signed (MAVLink
+    // 2 signing, both ends holding the key).
+    let no_backbone = std::path::Path::new("/nonexistent/backbone.onnx");
+    let (out, served) = fly_25_frames(&blob, 2, no_backbone, Keys::Both(SIGNING_KEY));
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{stdout}\n{stderr}");
     assert!(stderr.contains("end to end on 128x72 RGB"), "{stderr}");
     assert!(stdout.contains("answered 25") && stdout.contains("failures 0"), "{stdout}");
     assert!(served.stats.answers >= 24 && served.stats.lockstep_timeouts == 0, "{:?}", served.stats);
     assert!(served.trajectory.max_y() > -15.9, "max y {}", served.trajectory.max_y());
+    assert_eq!(served.stats.bad_signature, 0, "{:?}", served.stats);
+    // The firmware without the key is refused: no frame of the signed SITL reaches it, and
+    // none of its frames moves the vehicle.
+    let (out, served) = fly_25_frames(&blob, 2, no_backbone, Keys::SitlOnly(SIGNING_KEY));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(!out.status.success() && stdout.contains("answered 0"), "{stdout}");
+    assert!(served.stats.answers == 0 && served.stats.bad_signature > 0, "{:?}", served.stats);
+}
+
+/// A MAVLink 2 signing key of the tests.
+const SIGNING_KEY: [u8; 32] = [0x5a; 32];
+
+/// Who holds a signing key.
+enum Keys {
+    None,
+    Both([u8; 32]),
+    SitlOnly([u8; 32]),
 }
 
 /// Serve `room` of RC1 in lockstep and fly it with `crossroom-fw` on `blob` for 25 frames,
 /// with `backbone` passed as its backbone; returns the firmware's output and what was served.
-fn fly_25_frames(blob: &[u8], room: usize, backbone: &std::path::Path) -> (std::process::Output, ServeOutcome) {
+fn fly_25_frames(
+    blob: &[u8],
+    room: usize,
+    backbone: &std::path::Path,
+    keys: Keys,
+) -> (std::process::Output, ServeOutcome) {
     let dir = std::env::temp_dir().join(format!("crossroom-fullstack-{}-{room}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp");
     let policy = dir.join("policy.q8");
@@ -151,12 +175,24 @@ fn fly_25_frames(blob: &[u8], room: usize, backbone: &std::path::Path) -> (std::
         clock: ClockMode::Lockstep { timeout: Duration::from_secs(5) },
         max_wall: Some(Duration::from_secs(120)),
         stop: Some(stop.clone()),
+        signing_key: match keys {
+            Keys::None => None,
+            Keys::Both(k) | Keys::SitlOnly(k) => Some(k),
+        },
         ..ServeConfig::default()
     };
     let mut server = Server::bind(sim, config).expect("bind");
     let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(room).expect("room"), Start::TEST, 0));
-    let out = Command::new(crossroom_tests::fw_binary())
-        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-frames", "25", "--max-wall-s", "100"])
+    let mut fw = Command::new(crossroom_tests::fw_binary());
+    if let Keys::Both(k) = keys {
+        let file = dir.join("signing.key");
+        std::fs::write(&file, k.iter().map(|b| format!("{b:02x}")).collect::<String>()).expect("key file");
+        fw.arg("--signing-key").arg(file);
+    }
+    // Refused, it would wait for frames that never come: a short wall limit.
+    let wall = if matches!(keys, Keys::SitlOnly(_)) { "4" } else { "100" };
+    let out = fw
+        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-frames", "25", "--max-wall-s", wall])
         .arg("--policy")
         .arg(&policy)
         .arg("--backbone")

@@ -64,3 +64,41 @@ fn pymavlink_ground_station_flies_the_sitl() {
         served.stats
     );
 }
+
+#[test]
+fn a_signed_sitl_obeys_only_frames_signed_with_its_key_by_pymavlink() {
+    let py = python();
+    let key: [u8; 32] = core::array::from_fn(|i| (i as u8).wrapping_mul(37).wrapping_add(11));
+    let gcs = crossroom_tests::free_udp_port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let sim = Sim::new(SimConfig { camera: Some(CameraConfig::default()), ..SimConfig::default() }).expect("sim");
+    let config = ServeConfig {
+        api: ([127, 0, 0, 1], crossroom_tests::free_udp_port()).into(),
+        gcs: Some(([127, 0, 0, 1], gcs).into()),
+        clock: ClockMode::RealTime { latency: Duration::ZERO, loss: 0.0, seed: 0 },
+        max_wall: Some(Duration::from_secs(60)),
+        stop: Some(stop.clone()),
+        signing_key: Some(key),
+        ..ServeConfig::default()
+    };
+    let mut server = Server::bind(sim, config).expect("bind");
+    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0));
+    let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
+    let out = Command::new(py)
+        .arg(workspace().join("tests/python/signing_interop.py"))
+        .arg(gcs.to_string())
+        .arg(&hex)
+        .output()
+        .expect("run the pymavlink script");
+    stop.store(true, Ordering::Relaxed);
+    let served = handle.join().expect("server thread").expect("server ran");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "pymavlink signing checks failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
+    // The two refused ARMs (another key, unsigned) were counted as such.
+    assert!(served.stats.bad_signature >= 2, "{:?}", served.stats);
+}

@@ -12,6 +12,7 @@ use crossroom_firmware::host::{StdClock, UdpLink, open_link, read_blob};
 use crossroom_firmware::link::Link;
 use crossroom_firmware::link::frame::{Endpoint, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, FIRMWARE_COMPONENT};
+use crossroom_firmware::link::signing::{self, SignedLink};
 use crossroom_firmware::pilot::{PilotConfig, PilotState};
 use crossroom_firmware::policy::CONTROLS;
 use crossroom_firmware::runner::Runner;
@@ -40,6 +41,10 @@ struct Args {
     /// MAVLink system id (the vehicle's).
     #[arg(long, default_value_t = 1)]
     system: u8,
+    /// MAVLink 2 signing key file (64 hexadecimal digits, the autopilot's): frames that are
+    /// unsigned, badly signed or replayed are ignored, and everything sent is signed.
+    #[arg(long)]
+    signing_key: Option<PathBuf>,
     /// Stop after answering this many frames.
     #[arg(long)]
     max_frames: Option<u64>,
@@ -86,7 +91,11 @@ fn run(a: Args) -> Result<()> {
         a.link
     );
     let clock = StdClock::default();
-    let mut runner: Box<Runner<FRAME_CAP>> = Box::new(Runner::new(a.system, PilotConfig::default()));
+    let key = a.signing_key.as_deref().map(signing::read_key_file).transpose()?;
+    // Link 0 to the autopilot, link 1 to the ground station: each its own signed stream.
+    let mut runner: Box<Runner<FRAME_CAP, Option<SignedLink>>> =
+        Box::new(Runner::with_signing(a.system, PilotConfig::default(), key.map(|k| SignedLink::new(k, 0))));
+    let mut gcs_signing = key.map(|k| SignedLink::new(k, 1));
     let mut me = Endpoint::new(a.system, FIRMWARE_COMPONENT);
     let mut buf = [0u8; MAX_FRAME];
     let t0 = Instant::now();
@@ -101,6 +110,9 @@ fn run(a: Args) -> Result<()> {
         }
         let mut out = [0.0f32; CONTROLS];
         let mut stepped = false;
+        if let Some(s) = runner.signing_mut() {
+            s.set_time(signing::wall_timestamp());
+        }
         runner
             .poll(link.as_mut(), &clock, |frame| {
                 let t = Instant::now();
@@ -132,7 +144,7 @@ fn run(a: Args) -> Result<()> {
             if let Some(g) = gcs.as_mut() {
                 for (name, v) in [("vx", out[0]), ("vz", out[2]), ("yaw_rate", out[5])] {
                     let m = messages::named_value_float(clock_ms(&t0), name, v);
-                    if let Ok(n) = me.encode(&m, &mut buf) {
+                    if let Ok(n) = me.encode_with(&mut gcs_signing, &m, &mut buf) {
                         let _ = g.send(&buf[..n]);
                     }
                 }
@@ -146,7 +158,7 @@ fn run(a: Args) -> Result<()> {
                     crossroom_firmware::mavlink::dialects::common::MavSeverity::MAV_SEVERITY_INFO,
                     &format!("fw: {state:?}"),
                 );
-                if let Ok(n) = me.encode(&m, &mut buf) {
+                if let Ok(n) = me.encode_with(&mut gcs_signing, &m, &mut buf) {
                     let _ = g.send(&buf[..n]);
                 }
             }
@@ -158,12 +170,13 @@ fn run(a: Args) -> Result<()> {
     }
     let c = runner.camera_counts();
     println!(
-        "crossroom-fw: state {:?} frames {} dropped {} answered {} failures {} mean frame→setpoint {:.2} ms last control {:?}",
+        "crossroom-fw: state {:?} frames {} dropped {} answered {} failures {} refused signatures {} mean frame→setpoint {:.2} ms last control {:?}",
         runner.pilot().state(),
         c.completed,
         c.dropped(),
         answered,
         failures,
+        runner.link_stats().bad_signature,
         if answered > 0 { busy.as_secs_f64() * 1e3 / answered as f64 } else { 0.0 },
         last_control
     );

@@ -36,6 +36,9 @@ pub enum LinkError {
     UnsupportedFlags(u8),
     /// The output buffer is too small for the encoded frame.
     BufferTooSmall,
+    /// The link requires MAVLink 2 signing and the frame is unsigned, badly signed or a
+    /// replay (its timestamp is not newer than its stream's last).
+    BadSignature(u32),
 }
 
 impl fmt::Display for LinkError {
@@ -46,6 +49,9 @@ impl fmt::Display for LinkError {
             LinkError::Malformed(id) => write!(f, "MAVLink message {id} does not decode"),
             LinkError::UnsupportedFlags(x) => write!(f, "unsupported MAVLink incompat flags 0x{x:02x}"),
             LinkError::BufferTooSmall => write!(f, "output buffer too small for a MAVLink frame"),
+            LinkError::BadSignature(id) => {
+                write!(f, "MAVLink message {id} refused: unsigned, badly signed or replayed on a signed link")
+            }
         }
     }
 }
@@ -67,6 +73,31 @@ pub struct LinkStats {
     pub unsupported_flags: u32,
     /// Bytes skipped while looking for a start marker.
     pub skipped_bytes: u32,
+    /// Frames refused by the link's signing policy.
+    pub bad_signature: u32,
+}
+
+/// A link's MAVLink 2 signing policy: which CRC-valid frames are admitted, and how outgoing
+/// frames are encoded. [`Unsigned`] admits everything and signs nothing; the host build's
+/// `crossroom_firmware::link::signing` verifies and signs with rust-mavlink's signing (which
+/// needs std: its replay state is a map and its clock the system time).
+pub trait FrameSigning {
+    /// Whether the frame `raw`, its CRC already checked, may be decoded.
+    fn admit(&mut self, raw: &MAVLinkV2MessageRaw) -> bool;
+    /// Encode `msg` with `header` into `out` (signed, where the policy signs); the length.
+    fn encode(&mut self, header: MavHeader, msg: &MavMessage, out: &mut [u8]) -> Result<usize, LinkError> {
+        encode(header, msg, out)
+    }
+}
+
+/// No signing: every frame admitted, none signed (a link without a key).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Unsigned;
+
+impl FrameSigning for Unsigned {
+    fn admit(&mut self, _: &MAVLinkV2MessageRaw) -> bool {
+        true
+    }
 }
 
 /// A decoded message with its header.
@@ -99,6 +130,7 @@ impl FrameParser {
                 malformed: 0,
                 unsupported_flags: 0,
                 skipped_bytes: 0,
+                bad_signature: 0,
             },
         }
     }
@@ -109,7 +141,18 @@ impl FrameParser {
     }
 
     /// Feed bytes; `on_frame` is called for every complete frame.
-    pub fn feed(&mut self, bytes: &[u8], mut on_frame: impl FnMut(Result<Received, LinkError>)) {
+    pub fn feed(&mut self, bytes: &[u8], on_frame: impl FnMut(Result<Received, LinkError>)) {
+        self.feed_with(bytes, &mut Unsigned, on_frame)
+    }
+
+    /// [`Self::feed`] on a link with the signing policy `signing`: frames it does not admit
+    /// come back as [`LinkError::BadSignature`].
+    pub fn feed_with(
+        &mut self,
+        bytes: &[u8],
+        signing: &mut dyn FrameSigning,
+        mut on_frame: impl FnMut(Result<Received, LinkError>),
+    ) {
         for &b in bytes {
             if self.len == 0 && b != STX {
                 self.stats.skipped_bytes = self.stats.skipped_bytes.saturating_add(1);
@@ -117,7 +160,7 @@ impl FrameParser {
             }
             self.buf[self.len] = b;
             self.len += 1;
-            while let Some(ev) = self.step() {
+            while let Some(ev) = self.step(signing) {
                 on_frame(ev);
             }
         }
@@ -138,7 +181,7 @@ impl FrameParser {
     }
 
     /// Process the buffer: returns an event when a frame completed or was rejected.
-    fn step(&mut self) -> Option<Result<Received, LinkError>> {
+    fn step(&mut self, signing: &mut dyn FrameSigning) -> Option<Result<Received, LinkError>> {
         let need = match self.frame_len()? {
             Ok(n) => n,
             Err(e) => {
@@ -150,7 +193,7 @@ impl FrameParser {
         if self.len < need {
             return None;
         }
-        let result = self.decode(need);
+        let result = self.decode(need, signing);
         match result {
             Ok(_) => {
                 self.stats.frames = self.stats.frames.saturating_add(1);
@@ -161,6 +204,7 @@ impl FrameParser {
             Err(e) => {
                 let c = match e {
                     LinkError::BadCrc => &mut self.stats.bad_crc,
+                    LinkError::BadSignature(_) => &mut self.stats.bad_signature,
                     LinkError::UnknownMessage(_) => &mut self.stats.unknown_message,
                     _ => &mut self.stats.malformed,
                 };
@@ -188,7 +232,7 @@ impl FrameParser {
         }
     }
 
-    fn decode(&self, n: usize) -> Result<Received, LinkError> {
+    fn decode(&self, n: usize, signing: &mut dyn FrameSigning) -> Result<Received, LinkError> {
         let mut bytes = [0u8; mavlink::consts::MAX_FRAME_SIZE];
         bytes[..n].copy_from_slice(&self.buf[..n]);
         let raw = MAVLinkV2MessageRaw::from_bytes_unparsed(bytes);
@@ -200,6 +244,9 @@ impl FrameParser {
             } else {
                 LinkError::BadCrc
             });
+        }
+        if !signing.admit(&raw) {
+            return Err(LinkError::BadSignature(id));
         }
         let header =
             MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
@@ -227,9 +274,19 @@ impl Endpoint {
 
     /// Encode `msg` as a MAVLink 2 frame into `out`; returns the frame length.
     pub fn encode(&mut self, msg: &MavMessage, out: &mut [u8]) -> Result<usize, LinkError> {
+        self.encode_with(&mut Unsigned, msg, out)
+    }
+
+    /// [`Self::encode`] under the signing policy `signing`.
+    pub fn encode_with(
+        &mut self,
+        signing: &mut dyn FrameSigning,
+        msg: &MavMessage,
+        out: &mut [u8],
+    ) -> Result<usize, LinkError> {
         let header =
             MavHeader { system_id: self.system_id as u32, component_id: self.component_id, sequence: self.sequence };
-        let n = encode(header, msg, out)?;
+        let n = signing.encode(header, msg, out)?;
         self.sequence = self.sequence.wrapping_add(1);
         Ok(n)
     }

@@ -1,9 +1,11 @@
 //! The firmware's MAVLink link: framing ([`frame`]), camera-frame reassembly ([`camera`]),
-//! the messages it sends ([`messages`]) and the transport trait ([`Link`]).
+//! the messages it sends ([`messages`]), MAVLink 2 message signing ([`signing`]) and the
+//! transport trait ([`Link`]).
 
 pub mod camera;
 pub mod frame;
 pub mod messages;
+pub mod signing;
 
 use core::fmt;
 

@@ -66,6 +66,10 @@ struct ServeArgs {
     /// Bind the ground-station socket here (default: the API's interface, any port).
     #[arg(long)]
     gcs_bind: Option<std::net::SocketAddr>,
+    /// MAVLink 2 signing key file (64 hexadecimal digits): frames that are unsigned, badly
+    /// signed or replayed are dropped, and everything sent is signed.
+    #[arg(long)]
+    signing_key: Option<PathBuf>,
     /// lockstep (deterministic, the default) or realtime.
     #[arg(long, default_value = "lockstep")]
     clock: String,
@@ -413,6 +417,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         stop: None,
         allow: a.allow,
         gcs_bind: a.gcs_bind,
+        signing_key: a.signing_key.as_deref().map(crossroom_firmware::link::signing::read_key_file).transpose()?,
     };
     let mut server = Server::bind(sim, config)?;
     eprintln!(
