@@ -92,6 +92,22 @@ fn a_new_stream_more_than_a_minute_old_is_refused() {
 }
 
 #[test]
+fn a_stream_forgotten_when_the_table_is_full_cannot_be_replayed() {
+    let mut rx = SignedLink::new(KEY, 0);
+    let mut tx = SignedLink::new(KEY, 0);
+    // One more sender than the table holds; the first is evicted by the last.
+    let frames: Vec<Vec<u8>> =
+        (0..=signing::STREAMS as u8).map(|sys| signed(&mut tx, &mut Endpoint::new(10 + sys, 1), &disarm())).collect();
+    for f in &frames {
+        assert_eq!(receive(&mut rx, f).0.len(), 1);
+    }
+    let (ok, bad, _) = receive(&mut rx, &frames[0]);
+    assert!(ok.is_empty() && matches!(bad[..], [LinkError::BadSignature(_)]), "replayed after eviction: {bad:?}");
+    // A fresh frame of that sender is admitted again.
+    assert_eq!(receive(&mut rx, &signed(&mut tx, &mut Endpoint::new(10, 1), &disarm())).0.len(), 1);
+}
+
+#[test]
 fn a_key_is_64_hexadecimal_digits() {
     let hex = "00ff".repeat(16);
     let key = parse_key(format!(" {hex}\n").as_bytes()).expect("a key");

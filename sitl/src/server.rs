@@ -314,7 +314,11 @@ impl Server {
             ("COM_OF_LOSS_T", config.setpoint_timeout.as_secs_f32()),
             ("SIM_TIME_LIMIT", sc.time_limit_s),
         ];
-        let signing = config.signing_key.map(|k| SignedLink::new(k, 0));
+        let signing = config.signing_key.map(|k| {
+            let mut s = SignedLink::new(k, 0);
+            s.set_time(signing::wall_timestamp());
+            s
+        });
         Ok(Server {
             signing,
             told_unsigned: false,
@@ -514,7 +518,11 @@ impl Server {
         let ep = if from_camera { &mut self.camera } else { &mut self.autopilot };
         // Our buffers always fit a frame: encoding cannot fail here.
         let n = match &mut self.signing {
-            Some(s) => ep.encode_with(s, msg, &mut buf),
+            Some(s) => {
+                // Stamped from the wall clock: a peer refuses a new stream a minute behind its own.
+                s.set_time(signing::wall_timestamp());
+                ep.encode_with(s, msg, &mut buf)
+            }
             None => ep.encode(msg, &mut buf),
         }
         .unwrap_or(0);

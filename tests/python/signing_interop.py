@@ -1,7 +1,7 @@
 """MAVLink 2 message signing against an independent implementation: pymavlink.
 
 Usage: signing_interop.py PORT KEYHEX. The SITL (`crossroom-sitl serve --signing-key`) was
-started by the Rust test `tests/tests/access.rs` with that key and streams to PORT. Checks:
+started by the Rust test `tests/tests/gcs.rs` with that key and streams to PORT. Checks:
 pymavlink, holding the key, verifies the SITL's signed heartbeats and its signed ARM is
 obeyed; an ARM signed with another key and an unsigned ARM are ignored. Prints 'OK' lines;
 any failed check exits non-zero.

@@ -87,6 +87,8 @@ fn err(path: &Path, m: impl ToString) -> DatasetError {
 /// Featurise the data set in `dir`; `progress(done_frames)` after each trajectory.
 pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + Sync)) -> Result<usize, DatasetError> {
     let m = Manifest::verify(dir)?;
+    crossroom_io::remove_stale_temporaries(dir, crossroom_io::STALE_TEMPORARY)
+        .map_err(|source| DatasetError::Io { path: dir.display().to_string(), source })?;
     let spec: DatasetSpec = m.spec.clone();
     let mut camera = opts.camera;
     camera.recovery_yaw_deg = if opts.recovery { Some(spec.recovery_yaw_deg) } else { None };

@@ -238,6 +238,8 @@ pub fn record(
 ) -> Result<Manifest, DatasetError> {
     let jobs = plan(spec)?;
     std::fs::create_dir_all(out).map_err(|source| DatasetError::Io { path: out.display().to_string(), source })?;
+    crossroom_io::remove_stale_temporaries(out, crossroom_io::STALE_TEMPORARY)
+        .map_err(|source| DatasetError::Io { path: out.display().to_string(), source })?;
     let spec_hash = spec.hash();
     let results: Mutex<Vec<Option<Entry>>> = Mutex::new(vec![None; jobs.len()]);
     let errors: Mutex<Vec<DatasetError>> = Mutex::new(vec![]);

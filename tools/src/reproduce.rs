@@ -119,14 +119,21 @@ impl ReproduceOptions {
     /// and `-seedN` for seeds other than 0 (so runs of other settings never resume each
     /// other).
     fn run_dir(&self, v: &Variant, seed: u64) -> PathBuf {
-        let mut name = v.name.clone();
+        self.out.join(self.run_name(&v.name, seed))
+    }
+
+    /// `name` with the preset's and the seed's suffixes (see [`Self::run_dir`]). (A run made
+    /// before seeds had suffixes, with `--seed N`, sits under the bare name: move it to
+    /// `NAME-seedN` to keep it.)
+    fn run_name(&self, name: &str, seed: u64) -> String {
+        let mut name = name.to_string();
         if self.preset != Preset::Crossroom {
             name += &format!("-{}", self.preset);
         }
         if seed != 0 {
             name += &format!("-seed{seed}");
         }
-        self.out.join(name)
+        name
     }
 }
 
@@ -429,6 +436,9 @@ fn mean_sd(v: impl Iterator<Item = f64>) -> (f64, f64) {
 }
 
 fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
+    if o.training_seeds() != [o.seed] {
+        bail!("--seeds is for Table 1; Table 2 trains once, with --seed");
+    }
     let t0 = Instant::now();
     let variants = selected(o, table2_variants())?;
     let [known, unknown] = o.rooms.clone().unwrap_or_else(|| ["rc2-known".into(), "rc2-unknown".into()]);
@@ -466,7 +476,7 @@ fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
         if !o.only.is_empty() && !o.only.iter().any(|n| n == name) {
             continue;
         }
-        let mut d = DaggerOptions::new(vec![data.clone()], o.out.join(name), o.backbone.clone());
+        let mut d = DaggerOptions::new(vec![data.clone()], o.out.join(o.run_name(name, o.seed)), o.backbone.clone());
         d.finetune = finetune;
         d.known = known.clone();
         d.unknown = unknown.clone();

@@ -56,7 +56,7 @@ pub struct TrainSettings {
     pub seed: u64,
     /// How the truncated schemes draw their windows (crossroom's).
     pub sampling: Sampling,
-    /// Epochs at the initial learning rate before it decays (0).
+    /// The decay starts after this epoch (0; see [`TrainConfig::lr_hold`]).
     pub lr_hold: usize,
     /// What the gradient clipping bounds (each tensor's norm).
     pub clip_scope: ClipScope,
@@ -92,7 +92,7 @@ impl TrainSettings {
 
     /// The authors' settings, as far as the paper and their code (`kkelchte/autopilot_p2_t7`
     /// at 97d8c70: `pilot_model.py`, `pilot_train.py`, `pilot_data.py`, `pilot_settings.py`,
-    /// `condor_task.sh`) say: Adam at lr 1e-4, held for 50 epochs (`max_epoch`) and then
+    /// `condor_task.sh`) say: Adam at lr 1e-4, held through epoch 50 (their `max_epoch`) and then
     /// divided by 1.15 an epoch up to 100 (`max_max_epoch`); gradients clipped to a global
     /// norm of 5; weights uniform in ±0.1, forget bias 0.9; windows of 20 in batches of 5
     /// (their "hard" lstm runs) drawn as their code draws them ([`Sampling::Paper`]). Early

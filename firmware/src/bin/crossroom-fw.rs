@@ -110,8 +110,11 @@ fn run(a: Args) -> Result<()> {
         }
         let mut out = [0.0f32; CONTROLS];
         let mut stepped = false;
-        if let Some(s) = runner.signing_mut() {
-            s.set_time(signing::wall_timestamp());
+        // Both signed streams on the wall clock: a ground station refuses a new stream more
+        // than a minute behind its own.
+        let now = signing::wall_timestamp();
+        for s in [runner.signing_mut(), &mut gcs_signing].into_iter().flatten() {
+            s.set_time(now);
         }
         runner
             .poll(link.as_mut(), &clock, |frame| {

@@ -78,9 +78,8 @@ pub struct LinkStats {
 }
 
 /// A link's MAVLink 2 signing policy: which CRC-valid frames are admitted, and how outgoing
-/// frames are encoded. [`Unsigned`] admits everything and signs nothing; the host build's
-/// `crossroom_firmware::link::signing` verifies and signs with rust-mavlink's signing (which
-/// needs std: its replay state is a map and its clock the system time).
+/// frames are encoded. [`Unsigned`] admits everything and signs nothing;
+/// [`SignedLink`](crate::link::signing::SignedLink) verifies and signs with a key.
 pub trait FrameSigning {
     /// Whether the frame `raw`, its CRC already checked, may be decoded.
     fn admit(&mut self, raw: &MAVLinkV2MessageRaw) -> bool;

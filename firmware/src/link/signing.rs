@@ -33,13 +33,16 @@ pub struct SignedLink {
     /// The newest timestamp known: the host's clock, what was seen, what was sent.
     now: u64,
     streams: heapless::LinearMap<(u8, u8, u8), u64, STREAMS>,
+    /// The newest timestamp of a stream evicted from `streams`: a stream not in the map
+    /// must be newer, so that a forgotten stream's frames cannot be replayed as a new one.
+    forgotten: u64,
     refused: u32,
 }
 
 impl SignedLink {
     /// A link signed with `key`; what it sends carries `link_id`.
     pub fn new(key: [u8; KEY_LEN], link_id: u8) -> Self {
-        SignedLink { key, link_id, now: 0, streams: heapless::LinearMap::new(), refused: 0 }
+        SignedLink { key, link_id, now: 0, streams: heapless::LinearMap::new(), forgotten: 0, refused: 0 }
     }
 
     /// Move the link's clock up to `timestamp` (never back). A host calls it with its wall
@@ -83,13 +86,16 @@ impl SignedLink {
         let stream = (sig[0], bytes[5], bytes[6]);
         match self.streams.get(&stream) {
             Some(&last) if timestamp <= last => return false,
-            None if timestamp.saturating_add(NEW_STREAM_SLACK) < self.now => return false,
+            None if timestamp.saturating_add(NEW_STREAM_SLACK) < self.now || timestamp <= self.forgotten => {
+                return false;
+            }
             _ => {}
         }
         if self.streams.insert(stream, timestamp).is_err() {
             // Full: the stream heard from longest ago makes room (only key holders get here).
-            if let Some(oldest) = self.streams.iter().min_by_key(|(_, t)| **t).map(|(k, _)| *k) {
+            if let Some((oldest, t)) = self.streams.iter().min_by_key(|(_, t)| **t).map(|(k, t)| (*k, *t)) {
                 self.streams.remove(&oldest);
+                self.forgotten = self.forgotten.max(t);
             }
             let _ = self.streams.insert(stream, timestamp);
         }

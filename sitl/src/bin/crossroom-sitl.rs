@@ -434,7 +434,7 @@ fn serve(a: ServeArgs) -> Result<()> {
     }
     let s = out.stats;
     crossroom_io::outln!(
-        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {} foreign {} rate_limited {}",
+        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {} foreign {} rate_limited {} bad_signature {}",
         t.room,
         format!("{:?}", t.outcome()).to_lowercase(),
         t.max_y(),
@@ -447,7 +447,8 @@ fn serve(a: ServeArgs) -> Result<()> {
         s.failsafes,
         s.injected_drops,
         s.foreign,
-        s.rate_limited
+        s.rate_limited,
+        s.bad_signature
     )?;
     Ok(())
 }

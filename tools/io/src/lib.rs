@@ -79,6 +79,46 @@ pub fn write_atomic_with<E: Into<Box<dyn std::error::Error + Send + Sync>>>(
     sync_dir(dir).map_err(fail)
 }
 
+/// How old a temporary of [`write_atomic`] must be before [`remove_stale_temporaries`]
+/// takes it for a crashed writer's (a live writer renames its temporary within moments;
+/// the largest files here, checkpoints and feature sets, take seconds).
+pub const STALE_TEMPORARY: std::time::Duration = std::time::Duration::from_secs(600);
+
+/// Whether `name` is one of [`write_atomic_with`]'s temporaries: `.NAME.XXXXXX.tmp[.EXT]`.
+fn is_temporary(name: &str) -> bool {
+    name.starts_with('.') && (name.ends_with(".tmp") || name.contains(".tmp."))
+}
+
+/// Remove the temporaries that writers killed mid-write (`kill -9`, a power cut) left in
+/// `dir`, those untouched for at least `age` (a live writer's are younger); returns how many
+/// went. A missing directory has none. Resuming steps call it on their output directories.
+pub fn remove_stale_temporaries(dir: &Path, age: std::time::Duration) -> std::io::Result<usize> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e),
+    };
+    let mut removed = 0;
+    for e in entries {
+        let e = e?;
+        let stale = e
+            .metadata()
+            .ok()
+            .filter(|m| m.is_file())
+            .and_then(|m| m.modified().ok())
+            .is_some_and(|t| t.elapsed().is_ok_and(|d| d >= age));
+        if stale && is_temporary(&e.file_name().to_string_lossy()) {
+            match std::fs::remove_file(e.path()) {
+                Ok(()) => removed += 1,
+                // Another sweeper got there first.
+                Err(err) if err.kind() == ErrorKind::NotFound => {}
+                Err(err) => return Err(err),
+            }
+        }
+    }
+    Ok(removed)
+}
+
 /// Read a file of at most `max` bytes: a larger one (or an endless one, `/dev/zero`) is an
 /// error naming it, before it is read whole.
 pub fn read_capped(path: &Path, max: u64) -> std::io::Result<Vec<u8>> {
@@ -121,6 +161,27 @@ mod tests {
             .unwrap_or_default();
         v.sort();
         v
+    }
+
+    #[test]
+    fn the_temporaries_a_crashed_writer_left_are_swept_and_nothing_else() -> Result<(), Box<dyn std::error::Error>> {
+        let d = tempfile::tempdir()?;
+        for name in [
+            ".model.onnx.a1B2c3.tmp.onnx",
+            ".history.csv.Zz9yX8.tmp.csv",
+            ".state.json.q1w2e3.tmp",
+            "kept.tmp",
+            ".hidden",
+        ] {
+            std::fs::write(d.path().join(name), b"x")?;
+        }
+        write_atomic(&d.path().join("model.onnx"), b"new")?;
+        // Everything is younger than the default age: a live writer's temporary is kept.
+        assert_eq!(remove_stale_temporaries(d.path(), STALE_TEMPORARY)?, 0);
+        assert_eq!(remove_stale_temporaries(d.path(), std::time::Duration::ZERO)?, 3);
+        assert_eq!(leftovers(d.path()), [".hidden", "kept.tmp", "model.onnx"]);
+        assert_eq!(remove_stale_temporaries(&d.path().join("missing"), std::time::Duration::ZERO)?, 0);
+        Ok(())
     }
 
     #[test]

@@ -186,7 +186,7 @@ struct NetArgs {
     #[arg(long)]
     recovery: bool,
     /// Optimisation settings: crossroom (lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32, early
-    /// stop after 5) or paper (the authors' code: lr 1e-4 held 50 epochs then ÷1.15 an
+    /// stop after 5) or paper (the authors' code: lr 1e-4 to epoch 50, then ÷1.15 an
     /// epoch, 100 epochs, lstm batch 5, global-norm clip 5, init ±0.1, their window
     /// sampling; early stop after 20). Options given beside it win.
     #[arg(long, default_value_t = Preset::Crossroom)]

@@ -163,6 +163,8 @@ fn read_checked(dir: &Path, f: &SetFile) -> Result<Vec<u8>, TrainError> {
 /// The committed set in `dir`, every file checked against `state.json`; `None` if there is
 /// none.
 pub fn load(dir: &Path) -> Result<Option<Loaded>, TrainError> {
+    // A run killed mid-checkpoint left its temporaries: they are not part of any set.
+    crossroom_io::remove_stale_temporaries(dir, crossroom_io::STALE_TEMPORARY).map_err(io_err(dir))?;
     let Some(state) = read_state(dir)? else { return Ok(None) };
     let (last, optimizer, best) = match &state.files {
         Some(f) => (

@@ -246,8 +246,9 @@ pub struct TrainConfig {
     /// How the truncated schemes draw their windows.
     #[serde(default)]
     pub sampling: Sampling,
-    /// Epochs at the initial learning rate before the decay starts (0: from the first; the
-    /// authors' `max_epoch`, 50).
+    /// The decay starts after this epoch (from 0): lr × decay^max(epoch − lr_hold, 0), the
+    /// authors' `lr_decay ** max(epoch_index - max_epoch, 0)` with their `max_epoch` 50. 0:
+    /// decay from the second epoch, as before.
     #[serde(default)]
     pub lr_hold: usize,
     /// What `clip` bounds.
@@ -287,8 +288,7 @@ impl TrainConfig {
         }
     }
 
-    /// The learning rate of `epoch` (from 0): the initial one for `lr_hold` epochs, then
-    /// decayed by `lr_decay` an epoch.
+    /// The learning rate of `epoch` (from 0): lr × lr_decay^max(epoch − lr_hold, 0).
     pub fn lr_at(&self, epoch: usize) -> f64 {
         self.lr * self.lr_decay.powi(epoch.saturating_sub(self.lr_hold) as i32)
     }
