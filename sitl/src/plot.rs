@@ -189,8 +189,8 @@ pub fn plot_room_grid(title: &str, panels: &[RoomPanel<'_>], cols: usize, path: 
 /// One line of a chart: label, colour, (x, y) points.
 pub type Series = (String, RGBColor, Vec<(f32, f32)>);
 
-/// A line chart (loss curves): each series is a label, a colour and (x, y) points; `log_y`
-/// draws y on a log scale. Written atomically.
+/// A line chart (loss curves): each series is a label, a colour and (x, y) points; y is on
+/// a log scale when it spans a decade or more, linear otherwise. Written atomically.
 pub fn plot_lines(title: &str, x_desc: &str, y_desc: &str, series: &[Series], path: &Path) -> std::io::Result<()> {
     register_font();
     crossroom_io::write_atomic_with(path, |tmp| -> std::io::Result<()> {
@@ -207,30 +207,44 @@ pub fn plot_lines(title: &str, x_desc: &str, y_desc: &str, series: &[Series], pa
             y0 = 1e-3;
         }
         let y1 = y1.max(y0 * 1.5);
-        let mut c = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(56)
-            .build_cartesian_2d(0.0f32..x1, (y0 * 0.9..y1 * 1.1).log_scale())
-            .map_err(err)?;
-        c.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(err)?;
-        for (label, color, p) in series {
-            let color = *color;
-            c.draw_series(LineSeries::new(p.iter().copied().filter(|p| p.1.is_finite()), color.stroke_width(2)))
-                .map_err(err)?
-                .label(label.clone())
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2)));
+        let mut b = ChartBuilder::on(&root);
+        b.caption(title, ("sans-serif", 22)).margin(12).x_label_area_size(36).y_label_area_size(56);
+        // A log axis for curves spanning a decade or more; within one it would carry no
+        // labels (they sit at powers of ten), so a linear one.
+        if y1 / y0 >= 10.0 {
+            let c = b.build_cartesian_2d(0.0f32..x1, (y0 * 0.9..y1 * 1.1).log_scale()).map_err(err)?;
+            draw_lines(c, x_desc, y_desc, series)?;
+        } else {
+            let pad = (y1 - y0) * 0.05;
+            let c = b.build_cartesian_2d(0.0f32..x1, (y0 - pad).max(0.0)..y1 + pad).map_err(err)?;
+            draw_lines(c, x_desc, y_desc, series)?;
         }
-        c.configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK.mix(0.3))
-            .draw()
-            .map_err(err)?;
         root.present().map_err(err)?;
         Ok(())
     })
     .map_err(std::io::Error::other)
+}
+
+/// The series, mesh and legend of [`plot_lines`] on chart `c` (either y scale).
+fn draw_lines<'a, Y>(
+    mut c: ChartContext<'a, BitMapBackend<'a>, Cartesian2d<plotters::coord::types::RangedCoordf32, Y>>,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[Series],
+) -> std::io::Result<()>
+where
+    Y: Ranged<ValueType = f32> + plotters::coord::ranged1d::ValueFormatter<f32>,
+{
+    c.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(err)?;
+    for (label, color, p) in series {
+        let color = *color;
+        c.draw_series(LineSeries::new(p.iter().copied().filter(|p| p.1.is_finite()), color.stroke_width(2)))
+            .map_err(err)?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2)));
+    }
+    c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK.mix(0.3)).draw().map_err(err)?;
+    Ok(())
 }
 
 /// A montage of camera frames with a caption under each (for checking data by eye): `cols`

@@ -12,7 +12,6 @@ use crossroom_sitl::plot::plot_lines;
 use crossroom_sitl::room::Start;
 use crossroom_train::Scheme;
 use crossroom_train::net::Arch;
-use plotters::style::RGBColor;
 
 use crate::card::ModelCard;
 use crate::dagger::{DaggerOptions, Prep, dagger, ensure_looks, looks_seed};
@@ -20,7 +19,7 @@ use crate::eval::{FlightEval, Summary, eval_rooms, plot_flights};
 use crate::record::{DatasetSpec, record};
 use crate::rooms::room_list;
 use crate::sequences::InputKind;
-use crate::train::{Preset, TrainOptions, TrainSettings, train};
+use crate::train::{Preset, TrainOptions, TrainSettings, train, validation_curve};
 
 /// Most epochs of the f-bptt lstm (whole trajectories of ~875 frames: about 80 s an epoch
 /// here).
@@ -351,11 +350,21 @@ fn table1(o: &ReproduceOptions) -> Result<Reproduced> {
         crossroom_io::write_atomic(&path, md.as_bytes())?;
         for &seed in &seeds {
             let label = if seeds.len() > 1 { format!("{} seed {seed}", v.name) } else { v.name.clone() };
-            curves.push((label, PALETTE[row % PALETTE.len()], validation_curve(&o.run_dir(v, seed))?));
+            curves.push((
+                label,
+                crate::train::PALETTE[row % crate::train::PALETTE.len()],
+                validation_curve(&o.run_dir(v, seed))?,
+            ));
         }
     }
+    if variants.iter().any(|v| v.settings.input == InputKind::Rgb) {
+        md += &format!(
+            "\nThe end-to-end fc trains on every {E2E_FRAME_STRIDE}th frame for at most {E2E_EPOCHS} epochs; augmented, each of those frames {E2E_AUGMENT} times an epoch (at random mirrored, and under random exposure, contrast, colour and noise) for at most {E2E_AUGMENTED_EPOCHS} epochs.\n"
+        );
+    }
     md += &format!(
-        "\nThe end-to-end fc trains on every {E2E_FRAME_STRIDE}th frame for at most {E2E_EPOCHS} epochs; augmented, each of those frames {E2E_AUGMENT} times an epoch (at random mirrored, and under random exposure, contrast, colour and noise) for at most {E2E_AUGMENTED_EPOCHS} epochs. Wall time {:.0} s on {}.\n",
+        "\n{}Wall time {:.0} s on {}.\n",
+        if o.preset == Preset::Crossroom { String::new() } else { format!("Preset {}. ", o.preset) },
         t0.elapsed().as_secs_f64(),
         crate::progress::machine()
     );
@@ -393,37 +402,6 @@ fn table1_row(name: &str, paper: &str, runs: &[(f64, Summary)]) -> String {
         "| {name} | {val:.4} ± {val_sd:.4} | {} (of {rooms}) | {ok:.1} ± {ok_sd:.1} | {il:.3} ± {il_sd:.3} | {y:.1} ± {y_sd:.1} | {paper} |\n",
         per_seed.join(", ")
     )
-}
-
-/// Line colours of the rows in the curves figure.
-const PALETTE: [RGBColor; 11] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
-    RGBColor(188, 189, 34),
-    RGBColor(23, 190, 207),
-    RGBColor(0, 0, 0),
-];
-
-/// `(epoch, validation loss)` of a run, from its `history.csv` (epochs from 1).
-fn validation_curve(run: &Path) -> Result<Vec<(f32, f32)>> {
-    let path = run.join("history.csv");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            match (f.first().map(|v| v.parse::<f32>()), f.get(2).map(|v| v.parse::<f32>())) {
-                (Some(Ok(e)), Some(Ok(v))) => Ok((e + 1.0, v)),
-                _ => bail!("{}: `{l}` is not epoch,train_loss,val_loss,…", path.display()),
-            }
-        })
-        .collect()
 }
 
 /// Mean and sample standard deviation (0 for one value).

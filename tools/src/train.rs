@@ -430,3 +430,52 @@ fn write_history(out: &Path, report: &TrainReport, cfg: &TrainConfig, validated:
     crossroom_io::write_atomic(&out.join("history.csv"), csv.as_bytes())?;
     Ok(())
 }
+
+/// Line colours of runs in a curves figure.
+pub const PALETTE: [RGBColor; 11] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+    RGBColor(0, 0, 0),
+];
+
+/// `(epoch, validation loss)` of a training run, from its `history.csv` (epochs from 1).
+pub fn validation_curve(run: &Path) -> Result<Vec<(f32, f32)>> {
+    let path = run.join("history.csv");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            match (f.first().map(|v| v.parse::<f32>()), f.get(2).map(|v| v.parse::<f32>())) {
+                (Some(Ok(e)), Some(Ok(v))) => Ok((e + 1.0, v)),
+                _ => bail!("{}: `{l}` is not epoch,train_loss,val_loss,…", path.display()),
+            }
+        })
+        .collect()
+}
+
+/// `crossroom curves`: the validation loss per epoch of several training runs in one
+/// figure, each labelled with its directory's name.
+pub fn plot_validation_curves(runs: &[PathBuf], out: &Path) -> Result<()> {
+    if runs.is_empty() {
+        bail!("no runs to plot");
+    }
+    let series = runs
+        .iter()
+        .enumerate()
+        .map(|(k, r)| {
+            let name = r.file_name().map_or_else(|| r.display().to_string(), |n| n.to_string_lossy().to_string());
+            Ok((name, PALETTE[k % PALETTE.len()], validation_curve(r)?))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    plot_lines("validation loss per epoch", "epoch", "validation loss", &series, out)
+        .with_context(|| format!("writing {}", out.display()))
+}

@@ -371,5 +371,11 @@ fn the_paper_preset_trains_with_the_authors_settings_and_explicit_options_win() 
     assert_eq!((c.sampling, c.batch, c.lr, c.epochs), (Sampling::Crossroom, 8, 1e-4, 1));
     let c = train(&out.join("ww-paper"), "ww-tbptt", &["--epochs", "1"]);
     assert_eq!((c.sampling, c.batch, c.lr), (Sampling::Paper, 5, 1e-4));
+    // The runs' curves in one figure; a directory that is not a run is named.
+    let png = out.join("curves.png");
+    crossroom_tools::train::plot_validation_curves(&[out.join("s"), out.join("ww")], &png).expect("curves");
+    assert!(std::fs::metadata(&png).expect("curves.png").len() > 1000);
+    let e = crossroom_tools::train::plot_validation_curves(std::slice::from_ref(&data), &png).expect_err("not a run");
+    assert!(e.to_string().contains("history.csv"), "{e}");
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -66,6 +66,15 @@ enum Command {
     Dagger(DaggerArgs),
     /// The paper's experiments, from recording to markdown tables and figures (resumable).
     Reproduce(ReproduceArgs),
+    /// Plot the validation loss per epoch of training runs (their history.csv) in one figure.
+    Curves {
+        /// Training output directories.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// The PNG to write.
+        #[arg(long, default_value = "curves.png")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Args)]
@@ -575,6 +584,10 @@ fn run(cli: Cli) -> Result<()> {
                 ..DaggerOptions::new(a.data, a.out, a.backbone)
             };
             outln!("{}", t::dagger::dagger(&o)?)?;
+        }
+        Command::Curves { runs, out } => {
+            t::train::plot_validation_curves(&runs, &out)?;
+            outln!("{}", out.display())?;
         }
         Command::Reproduce(a) => {
             let o = ReproduceOptions {
