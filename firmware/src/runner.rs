@@ -49,11 +49,6 @@ impl<const CAP: usize, S: FrameSigning> Runner<CAP, S> {
         }
     }
 
-    /// The link's signing policy (a host moves a signed link's clock with it).
-    pub fn signing_mut(&mut self) -> &mut S {
-        &mut self.signing
-    }
-
     /// The pilot.
     pub fn pilot(&self) -> &Pilot {
         &self.pilot

@@ -314,11 +314,7 @@ impl Server {
             ("COM_OF_LOSS_T", config.setpoint_timeout.as_secs_f32()),
             ("SIM_TIME_LIMIT", sc.time_limit_s),
         ];
-        let signing = config.signing_key.map(|k| {
-            let mut s = SignedLink::new(k, 0);
-            s.set_time(signing::wall_timestamp());
-            s
-        });
+        let signing = config.signing_key.map(|k| SignedLink::new(k, 0).with_clock(signing::wall_timestamp));
         Ok(Server {
             signing,
             told_unsigned: false,
@@ -517,15 +513,7 @@ impl Server {
         let mut buf = [0u8; MAX_FRAME];
         let ep = if from_camera { &mut self.camera } else { &mut self.autopilot };
         // Our buffers always fit a frame: encoding cannot fail here.
-        let n = match &mut self.signing {
-            Some(s) => {
-                // Stamped from the wall clock: a peer refuses a new stream a minute behind its own.
-                s.set_time(signing::wall_timestamp());
-                ep.encode_with(s, msg, &mut buf)
-            }
-            None => ep.encode(msg, &mut buf),
-        }
-        .unwrap_or(0);
+        let n = ep.encode_with(&mut self.signing, msg, &mut buf).unwrap_or(0);
         let bytes = &buf[..n];
         if to_api && let Some(peer) = self.api_peer {
             self.emit(bytes, peer, false)?;
@@ -649,11 +637,7 @@ impl Server {
             let mut buf = [0u8; MAX_FRAME];
             for i in 0..hs.packets {
                 let chunk = MavMessage::ENCAPSULATED_DATA(cam::chunk(&img.data, i));
-                let n = match &mut self.signing {
-                    Some(s) => self.camera.encode_with(s, &chunk, &mut buf),
-                    None => self.camera.encode(&chunk, &mut buf),
-                }
-                .unwrap_or(0);
+                let n = self.camera.encode_with(&mut self.signing, &chunk, &mut buf).unwrap_or(0);
                 if batch.len() + n > DATAGRAM_BUDGET {
                     self.emit_api(&batch)?;
                     batch.clear();
@@ -733,13 +717,7 @@ impl Server {
                     Err(LinkError::BadSignature(_)) => unsigned += 1,
                     Err(_) => {}
                 };
-                match &mut self.signing {
-                    Some(s) => {
-                        s.set_time(signing::wall_timestamp());
-                        self.parser.feed_with(&buf[..n], s, keep);
-                    }
-                    None => self.parser.feed(&buf[..n], keep),
-                }
+                self.parser.feed_with(&buf[..n], &mut self.signing, keep);
                 self.stats.bad_signature += unsigned;
                 if unsigned > 0 && !self.told_unsigned {
                     self.told_unsigned = true;

@@ -134,10 +134,42 @@ impl TrainSettings {
             ..self
         }
     }
+}
 
-    /// Which preset these optimisation settings are, if any.
-    pub fn preset(&self) -> Option<Preset> {
-        [Preset::Crossroom, Preset::Paper].into_iter().find(|&p| self.with_preset(p) == *self)
+/// Optimisation options given beside a preset (on a command line): each one that is set
+/// wins over the preset's.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Overrides {
+    /// Window sampling.
+    pub sampling: Option<Sampling>,
+    /// Most epochs.
+    pub epochs: Option<usize>,
+    /// Initial learning rate.
+    pub lr: Option<f64>,
+    /// Batch.
+    pub batch: Option<usize>,
+    /// Learning-rate factor per epoch.
+    pub lr_decay: Option<f64>,
+    /// Gradient clipping.
+    pub clip: Option<f32>,
+    /// Early-stopping patience.
+    pub patience: Option<usize>,
+}
+
+impl TrainSettings {
+    /// `self` under `preset`, then with every option of `given` that is set.
+    pub fn with_preset_and(self, preset: Preset, given: Overrides) -> TrainSettings {
+        let s = self.with_preset(preset);
+        TrainSettings {
+            sampling: given.sampling.unwrap_or(s.sampling),
+            epochs: given.epochs.unwrap_or(s.epochs),
+            lr: given.lr.unwrap_or(s.lr),
+            batch: given.batch.unwrap_or(s.batch),
+            lr_decay: given.lr_decay.unwrap_or(s.lr_decay),
+            clip: given.clip.unwrap_or(s.clip),
+            patience: given.patience.unwrap_or(s.patience),
+            ..s
+        }
     }
 }
 

@@ -92,10 +92,12 @@ fn run(a: Args) -> Result<()> {
     );
     let clock = StdClock::default();
     let key = a.signing_key.as_deref().map(signing::read_key_file).transpose()?;
-    // Link 0 to the autopilot, link 1 to the ground station: each its own signed stream.
+    // Link 0 to the autopilot, link 1 to the ground station: each its own signed stream, on
+    // the wall clock (a peer refuses a new stream more than a minute behind its own).
+    let signed = |link_id| key.map(|k| SignedLink::new(k, link_id).with_clock(signing::wall_timestamp));
     let mut runner: Box<Runner<FRAME_CAP, Option<SignedLink>>> =
-        Box::new(Runner::with_signing(a.system, PilotConfig::default(), key.map(|k| SignedLink::new(k, 0))));
-    let mut gcs_signing = key.map(|k| SignedLink::new(k, 1));
+        Box::new(Runner::with_signing(a.system, PilotConfig::default(), signed(0)));
+    let mut gcs_signing = signed(1);
     let mut me = Endpoint::new(a.system, FIRMWARE_COMPONENT);
     let mut buf = [0u8; MAX_FRAME];
     let t0 = Instant::now();
@@ -110,12 +112,6 @@ fn run(a: Args) -> Result<()> {
         }
         let mut out = [0.0f32; CONTROLS];
         let mut stepped = false;
-        // Both signed streams on the wall clock: a ground station refuses a new stream more
-        // than a minute behind its own.
-        let now = signing::wall_timestamp();
-        for s in [runner.signing_mut(), &mut gcs_signing].into_iter().flatten() {
-            s.set_time(now);
-        }
         runner
             .poll(link.as_mut(), &clock, |frame| {
                 let t = Instant::now();

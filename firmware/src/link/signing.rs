@@ -37,17 +37,33 @@ pub struct SignedLink {
     /// must be newer, so that a forgotten stream's frames cannot be replayed as a new one.
     forgotten: u64,
     refused: u32,
+    /// The host's wall clock, read before every check and signature ([`Self::with_clock`]).
+    clock: Option<fn() -> u64>,
 }
 
 impl SignedLink {
     /// A link signed with `key`; what it sends carries `link_id`.
     pub fn new(key: [u8; KEY_LEN], link_id: u8) -> Self {
-        SignedLink { key, link_id, now: 0, streams: heapless::LinearMap::new(), forgotten: 0, refused: 0 }
+        SignedLink { key, link_id, now: 0, streams: heapless::LinearMap::new(), forgotten: 0, refused: 0, clock: None }
     }
 
-    /// Move the link's clock up to `timestamp` (never back). A host calls it with its wall
-    /// clock ([`timestamp_of_unix_us`]); without one the clock is the newest timestamp seen
-    /// or sent.
+    /// The link reading `clock` (signature timestamps, e.g. [`wall_timestamp`]) before every
+    /// frame it checks or signs, so that its stamps follow the host's wall clock: a peer
+    /// refuses a new stream more than a minute behind its own.
+    pub fn with_clock(mut self, clock: fn() -> u64) -> Self {
+        self.clock = Some(clock);
+        self
+    }
+
+    fn tick(&mut self) {
+        if let Some(c) = self.clock {
+            self.set_time(c());
+        }
+    }
+
+    /// Move the link's clock up to `timestamp` (never back). A host gives the link its wall
+    /// clock ([`Self::with_clock`]); without one the clock is the newest timestamp seen or
+    /// sent, and what is set here.
     pub fn set_time(&mut self, timestamp: u64) {
         self.now = self.now.max(timestamp);
     }
@@ -111,6 +127,7 @@ pub fn timestamp_of_unix_us(unix_us: u64) -> u64 {
 
 impl FrameSigning for SignedLink {
     fn admit(&mut self, raw: &MAVLinkV2MessageRaw) -> bool {
+        self.tick();
         let ok = self.check(raw.raw_bytes());
         if !ok {
             self.refused = self.refused.saturating_add(1);
@@ -119,6 +136,7 @@ impl FrameSigning for SignedLink {
     }
 
     fn encode(&mut self, header: MavHeader, msg: &MavMessage, out: &mut [u8]) -> Result<usize, LinkError> {
+        self.tick();
         let n = encode(header, msg, out)?;
         let total = n + SIGNATURE_LEN;
         let frame = out.get_mut(..total).ok_or(LinkError::BufferTooSmall)?;

@@ -16,7 +16,7 @@ use crossroom_tools::quantize::QuantizeOptions;
 use crossroom_tools::record::DatasetSpec;
 use crossroom_tools::reproduce::{ReproduceOptions, Table};
 use crossroom_tools::sequences::InputKind;
-use crossroom_tools::train::{Preset, TrainOptions, TrainSettings};
+use crossroom_tools::train::{Overrides, Preset, TrainOptions, TrainSettings};
 use crossroom_train::net::Arch;
 use crossroom_train::{Sampling, Scheme};
 
@@ -218,8 +218,10 @@ struct NetArgs {
 }
 
 impl NetArgs {
-    fn settings(&self) -> TrainSettings {
-        let s = TrainSettings {
+    /// The settings, the preset's under the options given (`more`: those of the caller's
+    /// own arguments).
+    fn settings(&self, more: Overrides) -> TrainSettings {
+        TrainSettings {
             net: self.net,
             scheme: self.scheme,
             window: self.window,
@@ -230,13 +232,7 @@ impl NetArgs {
             seed: self.seed,
             ..D
         }
-        .with_preset(self.preset);
-        TrainSettings {
-            sampling: self.sampling.unwrap_or(s.sampling),
-            epochs: self.epochs.unwrap_or(s.epochs),
-            lr: self.lr.unwrap_or(s.lr),
-            ..s
-        }
+        .with_preset_and(self.preset, Overrides { sampling: self.sampling, epochs: self.epochs, lr: self.lr, ..more })
     }
 }
 
@@ -507,16 +503,14 @@ fn run(cli: Cli) -> Result<()> {
             print(&t::dataset::inspect(&dir, montage, montage_out)?)?;
         }
         Command::Train(a) => {
-            let s = a.net.settings();
-            let settings = TrainSettings {
-                batch: a.batch.unwrap_or(s.batch),
-                lr_decay: a.lr_decay.unwrap_or(s.lr_decay),
-                clip: a.clip.unwrap_or(s.clip),
-                patience: a.patience.unwrap_or(s.patience),
-                hidden: a.hidden,
-                val_fraction: a.val_fraction,
-                ..s
+            let given = Overrides {
+                batch: a.batch,
+                lr_decay: a.lr_decay,
+                clip: a.clip,
+                patience: a.patience,
+                ..Overrides::default()
             };
+            let settings = TrainSettings { hidden: a.hidden, val_fraction: a.val_fraction, ..a.net.settings(given) };
             let o =
                 TrainOptions { data: a.data, out: a.out, init: a.init, resume: a.resume, encoder: a.encoder, settings };
             outln!("{}", t::train::train(&o)?)?;
@@ -580,7 +574,7 @@ fn run(cli: Cli) -> Result<()> {
                 unknown: a.unknown,
                 looks: a.looks,
                 encoder: a.encoder,
-                train: a.net.settings(),
+                train: a.net.settings(Overrides::default()),
                 ..DaggerOptions::new(a.data, a.out, a.backbone)
             };
             outln!("{}", t::dagger::dagger(&o)?)?;
