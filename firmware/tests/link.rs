@@ -207,3 +207,29 @@ fn camera_drops_are_counted_by_reason() {
     );
     assert_eq!(hs.packets as usize, (20 * 10 * 3usize).div_ceil(CHUNK));
 }
+
+/// A frame of the dialect whose CRC holds but whose payload does not decode (a HEARTBEAT
+/// with no such vehicle type) is dropped whole: a 0xFD inside its payload is not taken for
+/// the start of a frame that would swallow the good frame behind it (found by fuzzing).
+#[test]
+fn a_malformed_frame_with_a_false_start_inside_is_dropped_whole() {
+    // HEARTBEAT (id 0) payload: custom_mode u32, type 0xFD (no such MAV_TYPE), autopilot
+    // 200 (what a false start there would read as its payload length), base_mode, status,
+    // version.
+    let payload = [0u8, 0, 0, 0, 0xFD, 200, 0, 4, 3];
+    let mut malformed = vec![0xFD, payload.len() as u8, 0, 0, 0, 1, 1, 0, 0, 0];
+    malformed.extend_from_slice(&payload);
+    let crc = crossroom_firmware::mavlink::calculate_crc(&malformed[1..], {
+        use crossroom_firmware::mavlink::Message;
+        MavMessage::extra_crc(0)
+    });
+    malformed.extend_from_slice(&crc.to_le_bytes());
+    let good = frame_of(&messages::statustext(MavSeverity::MAV_SEVERITY_INFO, "behind"), &mut Endpoint::new(1, 1));
+    let mut p = FrameParser::new();
+    let mut seen = Vec::new();
+    p.feed(&[malformed, good].concat(), |r| seen.push(r.map(|(_, m)| m)));
+    assert!(matches!(seen[0], Err(LinkError::Malformed(0))), "{seen:?}");
+    assert!(matches!(&seen[1], Ok(MavMessage::STATUSTEXT(t)) if messages::text_of(t) == "behind"), "{seen:?}");
+    assert_eq!(seen.len(), 2);
+    assert_eq!(p.stats().skipped_bytes, 0, "{:?}", p.stats());
+}

@@ -181,6 +181,18 @@ fn bad_blobs_get_clear_errors() {
     magic[0] = b'X';
     assert_eq!(Policy::load(&magic).err(), Some(BlobError::BadMagic));
 
+    // The float output scales are the last 6 × 4 bytes before the CRC: a non-finite or
+    // absurd one would step to non-finite controls, so the blob is refused.
+    for bad_scale in [f32::NAN, f32::INFINITY, 1e30] {
+        let mut scaled = blob.clone();
+        let n = scaled.len() - 4;
+        scaled[n - 24..n - 20].copy_from_slice(&bad_scale.to_le_bytes());
+        let crc = crc32(&scaled[..n]);
+        scaled[n..].copy_from_slice(&crc.to_le_bytes());
+        let last = 2; // the fc's third layer
+        assert_eq!(Policy::load(&scaled).err(), Some(BlobError::BadQuant(last)), "scale {bad_scale}");
+    }
+
     let mut p = Policy::load(&blob).expect("load");
     let mut out = [0.0; CONTROLS];
     assert_eq!(p.step(&[0.0; 31], &mut out), Err(PolicyError::InputMismatch { expected: 32, got: 31 }));

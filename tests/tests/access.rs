@@ -2,7 +2,9 @@
 //! a stranger's ARM (system 200) is dropped while a ground station's (system 255) is
 //! obeyed; garbage and a stranger's frames sent to the API port during a lockstep flight
 //! neither take the camera stream nor disturb the flight, which stays frame for frame the
-//! in-process one; a flood of parameter-list requests is answered at most once a second.
+//! in-process one; a flood of parameter-list requests is answered at most once a second;
+//! a flood of garbage, strangers' frames and forged firmware frames from many ports leaves
+//! the `crossroom-sitl serve` process serving its real firmware with flat memory.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::process::{Command, Stdio};
@@ -172,4 +174,104 @@ fn garbage_and_strangers_on_the_api_port_do_not_take_the_camera_or_change_the_fl
     for (a, b) in out.trajectory.rows.iter().zip(&reference.rows) {
         assert_eq!(a.pose, b.pose, "frame {} differs from the undisturbed flight", a.frame);
     }
+}
+
+/// Resident memory of process `pid` in KiB (Linux `/proc`).
+fn rss_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+}
+
+/// Growth of the server's resident memory allowed between the flood's first second and its
+/// end: allocator noise, not a per-datagram leak (the flood sends hundreds of thousands).
+const FLOOD_RSS_GROWTH_KIB: u64 = 4 * 1024;
+
+#[test]
+fn a_flood_from_many_ports_leaves_the_server_serving_its_firmware_with_flat_memory() {
+    let port = crossroom_tests::free_udp_port();
+    let api: SocketAddr = ([127, 0, 0, 1], port).into();
+    let exe = std::env::current_exe().expect("test path");
+    let sitl = exe.parent().and_then(std::path::Path::parent).expect("target dir").join("crossroom-sitl");
+    let mut server = Command::new(&sitl)
+        .args(["serve", "--room", "rc1:3", "--api", &api.to_string(), "--no-gcs", "--linger-s", "0.2"])
+        .args(["--lockstep-timeout-ms", "5000", "--max-wall-s", "240"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("start {}: {e}", sitl.display()));
+    std::thread::sleep(Duration::from_millis(500));
+    let pilot = Command::new(env!("CARGO_BIN_EXE_scripted-pilot"))
+        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-wall-s", "240"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start scripted-pilot");
+    let done = Arc::new(AtomicBool::new(false));
+    let flood = {
+        let done = done.clone();
+        std::thread::spawn(move || {
+            // Sixteen ports, so no single sender looks like one peer.
+            let socks: Vec<UdpSocket> =
+                (0..16).map(|_| UdpSocket::bind("127.0.0.1:0").expect("flood socket")).collect();
+            std::thread::sleep(Duration::from_secs(1));
+            let mut sent = 0u64;
+            while !done.load(Ordering::Relaxed) {
+                for (i, s) in socks.iter().enumerate() {
+                    let k = sent as u8;
+                    // A false start, a datagram as large as UDP carries, a stranger's ARM,
+                    // the firmware's own ids, and a signed frame no key signed.
+                    let _ = s.send_to(&[0xfd, 9, 0, 0, k, 7, 7, 0, 0, 0, 1, 2, 3], api);
+                    if i == 0 && sent.is_multiple_of(64) {
+                        let _ = s.send_to(&vec![0xfd; 65_507], api);
+                    }
+                    send(s, api, (k % 200 + 2, i as u8), &arm(1));
+                    send(s, api, (1, 191), &MavMessage::HEARTBEAT(Default::default()));
+                    let mut forged = [0u8; MAX_FRAME];
+                    let n = Endpoint::new(1, 191).encode(&arm(1), &mut forged).expect("encode");
+                    forged[2] |= 1;
+                    let _ = s.send_to(&[&forged[..n], &[k; 13]].concat(), api);
+                    sent += 5;
+                }
+                // Tens of thousands of datagrams a second: a flood for a drone's link (a
+                // 921 600 baud telemetry radio carries under 100 kB/s), which the server
+                // must drain while it serves its firmware.
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            sent
+        })
+    };
+    // Memory once the flood is under way, then every 100 ms until the flight ends.
+    std::thread::sleep(Duration::from_secs(2));
+    let pid = server.id();
+    let first = rss_kib(pid).expect("the server's memory");
+    let mut peak = first;
+    while server.try_wait().expect("poll the server").is_none() {
+        if let Some(r) = rss_kib(pid) {
+            peak = peak.max(r);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    done.store(true, Ordering::Relaxed);
+    let sent = flood.join().expect("flood thread");
+    let out = server.wait_with_output().expect("server exits");
+    let summary = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{summary}{}", String::from_utf8_lossy(&out.stderr));
+    let pilot_out = pilot.wait_with_output().expect("pilot exits");
+    let flown = String::from_utf8_lossy(&pilot_out.stdout);
+    assert!(pilot_out.status.success() && flown.contains("dropped 0") && flown.contains("ended true"), "{flown}");
+    assert!(summary.contains("lockstep_timeouts 0 "), "the firmware was served every frame: {summary}");
+    let foreign: u64 = summary
+        .split_whitespace()
+        .skip_while(|w| *w != "foreign")
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .expect("the summary counts foreign frames");
+    eprintln!("flood: {sent} datagrams, {foreign} foreign frames; server resident memory {first} KiB, peak {peak} KiB");
+    assert!(sent > 10_000 && foreign > sent / 5, "{sent} datagrams sent, {foreign} foreign frames counted: {summary}");
+    assert!(
+        peak <= first + FLOOD_RSS_GROWTH_KIB,
+        "the server's memory grew from {first} KiB to {peak} KiB under {sent} datagrams"
+    );
 }

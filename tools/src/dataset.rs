@@ -51,6 +51,15 @@ pub enum DatasetError {
         /// Why.
         message: String,
     },
+    /// Featurising failed for a reason other than a bad file: an option, the backbone, the
+    /// renderer, a room (`what` names it).
+    #[error("{what}: {message}")]
+    Features {
+        /// The option, file or component at fault.
+        what: String,
+        /// Why.
+        message: String,
+    },
     /// Writing a file.
     #[error(transparent)]
     Write(#[from] crossroom_io::WriteError),
@@ -262,21 +271,20 @@ impl Manifest {
     pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
         let mp = Self::path(dir);
         let text = std::fs::read_to_string(&mp).map_err(io(&mp))?;
-        let m: Manifest = serde_json::from_str(&text)
-            .map_err(|e| DatasetError::Manifest { path: mp.display().to_string(), message: e.to_string() })?;
+        Self::from_json(&text, &mp)
+    }
+
+    /// Parse and check a manifest's JSON; `path` names it in errors.
+    pub fn from_json(text: &str, path: &Path) -> Result<Manifest, DatasetError> {
+        let bad = |message: String| DatasetError::Manifest { path: path.display().to_string(), message };
+        let m: Manifest = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
         if m.format != FORMAT {
-            return Err(DatasetError::Manifest {
-                path: mp.display().to_string(),
-                message: format!("format `{}`, expected `{FORMAT}`", m.format),
-            });
+            return Err(bad(format!("format `{}`, expected `{FORMAT}`", m.format)));
         }
         // Every file is a plain name inside the data set: a manifest must not send a reader
         // (or `crossroom features`, which writes beside them) anywhere else.
         if let Some(e) = m.trajectories.iter().find(|e| !is_plain_file_name(&e.file)) {
-            return Err(DatasetError::Manifest {
-                path: mp.display().to_string(),
-                message: format!("`{}` is not a file name inside the data set (no paths, no `..`)", e.file),
-            });
+            return Err(bad(format!("`{}` is not a file name inside the data set (no paths, no `..`)", e.file)));
         }
         Ok(m)
     }

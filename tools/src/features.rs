@@ -80,7 +80,11 @@ pub fn rgb_file(traj: &str) -> String {
     traj.replace("traj-", "rgb-")
 }
 
-fn err(path: &Path, m: impl ToString) -> DatasetError {
+fn err(what: &Path, m: impl ToString) -> DatasetError {
+    DatasetError::Features { what: what.display().to_string(), message: m.to_string() }
+}
+
+fn corrupt(path: &Path, m: impl ToString) -> DatasetError {
     DatasetError::Corrupt { path: path.display().to_string(), message: m.to_string() }
 }
 
@@ -212,8 +216,8 @@ pub const RGB_VIEWS: [&str; 3] = ["rgb", "rgb_left", "rgb_right"];
 /// A feature file written earlier must have `strips` × 1280 features a frame.
 fn check_strips(path: &Path, strips: usize) -> Result<(), DatasetError> {
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.display().to_string(), source })?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
-    let dim = st.tensor("center").map_err(|e| err(path, format!("center: {e}")))?.shape().get(1).copied();
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| corrupt(path, e))?;
+    let dim = st.tensor("center").map_err(|e| corrupt(path, format!("center: {e}")))?.shape().get(1).copied();
     if dim != Some(FEATURES * strips) {
         return Err(err(
             path,

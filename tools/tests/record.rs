@@ -238,6 +238,15 @@ fn features_are_rendered_deterministically_and_resume() {
     assert_eq!((index["strips"].as_u64(), index["features"].as_u64()), (Some(2), Some(2560)));
     let e = featurise(&c, &FeatureOptions { strips: 0, ..strips.clone() }, &|_| {}).expect_err("0 strips");
     assert!(e.to_string().contains("--strips 0"), "{e}");
+    // A missing backbone is named as such, not taken for a bad trajectory file.
+    let d = tmp("feat-no-backbone");
+    std::fs::create_dir_all(&d).expect("dir");
+    for e in std::iter::once("manifest.json".to_string()).chain(m.trajectories.iter().map(|t| t.file.clone())) {
+        std::fs::copy(a.join(&e), d.join(&e)).expect("copy");
+    }
+    let missing = FeatureOptions { backbone: d.join("no-such-backbone.onnx"), ..strips.clone() };
+    let e = featurise(&d, &missing, &|_| {}).expect_err("no backbone").to_string();
+    assert!(e.contains("no-such-backbone.onnx") && !e.contains("trajectory"), "{e}");
     // The training loader: one sequence per view, recovery views labelled with their turn.
     let set = crossroom_tools::sequences::load_sequences(&a, crossroom_tools::sequences::InputKind::Features, true, 0)
         .expect("sequences");

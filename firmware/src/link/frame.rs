@@ -196,9 +196,7 @@ impl FrameParser {
         match result {
             Ok(_) => {
                 self.stats.frames = self.stats.frames.saturating_add(1);
-                // After a resync the buffer may hold bytes past this frame: keep them.
-                self.buf.copy_within(need..self.len, 0);
-                self.len -= need;
+                self.consume(need);
             }
             Err(e) => {
                 let c = match e {
@@ -208,10 +206,24 @@ impl FrameParser {
                     _ => &mut self.stats.malformed,
                 };
                 *c = c.saturating_add(1);
-                self.resync();
+                match e {
+                    // The CRC held, so the length is the sender's: drop exactly this frame. A
+                    // resync inside it would read a 0xFD in its payload as a frame start and
+                    // could swallow the good frame behind it (found by fuzzing).
+                    LinkError::Malformed(_) | LinkError::BadSignature(_) => self.consume(need),
+                    // No CRC to trust (or it failed): the length may be garbage.
+                    _ => self.resync(),
+                }
             }
         }
         Some(result)
+    }
+
+    /// Drop the frame of `n` bytes at the start of the buffer; after a resync the buffer may
+    /// hold bytes past it, which are kept.
+    fn consume(&mut self, n: usize) {
+        self.buf.copy_within(n..self.len, 0);
+        self.len -= n;
     }
 
     /// Drop the current start marker and restart at the next marker inside the buffer, so a

@@ -388,6 +388,11 @@ impl<'a> Reader<'a> {
 pub const MAX_WIDTH: usize = 6400;
 /// Largest LSTM hidden size.
 pub const MAX_HIDDEN: usize = 256;
+/// Largest magnitude of a float output's scale (`y = scale · acc`): with any i32
+/// accumulator the controls stay finite (2³¹ · 10⁶ ≈ 2·10¹⁵). A quantised policy's are
+/// below 1; a larger or non-finite one is refused, so a blob that parses never steps to a
+/// non-finite control (found by fuzzing).
+pub const MAX_OUTPUT_SCALE: f32 = 1e6;
 
 impl<'a> BlobView<'a> {
     /// Parse and validate: magic, version, CRC, architecture, shapes and quantisation.
@@ -525,7 +530,11 @@ impl<'a> BlobView<'a> {
                     let weights = r.padded(outputs.checked_mul(inputs).ok_or(BlobError::TooLarge(i))?)?;
                     let bias = r.le32(outputs)?;
                     let output = if float_out {
-                        DenseOutput::Float { scale: r.le32(outputs)? }
+                        let scale = r.le32(outputs)?;
+                        if (0..outputs).any(|o| !scale.f32(o).is_finite() || scale.f32(o).abs() > MAX_OUTPUT_SCALE) {
+                            return Err(BlobError::BadQuant(i));
+                        }
+                        DenseOutput::Float { scale }
                     } else {
                         let (mult, shift) = (r.le32(outputs)?, r.le32(outputs)?);
                         let scale = f32::from_bits(r.u32()?);
