@@ -1,7 +1,7 @@
 //! The SITL as a MAVLink autopilot (system 1, component 1) with a camera (component 100),
 //! over UDP: an offboard/API port for the firmware and a ground-station stream.
 //!
-//! * **Telemetry**: HEARTBEAT (QUADROTOR, GENERIC; armed flag and PX4-style custom mode)
+//! * **Telemetry**: HEARTBEAT (QUADROTOR, PX4; armed flag and PX4 custom mode)
 //!   and SYS_STATUS once a second of wall time; ATTITUDE and LOCAL_POSITION_NED every camera
 //!   frame, stamped with the simulation time (`time_boot_ms`). World → NED only here:
 //!   north = +y, east = +x, down = −z, NED yaw = π/2 − yaw.
@@ -598,7 +598,9 @@ impl Server {
                 PX4_HOLD_CUSTOM_MODE
             },
             mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
+            // PX4: ground stations (QGroundControl, MAVProxy, pymavlink) then name the
+            // custom modes (OFFBOARD, LOITER) and set them by name, as on a PX4 vehicle.
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
             base_mode: base,
             system_status,
             mavlink_version: 3,

@@ -71,7 +71,8 @@ def wait_text(fragment, timeout=4.0):
 
 hb = m.wait_heartbeat(timeout=10)
 check(hb is not None and hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1, "heartbeat from system 1 component 1")
-check(hb.type == mav.MAV_TYPE_QUADROTOR and hb.autopilot == mav.MAV_AUTOPILOT_GENERIC, "QUADROTOR / GENERIC")
+check(hb.type == mav.MAV_TYPE_QUADROTOR and hb.autopilot == mav.MAV_AUTOPILOT_PX4, "QUADROTOR / PX4")
+check(mavutil.mode_string_v10(hb) == "LOITER", f"the ground station names the mode: {mavutil.mode_string_v10(hb)}")
 check(hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED == 0, "disarmed at start")
 check(m.WIRE_PROTOCOL_VERSION == "2.0", "MAVLink 2 on the wire")
 
@@ -98,6 +99,28 @@ check(command(mav.MAV_CMD_DO_SET_MODE, 1, 6) == mav.MAV_RESULT_ACCEPTED, "offboa
 stream(0.3)
 hb = latest("HEARTBEAT")
 check(hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 6 << 16, "heartbeat says armed, offboard")
+check(mavutil.mode_string_v10(hb) == "OFFBOARD", f"named OFFBOARD: {mavutil.mode_string_v10(hb)}")
+
+
+def set_mode_by_name(name):
+    """pymavlink's set_mode with a PX4 mode name (MAV_CMD_DO_SET_MODE), acknowledged."""
+    m.set_mode(name)
+    deadline = time.time() + 3
+    while time.time() < deadline:
+        setpoint()
+        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
+        if ack is not None and ack.command == mav.MAV_CMD_DO_SET_MODE:
+            return ack.result
+    raise SystemExit(f"FAIL: no COMMAND_ACK for set_mode({name!r})")
+
+
+def named_mode():
+    stream(1.2)  # a fresh heartbeat (1 Hz), setpoints streaming meanwhile
+    return mavutil.mode_string_v10(latest("HEARTBEAT"))
+
+
+check(set_mode_by_name("LOITER") == mav.MAV_RESULT_ACCEPTED and named_mode() == "LOITER", "set_mode('LOITER') by name")
+check(set_mode_by_name("OFFBOARD") == mav.MAV_RESULT_ACCEPTED and named_mode() == "OFFBOARD", "set_mode('OFFBOARD') by name")
 check(command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5) == mav.MAV_RESULT_ACCEPTED, "takeoff accepted")
 
 a = latest("LOCAL_POSITION_NED")

@@ -257,7 +257,7 @@ impl InProcessPilot {
         MavMessage::HEARTBEAT(HEARTBEAT_DATA {
             custom_mode: PX4_OFFBOARD_CUSTOM_MODE,
             base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
             ..Default::default()
         })
     }
