@@ -18,13 +18,18 @@ pub fn workspace() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// The `crossroom-fw` binary built beside the running test (by `cargo test --workspace`).
-pub fn fw_binary() -> std::path::PathBuf {
+/// The workspace binary `name` built beside the running test (by `cargo test --workspace`).
+pub fn workspace_binary(name: &str) -> std::path::PathBuf {
     let exe = std::env::current_exe().expect("test path");
     let dir = exe.parent().and_then(std::path::Path::parent).expect("target dir");
-    let fw = dir.join("crossroom-fw");
-    assert!(fw.exists(), "{} not built: run the workspace tests (cargo test --workspace)", fw.display());
-    fw
+    let bin = dir.join(name);
+    assert!(bin.exists(), "{} not built: run the workspace tests (cargo test --workspace)", bin.display());
+    bin
+}
+
+/// The `crossroom-fw` binary built beside the running test.
+pub fn fw_binary() -> std::path::PathBuf {
+    workspace_binary("crossroom-fw")
 }
 
 /// A UDP port on loopback that was free a moment ago (for test servers).

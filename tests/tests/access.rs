@@ -59,6 +59,15 @@ fn armed(msgs: &[MavMessage]) -> Option<bool> {
     })
 }
 
+/// The scripted firmware (`scripted-pilot`) flying over UDP to `port`, its summary piped.
+fn scripted_pilot(port: u16) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_scripted-pilot"))
+        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-wall-s", "240"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start scripted-pilot")
+}
+
 /// A real-time server whose ground-station stream goes to `gcs`; stopped by the flag.
 fn realtime_server(gcs: &UdpSocket) -> (SocketAddr, Arc<AtomicBool>, std::thread::JoinHandle<ServeStats>) {
     let api: SocketAddr = ([127, 0, 0, 1], crossroom_tests::free_udp_port()).into();
@@ -137,11 +146,7 @@ fn garbage_and_strangers_on_the_api_port_do_not_take_the_camera_or_change_the_fl
         ..ServeConfig::default()
     };
     let mut server = Server::bind(sim, config).expect("bind");
-    let pilot = Command::new(env!("CARGO_BIN_EXE_scripted-pilot"))
-        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-wall-s", "240"])
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("start scripted-pilot");
+    let pilot = scripted_pilot(port);
     // The attacker, once the firmware is connected: garbage, a stranger's ARM, and the
     // firmware's own ids forged from another port, all through the flight.
     let done = Arc::new(AtomicBool::new(false));
@@ -193,8 +198,7 @@ const FLOOD_RSS_GROWTH_KIB: u64 = 4 * 1024;
 fn a_flood_from_many_ports_leaves_the_server_serving_its_firmware_with_flat_memory() {
     let port = crossroom_tests::free_udp_port();
     let api: SocketAddr = ([127, 0, 0, 1], port).into();
-    let exe = std::env::current_exe().expect("test path");
-    let sitl = exe.parent().and_then(std::path::Path::parent).expect("target dir").join("crossroom-sitl");
+    let sitl = crossroom_tests::workspace_binary("crossroom-sitl");
     let mut server = Command::new(&sitl)
         .args(["serve", "--room", "rc1:3", "--api", &api.to_string(), "--no-gcs", "--linger-s", "0.2"])
         .args(["--lockstep-timeout-ms", "5000", "--max-wall-s", "240"])
@@ -203,11 +207,7 @@ fn a_flood_from_many_ports_leaves_the_server_serving_its_firmware_with_flat_memo
         .spawn()
         .unwrap_or_else(|e| panic!("start {}: {e}", sitl.display()));
     std::thread::sleep(Duration::from_millis(500));
-    let pilot = Command::new(env!("CARGO_BIN_EXE_scripted-pilot"))
-        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-wall-s", "240"])
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("start scripted-pilot");
+    let pilot = scripted_pilot(port);
     let done = Arc::new(AtomicBool::new(false));
     let flood = {
         let done = done.clone();

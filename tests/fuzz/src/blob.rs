@@ -10,8 +10,10 @@ use std::sync::OnceLock;
 
 use arbitrary::{Arbitrary, Unstructured};
 use crossroom_firmware::policy::blob::{Arch, BlobView, crc32};
-use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::float::{FloatConv, FloatEncoder, FloatPolicy};
 use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyInput};
+
+use crate::small_nets::{Rng, dense, lstm};
 
 /// Feature width of the small feature policies.
 const D: usize = 8;
@@ -32,34 +34,6 @@ struct Input {
     /// Input values per frame, cycled.
     values: Vec<f32>,
     frames: u8,
-}
-
-/// A deterministic generator for the small networks' weights.
-struct Rng(u64);
-impl Rng {
-    fn f(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        ((self.0 >> 11) as f64 / (1u64 << 53) as f64) as f32 * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
-        (0..n).map(|_| self.f() * scale).collect()
-    }
-}
-
-fn dense(r: &mut Rng, inputs: usize, outputs: usize, relu: bool) -> FloatLayer {
-    FloatLayer::Dense(FloatDense { inputs, outputs, w: r.vec(inputs * outputs, 0.5), b: r.vec(outputs, 0.1), relu })
-}
-
-fn lstm(r: &mut Rng, inputs: usize, hidden: usize) -> FloatLayer {
-    FloatLayer::Lstm(FloatLstm {
-        inputs,
-        hidden,
-        wx: r.vec(4 * hidden * inputs, 0.4),
-        wh: r.vec(4 * hidden * hidden, 0.3),
-        b: r.vec(4 * hidden, 0.1),
-    })
 }
 
 /// The valid blobs edits start from.

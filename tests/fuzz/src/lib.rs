@@ -18,6 +18,7 @@ pub mod dataset;
 pub mod mavlink;
 pub mod onnx;
 pub mod room;
+mod small_nets;
 
 /// A fuzz target: its name (the libFuzzer binary's) and its function.
 pub struct Target {

@@ -12,11 +12,13 @@ use std::sync::OnceLock;
 
 use arbitrary::{Arbitrary, Unstructured};
 use crossroom_firmware::policy::blob::BlobView;
-use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
+use crossroom_firmware::policy::float::{FloatConv, FloatEncoder, FloatPolicy};
 use crossroom_firmware::policy::{Arch, CONTROLS, PolicyInput};
 use crossroom_train::onnx::{META_ARCH, META_IMAGE, META_INPUT, META_INPUT_DIM, export, import};
 use prost::Message;
 use tract_onnx::pb;
+
+use crate::small_nets::{Rng, dense, lstm};
 
 #[derive(Debug, Arbitrary)]
 enum Input {
@@ -103,50 +105,24 @@ impl Dim {
 
 const KEYS: [&str; 4] = [META_ARCH, META_INPUT_DIM, META_IMAGE, META_INPUT];
 
-struct Rng(u64);
-impl Rng {
-    fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
-        (0..n)
-            .map(|_| {
-                self.0 ^= self.0 << 13;
-                self.0 ^= self.0 >> 7;
-                self.0 ^= self.0 << 17;
-                (((self.0 >> 11) as f64 / (1u64 << 53) as f64) as f32 * 2.0 - 1.0) * scale
-            })
-            .collect()
-    }
-}
-
 /// Valid exports: an fc and an lstm on 8 features, an end-to-end lstm on a 12×8 image.
 fn bases() -> &'static [Vec<u8>] {
     static BASES: OnceLock<Vec<Vec<u8>>> = OnceLock::new();
     BASES.get_or_init(|| {
         let mut r = Rng(0x2545_f491_4f6c_dd1d);
-        let mut dense = |i: usize, o: usize, relu: bool| {
-            FloatLayer::Dense(FloatDense { inputs: i, outputs: o, w: r.vec(i * o, 0.5), b: r.vec(o, 0.1), relu })
-        };
         let fc = FloatPolicy {
             arch: Arch::Fc,
             input: PolicyInput::Features { strips: 1, features: 8 },
             encoder: None,
-            layers: vec![dense(8, 6, true), dense(6, CONTROLS, false)],
+            layers: vec![dense(&mut r, 8, 6, true), dense(&mut r, 6, CONTROLS, false)],
         };
-        let head = dense(4, CONTROLS, false);
+        let head = dense(&mut r, 4, CONTROLS, false);
         let mut r = Rng(7);
-        let mut lstm = |i: usize, h: usize| {
-            FloatLayer::Lstm(FloatLstm {
-                inputs: i,
-                hidden: h,
-                wx: r.vec(4 * h * i, 0.4),
-                wh: r.vec(4 * h * h, 0.3),
-                b: r.vec(4 * h, 0.1),
-            })
-        };
         let rnn = FloatPolicy {
             arch: Arch::Lstm,
             input: PolicyInput::Features { strips: 1, features: 8 },
             encoder: None,
-            layers: vec![lstm(8, 4), head.clone()],
+            layers: vec![lstm(&mut r, 8, 4), head.clone()],
         };
         let mut r = Rng(11);
         let conv = FloatConv { in_channels: 3, out_channels: 2, kernel: 3, w: r.vec(54, 0.3), b: r.vec(2, 0.05) };
@@ -156,7 +132,7 @@ fn bases() -> &'static [Vec<u8>] {
             arch: Arch::Lstm,
             input: PolicyInput::Rgb { width: 12, height: 8 },
             encoder: Some(encoder),
-            layers: vec![lstm(f, 4), head],
+            layers: vec![lstm(&mut r, f, 4), head],
         };
         [fc, rnn, e2e].iter().map(|p| export(p, &BTreeMap::new()).expect("export a valid policy")).collect()
     })

@@ -531,7 +531,7 @@ impl<'a> BlobView<'a> {
                     let bias = r.le32(outputs)?;
                     let output = if float_out {
                         let scale = r.le32(outputs)?;
-                        if (0..outputs).any(|o| !scale.f32(o).is_finite() || scale.f32(o).abs() > MAX_OUTPUT_SCALE) {
+                        if (0..outputs).map(|o| scale.f32(o)).any(|s| !s.is_finite() || s.abs() > MAX_OUTPUT_SCALE) {
                             return Err(BlobError::BadQuant(i));
                         }
                         DenseOutput::Float { scale }
