@@ -1,19 +1,42 @@
 //! The SITL as a MAVLink autopilot (system 1, component 1) with a camera (component 100),
 //! over UDP: an offboard/API port for the firmware and a ground-station stream.
 //!
-//! * **Telemetry**: HEARTBEAT (QUADROTOR, PX4; armed flag and PX4 custom mode)
-//!   and SYS_STATUS once a second of wall time; ATTITUDE and LOCAL_POSITION_NED every camera
-//!   frame, stamped with the simulation time (`time_boot_ms`). World → NED only here:
-//!   north = +y, east = +x, down = −z, NED yaw = π/2 − yaw.
-//! * **Commands** (COMMAND_LONG → COMMAND_ACK): arm/disarm (400), set mode (176: OFFBOARD is
-//!   param1 = 1, param2 = 6, and needs a setpoint in the last second, as PX4; HOLD is
-//!   param2 = 4, param3 = 3), takeoff (22: the vehicle spawns hovering at the start height,
-//!   the paper's flights begin after take-off, so it completes at once), land (21: ends the
-//!   flight), set message interval (511, acknowledged). Others: UNSUPPORTED.
+//! It emulates one of two autopilots ([`Autopilot`]), each as its own MAVLink behaviour
+//! says (PX4: `px4_custom_mode.h`, Commander; ArduPilot Copter: `mode.h`,
+//! `GCS_MAVLink_Copter.cpp`, `mode_guided.cpp`):
+//!
+//! * **Telemetry**: HEARTBEAT (QUADROTOR; MAV_AUTOPILOT_PX4 with PX4's main/sub custom
+//!   modes, or MAV_AUTOPILOT_ARDUPILOTMEGA with Copter's mode numbers) and SYS_STATUS once a
+//!   second of wall time and at once on every arming or mode change; ATTITUDE,
+//!   LOCAL_POSITION_NED and EXTENDED_SYS_STATE (landed state; ArduPilot only once asked for
+//!   with SET_MESSAGE_INTERVAL, as Copter streams it in no default group) every frame,
+//!   stamped with the simulation time (`time_boot_ms`). World → NED only here:
+//!   north = +y, east = +x, down = −z (the floor is z = 0), NED yaw = π/2 − yaw.
+//! * **PX4** (default): set mode (176, param1 = 1, param2 = main mode, param3 = sub mode):
+//!   OFFBOARD (6) needs a setpoint in the last second; AUTO.LOITER (4/3), AUTO.TAKEOFF
+//!   (4/2), AUTO.LAND (4/6). Arming is accepted until the flight is over. Take-off either by
+//!   upward velocity in OFFBOARD or by NAV_TAKEOFF (22; param7 is the altitude above the
+//!   floor, NaN for MIS_TAKEOFF_ALT = 2.5 m), then LOITER. NAV_LAND (21) lands at the
+//!   current position; disarmed 2 s after touchdown (COM_DISARM_LAND), or 10 s after arming
+//!   without a take-off (COM_DISARM_PRFLT). In OFFBOARD, setpoints older than
+//!   `setpoint_timeout` (COM_OF_LOSS_T, 1 s) switch to LOITER with a STATUSTEXT.
+//! * **ArduPilot Copter** (`--autopilot ardupilot`): boots in STABILIZE (0); set mode by
+//!   DO_SET_MODE or SET_MODE: STABILIZE, GUIDED (4), LOITER (5), LAND (9); others FAILED.
+//!   Arming is FAILED in LAND ("Arm: LAND mode not armable"). NAV_TAKEOFF (param7 metres
+//!   above home) only armed, landed and in GUIDED, and only upwards, else FAILED; the climb
+//!   ends holding in GUIDED. Velocity setpoints are used only in GUIDED; one sent during
+//!   the take-off cancels it, and on the floor they leave the vehicle there. GUIDED stops
+//!   the vehicle when setpoints are older than GUID_TIMEOUT (3 s). NAV_LAND or LAND mode
+//!   descends at LAND_SPEED (0.5 m/s) and disarms at touchdown. Disarmed 10 s after arming
+//!   without a take-off (DISARM_DELAY).
+//! * **Without landing gear** ([`crate::sim::SimConfig::landing_gear`], the paper's flights
+//!   that begin after take-off): the vehicle spawns hovering at the start height, a
+//!   take-off completes at once and a land command ends the flight. With it (`serve
+//!   --start-on-ground`) take-off and landing are flown, and a touchdown outside a landing,
+//!   too fast or tilted, is a crash.
+//! * **Commands** also: set message interval (511, acknowledged). Others: UNSUPPORTED.
 //! * **Setpoints**: SET_POSITION_TARGET_LOCAL_NED with type_mask 1479 (velocity + yaw rate)
 //!   in BODY_NED (8) or LOCAL_NED (1); anything else is refused with a STATUSTEXT.
-//! * **Failsafe**: in OFFBOARD, setpoints older than `setpoint_timeout` (1 s) switch to HOLD
-//!   (zero velocity) with a STATUSTEXT.
 //! * **Camera**: each frame as DATA_TRANSMISSION_HANDSHAKE then ENCAPSULATED_DATA chunks, to
 //!   the API peer only (see `crossroom_firmware::link::camera` for the format).
 //! * **Who may command it** ([`ServeConfig::allow`]): only messages from the allowed
@@ -39,9 +62,10 @@ use crossroom_firmware::link::frame::{Endpoint, FrameParser, LinkError, MAX_FRAM
 use crossroom_firmware::link::messages as fwmsg;
 use crossroom_firmware::link::signing::{self, SignedLink};
 use crossroom_firmware::mavlink::dialects::common::{
-    ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavCmd,
-    MavFrame, MavMessage, MavModeFlag, MavParamType, MavResult, MavSeverity, MavState, MavSysStatusSensor, MavType,
-    PARAM_VALUE_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, SYS_STATUS_DATA,
+    ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
+    LOCAL_POSITION_NED_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavParamType,
+    MavResult, MavSeverity, MavState, MavSysStatusSensor, MavType, MavVtolState, PARAM_VALUE_DATA,
+    SET_POSITION_TARGET_LOCAL_NED_DATA, SYS_STATUS_DATA,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -107,6 +131,43 @@ pub const DEFAULT_ALLOW: [Sender; 2] =
 
 /// PX4 custom_mode for AUTO.LOITER (hold): main mode 4, sub mode 3.
 pub const PX4_HOLD_CUSTOM_MODE: u32 = (4 << 16) | (3 << 24);
+/// PX4 custom_mode for AUTO.TAKEOFF: main mode 4, sub mode 2.
+pub const PX4_TAKEOFF_CUSTOM_MODE: u32 = (4 << 16) | (2 << 24);
+/// PX4 custom_mode for AUTO.LAND: main mode 4, sub mode 6.
+pub const PX4_LAND_CUSTOM_MODE: u32 = (4 << 16) | (6 << 24);
+/// ArduPilot Copter's mode numbers (its `Mode::Number`) that the SITL flies.
+pub mod ardupilot_mode {
+    /// STABILIZE: manual (the boot mode here; with no pilot it holds).
+    pub const STABILIZE: u32 = 0;
+    /// GUIDED: flies the companion computer's setpoints.
+    pub const GUIDED: u32 = 4;
+    /// LOITER: holds position.
+    pub const LOITER: u32 = 5;
+    /// LAND: descends and lands.
+    pub const LAND: u32 = 9;
+}
+/// PX4's take-off altitude when NAV_TAKEOFF gives none (MIS_TAKEOFF_ALT, m).
+pub const PX4_TAKEOFF_ALT: f32 = 2.5;
+/// PX4's landing descent (MPC_LAND_SPEED, m/s).
+pub const PX4_LAND_SPEED: f32 = 0.7;
+/// PX4 disarms this long after touchdown (COM_DISARM_LAND, s).
+pub const PX4_DISARM_LAND_S: f32 = 2.0;
+/// ArduPilot's landing descent (LAND_SPEED, m/s).
+pub const ARDUPILOT_LAND_SPEED: f32 = 0.5;
+/// ArduPilot GUIDED stops the vehicle when velocity setpoints are older than this
+/// (GUID_TIMEOUT).
+pub const ARDUPILOT_GUIDED_TIMEOUT: Duration = Duration::from_secs(3);
+/// Both autopilots disarm a vehicle armed on the floor that has not taken off after this
+/// long (PX4 COM_DISARM_PRFLT, ArduPilot DISARM_DELAY).
+pub const PREFLIGHT_DISARM: Duration = Duration::from_secs(10);
+/// Take-off climb rate when the autopilot flies the take-off (m/s; capped by the vehicle's
+/// vertical limit).
+pub const TAKEOFF_CLIMB: f32 = 1.0;
+/// MAVLink id of EXTENDED_SYS_STATE (what SET_MESSAGE_INTERVAL asks for).
+const EXTENDED_SYS_STATE_ID: f32 = 245.0;
+
+/// Which autopilot the SITL emulates (the firmware's own names for them).
+pub use crossroom_firmware::link::messages::Autopilot;
 
 /// How simulated time advances.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -152,6 +213,8 @@ pub struct ServeConfig {
     /// signed with it (unsigned, badly signed and replayed frames are dropped) and every
     /// frame sent is signed.
     pub signing_key: Option<[u8; signing::KEY_LEN]>,
+    /// The autopilot emulated.
+    pub autopilot: Autopilot,
 }
 
 impl Default for ServeConfig {
@@ -167,6 +230,7 @@ impl Default for ServeConfig {
             allow: DEFAULT_ALLOW.to_vec(),
             gcs_bind: None,
             signing_key: None,
+            autopilot: Autopilot::Px4,
         }
     }
 }
@@ -223,6 +287,10 @@ pub struct ServeStats {
     pub rate_limited: u64,
     /// Frames dropped on a signed link: unsigned, badly signed or replayed.
     pub bad_signature: u64,
+    /// Lift-offs from the floor.
+    pub takeoffs: u64,
+    /// Touchdowns that were landings.
+    pub landings: u64,
 }
 
 /// What a session produced.
@@ -234,10 +302,21 @@ pub struct ServeOutcome {
     pub stats: ServeStats,
 }
 
+/// The flight modes emulated (each autopilot uses its own subset).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Mode {
+    /// PX4 AUTO.LOITER, ArduPilot LOITER: hold position.
     Hold,
+    /// PX4 OFFBOARD.
     Offboard,
+    /// ArduPilot GUIDED.
+    Guided,
+    /// ArduPilot STABILIZE: manual; with no pilot on the sticks it holds.
+    Stabilize,
+    /// PX4 AUTO.TAKEOFF.
+    Takeoff,
+    /// PX4 AUTO.LAND, ArduPilot LAND.
+    Land,
 }
 
 struct Delayed {
@@ -277,8 +356,30 @@ pub struct Server {
     /// Status and yaw of the latest observation.
     status: FlightStatus,
     yaw: f32,
-    /// LAND ended the flight.
+    /// LAND ended the flight (without landing gear).
     landed: bool,
+    /// The autopilot emulated.
+    profile: Autopilot,
+    /// A take-off in progress: the height it climbs to.
+    climb_to: Option<f32>,
+    /// Whether the vehicle has left the floor since it was armed.
+    lifted: bool,
+    /// When it was armed (the pre-flight disarm timer).
+    armed_at: Instant,
+    /// Simulated time of the touchdown that landed it, while still armed.
+    touched_down_at: Option<f32>,
+    /// The latest observation stood on the floor.
+    on_ground: bool,
+    /// ArduPilot GUIDED stopped for stale setpoints (lockstep).
+    guided_stale: bool,
+    /// Whether EXTENDED_SYS_STATE is streamed (PX4 always; ArduPilot once asked).
+    ext_state: bool,
+    /// Send a heartbeat now (arming or mode changed).
+    heartbeat_due: bool,
+    /// Simulated time of the latest observation (s).
+    sim_time: f32,
+    /// Height of the latest observation (m above the floor).
+    height: f32,
 }
 
 /// `time_boot_ms` of an observation.
@@ -302,20 +403,45 @@ impl Server {
             ClockMode::Lockstep { .. } => 0,
         };
         let sc = sim.config();
-        let params = vec![
+        let mut params = vec![
             ("SIM_PHYS_HZ", sc.physics_hz as f32),
             ("SIM_CAM_HZ", sc.camera_hz as f32),
             ("SIM_CAM_W", cam.width as f32),
             ("SIM_CAM_H", cam.height as f32),
             ("SIM_CAM_HFOV", cam.hfov_deg),
-            ("MPC_XY_VEL_MAX", sc.vehicle.max_speed),
-            ("MPC_Z_VEL_MAX", sc.vehicle.max_vertical_speed),
-            ("MPC_YAWRAUTO_MAX", sc.vehicle.max_yaw_rate.to_degrees()),
-            ("COM_OF_LOSS_T", config.setpoint_timeout.as_secs_f32()),
             ("SIM_TIME_LIMIT", sc.time_limit_s),
         ];
+        // The limits under each autopilot's own parameter names and units.
+        params.extend(match config.autopilot {
+            Autopilot::Px4 => [
+                ("MPC_XY_VEL_MAX", sc.vehicle.max_speed),
+                ("MPC_Z_VEL_MAX", sc.vehicle.max_vertical_speed),
+                ("MPC_YAWRAUTO_MAX", sc.vehicle.max_yaw_rate.to_degrees()),
+                ("COM_OF_LOSS_T", config.setpoint_timeout.as_secs_f32()),
+                ("MPC_LAND_SPEED", PX4_LAND_SPEED),
+            ],
+            Autopilot::ArduPilot => [
+                ("WPNAV_SPEED", sc.vehicle.max_speed * 100.0),
+                ("WPNAV_SPEED_UP", sc.vehicle.max_vertical_speed * 100.0),
+                ("ATC_RATE_Y_MAX", sc.vehicle.max_yaw_rate.to_degrees()),
+                ("GUID_TIMEOUT", ARDUPILOT_GUIDED_TIMEOUT.as_secs_f32()),
+                ("LAND_SPEED", ARDUPILOT_LAND_SPEED * 100.0),
+            ],
+        });
         let signing = config.signing_key.map(|k| SignedLink::new(k, 0).with_clock(signing::wall_timestamp));
+        let profile = config.autopilot;
         Ok(Server {
+            profile,
+            climb_to: None,
+            lifted: false,
+            armed_at: Instant::now(),
+            touched_down_at: None,
+            on_ground: false,
+            guided_stale: false,
+            ext_state: profile == Autopilot::Px4,
+            heartbeat_due: false,
+            sim_time: 0.0,
+            height: 0.0,
             signing,
             told_unsigned: false,
             config,
@@ -330,7 +456,7 @@ impl Server {
             camera: Endpoint::new(fwmsg::AUTOPILOT_SYSTEM, fwmsg::CAMERA_COMPONENT),
             parser: FrameParser::new(),
             armed: false,
-            mode: Mode::Hold,
+            mode: Server::boot_mode(profile),
             last_setpoint: None,
             rng: ChaCha8Rng::seed_from_u64(seed),
             outbox: VecDeque::new(),
@@ -356,8 +482,15 @@ impl Server {
         self.yaw = obs.pose.yaw;
         self.landed = false;
         self.armed = false;
-        self.mode = Mode::Hold;
+        self.mode = Server::boot_mode(self.profile);
         self.last_setpoint = None;
+        self.climb_to = None;
+        self.lifted = false;
+        self.touched_down_at = None;
+        self.guided_stale = false;
+        self.observe(&obs);
+        let gear = self.sim.config().landing_gear.is_some();
+        let mut verdict_frame: Option<u64> = None;
         let t0 = Instant::now();
         let mut rows = Vec::new();
         let mut last_heartbeat: Option<Instant> = None;
@@ -368,6 +501,7 @@ impl Server {
         let mut wait_started = Instant::now();
         let mut answered_since = 0u32; // frames without an answer (lockstep)
         let mut started = false; // the flight clock starts at the first OFFBOARD
+        let (mut stale_next_frame, mut stale_seen) = (Instant::now(), false);
         loop {
             let now = Instant::now();
             if self.config.max_wall.is_some_and(|m| now - t0 > m)
@@ -380,32 +514,70 @@ impl Server {
             {
                 break;
             }
-            if last_heartbeat.is_none_or(|t| now - t >= Duration::from_secs(1)) {
+            if self.heartbeat_due || last_heartbeat.is_none_or(|t| now - t >= Duration::from_secs(1)) {
+                self.heartbeat_due = false;
                 self.send_heartbeat(obs.status)?;
-                if !(self.armed && self.mode == Mode::Offboard) {
+                if !self.accepts_setpoints() {
                     // Idle: position and attitude at 1 Hz so a ground station sees the vehicle.
                     self.send_telemetry(&obs)?;
                 }
                 last_heartbeat = Some(now);
             }
+            let was_armed = self.armed;
             if self.poll_incoming()? == 0 {
                 std::thread::sleep(Duration::from_micros(100));
             }
             self.flush_outbox(false)?;
-            if obs.status.is_over() || self.landed {
+            if gear && self.armed && !self.lifted && self.armed_at.elapsed() > PREFLIGHT_DISARM {
+                self.disarm("disarmed: no take-off after arming")?;
+            }
+            if obs.status.is_over() {
+                verdict_frame.get_or_insert(obs.frame);
+            }
+            let over = if gear {
+                // With landing gear the flight goes on after the verdict until the vehicle
+                // is disarmed (landed), crashes, or a minute of simulated time has passed.
+                matches!(obs.status, FlightStatus::Crashed(_))
+                    || (!self.armed && (self.lifted || obs.status.is_over()))
+                    || verdict_frame.is_some_and(|v| obs.frame - v >= u64::from(self.sim.config().camera_hz) * 60)
+            } else {
+                obs.status.is_over() || self.landed
+            };
+            if over {
+                // A disarm after the end (a pilot landing at the goal) restarts the linger,
+                // so that the pilot sees it.
+                if was_armed != self.armed {
+                    ended_at = Some(now);
+                }
                 ended_at.get_or_insert(now);
                 std::thread::sleep(Duration::from_millis(2));
                 continue;
             }
-            let flying = self.armed && self.mode == Mode::Offboard;
+            let flying = self.accepts_setpoints();
+            // Lockstep: ArduPilot stopped by GUID_TIMEOUT flies on its own until answered.
+            let lockstep_flying = flying && !self.guided_stale;
             let frame_time_ms = stamp(&obs);
             match self.config.clock {
                 ClockMode::Lockstep { timeout } => {
-                    if !flying {
-                        if self.armed && started {
-                            // HOLD after the flight began (failsafe): the autopilot holds
-                            // position on its own; no answer to wait for.
-                            obs = self.advance(&mut rows, obs, Setpoint::default())?;
+                    if !lockstep_flying {
+                        if self.armed && (started || self.flies_itself()) {
+                            // The autopilot flies on its own (hold after a failsafe,
+                            // take-off, landing): no answer to wait for.
+                            started = true;
+                            if self.guided_stale {
+                                // ArduPilot stays in GUIDED: a setpoint answering a frame
+                                // takes the vehicle back. Paced at the camera rate of wall
+                                // time, so that the pilot can answer and is not flooded.
+                                if Instant::now() < stale_next_frame {
+                                    continue;
+                                }
+                                stale_next_frame = Instant::now() + frame_period;
+                                stale_seen = true;
+                                self.send_frame(&obs)?;
+                            }
+                            let sp = self.autopilot_setpoint();
+                            obs = self.advance(&mut rows, obs, sp)?;
+                            self.send_telemetry(&obs)?;
                             continue;
                         }
                         // Not yet flying: the world waits (the clock starts at OFFBOARD).
@@ -413,6 +585,9 @@ impl Server {
                         continue;
                     }
                     started = true;
+                    if std::mem::take(&mut stale_seen) {
+                        answered_since = 0; // taken back from GUID_TIMEOUT by an answer
+                    }
                     if frame_sent_for != Some(obs.frame) {
                         self.send_frame(&obs)?;
                         frame_sent_for = Some(obs.frame);
@@ -450,15 +625,23 @@ impl Server {
                         continue;
                     }
                     next_frame += frame_period;
-                    started |= flying;
+                    started |= flying || (self.armed && self.flies_itself());
                     if !flying && self.armed && started {
-                        obs = self.advance(&mut rows, obs, Setpoint::default())?;
+                        let sp = self.autopilot_setpoint();
+                        obs = self.advance(&mut rows, obs, sp)?;
                     } else if flying {
-                        let fresh = self
-                            .last_setpoint
-                            .filter(|(at, _, _)| Instant::now() - *at <= self.config.setpoint_timeout);
+                        let timeout = match self.profile {
+                            Autopilot::Px4 => self.config.setpoint_timeout,
+                            Autopilot::ArduPilot => ARDUPILOT_GUIDED_TIMEOUT,
+                        };
+                        let fresh = self.last_setpoint.filter(|(at, _, _)| Instant::now() - *at <= timeout);
                         let sp = match fresh {
                             Some((_, _, s)) => s,
+                            // Copter holding after its take-off has no velocity target to
+                            // time out.
+                            None if self.profile == Autopilot::ArduPilot && self.last_setpoint.is_none() => {
+                                Setpoint::default()
+                            }
                             None => {
                                 self.failsafe("offboard setpoints lost")?;
                                 Setpoint::default()
@@ -484,25 +667,147 @@ impl Server {
         sp: Setpoint,
     ) -> Result<Observation, ServeError> {
         rows.push(TrajectoryRow::of(&obs, normalised(&self.sim.config().vehicle, sp)));
+        self.sim.set_touchdown_allowed(self.mode == Mode::Land);
+        let before = self.status;
         let next = self.sim.step_setpoint(sp)?;
-        self.status = next.status;
-        self.yaw = next.pose.yaw;
-        if let FlightStatus::Crashed(s) = next.status {
+        self.observe(&next);
+        if self.armed && !next.on_ground && !self.lifted {
+            self.lifted = true;
+            self.stats.takeoffs += 1;
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, "takeoff detected")?;
+        }
+        if self.armed && self.lifted && next.on_ground && self.touched_down_at.is_none() {
+            self.touched_down_at = Some(next.time);
+            self.stats.landings += 1;
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, "landing detected")?;
+        }
+        self.land_disarm_check()?;
+        if next.status == before {
+            // Only a change of verdict is announced.
+        } else if let FlightStatus::Crashed(s) = next.status {
             self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, &format!("crash: hit {s:?}"))?;
             self.armed = false;
+            self.heartbeat_due = true;
         } else if next.status == FlightStatus::Crossed {
             self.statustext(MavSeverity::MAV_SEVERITY_INFO, "goal reached: room crossed")?;
         } else if next.status == FlightStatus::TimedOut {
             self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "time limit reached")?;
+        }
+        if next.status.is_over() && next.status != before && self.sim.config().landing_gear.is_none() {
+            // Without landing gear the paper's flight ends at its verdict: the vehicle is
+            // disarmed there (a pilot holding at the goal is done at once).
+            self.armed = false;
+            self.heartbeat_due = true;
         }
         Ok(next)
     }
 
     fn failsafe(&mut self, why: &str) -> Result<(), ServeError> {
         if self.mode == Mode::Offboard {
-            self.mode = Mode::Hold;
+            self.set_mode(Mode::Hold);
             self.stats.failsafes += 1;
             self.statustext(MavSeverity::MAV_SEVERITY_WARNING, &format!("failsafe: {why}; holding"))?;
+        } else if self.mode == Mode::Guided && !self.guided_stale {
+            // ArduPilot: GUID_TIMEOUT zeroes the velocity and stays in GUIDED.
+            self.guided_stale = true;
+            self.stats.failsafes += 1;
+            self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "failsafe: guided setpoints timed out; stopping")?;
+        }
+        Ok(())
+    }
+
+    /// The mode the autopilot boots in.
+    fn boot_mode(profile: Autopilot) -> Mode {
+        match profile {
+            Autopilot::Px4 => Mode::Hold,
+            Autopilot::ArduPilot => Mode::Stabilize,
+        }
+    }
+
+    fn set_mode(&mut self, m: Mode) {
+        if self.mode != m {
+            self.mode = m;
+            self.heartbeat_due = true;
+            if m != Mode::Guided && m != Mode::Takeoff {
+                self.climb_to = None;
+            }
+        }
+    }
+
+    fn disarm(&mut self, text: &str) -> Result<(), ServeError> {
+        if self.armed {
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, text)?;
+        }
+        self.armed = false;
+        self.heartbeat_due = true;
+        self.climb_to = None;
+        self.set_mode(Server::boot_mode(self.profile));
+        Ok(())
+    }
+
+    fn observe(&mut self, obs: &Observation) {
+        self.status = obs.status;
+        self.yaw = obs.pose.yaw;
+        self.on_ground = obs.on_ground;
+        self.sim_time = obs.time;
+        self.height = obs.pose.position[2];
+    }
+
+    /// Whether the companion computer's setpoints fly the vehicle now (lockstep waits for
+    /// them).
+    fn accepts_setpoints(&self) -> bool {
+        self.armed
+            && match self.profile {
+                Autopilot::Px4 => self.mode == Mode::Offboard,
+                // Copter ignores velocity on the floor and during its take-off climb.
+                Autopilot::ArduPilot => self.mode == Mode::Guided && self.climb_to.is_none() && !self.on_ground,
+            }
+    }
+
+    /// Whether the autopilot moves the vehicle on its own now (take-off, landing).
+    fn flies_itself(&self) -> bool {
+        self.climb_to.is_some() || (self.mode == Mode::Land && !self.on_ground)
+    }
+
+    /// What the autopilot flies when the companion computer's setpoints do not.
+    fn autopilot_setpoint(&mut self) -> Setpoint {
+        let v = self.sim.config().vehicle;
+        if self.mode == Mode::Land {
+            let speed = match self.profile {
+                Autopilot::Px4 => PX4_LAND_SPEED,
+                Autopilot::ArduPilot => ARDUPILOT_LAND_SPEED,
+            };
+            return Setpoint { up: -speed.min(v.max_vertical_speed), ..Setpoint::default() };
+        }
+        if let Some(target) = self.climb_to {
+            let left = target - self.height;
+            if left <= 0.03 {
+                self.climb_to = None;
+                if self.mode == Mode::Takeoff {
+                    self.set_mode(Mode::Hold);
+                }
+                return Setpoint::default();
+            }
+            // Slowing into the height: the velocity loop's lag overshoots by about v / gain.
+            let up = (1.5 * left).min(TAKEOFF_CLIMB).min(v.max_vertical_speed).max(0.1);
+            return Setpoint { up, ..Setpoint::default() };
+        }
+        Setpoint::default()
+    }
+
+    /// Disarm after landing: PX4 COM_DISARM_LAND after touchdown, ArduPilot's LAND at once.
+    fn land_disarm_check(&mut self) -> Result<(), ServeError> {
+        let delay = match self.profile {
+            Autopilot::Px4 => PX4_DISARM_LAND_S,
+            Autopilot::ArduPilot => 0.0,
+        };
+        if let Some(t) = self.touched_down_at
+            && self.armed
+            && self.on_ground
+            && self.sim_time - t >= delay
+        {
+            self.touched_down_at = None;
+            self.disarm("landed: disarmed")?;
         }
         Ok(())
     }
@@ -583,24 +888,46 @@ impl Server {
         if self.armed {
             base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
         }
-        if self.mode == Mode::Offboard {
-            base |= MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED;
-        }
+        let (autopilot, custom_mode) = match self.profile {
+            // Ground stations (QGroundControl, MAVProxy, pymavlink) name the custom modes
+            // by the autopilot the heartbeat names, and set them by name.
+            Autopilot::Px4 => {
+                if self.mode == Mode::Offboard {
+                    base |= MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED;
+                }
+                let m = match self.mode {
+                    Mode::Offboard => fwmsg::PX4_OFFBOARD_CUSTOM_MODE,
+                    Mode::Takeoff => PX4_TAKEOFF_CUSTOM_MODE,
+                    Mode::Land => PX4_LAND_CUSTOM_MODE,
+                    Mode::Hold | Mode::Guided | Mode::Stabilize => PX4_HOLD_CUSTOM_MODE,
+                };
+                (MavAutopilot::MAV_AUTOPILOT_PX4, m)
+            }
+            Autopilot::ArduPilot => {
+                // Copter's base_mode: always stabilize, manual input and custom mode;
+                // guided while its position controller runs.
+                base |= MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED | MavModeFlag::MAV_MODE_FLAG_MANUAL_INPUT_ENABLED;
+                if matches!(self.mode, Mode::Guided | Mode::Hold) {
+                    base |= MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED;
+                }
+                let m = match self.mode {
+                    Mode::Guided | Mode::Offboard | Mode::Takeoff => ardupilot_mode::GUIDED,
+                    Mode::Hold => ardupilot_mode::LOITER,
+                    Mode::Land => ardupilot_mode::LAND,
+                    Mode::Stabilize => ardupilot_mode::STABILIZE,
+                };
+                (MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, m)
+            }
+        };
         let system_status = match status {
             FlightStatus::Crashed(_) => MavState::MAV_STATE_EMERGENCY,
             _ if self.armed => MavState::MAV_STATE_ACTIVE,
             _ => MavState::MAV_STATE_STANDBY,
         };
         let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: if self.mode == Mode::Offboard {
-                fwmsg::PX4_OFFBOARD_CUSTOM_MODE
-            } else {
-                PX4_HOLD_CUSTOM_MODE
-            },
+            custom_mode,
             mavtype: MavType::MAV_TYPE_QUADROTOR,
-            // PX4: ground stations (QGroundControl, MAVProxy, pymavlink) then name the
-            // custom modes (OFFBOARD, LOITER) and set them by name, as on a PX4 vehicle.
-            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            autopilot,
             base_mode: base,
             system_status,
             mavlink_version: 3,
@@ -612,7 +939,8 @@ impl Server {
         let ss = MavMessage::SYS_STATUS(SYS_STATUS_DATA {
             onboard_control_sensors_present: sensors,
             onboard_control_sensors_enabled: sensors,
-            onboard_control_sensors_health: sensors,
+            // No geofence, so none breached (MAVProxy reads a missing health bit as a breach).
+            onboard_control_sensors_health: sensors | MavSysStatusSensor::MAV_SYS_STATUS_GEOFENCE,
             load: 0,
             voltage_battery: 12_600,
             current_battery: -1,
@@ -676,7 +1004,24 @@ impl Server {
             yawspeed: -p.body_rates[2],
         });
         self.send(false, &lp, true, true)?;
-        self.send(false, &att, true, true)
+        self.send(false, &att, true, true)?;
+        if self.ext_state {
+            let landed_state = if obs.on_ground {
+                MavLandedState::MAV_LANDED_STATE_ON_GROUND
+            } else if self.mode == Mode::Land {
+                MavLandedState::MAV_LANDED_STATE_LANDING
+            } else if self.climb_to.is_some() {
+                MavLandedState::MAV_LANDED_STATE_TAKEOFF
+            } else {
+                MavLandedState::MAV_LANDED_STATE_IN_AIR
+            };
+            let es = MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+                landed_state,
+            });
+            self.send(false, &es, true, true)?;
+        }
+        Ok(())
     }
 
     // ---- incoming ----
@@ -766,6 +1111,16 @@ impl Server {
                 self.send(false, &ack, true, true)?;
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => self.setpoint(&sp)?,
+            // SET_MODE (what older ground stations send): as DO_SET_MODE, unacknowledged.
+            #[allow(deprecated)]
+            MavMessage::SET_MODE(m) if matches!(m.target_system, 0 | 1) => {
+                let (p2, p3) = match self.profile {
+                    Autopilot::Px4 => (((m.custom_mode >> 16) & 0xff) as f32, (m.custom_mode >> 24) as f32),
+                    Autopilot::ArduPilot => (m.custom_mode as f32, 0.0),
+                };
+                let base = f32::from(m.base_mode.bits());
+                self.set_mode_command(base, p2, p3)?;
+            }
             MavMessage::PARAM_REQUEST_LIST(_) => {
                 // At most one list a second: a small request must not buy a flood of replies.
                 if self.last_param_list.is_some_and(|t| t.elapsed() < Duration::from_secs(1)) {
@@ -813,73 +1168,164 @@ impl Server {
     }
 
     fn command(&mut self, c: &COMMAND_LONG_DATA) -> Result<MavResult, ServeError> {
+        let gear = self.sim.config().landing_gear.is_some();
+        let ardupilot = self.profile == Autopilot::ArduPilot;
+        // ArduPilot answers a refusal with FAILED, PX4 with DENIED or TEMPORARILY_REJECTED.
+        let refused = |px4: MavResult| if ardupilot { MavResult::MAV_RESULT_FAILED } else { px4 };
         Ok(match c.command {
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
                 if c.param1 == 1.0 {
                     if self.sim_status().is_over() {
                         self.statustext(MavSeverity::MAV_SEVERITY_ERROR, "arming denied: flight is over")?;
-                        MavResult::MAV_RESULT_DENIED
+                        refused(MavResult::MAV_RESULT_DENIED)
+                    } else if ardupilot && self.mode == Mode::Land {
+                        self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, "Arm: LAND mode not armable")?;
+                        MavResult::MAV_RESULT_FAILED
                     } else {
                         if !self.armed {
                             self.statustext(MavSeverity::MAV_SEVERITY_INFO, "armed")?;
+                            self.armed_at = Instant::now();
+                            self.lifted = !self.on_ground;
+                            self.heartbeat_due = true;
                         }
                         self.armed = true;
                         MavResult::MAV_RESULT_ACCEPTED
                     }
                 } else {
-                    if self.armed {
-                        self.statustext(MavSeverity::MAV_SEVERITY_INFO, "disarmed")?;
-                    }
-                    self.armed = false;
-                    self.mode = Mode::Hold;
+                    self.disarm("disarmed")?;
                     MavResult::MAV_RESULT_ACCEPTED
                 }
             }
-            MavCmd::MAV_CMD_DO_SET_MODE => {
-                let main = c.param2 as u32;
-                if c.param1 as u32 & 1 == 0 {
-                    MavResult::MAV_RESULT_UNSUPPORTED
-                } else if main == 6 {
-                    let recent =
-                        self.last_setpoint.is_some_and(|(at, _, _)| Instant::now() - at <= Duration::from_secs(1));
-                    if recent {
-                        if self.mode != Mode::Offboard {
-                            self.statustext(MavSeverity::MAV_SEVERITY_INFO, "mode: offboard")?;
-                        }
-                        self.mode = Mode::Offboard;
-                        MavResult::MAV_RESULT_ACCEPTED
-                    } else {
-                        self.statustext(
-                            MavSeverity::MAV_SEVERITY_WARNING,
-                            "offboard rejected: stream setpoints first",
-                        )?;
-                        MavResult::MAV_RESULT_TEMPORARILY_REJECTED
-                    }
-                } else if main == 4 {
-                    self.mode = Mode::Hold;
-                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, "mode: hold")?;
-                    MavResult::MAV_RESULT_ACCEPTED
-                } else {
-                    MavResult::MAV_RESULT_UNSUPPORTED
-                }
-            }
-            MavCmd::MAV_CMD_NAV_TAKEOFF => {
-                if self.armed {
-                    MavResult::MAV_RESULT_ACCEPTED
-                } else {
-                    MavResult::MAV_RESULT_TEMPORARILY_REJECTED
-                }
-            }
+            MavCmd::MAV_CMD_DO_SET_MODE => self.set_mode_command(c.param1, c.param2, c.param3)?,
+            MavCmd::MAV_CMD_NAV_TAKEOFF => self.takeoff(c.param7)?,
             MavCmd::MAV_CMD_NAV_LAND => {
-                self.armed = false;
-                self.mode = Mode::Hold;
-                self.statustext(MavSeverity::MAV_SEVERITY_INFO, "landing: flight ended")?;
-                self.landed = true;
+                if !gear {
+                    self.armed = false;
+                    self.heartbeat_due = true;
+                    self.set_mode(Server::boot_mode(self.profile));
+                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, "landing: flight ended")?;
+                    self.landed = true;
+                } else {
+                    self.set_mode(Mode::Land);
+                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, "Landing at current position")?;
+                }
                 MavResult::MAV_RESULT_ACCEPTED
             }
-            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => MavResult::MAV_RESULT_ACCEPTED,
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                if c.param1 == EXTENDED_SYS_STATE_ID {
+                    self.ext_state = c.param2 >= 0.0;
+                }
+                MavResult::MAV_RESULT_ACCEPTED
+            }
             _ => MavResult::MAV_RESULT_UNSUPPORTED,
         })
+    }
+
+    /// DO_SET_MODE (or SET_MODE): `base` must have MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    /// PX4 reads `main` and `sub`, ArduPilot `main` as Copter's mode number.
+    fn set_mode_command(&mut self, base: f32, main: f32, sub: f32) -> Result<MavResult, ServeError> {
+        if base as u32 & 1 == 0 {
+            return Ok(match self.profile {
+                Autopilot::Px4 => MavResult::MAV_RESULT_UNSUPPORTED,
+                Autopilot::ArduPilot => MavResult::MAV_RESULT_DENIED,
+            });
+        }
+        let (main, sub) = (main as u32, sub as u32);
+        let want = match self.profile {
+            Autopilot::Px4 => match (main, sub) {
+                (6, _) => Mode::Offboard,
+                (4, 0 | 3) => Mode::Hold,
+                (4, 2) => Mode::Takeoff,
+                (4, 6) => Mode::Land,
+                _ => return Ok(MavResult::MAV_RESULT_UNSUPPORTED),
+            },
+            Autopilot::ArduPilot => match main {
+                ardupilot_mode::STABILIZE => Mode::Stabilize,
+                ardupilot_mode::GUIDED => Mode::Guided,
+                ardupilot_mode::LOITER => Mode::Hold,
+                ardupilot_mode::LAND => Mode::Land,
+                n => {
+                    self.statustext(MavSeverity::MAV_SEVERITY_WARNING, &format!("mode {n} is not emulated"))?;
+                    return Ok(MavResult::MAV_RESULT_FAILED);
+                }
+            },
+        };
+        if want == Mode::Offboard {
+            let recent = self.last_setpoint.is_some_and(|(at, _, _)| Instant::now() - at <= Duration::from_secs(1));
+            if !recent {
+                self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "offboard rejected: stream setpoints first")?;
+                return Ok(MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
+            }
+        }
+        if want == Mode::Takeoff {
+            return self.takeoff(f32::NAN);
+        }
+        if self.mode != want {
+            let name = match want {
+                Mode::Hold if self.profile == Autopilot::Px4 => "hold",
+                Mode::Hold => "loiter",
+                Mode::Offboard => "offboard",
+                Mode::Guided => "guided",
+                Mode::Stabilize => "stabilize",
+                Mode::Takeoff => "takeoff",
+                Mode::Land => "land",
+            };
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("mode: {name}"))?;
+        }
+        self.set_mode(want);
+        Ok(MavResult::MAV_RESULT_ACCEPTED)
+    }
+
+    /// NAV_TAKEOFF to `altitude` (m above the floor for PX4, whose home is at sea level
+    /// here, NaN for its default; m above home for ArduPilot).
+    fn takeoff(&mut self, altitude: f32) -> Result<MavResult, ServeError> {
+        if self.sim.config().landing_gear.is_none() {
+            // The paper's flights begin after take-off: the vehicle spawns at the height.
+            return Ok(if self.armed {
+                MavResult::MAV_RESULT_ACCEPTED
+            } else if self.profile == Autopilot::ArduPilot {
+                MavResult::MAV_RESULT_FAILED
+            } else {
+                MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+            });
+        }
+        let target = match self.profile {
+            Autopilot::Px4 => {
+                if !self.armed || !self.on_ground {
+                    return Ok(MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
+                }
+                if altitude.is_finite() { altitude } else { self.height + PX4_TAKEOFF_ALT }
+            }
+            Autopilot::ArduPilot => {
+                // Copter's do_user_takeoff: armed, landed, GUIDED, and upwards.
+                let target = self.height + altitude;
+                if !self.armed
+                    || !self.on_ground
+                    || self.mode != Mode::Guided
+                    || !altitude.is_finite()
+                    || altitude <= 0.0
+                {
+                    self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "takeoff refused")?;
+                    return Ok(MavResult::MAV_RESULT_FAILED);
+                }
+                target
+            }
+        };
+        let room_height = self.sim.room().map_or(f32::INFINITY, |r| r.height);
+        if !target.is_finite() || target >= room_height - self.sim.config().vehicle.half_extents[2] {
+            self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "takeoff refused: altitude above the ceiling")?;
+            return Ok(MavResult::MAV_RESULT_DENIED);
+        }
+        if self.profile == Autopilot::Px4 {
+            self.set_mode(Mode::Takeoff);
+        }
+        if self.profile == Autopilot::ArduPilot {
+            // Copter's take-off sub-mode forgets earlier velocity targets.
+            self.last_setpoint = None;
+        }
+        self.climb_to = Some(target);
+        self.statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("takeoff to {target:.2} m"))?;
+        Ok(MavResult::MAV_RESULT_ACCEPTED)
     }
 
     fn sim_status(&self) -> FlightStatus {
@@ -898,6 +1344,21 @@ impl Server {
             }
             return Ok(());
         };
+        if self.profile == Autopilot::ArduPilot {
+            // Copter flies velocity only in GUIDED; a velocity target ends a take-off climb
+            // (on the floor the vehicle then stays there).
+            if self.mode != Mode::Guided {
+                return Ok(());
+            }
+            if self.climb_to.take().is_some() {
+                self.statustext(MavSeverity::MAV_SEVERITY_WARNING, "takeoff cancelled by a velocity setpoint")?;
+            }
+            // In lockstep only an answer to a frame (stamped) takes the vehicle back; a
+            // ground station's unstamped stream does in real time.
+            if sp.time_boot_ms > 0 || matches!(self.config.clock, ClockMode::RealTime { .. }) {
+                self.guided_stale = false;
+            }
+        }
         self.stats.setpoints += 1;
         self.last_setpoint = Some((Instant::now(), sp.time_boot_ms, v));
         Ok(())

@@ -32,7 +32,34 @@ pub struct SimConfig {
     pub depth: DepthConfig,
     /// The expert.
     pub expert: ExpertParams,
+    /// Landing gear: with it the vehicle can stand on the floor, take off from it and land
+    /// on it, and a flight goes on after the crossing's verdict so that it can land. `None`
+    /// (the paper's flights, which begin after take-off): any floor contact is a crash and
+    /// the verdict ends the flight.
+    pub landing_gear: Option<LandingGear>,
 }
+
+/// The skids under the hull, and what a touchdown on them survives.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LandingGear {
+    /// Skid height below the hull (m).
+    pub height: f32,
+    /// Fastest descent a touchdown survives (m/s); faster is a crash into the floor.
+    pub max_touchdown_speed: f32,
+    /// Largest roll or pitch a touchdown survives (rad).
+    pub max_touchdown_tilt: f32,
+}
+
+impl Default for LandingGear {
+    fn default() -> Self {
+        LandingGear { height: 0.04, max_touchdown_speed: 1.0, max_touchdown_tilt: 0.3 }
+    }
+}
+
+/// Climb rate (m/s) above which a vehicle standing on its gear lifts off; below it the
+/// motors idle and it stays on the floor.
+pub const LIFT_OFF_CLIMB: f32 = 0.05;
 
 impl Default for SimConfig {
     fn default() -> Self {
@@ -44,7 +71,16 @@ impl Default for SimConfig {
             camera: None,
             depth: DepthConfig::default(),
             expert: ExpertParams::default(),
+            landing_gear: None,
         }
+    }
+}
+
+impl SimConfig {
+    /// Height of the vehicle's centre when it stands on its landing gear (`None` without
+    /// gear).
+    pub fn rest_height(&self) -> Option<f32> {
+        self.landing_gear.map(|g| self.vehicle.half_extents[2] + g.height)
     }
 }
 
@@ -98,6 +134,8 @@ pub struct Observation {
     pub rgb: Vec<RgbImage>,
     /// The expert's depth image.
     pub depth: DepthImage,
+    /// Standing on the landing gear (only with [`SimConfig::landing_gear`]).
+    pub on_ground: bool,
 }
 
 struct Flight {
@@ -107,6 +145,8 @@ struct Flight {
     frame: u64,
     status: FlightStatus,
     last: Option<Observation>,
+    on_ground: bool,
+    touchdown_allowed: bool,
 }
 
 /// The simulator.
@@ -152,7 +192,8 @@ impl Sim {
     pub fn reset(&mut self, room: Room, start: Start, seed: u64) -> Result<Observation, SimError> {
         // The hull must fit where the flight starts.
         let he = self.config.vehicle.half_extents;
-        let fits_z = start.z > he[2] && start.z < room.height - he[2];
+        let ground_start = self.config.rest_height().is_some_and(|r| start.z >= 0.0 && start.z <= r);
+        let fits_z = ground_start || (start.z > he[2] && start.z < room.height - he[2]);
         let fits_x = start.x.abs() < room.width / 2.0 - he[0].max(he[1]);
         if !(fits_z && fits_x && start.yaw_offset.is_finite()) {
             return Err(SimError::Config(format!(
@@ -167,21 +208,38 @@ impl Sim {
                 2.0 * he[2]
             )));
         }
+        // With landing gear, a start at or under the gear's height stands on the floor.
+        let rest = self.config.rest_height();
+        let on_ground = rest.is_some_and(|r| start.z <= r);
+        let z = if on_ground { rest.unwrap_or(start.z) } else { start.z };
         let yaw = std::f32::consts::FRAC_PI_2 + start.yaw_offset;
-        let physics = Physics::new(
-            &room,
-            self.config.vehicle,
-            self.config.physics_hz as f32,
-            [start.x, room.start_y, start.z],
-            yaw,
-        );
+        let physics =
+            Physics::new(&room, self.config.vehicle, self.config.physics_hz as f32, [start.x, room.start_y, z], yaw);
         let expert =
             Expert::new(&room, self.config.expert, self.config.vehicle, 1.0 / self.config.camera_hz as f32, seed);
         if let Some(r) = self.renderer.as_mut() {
             r.set_room(&room)?;
         }
-        self.flight = Some(Flight { room, physics, expert, frame: 0, status: FlightStatus::Flying, last: None });
+        self.flight = Some(Flight {
+            room,
+            physics,
+            expert,
+            frame: 0,
+            status: FlightStatus::Flying,
+            last: None,
+            on_ground,
+            touchdown_allowed: false,
+        });
         self.observe()
+    }
+
+    /// Whether a touchdown on the landing gear is a landing (the autopilot is landing) or,
+    /// by default, a crash into the floor. Without landing gear every floor contact is a
+    /// crash.
+    pub fn set_touchdown_allowed(&mut self, allowed: bool) {
+        if let Some(f) = self.flight.as_mut() {
+            f.touchdown_allowed = allowed;
+        }
     }
 
     /// Hold the normalised `control` for one camera frame and observe.
@@ -197,16 +255,47 @@ impl Sim {
         // Whatever is asked (a setpoint of 1e20 m/s once froze the physics), the vehicle flies
         // within its advertised limits.
         let sp = self.config.vehicle.limit(sp);
+        let gear = self.config.landing_gear;
+        let rest = self.config.rest_height().unwrap_or(0.0);
         let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
-        if !f.status.is_over() {
+        // With landing gear the vehicle flies on after the verdict (to land); a crash ends it.
+        let goes_on = match f.status {
+            FlightStatus::Flying => true,
+            FlightStatus::Crashed(_) => false,
+            FlightStatus::Crossed | FlightStatus::TimedOut => gear.is_some(),
+        };
+        if goes_on {
             for _ in 0..ticks {
+                if f.on_ground {
+                    if sp.up <= LIFT_OFF_CLIMB {
+                        continue; // motors idle on the floor
+                    }
+                    f.on_ground = false;
+                }
                 if let Some(s) = f.physics.step(sp) {
                     f.status = FlightStatus::Crashed(s);
                     break;
                 }
-                if !f.physics.pose().is_finite() {
+                let pose = f.physics.pose();
+                if !pose.is_finite() {
                     f.status = FlightStatus::Crashed(Surface::Diverged);
                     break;
+                }
+                if let Some(g) = gear
+                    && pose.position[2] <= rest
+                    && pose.velocity[2] < 0.0
+                {
+                    // The skids touch the floor: a landing if the autopilot is landing and
+                    // the touchdown is gentle and level, else the gear goes through the floor.
+                    let gentle = -pose.velocity[2] <= g.max_touchdown_speed
+                        && pose.roll.abs() <= g.max_touchdown_tilt
+                        && pose.pitch.abs() <= g.max_touchdown_tilt;
+                    if !(f.touchdown_allowed && gentle) {
+                        f.status = FlightStatus::Crashed(Surface::Floor);
+                        break;
+                    }
+                    f.physics.settle(rest);
+                    f.on_ground = true;
                 }
             }
             f.frame += 1;
@@ -237,6 +326,7 @@ impl Sim {
             status: f.status,
             rgb,
             depth,
+            on_ground: f.on_ground,
         };
         f.last = Some(Observation { rgb: Vec::new(), ..obs.clone() });
         Ok(obs)

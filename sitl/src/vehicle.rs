@@ -324,6 +324,20 @@ impl Physics {
         self.bodies[self.drone].position().rotation
     }
 
+    /// Put the vehicle at rest, level, at height `z` (standing on its landing gear), its
+    /// heading kept and its motors at hover thrust.
+    pub fn settle(&mut self, z: f32) {
+        let (_, _, yaw) = self.rotation().euler_angles();
+        let p = self.pose().position;
+        let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+        let body = &mut self.bodies[self.drone];
+        body.set_position(Isometry::from_parts(Translation::new(p[0], p[1], z), rot), true);
+        body.set_linvel(Vector3::zeros(), true);
+        body.set_angvel(Vector3::zeros(), true);
+        self.thrust = self.params.mass * GRAVITY;
+        self.torque = Vector3::zeros();
+    }
+
     /// Advance one physics step under `sp`. Returns what the drone collided with, if anything.
     pub fn step(&mut self, sp: Setpoint) -> Option<Surface> {
         let prm = self.params;

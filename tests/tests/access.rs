@@ -121,11 +121,20 @@ fn a_flood_of_parameter_list_requests_is_answered_once_a_second() {
     for _ in 0..100 {
         send(&gcs, peer, (255, 190), &req);
     }
-    let values =
-        receive(&gcs, Duration::from_millis(500)).0.iter().filter(|m| matches!(m, MavMessage::PARAM_VALUE(_))).count();
+    let values: Vec<u16> = receive(&gcs, Duration::from_millis(500))
+        .0
+        .iter()
+        .filter_map(|m| if let MavMessage::PARAM_VALUE(p) = m { Some(p.param_count) } else { None })
+        .collect();
     stop.store(true, Ordering::Relaxed);
     let stats = server.join().expect("server thread");
-    assert!((1..=10).contains(&values), "{values} PARAM_VALUE for 100 requests in half a second");
+    // One list (param_count values) answers the whole flood.
+    let one_list = values.first().map_or(0, |&c| usize::from(c));
+    assert!(
+        !values.is_empty() && values.len() <= one_list,
+        "{} PARAM_VALUE for 100 requests in half a second (a list is {one_list})",
+        values.len()
+    );
     assert!(stats.rate_limited >= 98, "{stats:?}");
 }
 

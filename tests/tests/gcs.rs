@@ -2,7 +2,9 @@
 //! port, sees HEARTBEAT and LOCAL_POSITION_NED, reads parameters, arms, switches to
 //! OFFBOARD, streams velocity setpoints and sees the vehicle move forward, up and yaw; a bad
 //! setpoint is refused and the failsafe holds when the stream stops
-//! (`tests/python/gcs_interop.py`).
+//! (`tests/python/gcs_interop.py`). As a ground station for the ArduPilot profile it names
+//! Copter's modes, is refused arming in LAND, takes off from the floor, and lands
+//! (`tests/python/ardupilot_interop.py`).
 //!
 //! Needs Python with pymavlink: `./run test` creates `.venv` from
 //! `tests/python/requirements.txt`; set CROSSROOM_PYTHON to use another interpreter.
@@ -15,8 +17,8 @@ use std::time::Duration;
 
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::room::{RoomSet, Start};
-use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
-use crossroom_sitl::sim::{Sim, SimConfig};
+use crossroom_sitl::server::{Autopilot, ClockMode, ServeConfig, Server};
+use crossroom_sitl::sim::{LandingGear, Sim, SimConfig};
 
 fn workspace() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -101,4 +103,44 @@ fn a_signed_sitl_obeys_only_frames_signed_with_its_key_by_pymavlink() {
     assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
     // The two refused ARMs (another key, unsigned) were counted as such.
     assert!(served.stats.bad_signature >= 2, "{:?}", served.stats);
+}
+
+#[test]
+fn pymavlink_flies_the_ardupilot_profile_from_the_floor_by_copters_rules() {
+    let py = python();
+    let gcs = crossroom_tests::free_udp_port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let sim = Sim::new(SimConfig {
+        camera: Some(CameraConfig::default()),
+        landing_gear: Some(LandingGear::default()),
+        ..SimConfig::default()
+    })
+    .expect("sim");
+    let config = ServeConfig {
+        api: ([127, 0, 0, 1], crossroom_tests::free_udp_port()).into(),
+        gcs: Some(([127, 0, 0, 1], gcs).into()),
+        clock: ClockMode::RealTime { latency: Duration::ZERO, loss: 0.0, seed: 0 },
+        max_wall: Some(Duration::from_secs(90)),
+        linger_after_end: Some(Duration::from_secs(5)),
+        stop: Some(stop.clone()),
+        autopilot: Autopilot::ArduPilot,
+        ..ServeConfig::default()
+    };
+    let mut server = Server::bind(sim, config).expect("bind");
+    let on_floor = Start { z: 0.0, ..Start::TEST };
+    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), on_floor, 0));
+    let out = Command::new(py)
+        .arg(workspace().join("tests/python/ardupilot_interop.py"))
+        .arg(gcs.to_string())
+        .output()
+        .expect("run the pymavlink script");
+    stop.store(true, Ordering::Relaxed);
+    let served = handle.join().expect("server thread").expect("server ran");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "pymavlink checks failed:\n{stdout}\n{stderr}");
+    assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
+    assert_eq!((served.stats.takeoffs, served.stats.landings), (1, 1), "{:?}", served.stats);
+    let last = served.trajectory.rows.last().expect("rows");
+    assert!((last.pose.position[2] - 0.09).abs() < 1e-3, "ends on the floor: {:?}", last.pose);
 }

@@ -18,7 +18,7 @@ use std::time::Duration;
 use crossroom_firmware::frame_policy::{Frame, FrameError, FramePolicy, Int8Net, NetError, StepNet};
 use crossroom_firmware::link::messages::{AUTOPILOT_COMPONENT, PX4_OFFBOARD_CUSTOM_MODE};
 use crossroom_firmware::mavlink::dialects::common::{
-    ATTITUDE_DATA, HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag,
+    ATTITUDE_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA, MavAutopilot, MavLandedState, MavMessage, MavModeFlag,
 };
 use crossroom_firmware::pilot::{Pilot, PilotConfig, PilotState};
 use crossroom_firmware::policy::float::FloatEncoder;
@@ -265,6 +265,12 @@ impl InProcessPilot {
     /// A pilot brought to its crossing, as an armed autopilot in OFFBOARD brings it.
     fn crossing(cfg: PilotConfig) -> Result<Self, EvalError> {
         let mut pilot = Pilot::new(cfg);
+        // In the air (the paper's flights begin after take-off), so no take-off is flown.
+        let in_air = MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+            landed_state: MavLandedState::MAV_LANDED_STATE_IN_AIR,
+            ..Default::default()
+        });
+        pilot.on_message(0, AUTOPILOT_SYS, AUTOPILOT_COMPONENT, &in_air);
         // Waiting → arming → offboard → crossing, one heartbeat each.
         for _ in 0..3 {
             pilot.on_message(0, AUTOPILOT_SYS, AUTOPILOT_COMPONENT, &Self::autopilot_heartbeat());

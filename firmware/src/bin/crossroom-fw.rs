@@ -45,6 +45,14 @@ struct Args {
     /// unsigned, badly signed or replayed are ignored, and everything sent is signed.
     #[arg(long)]
     signing_key: Option<PathBuf>,
+    /// Take-off height (m above the floor) when the vehicle starts on it; a vehicle already
+    /// in the air crosses from where it is.
+    #[arg(long, default_value_t = 1.5)]
+    takeoff_height: f32,
+    /// End the crossing (hold, then land) after flying this far (m); without it only the
+    /// autopilot's "goal reached" or "time limit" ends it (the SITL says so).
+    #[arg(long)]
+    cross_distance: Option<f32>,
     /// Stop after answering this many frames.
     #[arg(long)]
     max_frames: Option<u64>,
@@ -61,6 +69,14 @@ fn main() {
 }
 
 fn run(a: Args) -> Result<()> {
+    if !(a.takeoff_height.is_finite() && (0.3..=50.0).contains(&a.takeoff_height)) {
+        bail!("--takeoff-height {}: expected metres within 0.3..50", a.takeoff_height);
+    }
+    if a.cross_distance.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
+        bail!("--cross-distance {:?}: expected a positive distance in metres", a.cross_distance);
+    }
+    let pilot =
+        PilotConfig { takeoff_height: a.takeoff_height, cross_distance: a.cross_distance, ..PilotConfig::default() };
     let (w, h) = a
         .input
         .split_once('x')
@@ -96,7 +112,7 @@ fn run(a: Args) -> Result<()> {
     // the wall clock (a peer refuses a new stream more than a minute behind its own).
     let signed = |link_id| key.map(|k| SignedLink::new(k, link_id).with_clock(signing::wall_timestamp));
     let mut runner: Box<Runner<FRAME_CAP, Option<SignedLink>>> =
-        Box::new(Runner::with_signing(a.system, PilotConfig::default(), signed(0)));
+        Box::new(Runner::with_signing(a.system, pilot, signed(0)));
     let mut gcs_signing = signed(1);
     let mut me = Endpoint::new(a.system, FIRMWARE_COMPONENT);
     let mut buf = [0u8; MAX_FRAME];
@@ -151,7 +167,7 @@ fn run(a: Args) -> Result<()> {
         }
         let state = runner.pilot().state();
         if state != last_state {
-            eprintln!("crossroom-fw: {last_state:?} -> {state:?}");
+            eprintln!("crossroom-fw: {last_state:?} -> {state:?} ({} autopilot)", runner.pilot().autopilot());
             if let Some(g) = gcs.as_mut() {
                 let m = messages::statustext(
                     crossroom_firmware::mavlink::dialects::common::MavSeverity::MAV_SEVERITY_INFO,

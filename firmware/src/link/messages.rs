@@ -18,6 +18,59 @@ pub const FIRMWARE_COMPONENT: u8 = 191;
 pub const TYPE_MASK_VELOCITY_YAW_RATE: u16 = 1479;
 /// PX4's OFFBOARD main mode in a heartbeat's custom_mode (`6 << 16`).
 pub const PX4_OFFBOARD_CUSTOM_MODE: u32 = 6 << 16;
+/// PX4's OFFBOARD main mode number (DO_SET_MODE param2).
+pub const PX4_OFFBOARD_MAIN_MODE: f32 = 6.0;
+/// ArduPilot Copter's GUIDED mode number (heartbeat custom_mode, DO_SET_MODE param2).
+pub const ARDUPILOT_GUIDED_MODE: u32 = 4;
+/// MAVLink id of EXTENDED_SYS_STATE (the landed state), asked for with
+/// SET_MESSAGE_INTERVAL: ArduPilot streams it only when asked.
+pub const EXTENDED_SYS_STATE_ID: f32 = 245.0;
+
+/// The autopilot families the firmware flies with, each by its own MAVLink sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Autopilot {
+    /// PX4 (and any autopilot that is not ArduPilot): arm, stream setpoints, OFFBOARD.
+    #[default]
+    Px4,
+    /// ArduPilot Copter: GUIDED, arm, NAV_TAKEOFF, then setpoints.
+    ArduPilot,
+}
+
+impl Autopilot {
+    /// The family a heartbeat's `autopilot` field names.
+    pub fn of(a: MavAutopilot) -> Self {
+        if a == MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA { Autopilot::ArduPilot } else { Autopilot::Px4 }
+    }
+
+    /// Whether a heartbeat's custom_mode is the mode in which this autopilot flies the
+    /// firmware's setpoints (PX4 OFFBOARD, ArduPilot GUIDED).
+    pub fn is_offboard(self, custom_mode: u32) -> bool {
+        match self {
+            Autopilot::Px4 => custom_mode == PX4_OFFBOARD_CUSTOM_MODE,
+            Autopilot::ArduPilot => custom_mode == ARDUPILOT_GUIDED_MODE,
+        }
+    }
+}
+
+impl core::str::FromStr for Autopilot {
+    type Err = &'static str;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "px4" => Ok(Autopilot::Px4),
+            "ardupilot" => Ok(Autopilot::ArduPilot),
+            _ => Err("expected px4 or ardupilot"),
+        }
+    }
+}
+
+impl core::fmt::Display for Autopilot {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            Autopilot::Px4 => "px4",
+            Autopilot::ArduPilot => "ardupilot",
+        })
+    }
+}
 
 /// A body-frame velocity + yaw-rate setpoint in MAVLink's BODY_NED convention: forward,
 /// right, down (m/s) and yaw rate (rad/s, positive clockwise seen from above).

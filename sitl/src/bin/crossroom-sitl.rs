@@ -73,6 +73,14 @@ struct ServeArgs {
     /// lockstep (deterministic, the default) or realtime.
     #[arg(long, default_value = "lockstep")]
     clock: String,
+    /// The autopilot emulated: px4 (OFFBOARD) or ardupilot (Copter, GUIDED).
+    #[arg(long, default_value = "px4")]
+    autopilot: crossroom_sitl::server::Autopilot,
+    /// Start standing on the floor on the landing gear (at the start's x), so that the
+    /// take-off and the landing are flown; a touchdown outside a landing, too fast or tilted,
+    /// is a crash.
+    #[arg(long)]
+    start_on_ground: bool,
     /// Lockstep: longest wait for the firmware's answer to a frame (ms).
     #[arg(long, default_value_t = 2000)]
     lockstep_timeout_ms: u64,
@@ -396,6 +404,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         }
         None => Start::TEST,
     };
+    let start = if a.start_on_ground { Start { z: 0.0, ..start } } else { start };
     if !(0.0..=1.0).contains(&a.loss) {
         bail!("--loss {} must lie in [0, 1]", a.loss);
     }
@@ -406,8 +415,10 @@ fn serve(a: ServeArgs) -> Result<()> {
         }
         other => bail!("--clock `{other}`: expected lockstep or realtime"),
     };
-    let sim = Sim::new(SimConfig { camera: Some(a.camera.config()?), ..SimConfig::default() })?;
+    let landing_gear = a.start_on_ground.then(crossroom_sitl::sim::LandingGear::default);
+    let sim = Sim::new(SimConfig { camera: Some(a.camera.config()?), landing_gear, ..SimConfig::default() })?;
     let config = ServeConfig {
+        autopilot: a.autopilot,
         api: a.api,
         gcs: if a.no_gcs { None } else { Some(a.gcs) },
         clock,
@@ -421,10 +432,12 @@ fn serve(a: ServeArgs) -> Result<()> {
     };
     let mut server = Server::bind(sim, config)?;
     eprintln!(
-        "crossroom-sitl: autopilot 1/1 + camera 1/100 on {} ({}), room {}, ground station {}",
+        "crossroom-sitl: {} autopilot 1/1 + camera 1/100 on {} ({}), room {}{}, ground station {}",
+        a.autopilot,
         server.api_addr()?,
         a.clock,
         room.name,
+        if a.start_on_ground { ", on the floor" } else { "" },
         if a.no_gcs { "off".to_string() } else { a.gcs.to_string() }
     );
     let out = server.run(room, start, 0)?;
@@ -434,7 +447,7 @@ fn serve(a: ServeArgs) -> Result<()> {
     }
     let s = out.stats;
     crossroom_io::outln!(
-        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {} foreign {} rate_limited {} bad_signature {}",
+        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {} foreign {} rate_limited {} bad_signature {} takeoffs {} landings {} final_z {:.2}",
         t.room,
         format!("{:?}", t.outcome()).to_lowercase(),
         t.max_y(),
@@ -448,7 +461,10 @@ fn serve(a: ServeArgs) -> Result<()> {
         s.injected_drops,
         s.foreign,
         s.rate_limited,
-        s.bad_signature
+        s.bad_signature,
+        s.takeoffs,
+        s.landings,
+        t.rows.last().map_or(f32::NAN, |r| r.pose.position[2])
     )?;
     Ok(())
 }
