@@ -9,8 +9,9 @@ use crossroom_firmware::link::Link;
 use crossroom_firmware::pilot::{PilotConfig, PilotState};
 use crossroom_firmware::runner::Runner;
 use crossroom_sitl::camera::CameraConfig;
-use crossroom_sitl::room::{Room, Start};
-use crossroom_sitl::sim::{Sim, SimConfig, SimError, Trajectory, TrajectoryRow};
+use crossroom_sitl::room::{Room, RoomSet, Start};
+use crossroom_sitl::server::{Autopilot, ClockMode, ServeConfig, ServeError, ServeOutcome, Server};
+use crossroom_sitl::sim::{LandingGear, Sim, SimConfig, SimError, Trajectory, TrajectoryRow};
 use crossroom_sitl::vehicle::Control;
 
 /// The workspace root (for `models/`).
@@ -35,6 +36,48 @@ pub fn fw_binary() -> std::path::PathBuf {
 /// A UDP port on loopback that was free a moment ago (for test servers).
 pub fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()).map(|a| a.port()).expect("a free UDP port")
+}
+
+/// Python with the test peers (pymavlink, MAVProxy): `$CROSSROOM_PYTHON`, else the `.venv`
+/// that `./run test` creates from `tests/python/requirements*.txt`.
+pub fn python() -> std::path::PathBuf {
+    if let Some(p) = std::env::var_os("CROSSROOM_PYTHON") {
+        return p.into();
+    }
+    let venv = workspace().join(".venv/bin/python");
+    assert!(
+        venv.exists(),
+        "no Python with pymavlink and MAVProxy: run `./run test` (it creates .venv) or set CROSSROOM_PYTHON"
+    );
+    venv
+}
+
+/// The SITL emulating ArduPilot Copter for a ground station on loopback port `gcs`: the
+/// vehicle standing on its landing gear (rc1:0), real time, served on a thread until the
+/// flight has ended (5 s linger), 90 s pass, or `stop` is set.
+pub fn serve_ardupilot_on_the_floor(
+    gcs: u16,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> std::thread::JoinHandle<Result<ServeOutcome, ServeError>> {
+    let sim = Sim::new(SimConfig {
+        camera: Some(CameraConfig::default()),
+        landing_gear: Some(LandingGear::default()),
+        ..SimConfig::default()
+    })
+    .expect("sim");
+    let config = ServeConfig {
+        api: ([127, 0, 0, 1], free_udp_port()).into(),
+        gcs: Some(([127, 0, 0, 1], gcs).into()),
+        clock: ClockMode::RealTime { latency: Duration::ZERO, loss: 0.0, seed: 0 },
+        max_wall: Some(Duration::from_secs(90)),
+        linger_after_end: Some(Duration::from_secs(5)),
+        stop: Some(stop),
+        autopilot: Autopilot::ArduPilot,
+        ..ServeConfig::default()
+    };
+    let mut server = Server::bind(sim, config).expect("bind");
+    let on_floor = Start { z: 0.0, ..Start::TEST };
+    std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), on_floor, 0))
 }
 
 /// Largest camera frame the pilot accepts (the default 160 × 120 RGB).

@@ -17,21 +17,14 @@ use std::time::Duration;
 
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::room::{RoomSet, Start};
-use crossroom_sitl::server::{Autopilot, ClockMode, ServeConfig, Server};
-use crossroom_sitl::sim::{LandingGear, Sim, SimConfig};
+use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+use crossroom_sitl::sim::{Sim, SimConfig};
 
 fn workspace() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("CROSSROOM_PYTHON") {
-        return p.into();
-    }
-    let venv = workspace().join(".venv/bin/python");
-    assert!(venv.exists(), "no Python with pymavlink: run `./run test` (it creates .venv) or set CROSSROOM_PYTHON");
-    venv
-}
+use crossroom_tests::python;
 
 #[test]
 fn pymavlink_ground_station_flies_the_sitl() {
@@ -110,25 +103,7 @@ fn pymavlink_flies_the_ardupilot_profile_from_the_floor_by_copters_rules() {
     let py = python();
     let gcs = crossroom_tests::free_udp_port();
     let stop = Arc::new(AtomicBool::new(false));
-    let sim = Sim::new(SimConfig {
-        camera: Some(CameraConfig::default()),
-        landing_gear: Some(LandingGear::default()),
-        ..SimConfig::default()
-    })
-    .expect("sim");
-    let config = ServeConfig {
-        api: ([127, 0, 0, 1], crossroom_tests::free_udp_port()).into(),
-        gcs: Some(([127, 0, 0, 1], gcs).into()),
-        clock: ClockMode::RealTime { latency: Duration::ZERO, loss: 0.0, seed: 0 },
-        max_wall: Some(Duration::from_secs(90)),
-        linger_after_end: Some(Duration::from_secs(5)),
-        stop: Some(stop.clone()),
-        autopilot: Autopilot::ArduPilot,
-        ..ServeConfig::default()
-    };
-    let mut server = Server::bind(sim, config).expect("bind");
-    let on_floor = Start { z: 0.0, ..Start::TEST };
-    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), on_floor, 0));
+    let handle = crossroom_tests::serve_ardupilot_on_the_floor(gcs, stop.clone());
     let out = Command::new(py)
         .arg(workspace().join("tests/python/ardupilot_interop.py"))
         .arg(gcs.to_string())

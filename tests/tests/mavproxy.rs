@@ -10,7 +10,6 @@
 //! interpreter.
 
 use std::io::{BufRead, BufReader, Write};
-use std::path::PathBuf;
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -19,17 +18,8 @@ use std::time::{Duration, Instant};
 
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::room::{RoomSet, Start};
-use crossroom_sitl::server::{Autopilot, ClockMode, ServeConfig, Server};
-use crossroom_sitl::sim::{LandingGear, Sim, SimConfig};
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("CROSSROOM_PYTHON") {
-        return p.into();
-    }
-    let venv = crossroom_tests::workspace().join(".venv/bin/python");
-    assert!(venv.exists(), "no Python with MAVProxy: run `./run test` (it creates .venv) or set CROSSROOM_PYTHON");
-    venv
-}
+use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+use crossroom_sitl::sim::{Sim, SimConfig};
 
 /// A MAVProxy process: its console lines arrive on a channel, commands go to its stdin.
 struct MavProxy {
@@ -44,7 +34,7 @@ impl MavProxy {
         static STARTED: AtomicUsize = AtomicUsize::new(0);
         let n = STARTED.fetch_add(1, Ordering::Relaxed);
         let state = std::env::temp_dir().join(format!("crossroom-mavproxy-{}-{n}", std::process::id()));
-        let mut child = Command::new(python())
+        let mut child = Command::new(crossroom_tests::python())
             .args(["-m", "MAVProxy.mavproxy", "--source-system=255"])
             .arg(format!("--state-basedir={}", state.display()))
             .args(args)
@@ -116,24 +106,8 @@ impl Drop for MavProxy {
 #[test]
 fn mavproxy_names_the_ardupilot_modes_and_flies_the_vehicle_from_the_floor_by_name() {
     let gcs = crossroom_tests::free_udp_port();
-    let sim = Sim::new(SimConfig {
-        camera: Some(CameraConfig::default()),
-        landing_gear: Some(LandingGear::default()),
-        ..SimConfig::default()
-    })
-    .expect("sim");
-    let config = ServeConfig {
-        api: ([127, 0, 0, 1], crossroom_tests::free_udp_port()).into(),
-        gcs: Some(([127, 0, 0, 1], gcs).into()),
-        clock: ClockMode::RealTime { latency: Duration::ZERO, loss: 0.0, seed: 0 },
-        max_wall: Some(Duration::from_secs(90)),
-        linger_after_end: Some(Duration::from_secs(3)),
-        autopilot: Autopilot::ArduPilot,
-        ..ServeConfig::default()
-    };
-    let mut server = Server::bind(sim, config).expect("bind");
-    let on_floor = Start { z: 0.0, ..Start::TEST };
-    let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), on_floor, 0));
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = crossroom_tests::serve_ardupilot_on_the_floor(gcs, stop.clone());
     let mut mp = MavProxy::start(&[format!("--master=udpin:127.0.0.1:{gcs}")]);
     let t = Duration::from_secs(20);
     mp.expect("Mode STABILIZE", t);
@@ -150,6 +124,7 @@ fn mavproxy_names_the_ardupilot_modes_and_flies_the_vehicle_from_the_floor_by_na
     mp.expect("AP: landed: disarmed", t);
     mp.expect_word("DISARMED", t);
     drop(mp);
+    stop.store(true, Ordering::Relaxed);
     let served = handle.join().expect("server thread").expect("served");
     assert_eq!((served.stats.takeoffs, served.stats.landings), (1, 1), "{:?}", served.stats);
     let top = served.trajectory.rows.iter().map(|r| r.pose.position[2]).fold(f32::MIN, f32::max);
