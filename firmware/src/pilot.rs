@@ -506,7 +506,16 @@ impl Pilot {
             }
             _ => {}
         }
-        if self.state == PilotState::TakingOff {
+        // Only what moves the take-off along (the landed state, the height, arming and
+        // mode) is acted on at once; the rest waits for the next tick.
+        let feeds_takeoff = matches!(
+            msg,
+            MavMessage::EXTENDED_SYS_STATE(_)
+                | MavMessage::LOCAL_POSITION_NED(_)
+                | MavMessage::HEARTBEAT(_)
+                | MavMessage::COMMAND_ACK(_)
+        );
+        if feeds_takeoff && self.state == PilotState::TakingOff {
             self.take_off(now_ms);
         }
     }

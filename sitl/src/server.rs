@@ -139,8 +139,8 @@ pub const PX4_LAND_CUSTOM_MODE: u32 = (4 << 16) | (6 << 24);
 pub mod ardupilot_mode {
     /// STABILIZE: manual (the boot mode here; with no pilot it holds).
     pub const STABILIZE: u32 = 0;
-    /// GUIDED: flies the companion computer's setpoints.
-    pub const GUIDED: u32 = 4;
+    /// GUIDED: flies the companion computer's setpoints (the firmware's own constant).
+    pub const GUIDED: u32 = crossroom_firmware::link::messages::ARDUPILOT_GUIDED_MODE;
     /// LOITER: holds position.
     pub const LOITER: u32 = 5;
     /// LAND: descends and lands.
@@ -163,8 +163,6 @@ pub const PREFLIGHT_DISARM: Duration = Duration::from_secs(10);
 /// Take-off climb rate when the autopilot flies the take-off (m/s; capped by the vehicle's
 /// vertical limit).
 pub const TAKEOFF_CLIMB: f32 = 1.0;
-/// MAVLink id of EXTENDED_SYS_STATE (what SET_MESSAGE_INTERVAL asks for).
-const EXTENDED_SYS_STATE_ID: f32 = 245.0;
 
 /// Which autopilot the SITL emulates (the firmware's own names for them).
 pub use crossroom_firmware::link::messages::Autopilot;
@@ -478,8 +476,6 @@ impl Server {
     pub fn run(&mut self, room: Room, start: Start, seed: u64) -> Result<ServeOutcome, ServeError> {
         let name = room.name.clone();
         let mut obs = self.sim.reset(room, start, seed)?;
-        self.status = obs.status;
-        self.yaw = obs.pose.yaw;
         self.landed = false;
         self.armed = false;
         self.mode = Server::boot_mode(self.profile);
@@ -1212,7 +1208,7 @@ impl Server {
                 MavResult::MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
-                if c.param1 == EXTENDED_SYS_STATE_ID {
+                if c.param1 == fwmsg::EXTENDED_SYS_STATE_ID {
                     self.ext_state = c.param2 >= 0.0;
                 }
                 MavResult::MAV_RESULT_ACCEPTED

@@ -9,20 +9,9 @@ import math
 import sys
 import time
 
-from peer import check, command, connect, latest, mav, mavutil, named_mode, setpoint, stream, wait_text
+from peer import check, command, connect, first_of_each, latest, mav, mavutil, named_mode, set_mode, stream, wait_text
 
 m = connect(int(sys.argv[1]))
-
-
-def set_mode(name):
-    """pymavlink's set_mode by Copter mode name (MAV_CMD_DO_SET_MODE), acknowledged."""
-    m.set_mode(name)
-    deadline = time.time() + 3
-    while time.time() < deadline:
-        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
-        if ack is not None and ack.command == mav.MAV_CMD_DO_SET_MODE:
-            return ack.result
-    raise SystemExit(f"FAIL: no COMMAND_ACK for set_mode({name!r})")
 
 
 def height():
@@ -42,14 +31,12 @@ check(abs(h0 - 0.09) < 0.02, f"standing on its gear: height {h0:.3f} m")
 
 check(set_mode("LAND") == mav.MAV_RESULT_ACCEPTED and named_mode() == "LAND", "set_mode('LAND') by name")
 m.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
-result, why = None, None
-deadline = time.time() + 3
-while time.time() < deadline and (result is None or why is None):
-    msg = m.recv_match(type=["COMMAND_ACK", "STATUSTEXT"], blocking=True, timeout=0.5)
-    if msg is not None and msg.get_type() == "COMMAND_ACK" and msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-        result = msg.result
-    elif msg is not None and msg.get_type() == "STATUSTEXT" and "not armable" in msg.text:
-        why = msg.text
+got = first_of_each({
+    "COMMAND_ACK": lambda a: a.command == mav.MAV_CMD_COMPONENT_ARM_DISARM,
+    "STATUSTEXT": lambda t: "not armable" in t.text,
+})
+result = got["COMMAND_ACK"].result if got["COMMAND_ACK"] else None
+why = got["STATUSTEXT"].text if got["STATUSTEXT"] else None
 check(result == mav.MAV_RESULT_FAILED, "arming refused in LAND")
 check(why == "Arm: LAND mode not armable", f"says why: {why!r}")
 check(command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.0) == mav.MAV_RESULT_FAILED, "takeoff refused disarmed")
@@ -93,14 +80,8 @@ check(named_mode(wait=0.0) == "GUIDED", "still GUIDED")
 check(command(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED, "NAV_LAND accepted")
 check(named_mode() == "LAND", "NAV_LAND switches to LAND")
 wait_text("landed: disarmed", timeout=6)
-hb, pos = None, None
-deadline = time.time() + 3
-while time.time() < deadline and (hb is None or pos is None):
-    msg = m.recv_match(type=["HEARTBEAT", "LOCAL_POSITION_NED"], blocking=True, timeout=0.5)
-    if msg is not None and msg.get_type() == "HEARTBEAT":
-        hb = msg
-    elif msg is not None:
-        pos = msg
+got = first_of_each({"HEARTBEAT": lambda _: True, "LOCAL_POSITION_NED": lambda _: True})
+hb, pos = got["HEARTBEAT"], got["LOCAL_POSITION_NED"]
 check(hb is not None and hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED == 0, "disarmed at touchdown")
 check(pos is not None and abs(-pos.z - h0) < 0.02, f"on the floor again: {-pos.z if pos else float('nan'):.3f} m")
 print("OK all")

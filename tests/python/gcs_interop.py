@@ -7,8 +7,7 @@ import math
 import sys
 import time
 
-from peer import check, command, connect, latest, mav, mavutil, setpoint, stream, wait_text
-from peer import named_mode as peer_named_mode
+from peer import check, command, connect, latest, mav, mavutil, named_mode, set_mode, setpoint, stream, wait_text
 
 m = connect(int(sys.argv[1]))
 
@@ -46,24 +45,8 @@ check(hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 6 << 1
 check(mavutil.mode_string_v10(hb) == "OFFBOARD", f"named OFFBOARD: {mavutil.mode_string_v10(hb)}")
 
 
-def set_mode_by_name(name):
-    """pymavlink's set_mode with a PX4 mode name (MAV_CMD_DO_SET_MODE), acknowledged."""
-    m.set_mode(name)
-    deadline = time.time() + 3
-    while time.time() < deadline:
-        setpoint()
-        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
-        if ack is not None and ack.command == mav.MAV_CMD_DO_SET_MODE:
-            return ack.result
-    raise SystemExit(f"FAIL: no COMMAND_ACK for set_mode({name!r})")
-
-
-def named_mode():
-    return peer_named_mode(streaming=True)  # setpoints streaming meanwhile
-
-
-check(set_mode_by_name("LOITER") == mav.MAV_RESULT_ACCEPTED and named_mode() == "LOITER", "set_mode('LOITER') by name")
-check(set_mode_by_name("OFFBOARD") == mav.MAV_RESULT_ACCEPTED and named_mode() == "OFFBOARD", "set_mode('OFFBOARD') by name")
+check(set_mode("LOITER", streaming=True) == mav.MAV_RESULT_ACCEPTED and named_mode(streaming=True) == "LOITER", "set_mode('LOITER') by name")
+check(set_mode("OFFBOARD", streaming=True) == mav.MAV_RESULT_ACCEPTED and named_mode(streaming=True) == "OFFBOARD", "set_mode('OFFBOARD') by name")
 check(command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5) == mav.MAV_RESULT_ACCEPTED, "takeoff accepted")
 
 a = latest("LOCAL_POSITION_NED")

@@ -72,10 +72,37 @@ def wait_text(fragment, timeout=4.0):
     raise SystemExit(f"FAIL: no STATUSTEXT containing {fragment!r}")
 
 
-def named_mode(wait=1.2, **stream_kw):
-    """The mode a fresh heartbeat (1 Hz) names, by the autopilot it says it is."""
-    if stream_kw.pop("streaming", False):
-        stream(wait, **stream_kw)
+def set_mode(name, streaming=False):
+    """pymavlink's set_mode by the autopilot's mode name (MAV_CMD_DO_SET_MODE), acknowledged;
+    with `streaming`, zero-velocity setpoints keep an offboard stream alive meanwhile."""
+    m.set_mode(name)
+    deadline = time.time() + 3
+    while time.time() < deadline:
+        if streaming:
+            setpoint()
+        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
+        if ack is not None and ack.command == mav.MAV_CMD_DO_SET_MODE:
+            return ack.result
+    raise SystemExit(f"FAIL: no COMMAND_ACK for set_mode({name!r})")
+
+
+def named_mode(wait=1.2, streaming=False):
+    """The mode a fresh heartbeat (1 Hz) names, by the autopilot it says it is; with
+    `streaming`, setpoints stream while it waits."""
+    if streaming:
+        stream(wait)
     else:
         time.sleep(wait)
     return mavutil.mode_string_v10(latest("HEARTBEAT"))
+
+
+def first_of_each(wanted, timeout=3.0):
+    """The first message of each kind in `wanted` (kind -> predicate) to arrive; None for a
+    kind that did not within `timeout`."""
+    got = {kind: None for kind in wanted}
+    deadline = time.time() + timeout
+    while time.time() < deadline and any(v is None for v in got.values()):
+        msg = m.recv_match(type=list(wanted), blocking=True, timeout=0.5)
+        if msg is not None and got[msg.get_type()] is None and wanted[msg.get_type()](msg):
+            got[msg.get_type()] = msg
+    return got

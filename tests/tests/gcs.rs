@@ -17,7 +17,7 @@ use std::time::Duration;
 
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::room::{RoomSet, Start};
-use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
+use crossroom_sitl::server::{ClockMode, ServeConfig, ServeError, ServeOutcome, Server};
 use crossroom_sitl::sim::{Sim, SimConfig};
 
 fn workspace() -> PathBuf {
@@ -26,9 +26,31 @@ fn workspace() -> PathBuf {
 
 use crossroom_tests::python;
 
+/// Run the pymavlink script `script` (in tests/python) with `args` against the server on
+/// `handle`; stop the server once the script is done and return what it served. The
+/// script must exit 0 and print "OK all".
+fn run_peer(
+    script: &str,
+    args: &[String],
+    stop: &AtomicBool,
+    handle: std::thread::JoinHandle<Result<ServeOutcome, ServeError>>,
+) -> ServeOutcome {
+    let out = Command::new(python())
+        .arg(workspace().join("tests/python").join(script))
+        .args(args)
+        .output()
+        .expect("run the pymavlink script");
+    stop.store(true, Ordering::Relaxed);
+    let served = handle.join().expect("server thread").expect("server ran");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "pymavlink checks ({script}) failed:\n{stdout}\n{stderr}");
+    assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
+    served
+}
+
 #[test]
 fn pymavlink_ground_station_flies_the_sitl() {
-    let py = python();
     let (api, gcs) = (crossroom_tests::free_udp_port(), crossroom_tests::free_udp_port());
     let stop = Arc::new(AtomicBool::new(false));
     let sim = Sim::new(SimConfig { camera: Some(CameraConfig::default()), ..SimConfig::default() }).expect("sim");
@@ -42,17 +64,7 @@ fn pymavlink_ground_station_flies_the_sitl() {
     };
     let mut server = Server::bind(sim, config).expect("bind");
     let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0));
-    let out = Command::new(py)
-        .arg(workspace().join("tests/python/gcs_interop.py"))
-        .arg(gcs.to_string())
-        .output()
-        .expect("run the pymavlink script");
-    stop.store(true, Ordering::Relaxed);
-    let served = handle.join().expect("server thread").expect("server ran");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "pymavlink checks failed:\n{stdout}\n{stderr}");
-    assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
+    let served = run_peer("gcs_interop.py", &[gcs.to_string()], &stop, handle);
     assert!(
         served.stats.setpoints > 50 && served.stats.setpoints_refused >= 1 && served.stats.failsafes == 1,
         "{:?}",
@@ -62,7 +74,6 @@ fn pymavlink_ground_station_flies_the_sitl() {
 
 #[test]
 fn a_signed_sitl_obeys_only_frames_signed_with_its_key_by_pymavlink() {
-    let py = python();
     let key: [u8; 32] = core::array::from_fn(|i| (i as u8).wrapping_mul(37).wrapping_add(11));
     let gcs = crossroom_tests::free_udp_port();
     let stop = Arc::new(AtomicBool::new(false));
@@ -79,42 +90,17 @@ fn a_signed_sitl_obeys_only_frames_signed_with_its_key_by_pymavlink() {
     let mut server = Server::bind(sim, config).expect("bind");
     let handle = std::thread::spawn(move || server.run(RoomSet::Rc1.room(0).expect("room"), Start::TEST, 0));
     let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
-    let out = Command::new(py)
-        .arg(workspace().join("tests/python/signing_interop.py"))
-        .arg(gcs.to_string())
-        .arg(&hex)
-        .output()
-        .expect("run the pymavlink script");
-    stop.store(true, Ordering::Relaxed);
-    let served = handle.join().expect("server thread").expect("server ran");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "pymavlink signing checks failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
+    let served = run_peer("signing_interop.py", &[gcs.to_string(), hex], &stop, handle);
     // The two refused ARMs (another key, unsigned) were counted as such.
     assert!(served.stats.bad_signature >= 2, "{:?}", served.stats);
 }
 
 #[test]
 fn pymavlink_flies_the_ardupilot_profile_from_the_floor_by_copters_rules() {
-    let py = python();
     let gcs = crossroom_tests::free_udp_port();
     let stop = Arc::new(AtomicBool::new(false));
     let handle = crossroom_tests::serve_ardupilot_on_the_floor(gcs, stop.clone());
-    let out = Command::new(py)
-        .arg(workspace().join("tests/python/ardupilot_interop.py"))
-        .arg(gcs.to_string())
-        .output()
-        .expect("run the pymavlink script");
-    stop.store(true, Ordering::Relaxed);
-    let served = handle.join().expect("server thread").expect("server ran");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "pymavlink checks failed:\n{stdout}\n{stderr}");
-    assert!(stdout.lines().any(|l| l == "OK all"), "{stdout}");
+    let served = run_peer("ardupilot_interop.py", &[gcs.to_string()], &stop, handle);
     assert_eq!((served.stats.takeoffs, served.stats.landings), (1, 1), "{:?}", served.stats);
     let last = served.trajectory.rows.last().expect("rows");
     assert!((last.pose.position[2] - 0.09).abs() < 1e-3, "ends on the floor: {:?}", last.pose);
