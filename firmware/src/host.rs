@@ -37,7 +37,8 @@ pub struct UdpLink {
 }
 
 impl UdpLink {
-    /// Connect to `addr` (e.g. `127.0.0.1:14540`); `recv` waits at most `poll`.
+    /// Connect to `addr` (e.g. `127.0.0.1:14540`); `recv` waits at most `poll`, and not at
+    /// all with a zero `poll` (the loop then waits on something else: an onboard camera).
     pub fn connect(addr: &str, poll: Duration) -> Result<Self, OpenError> {
         let target = addr
             .to_socket_addrs()
@@ -47,9 +48,13 @@ impl UdpLink {
         let bind = if target.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" };
         let socket = UdpSocket::bind(bind).map_err(|e| OpenError::Io(addr.into(), e))?;
         socket.connect(target).map_err(|e| OpenError::Io(addr.into(), e))?;
-        socket
-            .set_read_timeout(Some(poll.max(Duration::from_micros(100))))
-            .map_err(|e| OpenError::Io(addr.into(), e))?;
+        if poll.is_zero() {
+            // Non-blocking: a read timeout rounds up to a kernel tick (4–10 ms).
+            socket.set_nonblocking(true)
+        } else {
+            socket.set_read_timeout(Some(poll.max(Duration::from_micros(100))))
+        }
+        .map_err(|e| OpenError::Io(addr.into(), e))?;
         Ok(UdpLink { socket })
     }
 }
@@ -82,10 +87,10 @@ pub struct SerialLink {
 }
 
 impl SerialLink {
-    /// Open `device` at `baud`; reads wait at most `poll`.
+    /// Open `device` at `baud`; reads wait at most `poll` (zero: not at all).
     pub fn open(device: &str, baud: u32, poll: Duration) -> Result<Self, OpenError> {
         let port = serialport::new(device, baud)
-            .timeout(poll.max(Duration::from_millis(1)))
+            .timeout(poll)
             .open()
             .map_err(|e| OpenError::Serial(format!("{device}:{baud}"), e))?;
         Ok(SerialLink { port })
@@ -111,7 +116,7 @@ impl Link for SerialLink {
     }
 }
 
-/// Open `udp:HOST:PORT` or `serial:DEVICE:BAUD`.
+/// Open `udp:HOST:PORT` or `serial:DEVICE:BAUD`; reads wait at most `poll` (zero: not at all).
 pub fn open_link(spec: &str, poll: Duration) -> Result<Box<dyn Link + Send>, OpenError> {
     if let Some(addr) = spec.strip_prefix("udp:") {
         if addr.rsplit_once(':').is_none_or(|(h, p)| h.is_empty() || p.parse::<u16>().is_err()) {

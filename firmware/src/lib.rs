@@ -1,7 +1,7 @@
 //! crossroom-firmware: the onboard flight software.
 //!
 //! The core is `no_std` and allocation-free: the MAVLink link ([`link`]) with fixed-capacity
-//! camera-frame reassembly, the integer kernels ([`quant`]), the int8 control networks
+//! camera-frame reassembly, the onboard [`camera`] seam, the integer kernels ([`quant`]), the int8 control networks
 //! ([`policy`]) loaded zero-copy from a blob, the [`pilot`] and the main loop ([`runner`]).
 //! Features add one job each:
 //!
@@ -11,11 +11,13 @@
 //! | `serde` | serde for the architecture and the policy's input (model cards) |
 //! | `backbone` | MobileNetV2 on tract ([`backbone`]) and the one frame → control path ([`frame_policy`]) |
 //! | `host` | the companion computer's UDP and serial transports ([`host`]) and `crossroom-fw` |
+//! | `gstreamer` | frames from a GStreamer pipeline (`camera::gst`): `crossroom-fw --camera gst:…` |
 #![cfg_attr(not(feature = "std"), no_std)]
 
 #[cfg(feature = "alloc")]
 extern crate alloc;
 
+pub mod camera;
 pub mod link;
 pub mod pilot;
 pub mod policy;

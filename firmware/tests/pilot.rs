@@ -3,6 +3,7 @@
 
 use std::cell::Cell;
 
+use crossroom_firmware::camera::{Camera, CameraError, CameraFrame, MemoryCamera};
 use crossroom_firmware::link::camera;
 use crossroom_firmware::link::frame::{Endpoint, FrameParser, MAX_FRAME};
 use crossroom_firmware::link::messages::{self, PX4_OFFBOARD_CUSTOM_MODE};
@@ -120,6 +121,27 @@ impl Rig {
         p.feed(&self.link.sent, |r| sent.extend(r.ok().map(|(_, m)| m)));
         self.link.sent.clear();
         sent
+    }
+    /// [`Rig::run`] with frames from an onboard `camera`; also the camera errors seen.
+    fn run_camera(&mut self, ms: u64, camera: &mut dyn Camera) -> (Vec<MavMessage>, Vec<CameraError>) {
+        let (mut sent, mut errors) = (Vec::new(), Vec::new());
+        for _ in 0..(ms / 10).max(1) {
+            let out = self.policy_out;
+            let calls = &mut self.policy_calls;
+            let e = self
+                .runner
+                .poll_camera(&mut self.link, &self.clock, camera, |_f| {
+                    *calls += 1;
+                    out
+                })
+                .expect("poll");
+            errors.extend(e);
+            self.clock.0.set(self.clock.0.get() + 10);
+        }
+        let mut p = FrameParser::new();
+        p.feed(&self.link.sent, |r| sent.extend(r.ok().map(|(_, m)| m)));
+        self.link.sent.clear();
+        (sent, errors)
     }
     fn state(&self) -> PilotState {
         self.runner.pilot().state()
@@ -478,4 +500,43 @@ fn a_take_off_climbs_only_on_a_known_height_and_odd_settings_never_panic() {
         let sp = setpoints(&r.run(100));
         assert!(!sp.is_empty() && sp.iter().all(|s| s.2.is_finite() && s.2 <= 0.0), "{climb} {height}: {sp:?}");
     }
+}
+
+#[test]
+fn an_onboard_camera_is_flown_stamped_by_the_telemetry_sent_before_it() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    let rgb = [90u8; 16 * 12 * 3];
+    let frames = [CameraFrame { width: 16, height: 12, rgb: &rgb }];
+    let mut cam = MemoryCamera::new(&frames, Ok(()));
+    // The autopilot's telemetry for this frame waits in the link as the frame arrives.
+    r.inject(false, &MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms: 1700, ..Default::default() }));
+    let (out, errors) = r.run_camera(10, &mut cam);
+    assert_eq!((cam.shown(), r.policy_calls), (1, 1));
+    assert!(errors.is_empty(), "{errors:?}");
+    assert_eq!(setpoints(&out).last().map(|s| s.0), Some(1700), "answer stamped with the telemetry before it");
+    // With an onboard camera, camera frames over MAVLink are not flown.
+    r.frame(1800);
+    r.run_camera(10, &mut cam);
+    assert_eq!(r.policy_calls, 1, "MAVLink frames ignored");
+    assert_eq!(r.runner.camera_counts().completed, 0);
+}
+
+#[test]
+fn an_onboard_camera_that_ends_holds_the_vehicle() {
+    let mut r = Rig::new();
+    r.enter_crossing();
+    let rgb = [90u8; 16 * 12 * 3];
+    let frames = [CameraFrame { width: 16, height: 12, rgb: &rgb }; 3];
+    let mut cam = MemoryCamera::new(&frames, Err(CameraError::Ended));
+    r.heartbeat(true, true);
+    let (_, errors) = r.run_camera(30, &mut cam);
+    assert_eq!(r.policy_calls, 3);
+    assert!(errors.is_empty(), "three frames, then the end: {errors:?}");
+    assert_eq!(r.state(), PilotState::Crossing);
+    r.heartbeat(true, true);
+    let (out, errors) = r.run_camera(600, &mut cam);
+    assert!(errors.iter().all(|e| *e == CameraError::Ended) && !errors.is_empty(), "{errors:?}");
+    assert_eq!(r.state(), PilotState::Holding(HoldReason::NoFrames));
+    assert!(setpoints(&out).last().is_some_and(|s| s.1 == 0.0 && s.2 == 0.0 && s.3 == 0.0), "holds still");
 }

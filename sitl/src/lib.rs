@@ -6,7 +6,8 @@
 //! * [`expert`] — the behaviour-arbitration expert;
 //! * [`sim`] — the lockstep stepping API used by the other crates;
 //! * [`plot`] — top and side views of rooms and flights as PNG;
-//! * [`server`] — the MAVLink autopilot and camera endpoint (`crossroom-sitl serve`).
+//! * [`server`] — the MAVLink autopilot and camera endpoint (`crossroom-sitl serve`);
+//! * `video` (feature `video`) — the camera as a GStreamer video stream (`serve --video-out`).
 
 pub mod camera;
 pub mod expert;
@@ -15,6 +16,8 @@ pub mod room;
 pub mod server;
 pub mod sim;
 pub mod vehicle;
+#[cfg(feature = "video")]
+pub mod video;
 
 pub use camera::CameraConfig;
 pub use expert::{Expert, ExpertParams};

@@ -247,6 +247,9 @@ pub enum ServeError {
     /// The simulator failed.
     #[error(transparent)]
     Sim(#[from] SimError),
+    /// The video stream refused a frame.
+    #[error("video out: {0}")]
+    FrameSink(String),
     /// A camera is required to serve frames.
     #[error("the SITL server needs a camera: set SimConfig::camera")]
     NoCamera,
@@ -324,9 +327,18 @@ struct Delayed {
     gcs: bool,
 }
 
+/// Where the camera's frames go instead of MAVLink: a video stream the companion computer
+/// takes as its own camera (`video::VideoOut`, feature `video`), or a test's fake.
+pub trait FrameSink: Send {
+    /// One frame, `time_boot_ms` = `stamp`, the telemetry of which has already been sent.
+    fn send_frame(&mut self, image: &crate::camera::render::RgbImage, stamp: u32) -> Result<(), String>;
+}
+
 /// The autopilot + camera endpoint.
 pub struct Server {
     config: ServeConfig,
+    /// Frames go here rather than over MAVLink, when set.
+    frame_sink: Option<Box<dyn FrameSink>>,
     sim: Sim,
     api: UdpSocket,
     gcs: UdpSocket,
@@ -443,6 +455,7 @@ impl Server {
             signing,
             told_unsigned: false,
             config,
+            frame_sink: None,
             sim,
             api,
             gcs,
@@ -464,6 +477,13 @@ impl Server {
             yaw: 0.0,
             landed: false,
         })
+    }
+
+    /// Send the camera's frames to `sink` instead of MAVLink ENCAPSULATED_DATA (telemetry
+    /// still goes over MAVLink, just before each frame).
+    pub fn with_frame_sink(mut self, sink: Box<dyn FrameSink>) -> Self {
+        self.frame_sink = Some(sink);
+        self
     }
 
     /// The address the API port is bound to.
@@ -953,7 +973,10 @@ impl Server {
 
     fn send_frame(&mut self, obs: &Observation) -> Result<(), ServeError> {
         self.send_telemetry(obs)?;
-        if let Some(img) = obs.rgb.first() {
+        if let (Some(img), Some(sink)) = (obs.rgb.first(), self.frame_sink.as_mut()) {
+            sink.send_frame(img, stamp(obs)).map_err(ServeError::FrameSink)?;
+            self.stats.frames_sent += 1;
+        } else if let Some(img) = obs.rgb.first() {
             let (w, h) = (img.width as u16, img.height as u16);
             let hs = cam::handshake(w, h);
             self.send(true, &MavMessage::DATA_TRANSMISSION_HANDSHAKE(hs.clone()), false, true)?;

@@ -3,7 +3,6 @@
 //! over MAVLink/UDP in lockstep take off, cross an RC1 room, hold at the goal and land; the
 //! firmware exits done once the autopilot has disarmed on the floor.
 
-use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use crossroom_sitl::camera::CameraConfig;
@@ -28,17 +27,7 @@ fn fly_from_the_floor(autopilot: Autopilot) {
         ..ServeConfig::default()
     };
     let mut server = Server::bind(sim, config).expect("bind");
-    let models = crossroom_tests::workspace().join("models");
-    let fw = Command::new(crossroom_tests::fw_binary())
-        .args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-wall-s", "400"])
-        .arg("--policy")
-        .arg(models.join("policy_lstm.q8"))
-        .arg("--backbone")
-        .arg(models.join("mobilenet_v2_features.onnx"))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start crossroom-fw");
+    let fw = crossroom_tests::shipped_fw(port, 400).spawn().expect("start crossroom-fw");
     let served = server.run(RoomSet::Rc1.room(0).expect("room"), Start { z: 0.0, ..Start::TEST }, 0).expect("served");
     let out = fw.wait_with_output().expect("crossroom-fw");
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));

@@ -1,5 +1,6 @@
 //! `crossroom-fw`: the firmware on a companion computer. Camera frames arrive over MAVLink
-//! (UDP or a serial line), MobileNetV2 (tract-onnx) turns each into features, the int8
+//! (UDP or a serial line) or from a GStreamer pipeline (`--camera gst:…`, the companion
+//! computer's own camera), MobileNetV2 (tract-onnx) turns each into features, the int8
 //! policy into a control, and the pilot into a body-velocity setpoint.
 
 use std::path::PathBuf;
@@ -7,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use crossroom_firmware::camera::{Camera, CameraFrame};
 use crossroom_firmware::frame_policy::{Frame, FramePolicy, Int8Net};
 use crossroom_firmware::host::{StdClock, UdpLink, open_link, read_blob};
 use crossroom_firmware::link::Link;
@@ -35,6 +37,23 @@ struct Args {
     /// Backbone input size WxH (camera frames are resized to it).
     #[arg(long, default_value = "160x120")]
     input: String,
+    /// Where camera frames come from: `mavlink` (ENCAPSULATED_DATA from the vehicle's camera
+    /// component, as the SITL sends them) or `gst:PIPELINE`, a GStreamer pipeline ending in
+    /// raw video (feature `gstreamer`), e.g. `gst:v4l2src device=/dev/video0`,
+    /// `gst:libcamerasrc`, `gst:rtspsrc location=rtsp://… ! decodebin`.
+    #[arg(long, default_value = "mavlink")]
+    camera: String,
+    /// The onboard camera's horizontal field of view (degrees): its frames are cropped to
+    /// the trained camera's view (`--trained-hfov`, its 4:3 image). Default: the trained
+    /// camera's, no crop.
+    #[arg(long)]
+    camera_hfov: Option<f32>,
+    /// The horizontal field of view the policy was trained on (the SITL camera's).
+    #[arg(long, default_value_t = 80.0)]
+    trained_hfov: f32,
+    /// A live camera's frame older than this on arrival (ms) is dropped as late.
+    #[arg(long, default_value_t = 200)]
+    max_frame_age_ms: u64,
     /// Also send the firmware's STATUSTEXT and NAMED_VALUE_FLOAT to a ground station here.
     #[arg(long)]
     gcs: Option<String>,
@@ -94,17 +113,21 @@ fn run(a: Args) -> Result<()> {
     }
     let mut policy =
         Box::new(FramePolicy::new(net, &a.backbone, (w, h)).with_context(|| format!("policy {}", a.policy.display()))?);
-    let mut link = open_link(&a.link, Duration::from_millis(2))?;
+    let mut camera = open_camera(&a)?;
+    // With an onboard camera the loop waits on the camera; the link is only drained.
+    let link_poll = if camera.is_some() { Duration::ZERO } else { Duration::from_millis(2) };
+    let mut link = open_link(&a.link, link_poll)?;
     let mut gcs = match &a.gcs {
         Some(addr) => Some(UdpLink::connect(addr, Duration::from_millis(1))?),
         None => None,
     };
     eprintln!(
-        "crossroom-fw: {arch:?} policy {} ({} bytes) taking {}: {policy}, link {}",
+        "crossroom-fw: {arch:?} policy {} ({} bytes) taking {}: {policy}, link {}, camera {}",
         a.policy.display(),
         blob.len(),
         policy.input(),
-        a.link
+        a.link,
+        a.camera
     );
     let clock = StdClock::default();
     let key = a.signing_key.as_deref().map(signing::read_key_file).transpose()?;
@@ -122,37 +145,50 @@ fn run(a: Args) -> Result<()> {
     let mut last_control = [0.0f32; CONTROLS];
     let mut failures = 0u32;
     let mut busy = Duration::ZERO;
+    let mut camera_error = None;
     loop {
         if a.max_frames.is_some_and(|m| answered >= m) || a.max_wall_s.is_some_and(|m| t0.elapsed().as_secs_f64() > m) {
             break;
         }
         let mut out = [0.0f32; CONTROLS];
         let mut stepped = false;
-        runner
-            .poll(link.as_mut(), &clock, |frame| {
-                let t = Instant::now();
-                stepped = true;
-                let r = policy.control(&Frame {
-                    rgb: frame.rgb,
-                    width: frame.width as usize,
-                    height: frame.height as usize,
-                    depth: None,
-                });
-                busy += t.elapsed();
-                match r {
-                    Ok(c) => {
-                        out = c;
-                        out
-                    }
-                    Err(e) => {
-                        failures += 1;
-                        eprintln!("crossroom-fw: frame failed: {e}");
-                        // Non-finite output: the pilot holds and reports.
-                        [f32::NAN; CONTROLS]
-                    }
+        let mut answer = |frame: &CameraFrame<'_>| {
+            let t = Instant::now();
+            stepped = true;
+            let r = policy.control(&Frame {
+                rgb: frame.rgb,
+                width: frame.width as usize,
+                height: frame.height as usize,
+                depth: None,
+            });
+            busy += t.elapsed();
+            match r {
+                Ok(c) => {
+                    out = c;
+                    out
                 }
-            })
-            .with_context(|| format!("link {}", a.link))?;
+                Err(e) => {
+                    failures += 1;
+                    eprintln!("crossroom-fw: frame failed: {e}");
+                    // Non-finite output: the pilot holds and reports.
+                    [f32::NAN; CONTROLS]
+                }
+            }
+        };
+        match camera.as_mut() {
+            None => runner.poll(link.as_mut(), &clock, &mut answer).with_context(|| format!("link {}", a.link))?,
+            Some(cam) => {
+                let e = runner
+                    .poll_camera(link.as_mut(), &clock, cam.as_camera(), &mut answer)
+                    .with_context(|| format!("link {}", a.link))?;
+                if e != camera_error {
+                    if let Some(e) = e {
+                        eprintln!("crossroom-fw: {e}{}", cam.detail());
+                    }
+                    camera_error = e;
+                }
+            }
+        }
         if stepped {
             answered += 1;
             last_control = out;
@@ -195,10 +231,92 @@ fn run(a: Args) -> Result<()> {
         if answered > 0 { busy.as_secs_f64() * 1e3 / answered as f64 } else { 0.0 },
         last_control
     );
+    if let Some(cam) = &camera {
+        println!("crossroom-fw: camera {}", cam.summary());
+    }
     if answered == 0 && a.max_frames.is_some() {
         bail!("no camera frame was answered");
     }
     Ok(())
+}
+
+/// The onboard camera `--camera` names (`None`: frames over MAVLink).
+fn open_camera(a: &Args) -> Result<Option<OnboardCamera>> {
+    if a.camera == "mavlink" {
+        if a.camera_hfov.is_some() {
+            bail!("--camera-hfov crops an onboard camera's frames: it needs --camera gst:PIPELINE");
+        }
+        return Ok(None);
+    }
+    let Some(pipeline) = a.camera.strip_prefix("gst:") else {
+        bail!(
+            "--camera `{}`: expected `mavlink` or `gst:PIPELINE` (a GStreamer pipeline ending in raw video)",
+            a.camera
+        );
+    };
+    OnboardCamera::open(pipeline, a).map(Some)
+}
+
+/// A GStreamer pipeline as the vehicle's camera.
+#[cfg(feature = "gstreamer")]
+struct OnboardCamera(crossroom_firmware::camera::gst::GstCamera);
+
+#[cfg(feature = "gstreamer")]
+impl OnboardCamera {
+    fn open(pipeline: &str, a: &Args) -> Result<Self> {
+        use crossroom_firmware::camera::FovCrop;
+        use crossroom_firmware::camera::gst::{GstCamera, GstCameraConfig};
+        let crop = match a.camera_hfov {
+            // The SITL's camera, which every policy here was trained on, is 4:3 (160 × 120).
+            Some(h) => {
+                Some(FovCrop::new(h, a.trained_hfov, (4, 3)).map_err(|e| anyhow::anyhow!("--camera-hfov: {e}"))?)
+            }
+            None => None,
+        };
+        let config =
+            GstCameraConfig { max_age: Duration::from_millis(a.max_frame_age_ms), crop, ..GstCameraConfig::default() };
+        Ok(OnboardCamera(GstCamera::open(pipeline, config)?))
+    }
+    fn as_camera(&mut self) -> &mut dyn Camera {
+        &mut self.0
+    }
+    fn detail(&self) -> String {
+        self.0.last_error().map(|m| format!(": {m}")).unwrap_or_default()
+    }
+    fn summary(&self) -> String {
+        let c = self.0.counts();
+        format!(
+            "{}: arrived {} delivered {} replaced {} late {} bad {}",
+            if self.0.is_live() { "live" } else { "replay" },
+            c.arrived,
+            c.delivered,
+            c.replaced(),
+            c.late,
+            c.bad
+        )
+    }
+}
+
+/// Without the `gstreamer` feature there is no onboard camera.
+#[cfg(not(feature = "gstreamer"))]
+struct OnboardCamera(std::convert::Infallible);
+
+#[cfg(not(feature = "gstreamer"))]
+impl OnboardCamera {
+    fn open(_: &str, _: &Args) -> Result<Self> {
+        bail!(
+            "this crossroom-fw was built without GStreamer: rebuild it with `--features gstreamer` for --camera gst:…"
+        )
+    }
+    fn as_camera(&mut self) -> &mut dyn Camera {
+        match self.0 {}
+    }
+    fn detail(&self) -> String {
+        match self.0 {}
+    }
+    fn summary(&self) -> String {
+        match self.0 {}
+    }
 }
 
 fn clock_ms(t0: &Instant) -> u32 {

@@ -81,6 +81,11 @@ struct ServeArgs {
     /// is a crash.
     #[arg(long)]
     start_on_ground: bool,
+    /// Stream the camera as video instead of MAVLink ENCAPSULATED_DATA (feature `video`):
+    /// udp:HOST:PORT (lossless RTP raw video, the receiving `crossroom-fw --camera` is
+    /// printed) or gst:PIPELINE (any GStreamer sink pipeline fed by an appsrc).
+    #[arg(long)]
+    video_out: Option<String>,
     /// Lockstep: longest wait for the firmware's answer to a frame (ms).
     #[arg(long, default_value_t = 2000)]
     lockstep_timeout_ms: u64,
@@ -393,6 +398,31 @@ fn render(a: RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// The server streaming its camera to `spec`.
+#[cfg(feature = "video")]
+fn with_video_out(
+    server: crossroom_sitl::server::Server,
+    spec: &str,
+    cam: CameraConfig,
+) -> Result<crossroom_sitl::server::Server> {
+    let video = crossroom_sitl::video::VideoOut::open(spec, crossroom_sitl::SimConfig::default().camera_hz)?;
+    eprintln!("crossroom-sitl: camera as video: {}", video.description());
+    if let Some(rx) = video.receiver(cam.width, cam.height) {
+        eprintln!("crossroom-sitl: fly it with: crossroom-fw --camera 'gst:{rx}'");
+    }
+    Ok(server.with_frame_sink(Box::new(video)))
+}
+
+/// Without the `video` feature there is no video stream.
+#[cfg(not(feature = "video"))]
+fn with_video_out(
+    _: crossroom_sitl::server::Server,
+    _: &str,
+    _: CameraConfig,
+) -> Result<crossroom_sitl::server::Server> {
+    bail!("this crossroom-sitl was built without GStreamer: rebuild it with `--features video` for --video-out")
+}
+
 fn serve(a: ServeArgs) -> Result<()> {
     use crossroom_sitl::server::{ClockMode, ServeConfig, Server};
     use std::time::Duration;
@@ -416,7 +446,8 @@ fn serve(a: ServeArgs) -> Result<()> {
         other => bail!("--clock `{other}`: expected lockstep or realtime"),
     };
     let landing_gear = a.start_on_ground.then(crossroom_sitl::sim::LandingGear::default);
-    let sim = Sim::new(SimConfig { camera: Some(a.camera.config()?), landing_gear, ..SimConfig::default() })?;
+    let cam = a.camera.config()?;
+    let sim = Sim::new(SimConfig { camera: Some(cam), landing_gear, ..SimConfig::default() })?;
     let config = ServeConfig {
         autopilot: a.autopilot,
         api: a.api,
@@ -431,6 +462,9 @@ fn serve(a: ServeArgs) -> Result<()> {
         signing_key: a.signing_key.as_deref().map(crossroom_firmware::link::signing::read_key_file).transpose()?,
     };
     let mut server = Server::bind(sim, config)?;
+    if let Some(spec) = &a.video_out {
+        server = with_video_out(server, spec, cam)?;
+    }
     eprintln!(
         "crossroom-sitl: {} autopilot 1/1 + camera 1/100 on {} ({}), room {}{}, ground station {}",
         a.autopilot,
