@@ -199,7 +199,7 @@ fn rss_kib(pid: u32) -> Option<u64> {
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
 }
 
-/// Growth of the server's resident memory allowed between the flood's first second and its
+/// Growth of the server's resident memory allowed between the flood's first half second and its
 /// end: allocator noise, not a per-datagram leak (the flood sends hundreds of thousands).
 const FLOOD_RSS_GROWTH_KIB: u64 = 4 * 1024;
 
@@ -224,7 +224,7 @@ fn a_flood_from_many_ports_leaves_the_server_serving_its_firmware_with_flat_memo
             // Sixteen ports, so no single sender looks like one peer.
             let socks: Vec<UdpSocket> =
                 (0..16).map(|_| UdpSocket::bind("127.0.0.1:0").expect("flood socket")).collect();
-            std::thread::sleep(Duration::from_secs(1));
+            std::thread::sleep(Duration::from_millis(200));
             let mut sent = 0u64;
             while !done.load(Ordering::Relaxed) {
                 for (i, s) in socks.iter().enumerate() {
@@ -251,10 +251,11 @@ fn a_flood_from_many_ports_leaves_the_server_serving_its_firmware_with_flat_memo
             sent
         })
     };
-    // Memory once the flood is under way, then every 100 ms until the flight ends.
-    std::thread::sleep(Duration::from_secs(2));
+    // Memory once the flood is under way, then every 100 ms until the flight ends (about
+    // 600 frames: 2–3 s on 2 cores).
+    std::thread::sleep(Duration::from_millis(500));
     let pid = server.id();
-    let first = rss_kib(pid).expect("the server's memory");
+    let first = rss_kib(pid).expect("the server's memory half a second into the flight");
     let mut peak = first;
     while server.try_wait().expect("poll the server").is_none() {
         if let Some(r) = rss_kib(pid) {

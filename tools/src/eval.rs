@@ -632,6 +632,9 @@ pub struct EvalRun {
     pub out: PathBuf,
     /// Record the results in each policy's model card.
     pub update_card: bool,
+    /// Fly only this shard's rooms and write them as a part (`out/parts/`), for
+    /// [`merge_eval`] to join; no metrics, figure or card.
+    pub shard: Option<crate::shard::Shard>,
 }
 
 impl EvalRun {
@@ -647,6 +650,7 @@ impl EvalRun {
             workers: None,
             out: PathBuf::from("out/eval"),
             update_card: false,
+            shard: None,
         }
     }
 }
@@ -668,7 +672,15 @@ pub struct PolicyFlights {
 /// and (with `update_card`) the cards. `report(line)` sees each policy's table as it is done.
 pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<PolicyFlights>> {
     use anyhow::{Context, bail};
-    let rooms = room_list(&o.rooms)?;
+    let all_rooms = room_list(&o.rooms)?;
+    let positions = match o.shard {
+        Some(s) => s.positions(all_rooms.len()),
+        None => (0..all_rooms.len()).collect(),
+    };
+    let rooms: Vec<String> = positions.iter().map(|&i| all_rooms[i].clone()).collect();
+    if o.update_card && o.shard.is_some() {
+        bail!("--update-card records a whole evaluation: give it to `crossroom merge`'s run, not to a shard");
+    }
     let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
     opts.start = o.start;
     if let Some(j) = o.workers {
@@ -676,7 +688,7 @@ pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<Policy
     }
     let path = if o.full_stack { "full stack" } else { "in process" };
     let mut all = Vec::new();
-    let mut md = String::new();
+    let mut part_policies = Vec::new();
     for p in &o.policies {
         let name = p.file_name().map_or_else(|| p.display().to_string(), |f| f.to_string_lossy().to_string());
         let model = StudentModel::load(p)?;
@@ -704,9 +716,14 @@ pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<Policy
         let wall_s = t0.elapsed().as_secs_f64();
         let table = metrics_table(&name, &flights);
         report(&format!("{name} ({path}, {} rooms in {wall_s:.1} s):\n{table}", rooms.len()));
-        md += &format!("## {name} ({path})\n\n{table}\nwall time {wall_s:.1} s on {}\n\n", crate::progress::machine());
-        write_flights(&o.out.join("flights").join(name.replace('.', "_")), &flights)?;
-        if o.update_card {
+        if o.shard.is_some() {
+            part_policies.push(crate::shard::PartPolicy {
+                name: name.clone(),
+                path: p.clone(),
+                flights: crate::shard::EvalPart::flights(&flights, &positions),
+                wall_s,
+            });
+        } else if o.update_card {
             let card_path = ModelCard::path_of(p);
             let mut card =
                 ModelCard::load(&card_path).with_context(|| format!("--update-card: {}", card_path.display()))?;
@@ -727,10 +744,74 @@ pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<Policy
         }
         all.push(PolicyFlights { name, flights, table, wall_s });
     }
-    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
-    crossroom_io::write_atomic(&o.out.join("metrics.md"), md.as_bytes())?;
+    if let Some(shard) = o.shard {
+        let part = crate::shard::EvalPart {
+            kind: crate::shard::EVAL_PART_KIND.into(),
+            schema: crate::shard::EVAL_PART_SCHEMA,
+            shard,
+            rooms: all_rooms,
+            rooms_spec: o.rooms.clone(),
+            start: [o.start.x, o.start.z],
+            full_stack: o.full_stack,
+            policies: part_policies,
+            machine: crate::progress::machine(),
+        };
+        part.save(&o.out)?;
+    } else {
+        write_results(&o.out, &o.rooms, &rooms, opts.start, path, &all, None)?;
+    }
+    Ok(all)
+}
+
+/// What an evaluation leaves in `out`: `metrics.md` (each policy's table and wall time),
+/// one CSV per flight under `flights/`, and `trajectories.png`. `shards`: the wall times are
+/// sums over that many shards.
+fn write_results(
+    out: &Path,
+    rooms_spec: &str,
+    rooms: &[String],
+    start: Start,
+    path: &str,
+    all: &[PolicyFlights],
+    shards: Option<usize>,
+) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let mut md = String::new();
+    for p in all {
+        let over = shards.map(|n| format!(" summed over {n} shards")).unwrap_or_default();
+        md += &format!(
+            "## {} ({path})\n\n{}\nwall time {:.1} s{over} on {}\n\n",
+            p.name,
+            p.table,
+            p.wall_s,
+            crate::progress::machine()
+        );
+        write_flights(&out.join("flights").join(p.name.replace('.', "_")), &p.flights)?;
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    crossroom_io::write_atomic(&out.join("metrics.md"), md.as_bytes())?;
     let policies: Vec<(String, Vec<FlightEval>)> = all.iter().map(|p| (p.name.clone(), p.flights.clone())).collect();
-    let title = format!("{} from x={}, z={}", o.rooms, opts.start.x, opts.start.z);
-    plot_flights(&title, &rooms, opts.start, &policies, &o.out.join("trajectories.png"))?;
+    let title = format!("{rooms_spec} from x={}, z={}", start.x, start.z);
+    plot_flights(&title, rooms, start, &policies, &out.join("trajectories.png"))?;
+    Ok(())
+}
+
+/// `crossroom merge DIR`: join the eval parts under `DIR/parts/` (from `--shard K/N` runs
+/// with `--out DIR`) into what one `crossroom eval` would have written in `DIR` (the wall
+/// times summed over the shards). Refuses an incomplete set, naming the missing shards.
+pub fn merge_eval(dir: &Path) -> anyhow::Result<Vec<PolicyFlights>> {
+    let (head, joined) = crate::shard::join_eval_parts(dir)?;
+    let start = crate::shard::start_of(&head);
+    let path = if head.full_stack { "full stack" } else { "in process" };
+    let all: Vec<PolicyFlights> = joined
+        .into_iter()
+        .map(|(p, flights)| PolicyFlights {
+            table: metrics_table(&p.name, &flights),
+            name: p.name,
+            flights,
+            wall_s: p.wall_s,
+        })
+        .collect();
+    write_results(dir, &head.rooms_spec, &head.rooms, start, path, &all, Some(head.shard.count))?;
     Ok(all)
 }

@@ -11,6 +11,7 @@
 //! | quantise | [`quantize`] | the int8 blob `.q8`, its card entry |
 //! | freeze a golden set | [`golden`] | `models/testdata/NAME.golden.safetensors` |
 //! | fly and score | [`eval`] | `metrics.md`, flight CSVs, `trajectories.png` |
+//! | one shard of it, then the join | [`shard`], [`eval::merge_eval`] | `parts/eval-K-of-N.json`, then as above |
 //! | DAgger | [`dagger`] | per iteration a data set and a model, `dagger.md`, figures |
 //! | the paper's tables | [`reproduce`] | `table1.md` / `table2.md`, figures |
 //!
@@ -32,4 +33,5 @@ pub mod record;
 pub mod reproduce;
 pub mod rooms;
 pub mod sequences;
+pub mod shard;
 pub mod train;

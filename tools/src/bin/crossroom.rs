@@ -60,6 +60,12 @@ enum Command {
     },
     /// Fly policies through rooms and report success, imitation loss and max y.
     Eval(EvalArgs),
+    /// Join the parts of a sharded `crossroom eval --shard K/N --out DIR` into DIR's
+    /// metrics.md, flights/ and trajectories.png, as one process would have written them.
+    Merge {
+        /// The --out directory of the shards (with parts/ in it).
+        dir: PathBuf,
+    },
     /// Freeze a model's outputs on recorded frames as a golden test set.
     Golden(GoldenArgs),
     /// DAgger: fly the student in new rooms with the expert annotating, aggregate, retrain.
@@ -341,6 +347,11 @@ struct EvalArgs {
     /// Record the results in each policy's model card (NAME.json beside it).
     #[arg(long)]
     update_card: bool,
+    /// Fly only shard K of N (every N-th room from the K-th; K from 0, as
+    /// SLURM_ARRAY_TASK_ID) and write its flights to OUT/parts/; `crossroom merge OUT`
+    /// joins the parts.
+    #[arg(long)]
+    shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Args)]
@@ -542,15 +553,29 @@ fn run(cli: Cli) -> Result<()> {
                 workers: a.jobs,
                 out: a.out,
                 update_card: a.update_card,
+                shard: a.shard,
                 ..EvalRun::new(a.policy, &a.rooms, a.backbone)
             };
             t::eval::evaluate(&o, &|table| {
                 let _ = print(table);
             })?;
+            match o.shard {
+                Some(s) => outln!("part: {}", s.part_path(&o.out).display())?,
+                None => outln!(
+                    "metrics: {}\ntrajectories: {}",
+                    o.out.join("metrics.md").display(),
+                    o.out.join("trajectories.png").display()
+                )?,
+            }
+        }
+        Command::Merge { dir } => {
+            for p in t::eval::merge_eval(&dir)? {
+                print(&format!("{}:\n{}", p.name, p.table))?;
+            }
             outln!(
                 "metrics: {}\ntrajectories: {}",
-                o.out.join("metrics.md").display(),
-                o.out.join("trajectories.png").display()
+                dir.join("metrics.md").display(),
+                dir.join("trajectories.png").display()
             )?;
         }
         Command::Golden(a) => {
