@@ -37,8 +37,9 @@ pub struct VideoOut {
     pipeline: gst::Pipeline,
     source: gst_app::AppSrc,
     description: String,
-    /// Caps of the frames pushed so far (set on the first frame, renewed on a size change).
-    size: Option<(u32, u32)>,
+    /// The layout of the frames pushed so far, whose caps the appsrc has (set on the first
+    /// frame, renewed on a size change).
+    info: Option<gst_video::VideoInfo>,
     frame_hz: u32,
     /// The UDP destination, for the matching receiver.
     udp_port: Option<u16>,
@@ -75,7 +76,7 @@ impl VideoOut {
             .and_then(|e| e.downcast::<gst_app::AppSrc>().ok())
             .ok_or_else(|| fail("no appsrc".into()))?;
         pipeline.set_state(gst::State::Playing).map_err(|e| fail(e.to_string()))?;
-        Ok(VideoOut { pipeline, source, description, size: None, frame_hz: frame_hz.max(1), udp_port })
+        Ok(VideoOut { pipeline, source, description, info: None, frame_hz: frame_hz.max(1), udp_port })
     }
 
     /// The pipeline, as started.
@@ -93,14 +94,18 @@ impl VideoOut {
     pub fn push(&mut self, image: &RgbImage, stamp_ms: u32) -> Result<(), VideoError> {
         let fail = |message: String| VideoError::Pipeline { pipeline: self.description.clone(), message };
         self.check_bus().map_err(fail)?;
-        let info = gst_video::VideoInfo::builder(gst_video::VideoFormat::Rgb, image.width, image.height)
-            .fps(gst::Fraction::new(self.frame_hz as i32, 1))
-            .build()
-            .map_err(|e| fail(e.to_string()))?;
-        if self.size != Some((image.width, image.height)) {
-            self.source.set_caps(Some(&info.to_caps().map_err(|e| fail(e.to_string()))?));
-            self.size = Some((image.width, image.height));
-        }
+        let info = match &self.info {
+            Some(i) if (i.width(), i.height()) == (image.width, image.height) => i.clone(),
+            _ => {
+                let info = gst_video::VideoInfo::builder(gst_video::VideoFormat::Rgb, image.width, image.height)
+                    .fps(gst::Fraction::new(self.frame_hz as i32, 1))
+                    .build()
+                    .map_err(|e| fail(e.to_string()))?;
+                self.source.set_caps(Some(&info.to_caps().map_err(|e| fail(e.to_string()))?));
+                self.info = Some(info.clone());
+                info
+            }
+        };
         let row = image.width as usize * 3;
         if image.data.len() != row * image.height as usize {
             return Err(fail(format!(

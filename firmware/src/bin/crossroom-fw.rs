@@ -284,16 +284,7 @@ impl OnboardCamera {
         self.0.last_error().map(|m| format!(": {m}")).unwrap_or_default()
     }
     fn summary(&self) -> String {
-        let c = self.0.counts();
-        format!(
-            "{}: arrived {} delivered {} replaced {} late {} bad {}",
-            if self.0.is_live() { "live" } else { "replay" },
-            c.arrived,
-            c.delivered,
-            c.replaced(),
-            c.late,
-            c.bad
-        )
+        format!("{}: {}", if self.0.is_live() { "live" } else { "replay" }, self.0.counts())
     }
 }
 

@@ -60,6 +60,21 @@ impl GstCameraCounts {
     }
 }
 
+impl fmt::Display for GstCameraCounts {
+    /// The summary line's counts.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "arrived {} delivered {} replaced {} late {} bad {}",
+            self.arrived,
+            self.delivered,
+            self.replaced(),
+            self.late,
+            self.bad
+        )
+    }
+}
+
 /// Why a pipeline does not start.
 #[derive(Debug)]
 pub enum GstOpenError {
