@@ -22,6 +22,7 @@ use crate::features::{FeatureOptions, featurise};
 use crate::record::{DatasetSpec, file_name, outcome_name, recovery_turn};
 use crate::rooms::room_list;
 use crate::sequences::InputKind;
+use crate::shard::{Part, PartFlight, Shard, load_parts};
 use crate::train::{TrainOptions, TrainSettings, train};
 
 /// A start as RC2 draws them: x ∈ [-0.5, 0.5], z ∈ [1, 2], facing the goal.
@@ -159,6 +160,13 @@ pub struct DaggerOptions {
     /// Each training's settings; DAgger holds nothing out (`val_fraction` is ignored: five
     /// rooms are too few to hold one out, so the lowest training loss is kept).
     pub train: TrainSettings,
+    /// Stop after this iteration (resumable: a later run with a later one goes on); the
+    /// room pool is still checked for all `iterations`.
+    pub until: Option<usize>,
+    /// Only fly this shard of iteration `.0`'s new rooms with the student before it, and
+    /// write the flights as `data-I/parts/rollout-K-of-N.json`; the run that reaches
+    /// iteration I joins every shard's flights instead of flying them.
+    pub rollout: Option<(usize, Shard)>,
 }
 
 impl DaggerOptions {
@@ -179,6 +187,8 @@ impl DaggerOptions {
             backbone,
             encoder: None,
             train: TrainSettings::DEFAULT,
+            until: None,
+            rollout: None,
         }
     }
 }
@@ -209,6 +219,189 @@ impl fmt::Display for DaggerOutcome {
     }
 }
 
+/// The student's flights of one shard of an iteration's new rooms
+/// (`data-I/parts/rollout-K-of-N.json`), before the expert's labels become a data set.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RolloutPart {
+    /// [`ROLLOUT_PART_KIND`].
+    pub kind: String,
+    /// [`ROLLOUT_PART_SCHEMA`].
+    pub schema: u32,
+    /// Which shard.
+    pub shard: Shard,
+    /// The DAgger iteration whose data set the flights become.
+    pub iteration: usize,
+    /// The iteration's rooms, all of them.
+    pub rooms: Vec<String>,
+    /// Their starts, x and z.
+    pub starts: Vec<[f32; 2]>,
+    /// sha256 of the student that flew.
+    pub student_sha256: String,
+    /// This shard's flights.
+    pub flights: Vec<PartFlight>,
+}
+
+/// The rollout parts' prefix.
+pub const ROLLOUT_PART_PREFIX: &str = "rollout";
+/// What a rollout part holds.
+pub const ROLLOUT_PART_KIND: &str = "crossroom dagger rollout part";
+/// Its format's version.
+pub const ROLLOUT_PART_SCHEMA: u32 = 1;
+
+impl Part for RolloutPart {
+    const KIND: &'static str = ROLLOUT_PART_KIND;
+    const SCHEMA: u32 = ROLLOUT_PART_SCHEMA;
+    fn kind(&self) -> &str {
+        &self.kind
+    }
+    fn schema(&self) -> u32 {
+        self.schema
+    }
+    fn shard(&self) -> Shard {
+        self.shard
+    }
+    fn prefix(&self) -> &str {
+        ROLLOUT_PART_PREFIX
+    }
+}
+
+/// The student of iteration `it` (0: `student`, when given).
+fn student_of(o: &DaggerOptions, it: usize) -> PathBuf {
+    match (&o.student, it) {
+        (Some(student), 0) => student.clone(),
+        _ => o.out.join(format!("iter-{it}")).join("model.onnx"),
+    }
+}
+
+fn sha256_of(path: &Path) -> Result<String> {
+    Ok(sha256_hex(&std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?))
+}
+
+/// `--rollout I --shard K/N`: fly shard K/N of iteration I's new rooms with iteration I − 1's
+/// student (which must exist) and write the part.
+fn rollout_shard(o: &DaggerOptions, pool: &[String], it: usize, shard: Shard) -> Result<DaggerOutcome> {
+    if it == 0 || it > o.iterations {
+        bail!("--rollout {it}: the iterations that fly new rooms are 1 to {}", o.iterations);
+    }
+    let student = student_of(o, it - 1);
+    if !student.is_file() {
+        bail!(
+            "--rollout {it}: iteration {}'s student {} is not there yet (run `crossroom dagger … --until {}` first)",
+            it - 1,
+            student.display(),
+            it - 1
+        );
+    }
+    let rooms: Vec<String> = pool[(it - 1) * o.rooms_per_iteration..it * o.rooms_per_iteration].to_vec();
+    let starts = random_starts(rooms.len(), o.train.seed + it as u64);
+    let positions = shard.positions(rooms.len());
+    let mut opts = EvalOptions::new(positions.iter().map(|&i| rooms[i].clone()).collect(), o.backbone.clone());
+    opts.starts = positions.iter().map(|&i| starts[i]).collect();
+    let flights = eval_in_process(&StudentModel::load(&student)?, &opts, &|_| {})?;
+    let part = RolloutPart {
+        kind: ROLLOUT_PART_KIND.into(),
+        schema: ROLLOUT_PART_SCHEMA,
+        shard,
+        iteration: it,
+        rooms: rooms.clone(),
+        starts: starts.iter().map(|s| [s.x, s.z]).collect(),
+        student_sha256: sha256_of(&student)?,
+        flights: crate::shard::EvalPart::flights(&flights, &positions),
+    };
+    let path = part.save(&o.out.join(format!("data-{it}")))?;
+    let crossed = flights.iter().filter(|f| f.success()).count();
+    Ok(DaggerOutcome {
+        iterations: Vec::new(),
+        table: format!(
+            "iteration {it}, rollout shard {shard}: {} of {} rooms flown, {crossed} crossed → {}",
+            flights.len(),
+            rooms.len(),
+            path.display()
+        ),
+    })
+}
+
+/// Iteration `it`'s flights joined from its rollout parts in `dir`, if any shard wrote one
+/// (all of them must have, for these rooms and starts).
+pub fn join_rollouts(dir: &Path, it: usize, rooms: &[String], starts: &[Start]) -> Result<Option<Vec<FlightEval>>> {
+    let Some(parts) = load_parts::<RolloutPart>(dir, ROLLOUT_PART_PREFIX)? else { return Ok(None) };
+    let xz: Vec<[f32; 2]> = starts.iter().map(|s| [s.x, s.z]).collect();
+    let mut slots: Vec<Option<FlightEval>> = vec![None; rooms.len()];
+    for p in &parts {
+        if p.iteration != it || p.rooms != rooms || p.starts != xz || p.student_sha256 != parts[0].student_sha256 {
+            bail!(
+                "{}: rollout shard {} is of another run (iteration, rooms, starts or student differ)",
+                dir.display(),
+                p.shard
+            );
+        }
+        for f in &p.flights {
+            let Some(slot) = slots.get_mut(f.position).filter(|_| rooms[f.position] == f.room) else {
+                bail!(
+                    "rollout shard {}: flight {} ({}) is not this iteration's room there",
+                    p.shard,
+                    f.position,
+                    f.room
+                )
+            };
+            *slot = Some(f.to_flight());
+        }
+    }
+    if slots.iter().any(Option::is_none) {
+        bail!("{}: the rollout parts do not cover iteration {it}'s {} rooms", dir.display(), rooms.len());
+    }
+    Ok(Some(slots.into_iter().flatten().collect()))
+}
+
+/// An iteration's scores on the known and unknown rooms, kept in `iter-I/scores.json` so
+/// that a resumed run (a Slurm chain's next job) does not fly them again.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+struct Scores {
+    kind: String,
+    schema: u32,
+    model_sha256: String,
+    known_rooms: String,
+    unknown_rooms: String,
+    known: Vec<PartFlight>,
+    unknown: Vec<PartFlight>,
+}
+
+const SCORES_KIND: &str = "crossroom dagger scores";
+const SCORES_SCHEMA: u32 = 1;
+
+/// Iteration `model`'s flights in the known and unknown rooms: read back from `run` when
+/// flown before by the same model on the same rooms, else flown and kept.
+fn scores(run: &Path, model: &Path, o: &DaggerOptions) -> Result<(Vec<FlightEval>, Vec<FlightEval>)> {
+    let path = run.join("scores.json");
+    let sha = sha256_of(model)?;
+    let back = |v: &[PartFlight]| -> Vec<FlightEval> { v.iter().map(PartFlight::to_flight).collect() };
+    if let Ok(bytes) = std::fs::read(&path)
+        && let Ok(s) = serde_json::from_slice::<Scores>(&bytes)
+        && s.kind == SCORES_KIND
+        && s.schema == SCORES_SCHEMA
+        && s.model_sha256 == sha
+        && s.known_rooms == o.known
+        && s.unknown_rooms == o.unknown
+    {
+        return Ok((back(&s.known), back(&s.unknown)));
+    }
+    let known = eval_rooms(model, &o.known, &o.backbone)?;
+    let unknown = eval_rooms(model, &o.unknown, &o.backbone)?;
+    let all = |f: &[FlightEval]| crate::shard::EvalPart::flights(f, &(0..f.len()).collect::<Vec<_>>());
+    let s = Scores {
+        kind: SCORES_KIND.into(),
+        schema: SCORES_SCHEMA,
+        model_sha256: sha,
+        known_rooms: o.known.clone(),
+        unknown_rooms: o.unknown.clone(),
+        known: all(&known),
+        unknown: all(&unknown),
+    };
+    std::fs::create_dir_all(run)?;
+    crossroom_io::write_atomic(&path, serde_json::to_string(&s)?.as_bytes())?;
+    Ok((known, unknown))
+}
+
 /// `crossroom dagger`.
 pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
     let pool = room_list(&o.rooms)?;
@@ -226,6 +419,9 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
     }
     std::fs::create_dir_all(&o.out)?;
     let s = &o.train;
+    if let Some((it, shard)) = o.rollout {
+        return rollout_shard(o, &pool, it, shard);
+    }
     let mut data = o.data.clone();
     let prep = Prep { input: s.input, backbone: &o.backbone, recovery: s.recovery };
     if o.looks > 0 {
@@ -253,10 +449,16 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
             let dir = o.out.join(format!("data-{it}"));
             let rooms: Vec<String> = pool[(it - 1) * o.rooms_per_iteration..it * o.rooms_per_iteration].to_vec();
             if !prep.done(&dir) {
-                let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
-                opts.starts = random_starts(rooms.len(), s.seed + it as u64);
-                let flights = eval_in_process(&StudentModel::load(&last.model)?, &opts, &|_| {})?;
-                write_annotated(&dir, &flights, &opts.starts)?;
+                let starts = random_starts(rooms.len(), s.seed + it as u64);
+                let flights = match join_rollouts(&dir, it, &rooms, &starts)? {
+                    Some(f) => f,
+                    None => {
+                        let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
+                        opts.starts = starts.clone();
+                        eval_in_process(&StudentModel::load(&last.model)?, &opts, &|_| {})?
+                    }
+                };
+                write_annotated(&dir, &flights, &starts)?;
                 prep.run(&dir)?;
             }
             if o.looks > 0 {
@@ -266,10 +468,7 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
             data.push(dir);
         }
         let run = o.out.join(format!("iter-{it}"));
-        let model = match (&o.student, it) {
-            (Some(student), 0) => student.clone(),
-            _ => run.join("model.onnx"),
-        };
+        let model = student_of(o, it);
         if !model.exists() {
             let init = if o.finetune { iterations.last().map(|i| i.model.clone()) } else { None };
             train(&TrainOptions {
@@ -281,8 +480,7 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
                 settings: TrainSettings { val_fraction: 0.0, ..*s },
             })?;
         }
-        let known = eval_rooms(&model, &o.known, &o.backbone)?;
-        let unknown = eval_rooms(&model, &o.unknown, &o.backbone)?;
+        let (known, unknown) = scores(&run, &model, o)?;
         let (k, u) = (Summary::of(&known), Summary::of(&unknown));
         table += &format!(
             "| {it} | {} | {} | {:.3} | {:.3} | {:.1} | {:.1} |\n",
@@ -296,6 +494,9 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
         pb.finish_and_clear();
         eprintln!("iteration {it}: known {}, unknown {}", k.success(), u.success());
         iterations.push(Iteration { model, known, unknown });
+        if o.until == Some(it) {
+            break;
+        }
     }
     crossroom_io::write_atomic(&o.out.join("dagger.md"), table.as_bytes())?;
     // Figures: every iteration's flights, blue (first) → red (last).

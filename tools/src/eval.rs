@@ -756,7 +756,7 @@ pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<Policy
             policies: part_policies,
             machine: crate::progress::machine(),
         };
-        part.save(&o.out)?;
+        crate::shard::Part::save(&part, &o.out)?;
     } else {
         write_results(&o.out, &o.rooms, &rooms, opts.start, path, &all, None)?;
     }

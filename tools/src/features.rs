@@ -27,6 +27,7 @@ use safetensors::tensor::{Dtype, TensorView};
 
 use crate::dataset::{DatasetError, Manifest, TrajectoryData, sha256_hex};
 use crate::record::DatasetSpec;
+use crate::shard::{Part, Shard, load_parts};
 
 /// Options of a featurisation run.
 #[derive(Debug, Clone)]
@@ -51,6 +52,10 @@ pub struct FeatureOptions {
     /// ([`Backbone::strip_features`]): `strips` × 1280 features a view. 1 is the paper's
     /// pooled features.
     pub strips: usize,
+    /// Only this shard's trajectories (every N-th from the K-th), written beside the others'
+    /// with `parts/features-K-of-N.json` (or `rgb-…`) in place of the index, which
+    /// [`merge_features`] writes once every shard's part is there.
+    pub shard: Option<Shard>,
 }
 
 impl FeatureOptions {
@@ -66,6 +71,7 @@ impl FeatureOptions {
             workers: crate::progress::all_cores(),
             rgb_only: false,
             strips: 1,
+            shard: None,
         }
     }
 }
@@ -103,6 +109,10 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         return Err(err(dir, format!("--strips {} must be between 1 and the camera's width", opts.strips)));
     }
     let out_name = |traj: &str| if opts.rgb_only { rgb_file(traj) } else { feature_file(traj) };
+    let todo: Vec<usize> = match opts.shard {
+        Some(s) => s.positions(m.trajectories.len()),
+        None => (0..m.trajectories.len()).collect(),
+    };
     let next = Mutex::new(0usize);
     let done = Mutex::new(0usize);
     let errors: Mutex<Vec<DatasetError>> = Mutex::new(vec![]);
@@ -135,7 +145,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                         }
                         Err(_) => return,
                     };
-                    let Some(entry) = m.trajectories.get(i) else { return };
+                    let Some(entry) = todo.get(i).and_then(|&t| m.trajectories.get(t)) else { return };
                     let out = dir.join(out_name(&entry.file));
                     // Resuming: a file written earlier must hold what this run would write; an
                     // RGB file without the recovery views asked for now is rendered again.
@@ -171,25 +181,164 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         return Err(e);
     }
     // An index of the feature files with their checksums.
-    let mut index = serde_json::Map::new();
-    for e in &m.trajectories {
-        let f = out_name(&e.file);
+    let mut files = serde_json::Map::new();
+    for &t in &todo {
+        let f = out_name(&m.trajectories[t].file);
         let p = dir.join(&f);
         let bytes = std::fs::read(&p).map_err(|source| DatasetError::Io { path: p.display().to_string(), source })?;
-        index.insert(f, serde_json::Value::String(sha256_hex(&bytes)));
+        files.insert(f, serde_json::Value::String(sha256_hex(&bytes)));
     }
     let backbone_sha = std::fs::read(&opts.backbone).map(|b| sha256_hex(&b)).unwrap_or_default();
-    let doc = serde_json::json!({
+    let header = serde_json::json!({
         "backbone": opts.backbone.display().to_string(),
         "backbone_sha256": backbone_sha,
         "camera": camera,
         "features": FEATURES * opts.strips,
         "strips": opts.strips,
-        "files": index,
     });
-    let index_name = if opts.rgb_only { "rgb.json" } else { "features.json" };
-    crossroom_io::write_atomic(&dir.join(index_name), doc.to_string().as_bytes())?;
-    Ok(m.frames)
+    let prefix = if opts.rgb_only { RGB_PART_PREFIX } else { FEATURES_PART_PREFIX };
+    match opts.shard {
+        Some(shard) => {
+            let part = FeaturesPart {
+                kind: FEATURES_PART_KIND.into(),
+                schema: FEATURES_PART_SCHEMA,
+                shard,
+                step: prefix.into(),
+                manifest_sha256: manifest_sha(dir)?,
+                trajectories: m.trajectories.len(),
+                header,
+                files,
+            };
+            part.save(dir).map_err(|e| err(dir, format!("{e:#}")))?;
+            Ok(todo.iter().map(|&t| m.trajectories[t].frames).sum())
+        }
+        None => {
+            write_index(dir, prefix, header, files)?;
+            Ok(m.frames)
+        }
+    }
+}
+
+/// The index's file name of a step (`features.json` or `rgb.json`).
+fn index_name(prefix: &str) -> String {
+    format!("{prefix}.json")
+}
+
+/// The index one featurisation writes: its header, and every file with its checksum.
+fn write_index(
+    dir: &Path,
+    prefix: &str,
+    header: serde_json::Value,
+    files: serde_json::Map<String, serde_json::Value>,
+) -> Result<(), DatasetError> {
+    let mut doc = match header {
+        serde_json::Value::Object(o) => o,
+        _ => serde_json::Map::new(),
+    };
+    doc.insert("files".into(), serde_json::Value::Object(files));
+    crossroom_io::write_atomic(&dir.join(index_name(prefix)), serde_json::Value::Object(doc).to_string().as_bytes())?;
+    Ok(())
+}
+
+fn manifest_sha(dir: &Path) -> Result<String, DatasetError> {
+    let p = Manifest::path(dir);
+    std::fs::read(&p)
+        .map(|b| sha256_hex(&b))
+        .map_err(|source| DatasetError::Io { path: p.display().to_string(), source })
+}
+
+/// The backbone features' parts' prefix (`parts/features-K-of-N.json`, then `features.json`).
+pub const FEATURES_PART_PREFIX: &str = "features";
+/// The RGB images' parts' prefix (`parts/rgb-K-of-N.json`, then `rgb.json`).
+pub const RGB_PART_PREFIX: &str = "rgb";
+/// What a featurisation part holds.
+pub const FEATURES_PART_KIND: &str = "crossroom features part";
+/// Its format's version.
+pub const FEATURES_PART_SCHEMA: u32 = 1;
+
+/// One shard's featurisation (`crossroom features --shard K/N`): the index entries of its
+/// files, and the header every shard of the run shares.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FeaturesPart {
+    /// [`FEATURES_PART_KIND`].
+    pub kind: String,
+    /// [`FEATURES_PART_SCHEMA`].
+    pub schema: u32,
+    /// Which shard.
+    pub shard: Shard,
+    /// `features` or `rgb`.
+    pub step: String,
+    /// sha256 of the data set's manifest it featurised.
+    pub manifest_sha256: String,
+    /// Trajectories in the data set.
+    pub trajectories: usize,
+    /// The index's header (backbone, camera, features a frame, strips).
+    pub header: serde_json::Value,
+    /// Its files and their checksums.
+    pub files: serde_json::Map<String, serde_json::Value>,
+}
+
+impl Part for FeaturesPart {
+    const KIND: &'static str = FEATURES_PART_KIND;
+    const SCHEMA: u32 = FEATURES_PART_SCHEMA;
+    fn kind(&self) -> &str {
+        &self.kind
+    }
+    fn schema(&self) -> u32 {
+        self.schema
+    }
+    fn shard(&self) -> Shard {
+        self.shard
+    }
+    fn prefix(&self) -> &str {
+        &self.step
+    }
+}
+
+/// `crossroom merge DIR` for a sharded featurisation: check that every shard's part is there
+/// and of the same run and data set, and write the index one `crossroom features` would
+/// have written (`features.json`, `rgb.json`, or both). Returns the indexes written.
+pub fn merge_features(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    use anyhow::bail;
+    let mut written = Vec::new();
+    for prefix in [FEATURES_PART_PREFIX, RGB_PART_PREFIX] {
+        let Some(parts) = load_parts::<FeaturesPart>(dir, prefix)? else { continue };
+        let m = Manifest::read(dir)?;
+        let sha = manifest_sha(dir)?;
+        let head = &parts[0];
+        let mut files = serde_json::Map::new();
+        for p in &parts {
+            if p.manifest_sha256 != sha || p.trajectories != m.trajectories.len() {
+                bail!(
+                    "shard {} ({prefix}) featurised another data set than {}'s manifest (rerun it)",
+                    p.shard,
+                    dir.display()
+                );
+            }
+            if p.header != head.header {
+                bail!(
+                    "shards {} and {} ({prefix}) ran with other options (backbone, camera or strips)",
+                    head.shard,
+                    p.shard
+                );
+            }
+            files.extend(p.files.clone());
+        }
+        // The index lists the files in the manifest's order, as one process writes it.
+        let mut ordered = serde_json::Map::new();
+        for e in &m.trajectories {
+            let f = if prefix == RGB_PART_PREFIX { rgb_file(&e.file) } else { feature_file(&e.file) };
+            let Some(sha) = files.remove(&f) else { bail!("{f}: in no {prefix} part (rerun its shard)") };
+            let bytes = std::fs::read(dir.join(&f)).map_err(|e| anyhow::anyhow!("{}: {e}", dir.join(&f).display()))?;
+            if serde_json::Value::String(sha256_hex(&bytes)) != sha {
+                bail!("{}: changed since its shard wrote it (rerun the shard)", dir.join(&f).display());
+            }
+            ordered.insert(f, sha);
+        }
+        write_index(dir, prefix, head.header.clone(), ordered)?;
+        written.push(dir.join(index_name(prefix)));
+    }
+    Ok(written)
 }
 
 /// Whether the RGB file at `path` holds the recovery cameras' images. Reads only the
@@ -385,16 +534,25 @@ impl std::fmt::Display for FeatureReport {
 /// `crossroom features`: [`featurise`] with a progress bar and a report.
 pub fn featurise_with_progress(dir: &Path, opts: &FeatureOptions) -> Result<FeatureReport, DatasetError> {
     let m = Manifest::verify(dir)?;
-    let frames = m.trajectories.iter().map(|e| opts.limit_frames.map_or(e.frames, |l| l.min(e.frames))).sum();
-    let bar = crate::progress::bar(m.frames, "frames");
+    let todo = match opts.shard {
+        Some(s) => s.positions(m.trajectories.len()),
+        None => (0..m.trajectories.len()).collect(),
+    };
+    let frames_of = |t: &usize| m.trajectories[*t].frames;
+    let frames = todo.iter().map(|t| opts.limit_frames.map_or(frames_of(t), |l| l.min(frames_of(t)))).sum();
+    let bar = crate::progress::bar(todo.iter().map(frames_of).sum(), "frames");
     let t0 = std::time::Instant::now();
     featurise(dir, opts, &|d| bar.set_position(d as u64))?;
     bar.finish_and_clear();
+    let prefix = if opts.rgb_only { RGB_PART_PREFIX } else { FEATURES_PART_PREFIX };
     Ok(FeatureReport {
         frames,
         cameras: if opts.recovery { 3 } else { 1 },
         seconds: t0.elapsed().as_secs_f64(),
-        index: dir.join(if opts.rgb_only { "rgb.json" } else { "features.json" }),
+        index: match opts.shard {
+            Some(s) => s.part_file(dir, prefix),
+            None => dir.join(index_name(prefix)),
+        },
         rgb_only: opts.rgb_only,
     })
 }

@@ -11,7 +11,8 @@
 //! | quantise | [`quantize`] | the int8 blob `.q8`, its card entry |
 //! | freeze a golden set | [`golden`] | `models/testdata/NAME.golden.safetensors` |
 //! | fly and score | [`eval`] | `metrics.md`, flight CSVs, `trajectories.png` |
-//! | one shard of it, then the join | [`shard`], [`eval::merge_eval`] | `parts/eval-K-of-N.json`, then as above |
+//! | one shard of a step, then the join | [`shard`], [`merge`] | `parts/STEP-K-of-N.json`, then what one process writes |
+//! | a Slurm cluster's job arrays | [`slurm`] | `sbatch` scripts and `submit.sh` |
 //! | DAgger | [`dagger`] | per iteration a data set and a model, `dagger.md`, figures |
 //! | the paper's tables | [`reproduce`] | `table1.md` / `table2.md`, figures |
 //!
@@ -27,6 +28,7 @@ pub mod eval;
 pub mod export;
 pub mod features;
 pub mod golden;
+pub mod merge;
 pub mod progress;
 pub mod quantize;
 pub mod record;
@@ -34,4 +36,5 @@ pub mod reproduce;
 pub mod rooms;
 pub mod sequences;
 pub mod shard;
+pub mod slurm;
 pub mod train;

@@ -10,6 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::{DatasetError, Entry, FLAG_COLLISION, FLAG_SUCCESS, Manifest, TrajectoryData, sha256_hex};
+use crate::shard::{Part, Shard, load_parts};
 
 /// What to record (TOML or JSON). `set = "rc1"`: 18 rooms × z ∈ {1, 2} × x ∈ {-0.5, 0,
 /// 0.5} = 108 trajectories; `set = "rc2"`: the 5 training rooms, one random start each;
@@ -237,6 +238,119 @@ pub fn record(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Manifest, DatasetError> {
     let jobs = plan(spec)?;
+    let entries = record_jobs(spec, &jobs, out, workers, progress)?;
+    Manifest::write(out, spec.clone(), spec.hash(), entries)
+}
+
+/// One shard's flights of a recording (`crossroom record --shard K/N`): its trajectory
+/// files in `out`, as [`record`] writes them, and `out/parts/record-K-of-N.json` listing
+/// them; no manifest, which [`merge_record`] writes once every shard's part is there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordPart {
+    /// [`RecordPart::KIND`].
+    pub kind: String,
+    /// [`RecordPart::SCHEMA`].
+    pub schema: u32,
+    /// Which shard.
+    pub shard: Shard,
+    /// The spec recorded (every shard's the same).
+    pub spec: DatasetSpec,
+    /// Its hash.
+    pub spec_hash: String,
+    /// Trajectories in the whole recording.
+    pub trajectories: usize,
+    /// This shard's entries, by trajectory index.
+    pub entries: Vec<Entry>,
+}
+
+/// The record parts' file names' prefix.
+pub const RECORD_PART_PREFIX: &str = "record";
+
+impl Part for RecordPart {
+    const KIND: &'static str = "crossroom record part";
+    const SCHEMA: u32 = 1;
+    fn kind(&self) -> &str {
+        &self.kind
+    }
+    fn schema(&self) -> u32 {
+        self.schema
+    }
+    fn shard(&self) -> Shard {
+        self.shard
+    }
+    fn prefix(&self) -> &str {
+        RECORD_PART_PREFIX
+    }
+}
+
+/// Record shard `shard` of `spec` into `out` (resuming as [`record`] does) and write its
+/// part.
+pub fn record_shard(
+    spec: &DatasetSpec,
+    out: &Path,
+    shard: Shard,
+    workers: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> anyhow::Result<RecordPart> {
+    let all = plan(spec)?;
+    let jobs: Vec<Job> = shard.positions(all.len()).into_iter().map(|i| all[i].clone()).collect();
+    let entries = record_jobs(spec, &jobs, out, workers, progress)?;
+    let part = RecordPart {
+        kind: RecordPart::KIND.into(),
+        schema: RecordPart::SCHEMA,
+        shard,
+        spec: spec.clone(),
+        spec_hash: spec.hash(),
+        trajectories: all.len(),
+        entries,
+    };
+    part.save(out)?;
+    Ok(part)
+}
+
+/// `crossroom merge DIR` for a sharded recording: check every shard's part and its files,
+/// and write the manifest one `crossroom record` would have written. `None`: `dir` holds
+/// no record parts.
+pub fn merge_record(dir: &Path) -> anyhow::Result<Option<Manifest>> {
+    use anyhow::bail;
+    let Some(parts) = load_parts::<RecordPart>(dir, RECORD_PART_PREFIX)? else { return Ok(None) };
+    let head = &parts[0];
+    let mut entries: Vec<Option<Entry>> = vec![None; head.trajectories];
+    for p in &parts {
+        if p.spec_hash != head.spec_hash || p.trajectories != head.trajectories {
+            bail!(
+                "shard {} recorded another spec than shard {}: parts of two recordings are mixed",
+                p.shard,
+                head.shard
+            );
+        }
+        let want = p.shard.positions(p.trajectories);
+        if p.entries.len() != want.len() || p.entries.iter().zip(&want).any(|(e, &i)| e.file != file_name(i)) {
+            bail!("shard {}: its part does not list the shard's trajectories (rerun it)", p.shard);
+        }
+        for (e, i) in p.entries.iter().zip(want) {
+            entries[i] = Some(e.clone());
+        }
+    }
+    let entries: Vec<Entry> = entries.into_iter().flatten().collect();
+    if entries.len() != head.trajectories {
+        bail!("{}: the parts do not cover the recording's {} trajectories", dir.display(), head.trajectories);
+    }
+    let m = Manifest::write(dir, head.spec.clone(), head.spec_hash.clone(), entries)?;
+    // The files the parts name must be the files on disk.
+    Manifest::verify(dir)?;
+    Ok(Some(m))
+}
+
+/// Fly `jobs` of `spec` into `out` (resuming) on `workers` threads: their manifest entries,
+/// in job order.
+fn record_jobs(
+    spec: &DatasetSpec,
+    jobs: &[Job],
+    out: &Path,
+    workers: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Vec<Entry>, DatasetError> {
     std::fs::create_dir_all(out).map_err(|source| DatasetError::Io { path: out.display().to_string(), source })?;
     crossroom_io::remove_stale_temporaries(out, crossroom_io::STALE_TEMPORARY)
         .map_err(|source| DatasetError::Io { path: out.display().to_string(), source })?;
@@ -296,8 +410,7 @@ pub fn record(
     if let Some(e) = errors.into_inner().ok().and_then(|mut v| v.pop()) {
         return Err(e);
     }
-    let entries: Vec<Entry> = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
-    Manifest::write(out, spec.clone(), spec_hash, entries)
+    Ok(results.into_inner().unwrap_or_default().into_iter().flatten().collect())
 }
 
 fn entry_for(
@@ -383,4 +496,24 @@ pub fn record_with_progress(spec: &DatasetSpec, out: &Path, workers: usize) -> R
     let manifest = record(spec, out, workers, &|d, _| bar.set_position(d as u64))?;
     bar.finish_and_clear();
     Ok(RecordReport { out: out.to_path_buf(), manifest })
+}
+
+/// `crossroom record --shard K/N`: [`record_shard`] with a progress bar; what it says.
+pub fn record_shard_with_progress(
+    spec: &DatasetSpec,
+    out: &Path,
+    shard: Shard,
+    workers: usize,
+) -> anyhow::Result<String> {
+    let bar = crate::progress::bar(shard.positions(plan(spec)?.len()).len(), "trajectories");
+    let part = record_shard(spec, out, shard, workers, &|d, _| bar.set_position(d as u64))?;
+    bar.finish_and_clear();
+    let frames: usize = part.entries.iter().map(|e| e.frames).sum();
+    Ok(format!(
+        "shard {shard}: {} of {} trajectories, {frames} frames → {} (join the shards with `crossroom merge {}`)",
+        part.entries.len(),
+        part.trajectories,
+        shard.part_file(out, RECORD_PART_PREFIX).display(),
+        out.display()
+    ))
 }

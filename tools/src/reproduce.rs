@@ -82,6 +82,9 @@ pub struct ReproduceOptions {
     pub only: Vec<String>,
     /// The rooms flown (default: the table's: `rc1`; `rc2-known` and `rc2-unknown`).
     pub rooms: Option<[String; 2]>,
+    /// Only train this row with this seed (recording and preparing its data set if they are
+    /// not there), fly nothing and write no table: one task of a Slurm chain's train array.
+    pub train_one: Option<(String, u64)>,
 }
 
 impl ReproduceOptions {
@@ -98,11 +101,12 @@ impl ReproduceOptions {
             data: None,
             only: Vec::new(),
             rooms: None,
+            train_one: None,
         }
     }
 
     /// The training seeds.
-    fn training_seeds(&self) -> Vec<u64> {
+    pub fn training_seeds(&self) -> Vec<u64> {
         if self.seeds.is_empty() { vec![self.seed] } else { self.seeds.clone() }
     }
 
@@ -279,7 +283,9 @@ fn train_variant(
     Ok((model, card.metrics.val_loss.unwrap_or(f64::NAN)))
 }
 
-fn selected(o: &ReproduceOptions, all: Vec<Variant>) -> Result<Vec<Variant>> {
+/// The rows of `o.table` that `o.only` selects (all without it); an unknown name is an error
+/// listing the table's rows.
+pub fn selected(o: &ReproduceOptions, all: Vec<Variant>) -> Result<Vec<Variant>> {
     if o.only.is_empty() {
         return Ok(all);
     }
@@ -292,20 +298,52 @@ fn selected(o: &ReproduceOptions, all: Vec<Variant>) -> Result<Vec<Variant>> {
     Ok(all.into_iter().filter(|v| o.only.contains(&v.name)).collect())
 }
 
+/// The data set directory of `table` in `out` (`data-rc1`, `data-rc2`).
+pub fn data_dir(table: Table, out: &Path) -> PathBuf {
+    out.join(match table {
+        Table::One => "data-rc1",
+        Table::Two => "data-rc2",
+    })
+}
+
 /// `crossroom reproduce`.
 pub fn reproduce(o: &ReproduceOptions) -> Result<Reproduced> {
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    if let Some((name, seed)) = &o.train_one {
+        return train_one(o, name, *seed);
+    }
     match o.table {
         Table::One => table1(o),
         Table::Two => table2(o),
     }
 }
 
+/// `--train NAME:SEED`: one row's training, its data set prepared first when missing.
+fn train_one(o: &ReproduceOptions, name: &str, seed: u64) -> Result<Reproduced> {
+    let all = match o.table {
+        Table::One => table1_variants(),
+        Table::Two => table2_variants(),
+    };
+    let Some(v) = all.iter().find(|v| v.name == name) else {
+        let names: Vec<&str> = all.iter().map(|v| v.name.as_str()).collect();
+        bail!("--train {name}:{seed}: no such row (the table's rows: {})", names.join(", "))
+    };
+    let data = data_dir(o.table, &o.out);
+    let (set, val_fraction) = if o.table == Table::One { ("rc1", 0.1) } else { ("rc2", 0.0) };
+    let spec = o.data.clone().unwrap_or_else(|| DatasetSpec::set(set, o.seed));
+    let input = if v.settings.input == InputKind::Rgb { InputKind::Rgb } else { InputKind::Features };
+    let recovery = o.table == Table::Two;
+    ensure_data(&spec, &data, &Prep { input, backbone: &o.backbone, recovery })?;
+    let (model, val) = train_variant(v, &data, o, val_fraction, seed)?;
+    let markdown = format!("{name} seed {seed}: validation loss {val:.4} → {}\n", model.display());
+    Ok(Reproduced { path: model, markdown })
+}
+
 fn table1(o: &ReproduceOptions) -> Result<Reproduced> {
     let t0 = Instant::now();
     let variants = selected(o, table1_variants())?;
     let rooms = o.rooms.as_ref().map_or("rc1", |r| r[0].as_str());
-    let data = o.out.join("data-rc1");
+    let data = data_dir(Table::One, &o.out);
     let spec = o.data.clone().unwrap_or_else(|| DatasetSpec::set("rc1", o.seed));
     let needs = |k: InputKind| variants.iter().any(|v| v.settings.input == k);
     if needs(InputKind::Features) || needs(InputKind::Depth) {
@@ -420,7 +458,7 @@ fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
     let t0 = Instant::now();
     let variants = selected(o, table2_variants())?;
     let [known, unknown] = o.rooms.clone().unwrap_or_else(|| ["rc2-known".into(), "rc2-unknown".into()]);
-    let data = o.out.join("data-rc2");
+    let data = data_dir(Table::Two, &o.out);
     let spec = o.data.clone().unwrap_or_else(|| DatasetSpec::set("rc2", o.seed));
     ensure_data(&spec, &data, &Prep { input: InputKind::Features, backbone: &o.backbone, recovery: true })?;
     let path = o.out.join("table2.md");

@@ -50,12 +50,118 @@ impl Shard {
         (self.index..n).step_by(self.count).collect()
     }
 
-    /// The part file of this shard in `dir`.
+    /// The eval part file of this shard in `dir`.
     pub fn part_path(&self, dir: &Path) -> PathBuf {
-        dir.join("parts").join(format!("eval-{:05}-of-{:05}.json", self.index, self.count))
+        self.part_file(dir, EVAL_PART_PREFIX)
+    }
+
+    /// The part file of this shard of step `prefix` (`eval`, `record`, `features`, `rgb`,
+    /// `rollout`) in `dir`: `dir/parts/PREFIX-KKKKK-of-NNNNN.json`.
+    pub fn part_file(&self, dir: &Path, prefix: &str) -> PathBuf {
+        dir.join("parts").join(format!("{prefix}-{:05}-of-{:05}.json", self.index, self.count))
     }
 }
 
+/// A shard's output file of one step: typed and versioned (`kind`, `schema`), written
+/// atomically under `DIR/parts/`, and joined by [`load_parts`] once every shard's is there.
+pub trait Part: Serialize + serde::de::DeserializeOwned {
+    /// What the file says it holds.
+    const KIND: &'static str;
+    /// The format's version.
+    const SCHEMA: u32;
+    /// The `kind` the file holds.
+    fn kind(&self) -> &str;
+    /// The `schema` the file holds.
+    fn schema(&self) -> u32;
+    /// Which shard wrote it.
+    fn shard(&self) -> Shard;
+    /// Its file names' prefix (`parts/PREFIX-K-of-N.json`): the step that wrote it.
+    fn prefix(&self) -> &str;
+
+    /// Write atomically to its place under `dir`.
+    fn save(&self, dir: &Path) -> anyhow::Result<PathBuf> {
+        let path = self.shard().part_file(dir, self.prefix());
+        if let Some(p) = path.parent() {
+            std::fs::create_dir_all(p)?;
+        }
+        crossroom_io::write_atomic(&path, serde_json::to_string(self)?.as_bytes())?;
+        Ok(path)
+    }
+
+    /// Read and check a part file.
+    fn load(path: &Path) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let bytes = crossroom_io::read_capped(path, 4 << 30).with_context(|| format!("reading {}", path.display()))?;
+        let part: Self = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: not a {} of schema {}", path.display(), Self::KIND, Self::SCHEMA))?;
+        if part.kind() != Self::KIND || part.schema() != Self::SCHEMA {
+            anyhow::bail!(
+                "{}: a `{}` of schema {}, expected `{}` of schema {}",
+                path.display(),
+                part.kind(),
+                part.schema(),
+                Self::KIND,
+                Self::SCHEMA
+            );
+        }
+        Ok(part)
+    }
+}
+
+/// Whether any shard of step `prefix` wrote a part under `dir/parts/`.
+pub fn has_parts(dir: &Path, prefix: &str) -> bool {
+    let prefix = format!("{prefix}-");
+    std::fs::read_dir(dir.join("parts")).is_ok_and(|entries| {
+        entries.filter_map(|e| e.ok()).any(|e| e.file_name().to_str().is_some_and(|n| n.starts_with(&prefix)))
+    })
+}
+
+/// Every part of kind `P` written by step `prefix` under `dir/parts/`, in shard order: `None` when there is none;
+/// an error when one is missing (naming each missing shard and how to rerun it), when two
+/// disagree on the shard count, or when a file is not such a part.
+pub fn load_parts<P: Part>(dir: &Path, prefix: &str) -> anyhow::Result<Option<Vec<P>>> {
+    use anyhow::bail;
+    let parts_dir = dir.join("parts");
+    let Ok(entries) = std::fs::read_dir(&parts_dir) else { return Ok(None) };
+    let step = prefix;
+    let prefix = format!("{prefix}-");
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(&prefix) && n.ends_with(".json"))
+        })
+        .collect();
+    files.sort();
+    let Some(first) = files.first() else { return Ok(None) };
+    let count = P::load(first)?.shard().count;
+    let mut parts: Vec<Option<P>> = (0..count).map(|_| None).collect();
+    for f in &files {
+        let p = P::load(f)?;
+        let s = p.shard();
+        if s.count != count {
+            bail!("{} is shard {s}, {} one of {count}: parts of two runs are mixed", f.display(), first.display());
+        }
+        if f.as_path() != s.part_file(dir, step) || p.prefix() != step {
+            bail!("{} holds shard {s}: its file name says otherwise", f.display());
+        }
+        parts[s.index] = Some(p);
+    }
+    let missing: Vec<String> =
+        parts.iter().enumerate().filter(|(_, p)| p.is_none()).map(|(k, _)| format!("{k}/{count}")).collect();
+    if !missing.is_empty() {
+        bail!(
+            "{} of {count} {} parts missing in {}: shard {} (rerun each with --shard K/N and the same arguments)",
+            missing.len(),
+            step,
+            parts_dir.display(),
+            missing.join(", ")
+        );
+    }
+    Ok(Some(parts.into_iter().flatten().collect()))
+}
+
+/// The eval parts' file names' prefix.
+pub const EVAL_PART_PREFIX: &str = "eval";
 /// What a part holds, so that a reader need not guess.
 pub const EVAL_PART_KIND: &str = "crossroom eval part";
 /// The part format's version.
@@ -74,6 +180,18 @@ pub struct PartFlight {
     pub expert: Vec<[f32; 6]>,
     /// The student's output at every frame.
     pub student: Vec<[f32; 6]>,
+}
+
+impl PartFlight {
+    /// The flight as an evaluation reads it.
+    pub fn to_flight(&self) -> FlightEval {
+        FlightEval {
+            room: self.room.clone(),
+            trajectory: self.trajectory.clone(),
+            expert: self.expert.clone(),
+            student: self.student.clone(),
+        }
+    }
 }
 
 /// One policy's flights in a part.
@@ -127,32 +245,22 @@ impl EvalPart {
             })
             .collect()
     }
+}
 
-    /// Write atomically to its place under `dir`.
-    pub fn save(&self, dir: &Path) -> anyhow::Result<PathBuf> {
-        let path = self.shard.part_path(dir);
-        if let Some(p) = path.parent() {
-            std::fs::create_dir_all(p)?;
-        }
-        crossroom_io::write_atomic(&path, serde_json::to_string(self)?.as_bytes())?;
-        Ok(path)
+impl Part for EvalPart {
+    const KIND: &'static str = EVAL_PART_KIND;
+    const SCHEMA: u32 = EVAL_PART_SCHEMA;
+    fn kind(&self) -> &str {
+        &self.kind
     }
-
-    /// Read and check a part file.
-    pub fn load(path: &Path) -> anyhow::Result<Self> {
-        use anyhow::Context;
-        let bytes = crossroom_io::read_capped(path, 4 << 30).with_context(|| format!("reading {}", path.display()))?;
-        let part: EvalPart =
-            serde_json::from_slice(&bytes).with_context(|| format!("{}: not a crossroom eval part", path.display()))?;
-        if part.kind != EVAL_PART_KIND || part.schema != EVAL_PART_SCHEMA {
-            anyhow::bail!(
-                "{}: a `{}` of schema {}, expected `{EVAL_PART_KIND}` of schema {EVAL_PART_SCHEMA}",
-                path.display(),
-                part.kind,
-                part.schema
-            );
-        }
-        Ok(part)
+    fn schema(&self) -> u32 {
+        self.schema
+    }
+    fn shard(&self) -> Shard {
+        self.shard
+    }
+    fn prefix(&self) -> &str {
+        EVAL_PART_PREFIX
     }
 }
 
@@ -169,47 +277,23 @@ pub type JoinedPolicy = (PartPolicy, Vec<FlightEval>);
 /// with a part missing (and names it), parts of different runs, or a flight twice.
 pub fn join_eval_parts(dir: &Path) -> anyhow::Result<(EvalPart, Vec<JoinedPolicy>)> {
     use anyhow::bail;
-    let parts_dir = dir.join("parts");
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&parts_dir)
-        .map_err(|e| anyhow::anyhow!("{}: {e} (no shard has written a part here)", parts_dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("eval-") && n.ends_with(".json"))
-        })
-        .collect();
-    files.sort();
-    let Some(first) = files.first() else { bail!("{}: no eval parts", parts_dir.display()) };
-    let head = EvalPart::load(first)?;
-    let count = head.shard.count;
-    let mut parts: Vec<Option<EvalPart>> = vec![None; count];
-    for f in &files {
-        let p = EvalPart::load(f)?;
-        let same_run = p.shard.count == count
-            && p.rooms == head.rooms
+    let Some(parts) = load_parts::<EvalPart>(dir, EVAL_PART_PREFIX)? else {
+        bail!("{}: no eval parts (no shard has written one here)", dir.join("parts").display())
+    };
+    let head = parts[0].clone();
+    for p in &parts {
+        let same_run = p.rooms == head.rooms
             && p.start == head.start
             && p.full_stack == head.full_stack
             && p.policies.iter().map(|q| &q.path).eq(head.policies.iter().map(|q| &q.path));
         if !same_run {
             bail!(
-                "{} is a part of another run than {} (rooms, start, policies or shard count differ)",
-                f.display(),
-                first.display()
+                "shard {} is a part of another run than shard {} (rooms, start or policies differ)",
+                p.shard,
+                head.shard
             );
         }
-        let k = p.shard.index;
-        parts[k] = Some(p);
     }
-    let missing: Vec<String> =
-        parts.iter().enumerate().filter(|(_, p)| p.is_none()).map(|(k, _)| format!("{k}/{count}")).collect();
-    if !missing.is_empty() {
-        bail!(
-            "{} of {count} parts missing in {}: shard {} (rerun each with --shard K/N and the same arguments)",
-            missing.len(),
-            parts_dir.display(),
-            missing.join(", ")
-        );
-    }
-    let parts: Vec<EvalPart> = parts.into_iter().flatten().collect();
     let n = head.rooms.len();
     let mut out = Vec::new();
     for (i, policy) in head.policies.iter().enumerate() {
@@ -225,12 +309,7 @@ pub fn join_eval_parts(dir: &Path) -> anyhow::Result<(EvalPart, Vec<JoinedPolicy
                 if slots[f.position].is_some() {
                     bail!("room {} ({}) flown by two shards", f.position, f.room);
                 }
-                slots[f.position] = Some(FlightEval {
-                    room: f.room.clone(),
-                    trajectory: f.trajectory.clone(),
-                    expert: f.expert.clone(),
-                    student: f.student.clone(),
-                });
+                slots[f.position] = Some(f.to_flight());
             }
         }
         let unflown: Vec<&str> =

@@ -99,3 +99,121 @@ fn merged_shards_equal_the_single_process_evaluation() {
     let e = merge_eval(&sharded).expect_err("mixed runs");
     assert!(e.to_string().contains("another run"), "{e}");
 }
+
+/// Three trajectories in two rooms: a recording small enough to make twice.
+fn small_spec() -> crossroom_tools::record::DatasetSpec {
+    crossroom_tools::record::DatasetSpec {
+        set: None,
+        rooms: vec!["rc1:0".into(), "rc1:9".into(), "rc2:11".into()],
+        starts: vec![[0.0, 1.5]],
+        ..crossroom_tools::record::DatasetSpec::set("rc1", 7)
+    }
+}
+
+#[test]
+fn a_sharded_recording_and_featurisation_merge_into_what_one_process_writes() {
+    use crossroom_tools::features::{FeatureOptions, featurise};
+    use crossroom_tools::merge::merge;
+    use crossroom_tools::record::{record, record_shard};
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let (whole, sharded) = (tmp.path().join("whole"), tmp.path().join("sharded"));
+    let spec = small_spec();
+    record(&spec, &whole, 2, &|_, _| {}).expect("record");
+    for k in [1, 0] {
+        let part = record_shard(&spec, &sharded, Shard { index: k, count: 2 }, 1, &|_, _| {}).expect("shard");
+        assert_eq!(part.entries.len(), if k == 0 { 2 } else { 1 }, "every 2nd trajectory from the {k}th");
+    }
+    assert!(!sharded.join("manifest.json").exists(), "a shard writes no manifest");
+    // A shard missing: named.
+    let part1 = Shard { index: 1, count: 2 }.part_file(&sharded, "record");
+    let kept = std::fs::read(&part1).expect("part");
+    std::fs::remove_file(&part1).expect("rm");
+    let e = merge(&sharded).expect_err("incomplete");
+    assert!(e.to_string().contains("shard 1/2"), "{e}");
+    std::fs::write(&part1, kept).expect("restore");
+    let m = merge(&sharded).expect("merge");
+    assert!(m.manifest.is_some() && m.eval.is_empty());
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap_or_else(|e| panic!("{}/{f}: {e}", d.display()));
+    assert_eq!(read(&sharded, "manifest.json"), read(&whole, "manifest.json"), "the manifest, byte for byte");
+    for i in 0..3 {
+        let f = format!("traj-{i:04}.safetensors");
+        assert_eq!(read(&sharded, &f), read(&whole, &f), "{f}");
+    }
+
+    // The end-to-end networks' images, in two shards and in one process.
+    let opts = |shard| FeatureOptions {
+        raw_rgb: Some((32, 18)),
+        rgb_only: true,
+        limit_frames: Some(12),
+        workers: 1,
+        shard,
+        ..FeatureOptions::new(PathBuf::new())
+    };
+    featurise(&whole, &opts(None), &|_| {}).expect("features");
+    featurise(&sharded, &opts(Some(Shard { index: 0, count: 2 })), &|_| {}).expect("shard 0");
+    let e = merge(&sharded).expect_err("rgb shard 1 missing");
+    assert!(e.to_string().contains("rgb parts missing") && e.to_string().contains("1/2"), "{e}");
+    featurise(&sharded, &opts(Some(Shard { index: 1, count: 2 })), &|_| {}).expect("shard 1");
+    assert!(!sharded.join("rgb.json").exists(), "a shard writes no index");
+    let m = merge(&sharded).expect("merge");
+    assert_eq!(m.indexes, vec![sharded.join("rgb.json")]);
+    assert_eq!(read(&sharded, "rgb.json"), read(&whole, "rgb.json"), "the index, byte for byte");
+    for i in 0..3 {
+        let f = format!("rgb-{i:04}.safetensors");
+        assert_eq!(read(&sharded, &f), read(&whole, &f), "{f}");
+    }
+}
+
+#[test]
+fn dagger_rollout_shards_join_into_the_flights_of_one_process_and_scores_are_kept() {
+    use crossroom_tools::dagger::{DaggerOptions, dagger, join_rollouts, random_starts};
+    use crossroom_tools::eval::{EvalOptions, StudentModel, eval_in_process};
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let models = workspace().join("models");
+    let student = models.join("policy_e2e_fc.onnx");
+    let mut o = DaggerOptions::new(
+        vec![tmp.path().join("unused")],
+        tmp.path().join("dagger"),
+        models.join("mobilenet_v2_features.onnx"),
+    );
+    o.student = Some(student.clone());
+    o.iterations = 1;
+    o.rooms_per_iteration = 3;
+    o.rooms = "rc2:100,rc2:101,rc2:102".into();
+    o.known = "rc2:0".into();
+    o.unknown = "rc2:11".into();
+    o.train.input = crossroom_tools::sequences::InputKind::Rgb;
+    // Iteration 0 alone: the student scored, its scores kept.
+    o.until = Some(0);
+    dagger(&o).expect("iteration 0");
+    let scores = o.out.join("iter-0/scores.json");
+    let kept = std::fs::read(&scores).expect("scores kept");
+    dagger(&o).expect("iteration 0 again");
+    assert_eq!(std::fs::read(&scores).expect("scores"), kept, "read back, not flown again");
+
+    for k in [1, 0] {
+        let mut r = o.clone();
+        r.rollout = Some((1, Shard { index: k, count: 2 }));
+        dagger(&r).expect("rollout shard");
+    }
+    let rooms: Vec<String> = ["rc2:100", "rc2:101", "rc2:102"].iter().map(|s| s.to_string()).collect();
+    let starts = random_starts(3, o.train.seed + 1);
+    let joined = join_rollouts(&o.out.join("data-1"), 1, &rooms, &starts).expect("join").expect("parts");
+    let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
+    opts.starts = starts.clone();
+    let one = eval_in_process(&StudentModel::load(&student).expect("student"), &opts, &|_| {}).expect("one process");
+    assert_eq!(joined.len(), 3);
+    for (a, b) in joined.iter().zip(&one) {
+        assert_eq!((&a.room, &a.trajectory, &a.expert, &a.student), (&b.room, &b.trajectory, &b.expert, &b.student));
+    }
+    // A rollout of a room list the parts were not flown for is refused.
+    let e = join_rollouts(&o.out.join("data-1"), 1, &rooms[..2], &starts[..2]).expect_err("other rooms");
+    assert!(e.to_string().contains("another run"), "{e}");
+    // Without iteration 1's student, iteration 2 cannot roll out.
+    let mut r = o.clone();
+    r.iterations = 2;
+    r.rooms = "rc2:100,rc2:101,rc2:102,rc2:103,rc2:104,rc2:105".into();
+    r.rollout = Some((2, Shard { index: 0, count: 2 }));
+    let e = dagger(&r).expect_err("no student yet");
+    assert!(e.to_string().contains("iteration 1's student"), "{e}");
+}

@@ -60,11 +60,19 @@ enum Command {
     },
     /// Fly policies through rooms and report success, imitation loss and max y.
     Eval(EvalArgs),
-    /// Join the parts of a sharded `crossroom eval --shard K/N --out DIR` into DIR's
-    /// metrics.md, flights/ and trajectories.png, as one process would have written them.
+    /// Join the parts that `--shard K/N` runs left in DIR/parts/ into what one process
+    /// would have written: a recording's manifest, a featurisation's index, an evaluation's
+    /// metrics.md, flights/ and trajectories.png.
     Merge {
-        /// The --out directory of the shards (with parts/ in it).
+        /// The --out directory of the shards (with parts/ in it); for record and features,
+        /// the data set's.
         dir: PathBuf,
+    },
+    /// Write a step as Slurm sbatch scripts (job arrays for its shards, afterok chains
+    /// between its steps) and submit.sh; --submit also submits them.
+    Slurm {
+        #[command(subcommand)]
+        command: SlurmCommand,
     },
     /// Freeze a model's outputs on recorded frames as a golden test set.
     Golden(GoldenArgs),
@@ -81,6 +89,53 @@ enum Command {
         #[arg(long, default_value = "curves.png")]
         out: PathBuf,
     },
+}
+
+#[derive(Subcommand)]
+enum SlurmCommand {
+    /// `crossroom eval ARGS`: an array of --shards shards, then `crossroom merge OUT`.
+    Eval(SlurmArgs),
+    /// `crossroom dagger ARGS`: iteration 0, then per iteration its rollouts as an array of
+    /// at most --shards tasks and its fan-in (label, prepare, train, score).
+    Dagger(SlurmArgs),
+    /// `crossroom reproduce ARGS`: record and prepare the data set in --shards shards each,
+    /// train every row as an array task, then fly the rows and write the table.
+    Reproduce(SlurmArgs),
+}
+
+#[derive(Args)]
+struct SlurmArgs {
+    /// Where the scripts, submit.sh and the jobs' logs go.
+    #[arg(long)]
+    emit: PathBuf,
+    /// Also submit the chain (sbatch must be on the PATH) and print the job ids.
+    #[arg(long)]
+    submit: bool,
+    /// Array tasks of each sharded step.
+    #[arg(long, default_value_t = 4)]
+    shards: usize,
+    /// Cores of every job (each step's --jobs follows it).
+    #[arg(long, default_value_t = 2)]
+    cpus_per_task: usize,
+    /// GPUs (--gres=gpu:G) of the steps that render: features, evaluation shards, DAgger's
+    /// rollouts.
+    #[arg(long, default_value_t = 0)]
+    gpus: usize,
+    /// Slurm partition.
+    #[arg(long)]
+    partition: Option<String>,
+    /// Time limit of every job (e.g. 2:00:00).
+    #[arg(long)]
+    time: Option<String>,
+    /// More #SBATCH options, e.g. --sbatch-arg=--account=lab (several allowed).
+    #[arg(long = "sbatch-arg", allow_hyphen_values = true)]
+    sbatch: Vec<String>,
+    /// The crossroom binary the jobs run (default: this one; it must be where the nodes see it).
+    #[arg(long)]
+    crossroom: Option<PathBuf>,
+    /// The step's own arguments, after `--` (as `crossroom eval|dagger|reproduce` takes them).
+    #[arg(last = true, required = true)]
+    args: Vec<String>,
 }
 
 #[derive(Args)]
@@ -100,6 +155,10 @@ struct RecordArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
+    /// Record only shard K of N (every N-th trajectory from the K-th) and write
+    /// OUT/parts/record-K-of-N.json instead of the manifest; `crossroom merge OUT` joins them.
+    #[arg(long)]
+    shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Args)]
@@ -134,6 +193,10 @@ struct FeaturesArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     jobs: Option<usize>,
+    /// Only shard K of N of the trajectories; DIR/parts/features-K-of-N.json (or rgb-…)
+    /// instead of the index, which `crossroom merge DIR` writes.
+    #[arg(long)]
+    shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Subcommand)]
@@ -418,6 +481,17 @@ struct DaggerArgs {
     /// Output directory (resumable: finished iterations are kept).
     #[arg(long)]
     out: PathBuf,
+    /// Stop after this iteration (a later run goes on from there).
+    #[arg(long)]
+    until: Option<usize>,
+    /// Only fly iteration I's new rooms (those of --shard) with iteration I − 1's student
+    /// and write OUT/data-I/parts/rollout-K-of-N.json; the run that reaches iteration I
+    /// joins them.
+    #[arg(long, requires = "shard")]
+    rollout: Option<usize>,
+    /// The shard of --rollout.
+    #[arg(long, requires = "rollout")]
+    shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Args)]
@@ -448,6 +522,27 @@ struct ReproduceArgs {
     /// Only these rows (by name, e.g. lstm-ww20; several allowed).
     #[arg(long)]
     only: Vec<String>,
+    /// Only train row NAME with seed SEED (NAME:SEED), recording and preparing the data set
+    /// first if needed; no flights, no table (a Slurm train array's task).
+    #[arg(long, value_parser = parse_row_seed)]
+    train: Option<(String, u64)>,
+}
+
+fn parse_row_seed(s: &str) -> Result<(String, u64), String> {
+    match s.rsplit_once(':').map(|(n, k)| (n, k.parse::<u64>())) {
+        Some((n, Ok(k))) if !n.is_empty() => Ok((n.to_string(), k)),
+        _ => Err(format!("`{s}`: expected ROW:SEED, e.g. lstm-ww20:0")),
+    }
+}
+
+/// Parse a step's arguments as its subcommand does (`crossroom slurm STEP -- ARGS`).
+fn parse_step<T: clap::Args + clap::FromArgMatches>(step: &'static str, args: &[String]) -> Result<T> {
+    let cmd = T::augment_args(clap::Command::new(step).no_binary_name(true));
+    let m = cmd.try_get_matches_from(args).map_err(|e| {
+        let e = e.to_string();
+        anyhow::anyhow!("the arguments after -- (crossroom {step}'s): {}", e.trim_start_matches("error: ").trim_end())
+    })?;
+    Ok(T::from_arg_matches(&m)?)
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -484,7 +579,10 @@ fn run(cli: Cli) -> Result<()> {
                 _ => bail!("pass exactly one of --set rc1|rc2 and --spec FILE"),
             };
             let jobs = a.jobs.unwrap_or_else(t::progress::all_cores);
-            outln!("{}", t::record::record_with_progress(&spec, &a.out, jobs)?)?;
+            match a.shard {
+                Some(s) => outln!("{}", t::record::record_shard_with_progress(&spec, &a.out, s, jobs)?)?,
+                None => outln!("{}", t::record::record_with_progress(&spec, &a.out, jobs)?)?,
+            }
         }
         Command::Features(a) => {
             let opts = FeatureOptions {
@@ -493,6 +591,7 @@ fn run(cli: Cli) -> Result<()> {
                 raw_rgb: a.raw_rgb.or(a.rgb_only),
                 rgb_only: a.rgb_only.is_some(),
                 strips: a.strips,
+                shard: a.shard,
                 workers: a.jobs.unwrap_or_else(t::progress::all_cores),
                 ..FeatureOptions::new(a.backbone)
             };
@@ -569,15 +668,17 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Merge { dir } => {
-            for p in t::eval::merge_eval(&dir)? {
-                print(&format!("{}:\n{}", p.name, p.table))?;
+            let m = t::merge::merge(&dir)?;
+            print(&m.to_string())?;
+            if !m.eval.is_empty() {
+                outln!(
+                    "metrics: {}\ntrajectories: {}",
+                    dir.join("metrics.md").display(),
+                    dir.join("trajectories.png").display()
+                )?;
             }
-            outln!(
-                "metrics: {}\ntrajectories: {}",
-                dir.join("metrics.md").display(),
-                dir.join("trajectories.png").display()
-            )?;
         }
+        Command::Slurm { command } => slurm(command)?,
         Command::Golden(a) => {
             let o = GoldenOptions {
                 trajectory: a.trajectory,
@@ -599,6 +700,8 @@ fn run(cli: Cli) -> Result<()> {
                 unknown: a.unknown,
                 looks: a.looks,
                 encoder: a.encoder,
+                until: a.until,
+                rollout: a.rollout.zip(a.shard),
                 train: a.net.settings(Overrides::default()),
                 ..DaggerOptions::new(a.data, a.out, a.backbone)
             };
@@ -615,10 +718,59 @@ fn run(cli: Cli) -> Result<()> {
                 seeds: a.seeds,
                 preset: a.preset,
                 only: a.only,
+                train_one: a.train,
                 ..ReproduceOptions::new(a.table, a.out, a.backbone)
             };
             let r = t::reproduce::reproduce(&o).with_context(|| format!("reproducing into {}", o.out.display()))?;
             outln!("{r}")?;
+        }
+    }
+    Ok(())
+}
+
+/// `crossroom slurm STEP`: the step's arguments checked as the step takes them, its chain
+/// written (and submitted).
+fn slurm(command: SlurmCommand) -> Result<()> {
+    use crossroom_tools::slurm;
+    let (SlurmCommand::Eval(s) | SlurmCommand::Dagger(s) | SlurmCommand::Reproduce(s)) = &command;
+    let workdir = std::env::current_dir()?;
+    let crossroom = match &s.crossroom {
+        Some(c) => std::path::absolute(c)?,
+        None => std::env::current_exe()?,
+    };
+    let plan = match &command {
+        SlurmCommand::Eval(s) => {
+            let a: EvalArgs = parse_step("eval", &s.args)?;
+            slurm::eval_plan(&s.args, &a.out, s.shards, workdir, crossroom)?
+        }
+        SlurmCommand::Dagger(s) => {
+            let a: DaggerArgs = parse_step("dagger", &s.args)?;
+            slurm::dagger_plan(&s.args, a.iterations, a.rooms_per_iteration, s.shards, workdir, crossroom)?
+        }
+        SlurmCommand::Reproduce(s) => {
+            let a: ReproduceArgs = parse_step("reproduce", &s.args)?;
+            let o = ReproduceOptions {
+                seed: a.seed,
+                seeds: a.seeds,
+                preset: a.preset,
+                only: a.only,
+                ..ReproduceOptions::new(a.table, a.out, a.backbone)
+            };
+            slurm::reproduce_plan(&slurm::reproduce_chain(&o, s.args.clone())?, s.shards, workdir, crossroom)?
+        }
+    };
+    let res = slurm::Resources {
+        cpus_per_task: s.cpus_per_task,
+        gpus: s.gpus,
+        partition: s.partition.clone(),
+        time: s.time.clone(),
+        extra: s.sbatch.clone(),
+    };
+    let submit = slurm::emit(&plan, &res, &s.emit)?;
+    outln!("{} jobs → {} (submit with: {})", plan.jobs.len(), s.emit.display(), submit.display())?;
+    if s.submit {
+        for (name, id) in slurm::submit(&submit)? {
+            outln!("{name}: job {id}")?;
         }
     }
     Ok(())
