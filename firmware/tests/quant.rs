@@ -19,6 +19,42 @@ const CONV_TOL_LSB: f64 = 1.0;
 const HIDDEN_TOL: f32 = 1.0 / 128.0 + 3.0 * LUT_TOL as f32;
 
 proptest! {
+    /// The dot products the policy runs (the AVX2 kernels where the CPU has them, in std
+    /// builds) equal the portable kernel the Cortex-M4F runs, exactly, for every input:
+    /// any length (whole 32-byte chunks and a tail), any bytes, weights of −128 included
+    /// (the one value the AVX2 kernels' sign trick cannot negate).
+    #[test]
+    fn dot_products_equal_the_portable_kernel_bit_for_bit(
+        n in 0usize..400,
+        minus128 in 0usize..3,
+        seed in any::<u64>(),
+    ) {
+        let mut st = seed | 1;
+        let mut rnd = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; (st >> 24) as u8 };
+        let mut x: Vec<i8> = (0..n).map(|_| rnd() as i8).collect();
+        let mut rows: Vec<Vec<u8>> = (0..4).map(|_| (0..n).map(|_| rnd()).collect()).collect();
+        // Extremes: a −128 activation, and (in some cases) −128 weights.
+        if n > 0 {
+            let i = rnd() as usize % n;
+            x[i] = i8::MIN;
+        }
+        for r in rows.iter_mut().take(minus128) {
+            if n > 0 {
+                let i = rnd() as usize % n;
+                r[i] = 0x80;
+            }
+        }
+        let r: [&[u8]; 4] = [&rows[0], &rows[1], &rows[2], &rows[3]];
+        let portable = r.map(|w| quant::dot_i8_portable(&x, w));
+        prop_assert_eq!(r.map(|w| quant::dot_i8(&x, w)), portable);
+        prop_assert_eq!(quant::dot_i8_x4(&x, r), portable);
+        // All −128 against −127: the largest magnitudes.
+        let xs = vec![i8::MIN; n];
+        let ws = vec![0x81u8; n];
+        prop_assert_eq!(quant::dot_i8(&xs, &ws), quant::dot_i8_portable(&xs, &ws));
+        prop_assert_eq!(quant::dot_i8(&xs, &ws), 128 * 127 * n as i32);
+    }
+
     #[test]
     fn conv_relu_pool_matches_real_convolution(
         in_c in 1usize..4,

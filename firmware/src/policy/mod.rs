@@ -290,10 +290,14 @@ impl<'a> Policy<'a> {
                     match l.output {
                         DenseOutput::Int8 { mult, shift, q } => {
                             // Zero points are folded into the biases by the quantiser.
-                            let rows = l.weights.chunks_exact(l.inputs);
-                            for (o, (y, row)) in dst[..l.outputs].iter_mut().zip(rows).enumerate() {
-                                let acc = quant::dot_i8(x, row).wrapping_add(l.bias.i32(o));
-                                *y = quant::requantize_i8(acc, multiplier(mult, shift, o), q.zero_point, l.relu);
+                            // Four rows at a time, the input read once for the four.
+                            for (o0, ys) in dst[..l.outputs].chunks_mut(4).enumerate().map(|(i, c)| (4 * i, c)) {
+                                let acc = quant::dot_i8_x4(x, four_rows(l.weights, o0, l.inputs));
+                                for (k, y) in ys.iter_mut().enumerate() {
+                                    let o = o0 + k;
+                                    let acc = acc[k].wrapping_add(l.bias.i32(o));
+                                    *y = quant::requantize_i8(acc, multiplier(mult, shift, o), q.zero_point, l.relu);
+                                }
                             }
                         }
                         DenseOutput::Float { scale } => {
@@ -312,12 +316,18 @@ impl<'a> Policy<'a> {
                     let hdim = l.hidden;
                     let x = &self.act[cur][..width];
                     let h_prev = &self.h[lstm_index][..hdim];
-                    for g in 0..4 * hdim {
-                        let ax = quant::dot_i8(x, &l.wx[g * l.inputs..(g + 1) * l.inputs]).wrapping_add(l.bias.i32(g));
-                        let ah = quant::dot_i8(h_prev, &l.wh[g * hdim..(g + 1) * hdim]);
-                        let v = multiplier(l.mult_x, l.shift_x, g).apply(ax) as i64
-                            + multiplier(l.mult_h, l.shift_h, g).apply(ah) as i64;
-                        self.gates[g] = v.clamp(i16::MIN as i64, i16::MAX as i64) as i16;
+                    // Four gate rows at a time (4 · hidden of them): the input and the
+                    // hidden state are read once for the four.
+                    for g0 in (0..4 * hdim).step_by(4) {
+                        let ax = quant::dot_i8_x4(x, four_rows(l.wx, g0, l.inputs));
+                        let ah = quant::dot_i8_x4(h_prev, four_rows(l.wh, g0, hdim));
+                        for k in 0..4 {
+                            let g = g0 + k;
+                            let ax = ax[k].wrapping_add(l.bias.i32(g));
+                            let v = multiplier(l.mult_x, l.shift_x, g).apply(ax) as i64
+                                + multiplier(l.mult_h, l.shift_h, g).apply(ah[k]) as i64;
+                            self.gates[g] = v.clamp(i16::MIN as i64, i16::MAX as i64) as i16;
+                        }
                     }
                     quant::lstm_cell(
                         &self.gates[..4 * hdim],
@@ -337,6 +347,12 @@ impl<'a> Policy<'a> {
         }
         Ok(())
     }
+}
+
+/// Rows `first..first + 4` of the row-major matrix `w` of rows `n` long (a row past the
+/// end is empty; the loader has checked every matrix's size).
+fn four_rows(w: &[u8], first: usize, n: usize) -> [&[u8]; 4] {
+    core::array::from_fn(|k| w.get((first + k) * n..(first + k + 1) * n).unwrap_or(&[]))
 }
 
 /// Q3.12 value of a real gate pre-activation (for the quantiser and tests).

@@ -12,6 +12,8 @@
 //! No allocation, no panics: every index is checked by construction (slices are sized by
 //! the caller and asserted once by the policy loader).
 
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod avx2;
 pub mod lut;
 
 /// Q-format of gate pre-activations (fraction bits).
@@ -138,8 +140,23 @@ fn dot_i8_avx2(x: &[i8], w: &[u8]) -> i32 {
     dot_i8_portable(x, w)
 }
 
+/// Four [`dot_i8`]s of one activation vector with four weight rows (a matrix-vector
+/// product's rows four at a time: the activations are read once for the four).
+#[inline]
+pub fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") && rows.iter().all(|r| r.len() == rows[0].len()) {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        #[allow(unsafe_code)]
+        return unsafe { avx2::dot_i8_x4(x, rows) };
+    }
+    rows.map(|r| dot_i8_portable(x, r))
+}
+
+/// The portable [`dot_i8`]: every target without AVX2 (the Cortex-M4F build among them)
+/// runs it; public so that tests hold the AVX2 kernels to it.
 #[inline(always)]
-fn dot_i8_portable(x: &[i8], w: &[u8]) -> i32 {
+pub fn dot_i8_portable(x: &[i8], w: &[u8]) -> i32 {
     const LANES: usize = 32;
     let n = x.len().min(w.len());
     let split = n - n % LANES;
@@ -331,6 +348,11 @@ pub fn conv_relu_pool(
                             continue;
                         }
                         let row = &x[c * plane + sy * wd..c * plane + (sy + 1) * wd];
+                        if xx >= p && xx + k - p <= wd {
+                            // Inside the image: one row copy.
+                            dst.copy_from_slice(&row[xx - p..xx - p + k]);
+                            continue;
+                        }
                         for (kx, d) in dst.iter_mut().enumerate() {
                             let sx = (xx + kx).wrapping_sub(p);
                             *d = if sx < wd { row[sx] } else { pad };

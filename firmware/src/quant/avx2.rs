@@ -1,0 +1,100 @@
+//! Four int8 dot products at once at AVX2's int8 rate, for x86 companion computers (chosen
+//! at run time by [`super::dot_i8_x4`]): the same integers as the portable kernel for every
+//! input (`firmware/tests/quant.rs` checks them against each other). A single row
+//! ([`super::dot_i8`]) stays with the compiler's AVX2 code of the portable kernel, which
+//! measured as fast on the short rows of the convolutions.
+//!
+//! Written by hand because no crate offers an exact int8 dot product: `vpmaddubsw`
+//! multiplies unsigned by signed bytes and saturates its pair sums. Both are avoided by
+//! moving the activation's sign onto the weight: x·w = |x| · (sign(x)·w), with |x| ≤ 128
+//! unsigned and sign(x)·w ∈ [−127, 127], so a pair sum is at most 2 · 128 · 127 = 32 512
+//! and never saturates. The one weight whose negation overflows, −128, is detected in the
+//! same pass and such a row is computed again by the portable kernel, so results stay
+//! exact whatever the blob holds (the quantiser writes weights in [−127, 127]).
+
+#![allow(unsafe_code)]
+
+use core::arch::x86_64::{
+    __m256i, _mm_add_epi32, _mm_cvtsi128_si32, _mm_shuffle_epi32, _mm256_abs_epi8, _mm256_add_epi32,
+    _mm256_castsi256_si128, _mm256_cmpeq_epi8, _mm256_extracti128_si256, _mm256_loadu_si256, _mm256_madd_epi16,
+    _mm256_maddubs_epi16, _mm256_or_si256, _mm256_set1_epi8, _mm256_set1_epi16, _mm256_setzero_si256, _mm256_sign_epi8,
+    _mm256_testz_si256,
+};
+
+const LANES: usize = 32;
+
+/// 32 bytes from `s` at `i` (`i + 32 ≤ s.len()`, checked by the callers' loop bounds).
+#[inline]
+#[target_feature(enable = "avx2")]
+fn load(s: &[u8], i: usize) -> __m256i {
+    debug_assert!(i + LANES <= s.len());
+    // SAFETY: `i + 32 <= s.len()` in every caller (the loops run over whole 32-byte chunks
+    // below `split`), and loadu has no alignment requirement.
+    unsafe { _mm256_loadu_si256(s.as_ptr().add(i).cast()) }
+}
+
+#[inline]
+#[target_feature(enable = "avx2")]
+fn load_i8(s: &[i8], i: usize) -> __m256i {
+    debug_assert!(i + LANES <= s.len());
+    // SAFETY: as [`load`].
+    unsafe { _mm256_loadu_si256(s.as_ptr().add(i).cast()) }
+}
+
+/// The sum of a vector's eight i32 lanes.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn hsum(v: __m256i) -> i32 {
+    let s = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+    let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b01_00_11_10>(s));
+    let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b10_11_00_01>(s));
+    _mm_cvtsi128_si32(s)
+}
+
+/// |x| · (sign(x)·w) for 32 byte pairs, summed into eight i32 lanes of `acc`; `bad`
+/// collects the lanes where w = −128.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn step(acc: __m256i, bad: __m256i, ax: __m256i, x: __m256i, w: __m256i) -> (__m256i, __m256i) {
+    let ones = _mm256_set1_epi16(1);
+    let s = _mm256_sign_epi8(w, x);
+    let pairs = _mm256_maddubs_epi16(ax, s);
+    let acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones));
+    (acc, _mm256_or_si256(bad, _mm256_cmpeq_epi8(w, _mm256_set1_epi8(i8::MIN))))
+}
+
+#[inline(always)]
+fn tail(x: &[i8], w: &[u8], from: usize, n: usize) -> i32 {
+    x[from..n].iter().zip(&w[from..n]).map(|(&a, &b)| a as i32 * (b as i8 as i32)).sum()
+}
+
+/// [`super::dot_i8_x4`] on AVX2 (rows of one length): each activation chunk is loaded and
+/// its magnitude taken once for the four rows.
+#[target_feature(enable = "avx2")]
+pub(super) fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
+    let n = rows.iter().fold(x.len(), |n, r| n.min(r.len()));
+    let split = n - n % LANES;
+    let z = _mm256_setzero_si256();
+    let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+    let mut bad = z;
+    let [r0, r1, r2, r3] = rows;
+    let mut i = 0;
+    while i < split {
+        let xv = load_i8(x, i);
+        let ax = _mm256_abs_epi8(xv);
+        (a0, bad) = step(a0, bad, ax, xv, load(r0, i));
+        (a1, bad) = step(a1, bad, ax, xv, load(r1, i));
+        (a2, bad) = step(a2, bad, ax, xv, load(r2, i));
+        (a3, bad) = step(a3, bad, ax, xv, load(r3, i));
+        i += LANES;
+    }
+    if _mm256_testz_si256(bad, bad) == 0 {
+        return rows.map(|r| super::dot_i8_portable(x, r));
+    }
+    [
+        hsum(a0) + tail(x, r0, split, n),
+        hsum(a1) + tail(x, r1, split, n),
+        hsum(a2) + tail(x, r2, split, n),
+        hsum(a3) + tail(x, r3, split, n),
+    ]
+}
