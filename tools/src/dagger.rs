@@ -248,22 +248,7 @@ pub const ROLLOUT_PART_KIND: &str = "crossroom dagger rollout part";
 /// Its format's version.
 pub const ROLLOUT_PART_SCHEMA: u32 = 1;
 
-impl Part for RolloutPart {
-    const KIND: &'static str = ROLLOUT_PART_KIND;
-    const SCHEMA: u32 = ROLLOUT_PART_SCHEMA;
-    fn kind(&self) -> &str {
-        &self.kind
-    }
-    fn schema(&self) -> u32 {
-        self.schema
-    }
-    fn shard(&self) -> Shard {
-        self.shard
-    }
-    fn prefix(&self) -> &str {
-        ROLLOUT_PART_PREFIX
-    }
-}
+crate::shard::impl_part!(RolloutPart, ROLLOUT_PART_KIND, ROLLOUT_PART_SCHEMA, |_p| ROLLOUT_PART_PREFIX);
 
 /// The student of iteration `it` (0: `student`, when given).
 fn student_of(o: &DaggerOptions, it: usize) -> PathBuf {

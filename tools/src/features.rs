@@ -278,22 +278,7 @@ pub struct FeaturesPart {
     pub files: serde_json::Map<String, serde_json::Value>,
 }
 
-impl Part for FeaturesPart {
-    const KIND: &'static str = FEATURES_PART_KIND;
-    const SCHEMA: u32 = FEATURES_PART_SCHEMA;
-    fn kind(&self) -> &str {
-        &self.kind
-    }
-    fn schema(&self) -> u32 {
-        self.schema
-    }
-    fn shard(&self) -> Shard {
-        self.shard
-    }
-    fn prefix(&self) -> &str {
-        &self.step
-    }
-}
+crate::shard::impl_part!(FeaturesPart, FEATURES_PART_KIND, FEATURES_PART_SCHEMA, |p| &p.step);
 
 /// `crossroom merge DIR` for a sharded featurisation: check that every shard's part is there
 /// and of the same run and data set, and write the index one `crossroom features` would

@@ -266,22 +266,7 @@ pub struct RecordPart {
 /// The record parts' file names' prefix.
 pub const RECORD_PART_PREFIX: &str = "record";
 
-impl Part for RecordPart {
-    const KIND: &'static str = "crossroom record part";
-    const SCHEMA: u32 = 1;
-    fn kind(&self) -> &str {
-        &self.kind
-    }
-    fn schema(&self) -> u32 {
-        self.schema
-    }
-    fn shard(&self) -> Shard {
-        self.shard
-    }
-    fn prefix(&self) -> &str {
-        RECORD_PART_PREFIX
-    }
-}
+crate::shard::impl_part!(RecordPart, "crossroom record part", 1, |_p| RECORD_PART_PREFIX);
 
 /// Record shard `shard` of `spec` into `out` (resuming as [`record`] does) and write its
 /// part.

@@ -108,6 +108,31 @@ pub trait Part: Serialize + serde::de::DeserializeOwned {
     }
 }
 
+/// `impl Part` for a part struct with `kind`, `schema` and `shard` fields: its kind, schema
+/// and file prefix (`|part| expr`).
+macro_rules! impl_part {
+    ($t:ty, $kind:expr, $schema:expr, |$p:ident| $prefix:expr) => {
+        impl $crate::shard::Part for $t {
+            const KIND: &'static str = $kind;
+            const SCHEMA: u32 = $schema;
+            fn kind(&self) -> &str {
+                &self.kind
+            }
+            fn schema(&self) -> u32 {
+                self.schema
+            }
+            fn shard(&self) -> $crate::shard::Shard {
+                self.shard
+            }
+            fn prefix(&self) -> &str {
+                let $p = self;
+                $prefix
+            }
+        }
+    };
+}
+pub(crate) use impl_part;
+
 /// Whether any shard of step `prefix` wrote a part under `dir/parts/`.
 pub fn has_parts(dir: &Path, prefix: &str) -> bool {
     let prefix = format!("{prefix}-");
@@ -247,22 +272,7 @@ impl EvalPart {
     }
 }
 
-impl Part for EvalPart {
-    const KIND: &'static str = EVAL_PART_KIND;
-    const SCHEMA: u32 = EVAL_PART_SCHEMA;
-    fn kind(&self) -> &str {
-        &self.kind
-    }
-    fn schema(&self) -> u32 {
-        self.schema
-    }
-    fn shard(&self) -> Shard {
-        self.shard
-    }
-    fn prefix(&self) -> &str {
-        EVAL_PART_PREFIX
-    }
-}
+impl_part!(EvalPart, EVAL_PART_KIND, EVAL_PART_SCHEMA, |_p| EVAL_PART_PREFIX);
 
 /// The start as a part records it.
 pub fn start_of(part: &EvalPart) -> Start {
