@@ -307,13 +307,20 @@ fn rollout_shard(o: &DaggerOptions, pool: &[String], it: usize, shard: Shard) ->
 }
 
 /// Iteration `it`'s flights joined from its rollout parts in `dir`, if any shard wrote one
-/// (all of them must have, for these rooms and starts).
-pub fn join_rollouts(dir: &Path, it: usize, rooms: &[String], starts: &[Start]) -> Result<Option<Vec<FlightEval>>> {
+/// (all of them must have, for these rooms and starts, flown by the student of sha256
+/// `student`).
+pub fn join_rollouts(
+    dir: &Path,
+    it: usize,
+    rooms: &[String],
+    starts: &[Start],
+    student: &str,
+) -> Result<Option<Vec<FlightEval>>> {
     let Some(parts) = load_parts::<RolloutPart>(dir, ROLLOUT_PART_PREFIX)? else { return Ok(None) };
     let xz: Vec<[f32; 2]> = starts.iter().map(|s| [s.x, s.z]).collect();
     let mut slots: Vec<Option<FlightEval>> = vec![None; rooms.len()];
     for p in &parts {
-        if p.iteration != it || p.rooms != rooms || p.starts != xz || p.student_sha256 != parts[0].student_sha256 {
+        if p.iteration != it || p.rooms != rooms || p.starts != xz || p.student_sha256 != student {
             bail!(
                 "{}: rollout shard {} is of another run (iteration, rooms, starts or student differ)",
                 dir.display(),
@@ -321,14 +328,13 @@ pub fn join_rollouts(dir: &Path, it: usize, rooms: &[String], starts: &[Start]) 
             );
         }
         for f in &p.flights {
-            let Some(slot) = slots.get_mut(f.position).filter(|_| rooms[f.position] == f.room) else {
-                bail!(
-                    "rollout shard {}: flight {} ({}) is not this iteration's room there",
-                    p.shard,
-                    f.position,
-                    f.room
-                )
+            let mine = p.shard.positions(rooms.len()).contains(&f.position);
+            let Some(slot) = slots.get_mut(f.position).filter(|_| mine && rooms[f.position] == f.room) else {
+                bail!("rollout shard {}: flight {} ({}) is not this shard's room there", p.shard, f.position, f.room)
             };
+            if slot.is_some() {
+                bail!("rollout shard {}: room {} ({}) flown twice", p.shard, f.position, f.room);
+            }
             *slot = Some(f.to_flight());
         }
     }
@@ -345,28 +351,37 @@ struct Scores {
     kind: String,
     schema: u32,
     model_sha256: String,
-    known_rooms: String,
-    unknown_rooms: String,
+    /// sha256 of the backbone the flights ran.
+    backbone_sha256: String,
+    /// The crossroom version that flew them (a simulator change flies them again).
+    version: String,
+    known_rooms: Vec<String>,
+    unknown_rooms: Vec<String>,
     known: Vec<PartFlight>,
     unknown: Vec<PartFlight>,
 }
 
 const SCORES_KIND: &str = "crossroom dagger scores";
-const SCORES_SCHEMA: u32 = 1;
+const SCORES_SCHEMA: u32 = 2;
 
 /// Iteration `model`'s flights in the known and unknown rooms: read back from `run` when
 /// flown before by the same model on the same rooms, else flown and kept.
 fn scores(run: &Path, model: &Path, o: &DaggerOptions) -> Result<(Vec<FlightEval>, Vec<FlightEval>)> {
     let path = run.join("scores.json");
     let sha = sha256_of(model)?;
+    let backbone = std::fs::read(&o.backbone).map(|b| sha256_hex(&b)).unwrap_or_default();
+    let version = env!("CARGO_PKG_VERSION").to_string();
+    let (known_rooms, unknown_rooms) = (room_list(&o.known)?, room_list(&o.unknown)?);
     let back = |v: &[PartFlight]| -> Vec<FlightEval> { v.iter().map(PartFlight::to_flight).collect() };
     if let Ok(bytes) = std::fs::read(&path)
         && let Ok(s) = serde_json::from_slice::<Scores>(&bytes)
         && s.kind == SCORES_KIND
         && s.schema == SCORES_SCHEMA
         && s.model_sha256 == sha
-        && s.known_rooms == o.known
-        && s.unknown_rooms == o.unknown
+        && s.backbone_sha256 == backbone
+        && s.version == version
+        && s.known_rooms == known_rooms
+        && s.unknown_rooms == unknown_rooms
     {
         return Ok((back(&s.known), back(&s.unknown)));
     }
@@ -377,8 +392,10 @@ fn scores(run: &Path, model: &Path, o: &DaggerOptions) -> Result<(Vec<FlightEval
         kind: SCORES_KIND.into(),
         schema: SCORES_SCHEMA,
         model_sha256: sha,
-        known_rooms: o.known.clone(),
-        unknown_rooms: o.unknown.clone(),
+        backbone_sha256: backbone,
+        version,
+        known_rooms,
+        unknown_rooms,
         known: all(&known),
         unknown: all(&unknown),
     };
@@ -435,7 +452,7 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
             let rooms: Vec<String> = pool[(it - 1) * o.rooms_per_iteration..it * o.rooms_per_iteration].to_vec();
             if !prep.done(&dir) {
                 let starts = random_starts(rooms.len(), s.seed + it as u64);
-                let flights = match join_rollouts(&dir, it, &rooms, &starts)? {
+                let flights = match join_rollouts(&dir, it, &rooms, &starts, &sha256_of(&last.model)?)? {
                     Some(f) => f,
                     None => {
                         let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());

@@ -300,6 +300,10 @@ pub fn merge_record(dir: &Path) -> anyhow::Result<Option<Manifest>> {
     use anyhow::bail;
     let Some(parts) = load_parts::<RecordPart>(dir, RECORD_PART_PREFIX)? else { return Ok(None) };
     let head = &parts[0];
+    // The spec decides how many trajectories there are, not the part.
+    if head.spec.hash() != head.spec_hash || plan(&head.spec)?.len() != head.trajectories {
+        bail!("shard {}: its part's spec, hash and trajectory count disagree (rerun it)", head.shard);
+    }
     let mut entries: Vec<Option<Entry>> = vec![None; head.trajectories];
     for p in &parts {
         if p.spec_hash != head.spec_hash || p.trajectories != head.trajectories {
@@ -321,10 +325,16 @@ pub fn merge_record(dir: &Path) -> anyhow::Result<Option<Manifest>> {
     if entries.len() != head.trajectories {
         bail!("{}: the parts do not cover the recording's {} trajectories", dir.display(), head.trajectories);
     }
-    let m = Manifest::write(dir, head.spec.clone(), head.spec_hash.clone(), entries)?;
-    // The files the parts name must be the files on disk.
-    Manifest::verify(dir)?;
-    Ok(Some(m))
+    // The files the parts name must be the files on disk, before a manifest says so.
+    for e in &entries {
+        let path = dir.join(&e.file);
+        let bytes = std::fs::read(&path).map_err(|err| anyhow::anyhow!("{}: {err}", path.display()))?;
+        let d = TrajectoryData::from_bytes(&bytes, &path)?;
+        if sha256_hex(&bytes) != e.sha256 || d.len() != e.frames {
+            bail!("{}: not the file its shard recorded (rerun the shard)", path.display());
+        }
+    }
+    Ok(Some(Manifest::write(dir, head.spec.clone(), head.spec_hash.clone(), entries)?))
 }
 
 /// Fly `jobs` of `spec` into `out` (resuming) on `workers` threads: their manifest entries,

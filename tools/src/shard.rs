@@ -14,13 +14,29 @@ use serde::{Deserialize, Serialize};
 
 use crate::eval::FlightEval;
 
-/// One of `count` shards, `index` in `0..count`.
+/// One of `count` shards, `index` in `0..count` (checked on parsing and on reading a part
+/// file: a part cannot name a shard outside its set).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "ShardFields")]
 pub struct Shard {
     /// Which shard (from 0).
     pub index: usize,
     /// How many.
     pub count: usize,
+}
+
+/// A [`Shard`] as a file holds it, before its bounds are checked.
+#[derive(Deserialize)]
+struct ShardFields {
+    index: usize,
+    count: usize,
+}
+
+impl TryFrom<ShardFields> for Shard {
+    type Error = String;
+    fn try_from(f: ShardFields) -> Result<Self, String> {
+        format!("{}/{}", f.index, f.count).parse()
+    }
 }
 
 impl FromStr for Shard {
@@ -351,5 +367,9 @@ mod tests {
         }
         assert!(seen.iter().all(|&c| c == 1), "{seen:?}");
         assert!(Shard { index: 3, count: 5 }.positions(2).is_empty(), "more shards than rooms: an empty part");
+        // A part file cannot name a shard outside its set.
+        assert!(serde_json::from_str::<Shard>(r#"{"index":5,"count":4}"#).is_err());
+        assert!(serde_json::from_str::<Shard>(r#"{"index":0,"count":0}"#).is_err());
+        assert_eq!(serde_json::from_str::<Shard>(r#"{"index":1,"count":4}"#).ok(), Some(Shard { index: 1, count: 4 }));
     }
 }

@@ -150,11 +150,12 @@ pub fn dagger_plan(
         bail!("--shards 0: at least one shard");
     }
     let tasks = shards.min(rooms_per_iteration.max(1));
+    // Every DAgger job renders: the fan-ins prepare the flights and score the student.
     let mut jobs = vec![Job {
         name: "dagger-0".into(),
         array: None,
         after: vec![],
-        renders: false,
+        renders: true,
         body: vec![crossroom_line("dagger", args, "--until 0")],
     }];
     for it in 1..=iterations {
@@ -166,7 +167,7 @@ pub fn dagger_plan(
             name: format!("dagger-{it}"),
             array: None,
             after: vec![last + 1],
-            renders: false,
+            renders: true,
             body: vec![crossroom_line("dagger", args, &format!("--until {it}"))],
         });
     }
@@ -200,6 +201,9 @@ pub fn reproduce_chain(o: &crate::reproduce::ReproduceOptions, args: Vec<String>
         Table::One => ("rc1", table1_variants()),
         Table::Two => ("rc2", table2_variants()),
     };
+    if o.table == Table::Two && o.training_seeds() != [o.seed] {
+        bail!("--seeds is for Table 1; Table 2 trains once, with --seed");
+    }
     let rows = selected(o, all)?;
     let backbone = vec!["--backbone".to_string(), o.backbone.display().to_string()];
     let needs = |k: InputKind| rows.iter().any(|v| v.settings.input == k);
@@ -284,6 +288,22 @@ pub fn emit(plan: &Plan, res: &Resources, dir: &Path) -> Result<PathBuf> {
     if res.cpus_per_task == 0 {
         bail!("--cpus-per-task 0: every job needs a core");
     }
+    // `#SBATCH` lines are not shell: a value cannot be quoted there, and `%` is a pattern.
+    let plain = |what: &str, v: &str| {
+        if v.is_empty() || v.chars().any(|c| c.is_whitespace() || c.is_control() || c == '%') {
+            bail!("{what} `{v}`: an #SBATCH value cannot hold spaces, control characters or %")
+        }
+        Ok(())
+    };
+    for (what, v) in [("--partition", &res.partition), ("--time", &res.time)] {
+        if let Some(v) = v {
+            plain(what, v)?;
+        }
+    }
+    for e in &res.extra {
+        plain("--sbatch-arg", e)?;
+    }
+    plain("the working directory", &plan.workdir.display().to_string())?;
     for (i, j) in plan.jobs.iter().enumerate() {
         if j.after.iter().any(|&a| a >= i) {
             bail!("job {} ({}) waits for a job after it", i, j.name);
@@ -291,6 +311,7 @@ pub fn emit(plan: &Plan, res: &Resources, dir: &Path) -> Result<PathBuf> {
     }
     std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;
     let dir = dir.canonicalize().with_context(|| format!("{}", dir.display()))?;
+    plain("--emit", &dir.display().to_string())?;
     let mut submit = format!(
         "#!/usr/bin/env bash\n# {}\n# Submits the chain in order; each job waits (afterok) for the ones it needs.\n# Prints each job's name and id. Written by `crossroom slurm`.\nset -euo pipefail\ncd \"$(dirname \"$0\")\"\n",
         plan.title.replace('\n', " ")
@@ -412,5 +433,9 @@ mod tests {
         assert_eq!(names, ["dagger-0", "rollout-1", "dagger-1", "rollout-2", "dagger-2"]);
         assert!(d.jobs.iter().enumerate().skip(1).all(|(i, j)| j.after == vec![i - 1]), "a chain");
         assert_eq!(dagger_plan(&args, 1, 2, 8, "/w".into(), "/c".into()).expect("d").jobs[1].array, Some(2));
+        // An #SBATCH value that would break its line is refused before anything is written.
+        let res = Resources { partition: Some("gpu long".into()), ..Resources::default() };
+        let e = emit(&p, &res, Path::new("/nonexistent/never")).expect_err("a space");
+        assert!(e.to_string().contains("--partition"), "{e}");
     }
 }

@@ -198,7 +198,8 @@ fn dagger_rollout_shards_join_into_the_flights_of_one_process_and_scores_are_kep
     }
     let rooms: Vec<String> = ["rc2:100", "rc2:101", "rc2:102"].iter().map(|s| s.to_string()).collect();
     let starts = random_starts(3, o.train.seed + 1);
-    let joined = join_rollouts(&o.out.join("data-1"), 1, &rooms, &starts).expect("join").expect("parts");
+    let student_sha = crossroom_tools::dataset::sha256_hex(&std::fs::read(&student).expect("student"));
+    let joined = join_rollouts(&o.out.join("data-1"), 1, &rooms, &starts, &student_sha).expect("join").expect("parts");
     let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
     opts.starts = starts.clone();
     let one = eval_in_process(&StudentModel::load(&student).expect("student"), &opts, &|_| {}).expect("one process");
@@ -207,7 +208,10 @@ fn dagger_rollout_shards_join_into_the_flights_of_one_process_and_scores_are_kep
         assert_eq!((&a.room, &a.trajectory, &a.expert, &a.student), (&b.room, &b.trajectory, &b.expert, &b.student));
     }
     // A rollout of a room list the parts were not flown for is refused.
-    let e = join_rollouts(&o.out.join("data-1"), 1, &rooms[..2], &starts[..2]).expect_err("other rooms");
+    let e = join_rollouts(&o.out.join("data-1"), 1, &rooms[..2], &starts[..2], &student_sha).expect_err("other rooms");
+    assert!(e.to_string().contains("another run"), "{e}");
+    // … and so are flights of another student (iteration I − 1 retrained since).
+    let e = join_rollouts(&o.out.join("data-1"), 1, &rooms, &starts, "0123").expect_err("other student");
     assert!(e.to_string().contains("another run"), "{e}");
     // Without iteration 1's student, iteration 2 cannot roll out.
     let mut r = o.clone();

@@ -712,20 +712,24 @@ fn run(cli: Cli) -> Result<()> {
             outln!("{}", out.display())?;
         }
         Command::Reproduce(a) => {
-            let o = ReproduceOptions {
-                epochs: a.epochs,
-                seed: a.seed,
-                seeds: a.seeds,
-                preset: a.preset,
-                only: a.only,
-                train_one: a.train,
-                ..ReproduceOptions::new(a.table, a.out, a.backbone)
-            };
+            let o = reproduce_options(a);
             let r = t::reproduce::reproduce(&o).with_context(|| format!("reproducing into {}", o.out.display()))?;
             outln!("{r}")?;
         }
     }
     Ok(())
+}
+
+fn reproduce_options(a: ReproduceArgs) -> ReproduceOptions {
+    ReproduceOptions {
+        epochs: a.epochs,
+        seed: a.seed,
+        seeds: a.seeds,
+        preset: a.preset,
+        only: a.only,
+        train_one: a.train,
+        ..ReproduceOptions::new(a.table, a.out, a.backbone)
+    }
 }
 
 /// `crossroom slurm STEP`: the step's arguments checked as the step takes them, its chain
@@ -748,14 +752,7 @@ fn slurm(command: SlurmCommand) -> Result<()> {
             slurm::dagger_plan(&s.args, a.iterations, a.rooms_per_iteration, s.shards, workdir, crossroom)?
         }
         SlurmCommand::Reproduce(s) => {
-            let a: ReproduceArgs = parse_step("reproduce", &s.args)?;
-            let o = ReproduceOptions {
-                seed: a.seed,
-                seeds: a.seeds,
-                preset: a.preset,
-                only: a.only,
-                ..ReproduceOptions::new(a.table, a.out, a.backbone)
-            };
+            let o = reproduce_options(parse_step("reproduce", &s.args)?);
             slurm::reproduce_plan(&slurm::reproduce_chain(&o, s.args.clone())?, s.shards, workdir, crossroom)?
         }
     };
