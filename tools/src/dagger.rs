@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex};
-use crate::eval::{EvalOptions, FlightEval, StudentModel, Summary, eval_in_process, eval_rooms, plot_flights};
+use crate::eval::{EvalOptions, FlightEval, StudentModel, Summary, eval_in_process, eval_rooms_cached, plot_flights};
 use crate::features::{FeatureOptions, featurise};
 use crate::record::{DatasetSpec, file_name, outcome_name, recovery_turn};
 use crate::rooms::room_list;
@@ -344,64 +344,12 @@ pub fn join_rollouts(
     Ok(Some(slots.into_iter().flatten().collect()))
 }
 
-/// An iteration's scores on the known and unknown rooms, kept in `iter-I/scores.json` so
-/// that a resumed run (a Slurm chain's next job) does not fly them again.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-struct Scores {
-    kind: String,
-    schema: u32,
-    model_sha256: String,
-    /// sha256 of the backbone the flights ran.
-    backbone_sha256: String,
-    /// The crossroom version that flew them (a simulator change flies them again).
-    version: String,
-    known_rooms: Vec<String>,
-    unknown_rooms: Vec<String>,
-    known: Vec<PartFlight>,
-    unknown: Vec<PartFlight>,
-}
-
-const SCORES_KIND: &str = "crossroom dagger scores";
-const SCORES_SCHEMA: u32 = 2;
-
-/// Iteration `model`'s flights in the known and unknown rooms: read back from `run` when
-/// flown before by the same model on the same rooms, else flown and kept.
+/// Iteration `model`'s flights in the known and unknown rooms, kept in `run/scores.json`
+/// ([`eval_rooms_cached`]) so that a resumed run (a Slurm chain's next job) does not fly
+/// them again.
 fn scores(run: &Path, model: &Path, o: &DaggerOptions) -> Result<(Vec<FlightEval>, Vec<FlightEval>)> {
-    let path = run.join("scores.json");
-    let sha = sha256_of(model)?;
-    let backbone = std::fs::read(&o.backbone).map(|b| sha256_hex(&b)).unwrap_or_default();
-    let version = env!("CARGO_PKG_VERSION").to_string();
-    let (known_rooms, unknown_rooms) = (room_list(&o.known)?, room_list(&o.unknown)?);
-    let back = |v: &[PartFlight]| -> Vec<FlightEval> { v.iter().map(PartFlight::to_flight).collect() };
-    if let Ok(bytes) = std::fs::read(&path)
-        && let Ok(s) = serde_json::from_slice::<Scores>(&bytes)
-        && s.kind == SCORES_KIND
-        && s.schema == SCORES_SCHEMA
-        && s.model_sha256 == sha
-        && s.backbone_sha256 == backbone
-        && s.version == version
-        && s.known_rooms == known_rooms
-        && s.unknown_rooms == unknown_rooms
-    {
-        return Ok((back(&s.known), back(&s.unknown)));
-    }
-    let known = eval_rooms(model, &o.known, &o.backbone)?;
-    let unknown = eval_rooms(model, &o.unknown, &o.backbone)?;
-    let all = |f: &[FlightEval]| crate::shard::EvalPart::flights(f, &(0..f.len()).collect::<Vec<_>>());
-    let s = Scores {
-        kind: SCORES_KIND.into(),
-        schema: SCORES_SCHEMA,
-        model_sha256: sha,
-        backbone_sha256: backbone,
-        version,
-        known_rooms,
-        unknown_rooms,
-        known: all(&known),
-        unknown: all(&unknown),
-    };
-    std::fs::create_dir_all(run)?;
-    crossroom_io::write_atomic(&path, serde_json::to_string(&s)?.as_bytes())?;
-    Ok((known, unknown))
+    let mut sets = eval_rooms_cached(run, model, &[&o.known, &o.unknown], &o.backbone)?.into_iter();
+    Ok((sets.next().unwrap_or_default(), sets.next().unwrap_or_default()))
 }
 
 /// `crossroom dagger`.

@@ -610,6 +610,67 @@ pub fn eval_rooms(model: &Path, rooms: &str, backbone: &Path) -> anyhow::Result<
     Ok(eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?)
 }
 
+/// A model's flights in some room sets, as [`eval_rooms_cached`] keeps them.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+struct Scores {
+    kind: String,
+    schema: u32,
+    model_sha256: String,
+    /// sha256 of the backbone the flights ran.
+    backbone_sha256: String,
+    /// The crossroom version that flew them (a simulator change flies them again).
+    version: String,
+    /// Each set's rooms, resolved.
+    rooms: Vec<Vec<String>>,
+    /// Each set's flights.
+    flights: Vec<Vec<crate::shard::PartFlight>>,
+}
+
+const SCORES_KIND: &str = "crossroom scores";
+const SCORES_SCHEMA: u32 = 1;
+
+/// [`eval_rooms`] of `model` on each of `sets`, kept in `dir/scores.json`: read back when
+/// the same model (by sha256) flew the same rooms with the same backbone and crossroom
+/// version, else flown and kept (atomically). A DAgger iteration's and a reproduced row's
+/// scores, so that a later job of a chain does not fly them again.
+pub fn eval_rooms_cached(
+    dir: &Path,
+    model: &Path,
+    sets: &[&str],
+    backbone: &Path,
+) -> anyhow::Result<Vec<Vec<FlightEval>>> {
+    use crate::dataset::sha256_hex;
+    let path = dir.join("scores.json");
+    let sha = sha256_hex(&std::fs::read(model).map_err(|e| anyhow::anyhow!("{}: {e}", model.display()))?);
+    let backbone_sha = std::fs::read(backbone).map(|b| sha256_hex(&b)).unwrap_or_default();
+    let version = env!("CARGO_PKG_VERSION").to_string();
+    let rooms: Vec<Vec<String>> = sets.iter().map(|s| room_list(s)).collect::<Result<_, _>>()?;
+    if let Ok(bytes) = std::fs::read(&path)
+        && let Ok(s) = serde_json::from_slice::<Scores>(&bytes)
+        && (s.kind.as_str(), s.schema) == (SCORES_KIND, SCORES_SCHEMA)
+        && (&s.model_sha256, &s.backbone_sha256, &s.version) == (&sha, &backbone_sha, &version)
+        && s.rooms == rooms
+        && s.flights.len() == rooms.len()
+    {
+        return Ok(s.flights.iter().map(|f| f.iter().map(crate::shard::PartFlight::to_flight).collect()).collect());
+    }
+    let flown: Vec<Vec<FlightEval>> =
+        sets.iter().map(|set| eval_rooms(model, set, backbone)).collect::<Result<_, _>>()?;
+    let all = |f: &[FlightEval]| crate::shard::EvalPart::flights(f, &(0..f.len()).collect::<Vec<_>>());
+    let s = Scores {
+        kind: SCORES_KIND.into(),
+        schema: SCORES_SCHEMA,
+        model_sha256: sha,
+        backbone_sha256: backbone_sha,
+        version,
+        rooms,
+        flights: flown.iter().map(|f| all(f)).collect(),
+    };
+    std::fs::create_dir_all(dir)?;
+    crossroom_io::write_atomic(&path, serde_json::to_string(&s)?.as_bytes())?;
+    Ok(flown)
+}
+
 /// What `crossroom eval` does.
 #[derive(Debug, Clone)]
 pub struct EvalRun {

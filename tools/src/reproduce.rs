@@ -15,7 +15,7 @@ use crossroom_train::net::Arch;
 
 use crate::card::ModelCard;
 use crate::dagger::{DaggerOptions, Prep, dagger, ensure_looks, looks_seed};
-use crate::eval::{FlightEval, Summary, eval_rooms, plot_flights};
+use crate::eval::{FlightEval, Summary, eval_rooms_cached, plot_flights};
 use crate::record::{DatasetSpec, record};
 use crate::rooms::room_list;
 use crate::sequences::InputKind;
@@ -83,7 +83,8 @@ pub struct ReproduceOptions {
     /// The rooms flown (default: the table's: `rc1`; `rc2-known` and `rc2-unknown`).
     pub rooms: Option<[String; 2]>,
     /// Only train this row with this seed (recording and preparing its data set if they are
-    /// not there), fly nothing and write no table: one task of a Slurm chain's train array.
+    /// not there) and fly it, keeping its flights for the table, which it does not write:
+    /// one task of a Slurm chain's train array.
     pub train_one: Option<(String, u64)>,
 }
 
@@ -318,6 +319,15 @@ pub fn reproduce(o: &ReproduceOptions) -> Result<Reproduced> {
     }
 }
 
+/// The room sets a table flies every row in: RC1's 18 rooms; RC2's known and unknown.
+fn table_rooms(o: &ReproduceOptions) -> Vec<String> {
+    match (o.table, &o.rooms) {
+        (Table::One, r) => vec![r.as_ref().map_or("rc1".to_string(), |r| r[0].clone())],
+        (Table::Two, Some(r)) => r.to_vec(),
+        (Table::Two, None) => vec!["rc2-known".into(), "rc2-unknown".into()],
+    }
+}
+
 /// `--train NAME:SEED`: one row's training, its data set prepared first when missing.
 fn train_one(o: &ReproduceOptions, name: &str, seed: u64) -> Result<Reproduced> {
     let all = match o.table {
@@ -335,7 +345,16 @@ fn train_one(o: &ReproduceOptions, name: &str, seed: u64) -> Result<Reproduced> 
     let recovery = o.table == Table::Two;
     ensure_data(&spec, &data, &Prep { input, backbone: &o.backbone, recovery })?;
     let (model, val) = train_variant(v, &data, o, val_fraction, seed)?;
-    let markdown = format!("{name} seed {seed}: validation loss {val:.4} → {}\n", model.display());
+    // Fly the row's rooms now and keep the flights: the table's job reads them back.
+    let sets = table_rooms(o);
+    let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+    let flown = eval_rooms_cached(&o.run_dir(v, seed), &model, &sets, &o.backbone)?;
+    let crossed: Vec<String> = flown.iter().map(|f| Summary::of(f).success()).collect();
+    let markdown = format!(
+        "{name} seed {seed}: validation loss {val:.4}, {} crossed → {}\n",
+        crossed.join(" and "),
+        model.display()
+    );
     Ok(Reproduced { path: model, markdown })
 }
 
@@ -370,7 +389,7 @@ fn table1(o: &ReproduceOptions) -> Result<Reproduced> {
         let mut runs = Vec::new();
         for &seed in &seeds {
             let (model, val) = train_variant(v, &data, o, 0.1, seed)?;
-            let flights = eval_rooms(&model, rooms, &o.backbone)?;
+            let flights = eval_rooms_cached(&o.run_dir(v, seed), &model, &[rooms], &o.backbone)?.remove(0);
             let t = Summary::of(&flights);
             eprintln!(
                 "{} seed {seed}: validation loss {val:.4}, {} crossed, imitation loss {:.3}, max y {:.1}",
@@ -478,12 +497,8 @@ fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
     for v in &variants {
         // Five training rooms: no room is held out; the lowest training loss is kept.
         let (model, _) = train_variant(v, &data, o, 0.0, o.seed)?;
-        md += &row(
-            &v.name,
-            &eval_rooms(&model, &known, &o.backbone)?,
-            &eval_rooms(&model, &unknown, &o.backbone)?,
-            v.paper,
-        );
+        let flights = eval_rooms_cached(&o.run_dir(v, o.seed), &model, &[&known, &unknown], &o.backbone)?;
+        md += &row(&v.name, &flights[0], &flights[1], v.paper);
         crossroom_io::write_atomic(&path, md.as_bytes())?;
     }
     // DAgger on the lstm with recovery cameras, retrained and fine-tuned (when asked for).

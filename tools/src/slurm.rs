@@ -235,9 +235,9 @@ pub fn reproduce_chain(o: &crate::reproduce::ReproduceOptions, args: Vec<String>
 }
 
 /// `crossroom slurm reproduce`: record the data set in `shards` array tasks, merge, prepare
-/// it in `shards` tasks, merge, train every row (× seed) as a task of its own
-/// (`--train NAME:SEED`), then one job that flies every row and writes the table (resuming:
-/// it trains nothing the array trained).
+/// it in `shards` tasks, merge, train and fly every row (× seed) as a task of its own
+/// (`--train NAME:SEED`), then one job that writes the table (resuming: it trains and flies
+/// nothing the array did).
 pub fn reproduce_plan(c: &ReproduceChain, shards: usize, workdir: PathBuf, crossroom: PathBuf) -> Result<Plan> {
     refuse(&c.args, "reproduce", &["--train"])?;
     if shards == 0 {

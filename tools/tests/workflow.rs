@@ -133,9 +133,16 @@ fn reproduce_table_1_trains_each_row_and_reports_its_flights() {
     // A row that is not in the table is refused, naming the table's rows.
     let e = reproduce(&ReproduceOptions { only: vec!["lstm-ww99".into()], ..o.clone() }).expect_err("no such row");
     assert!(e.to_string().contains("lstm-ww99") && e.to_string().contains("lstm-ww20"), "{e}");
-    // Resumed: no retraining, the same rows.
+    // Resumed: no retraining, no flying (the rows' flights are kept), the same rows.
     let stamp = modified(&out.join("fc-depth/model.onnx"));
+    let scores = modified(&out.join("fc-depth/scores.json"));
     let again = reproduce(&o).expect("rerun");
+    assert_eq!(modified(&out.join("fc-depth/model.onnx")), stamp);
+    assert_eq!(modified(&out.join("fc-depth/scores.json")), scores, "flights read back");
+    // One row alone (a Slurm train task): trained already, so only its report.
+    let one = reproduce(&ReproduceOptions { train_one: Some(("fc-depth".into(), 0)), ..o.clone() }).expect("--train");
+    assert_eq!(one.path, out.join("fc-depth/model.onnx"));
+    assert!(one.markdown.starts_with("fc-depth seed 0: validation loss"), "{}", one.markdown);
     assert_eq!(modified(&out.join("fc-depth/model.onnx")), stamp);
     let rows2: Vec<&str> =
         again.markdown.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| network")).collect();

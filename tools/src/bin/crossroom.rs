@@ -523,7 +523,8 @@ struct ReproduceArgs {
     #[arg(long)]
     only: Vec<String>,
     /// Only train row NAME with seed SEED (NAME:SEED), recording and preparing the data set
-    /// first if needed; no flights, no table (a Slurm train array's task).
+    /// first if needed, and fly it (its flights kept for the table); no table (a Slurm
+    /// train array's task).
     #[arg(long, value_parser = parse_row_seed)]
     train: Option<(String, u64)>,
 }
