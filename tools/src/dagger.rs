@@ -16,7 +16,7 @@ use crossroom_sitl::sim::SimConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_hex};
+use crate::dataset::{DatasetError, Entry, Manifest, TrajectoryData, sha256_file, sha256_hex};
 use crate::eval::{EvalOptions, FlightEval, StudentModel, Summary, eval_in_process, eval_rooms_cached, plot_flights};
 use crate::features::{FeatureOptions, featurise};
 use crate::record::{DatasetSpec, file_name, outcome_name, recovery_turn};
@@ -258,8 +258,11 @@ fn student_of(o: &DaggerOptions, it: usize) -> PathBuf {
     }
 }
 
-fn sha256_of(path: &Path) -> Result<String> {
-    Ok(sha256_hex(&std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?))
+/// Iteration `it`'s new rooms (taken in order from the pool) and their seeded starts.
+fn iteration_rooms(o: &DaggerOptions, pool: &[String], it: usize) -> (Vec<String>, Vec<Start>) {
+    let rooms = pool[(it - 1) * o.rooms_per_iteration..it * o.rooms_per_iteration].to_vec();
+    let starts = random_starts(rooms.len(), o.train.seed + it as u64);
+    (rooms, starts)
 }
 
 /// `--rollout I --shard K/N`: fly shard K/N of iteration I's new rooms with iteration I − 1's
@@ -277,8 +280,7 @@ fn rollout_shard(o: &DaggerOptions, pool: &[String], it: usize, shard: Shard) ->
             it - 1
         );
     }
-    let rooms: Vec<String> = pool[(it - 1) * o.rooms_per_iteration..it * o.rooms_per_iteration].to_vec();
-    let starts = random_starts(rooms.len(), o.train.seed + it as u64);
+    let (rooms, starts) = iteration_rooms(o, pool, it);
     let positions = shard.positions(rooms.len());
     let mut opts = EvalOptions::new(positions.iter().map(|&i| rooms[i].clone()).collect(), o.backbone.clone());
     opts.starts = positions.iter().map(|&i| starts[i]).collect();
@@ -290,7 +292,7 @@ fn rollout_shard(o: &DaggerOptions, pool: &[String], it: usize, shard: Shard) ->
         iteration: it,
         rooms: rooms.clone(),
         starts: starts.iter().map(|s| [s.x, s.z]).collect(),
-        student_sha256: sha256_of(&student)?,
+        student_sha256: sha256_file(&student)?,
         flights: crate::shard::EvalPart::flights(&flights, &positions),
     };
     let path = part.save(&o.out.join(format!("data-{it}")))?;
@@ -328,7 +330,7 @@ pub fn join_rollouts(
             );
         }
         for f in &p.flights {
-            let mine = p.shard.positions(rooms.len()).contains(&f.position);
+            let mine = p.shard.takes(f.position);
             let Some(slot) = slots.get_mut(f.position).filter(|_| mine && rooms[f.position] == f.room) else {
                 bail!("rollout shard {}: flight {} ({}) is not this shard's room there", p.shard, f.position, f.room)
             };
@@ -397,10 +399,9 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
         if let Some(last) = iterations.last() {
             // Fly the last student in new rooms, the expert annotating, and aggregate.
             let dir = o.out.join(format!("data-{it}"));
-            let rooms: Vec<String> = pool[(it - 1) * o.rooms_per_iteration..it * o.rooms_per_iteration].to_vec();
             if !prep.done(&dir) {
-                let starts = random_starts(rooms.len(), s.seed + it as u64);
-                let flights = match join_rollouts(&dir, it, &rooms, &starts, &sha256_of(&last.model)?)? {
+                let (rooms, starts) = iteration_rooms(o, &pool, it);
+                let flights = match join_rollouts(&dir, it, &rooms, &starts, &sha256_file(&last.model)?)? {
                     Some(f) => f,
                     None => {
                         let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());

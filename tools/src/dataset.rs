@@ -91,7 +91,12 @@ pub fn is_plain_file_name(name: &str) -> bool {
         && Path::new(name).file_name().is_some_and(|f| f == std::ffi::OsStr::new(name))
 }
 
-/// SHA-256 hex of bytes.
+/// SHA-256 hex of a file's bytes.
+pub fn sha256_file(path: &Path) -> Result<String, DatasetError> {
+    std::fs::read(path).map(|b| sha256_hex(&b)).map_err(io(path))
+}
+
+/// Lowercase hex sha256 of `bytes`.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -298,8 +303,15 @@ impl Manifest {
     /// checksum equal. Errors name the file.
     pub fn verify(dir: &Path) -> Result<Manifest, DatasetError> {
         let m = Self::read(dir)?;
+        Self::verify_entries(dir, &m.trajectories)?;
+        Ok(m)
+    }
+
+    /// Check `entries` against their files in `dir`: present, parseable, checksum and frame
+    /// count equal. Errors name the file.
+    pub fn verify_entries(dir: &Path, entries: &[Entry]) -> Result<(), DatasetError> {
         let mp = Self::path(dir);
-        for e in &m.trajectories {
+        for e in entries {
             let p = dir.join(&e.file);
             let bytes = std::fs::read(&p).map_err(io(&p))?;
             let actual = sha256_hex(&bytes);
@@ -318,7 +330,7 @@ impl Manifest {
                 });
             }
         }
-        Ok(m)
+        Ok(())
     }
 }
 

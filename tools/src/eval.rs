@@ -639,9 +639,9 @@ pub fn eval_rooms_cached(
     sets: &[&str],
     backbone: &Path,
 ) -> anyhow::Result<Vec<Vec<FlightEval>>> {
-    use crate::dataset::sha256_hex;
+    use crate::dataset::{sha256_file, sha256_hex};
     let path = dir.join("scores.json");
-    let sha = sha256_hex(&std::fs::read(model).map_err(|e| anyhow::anyhow!("{}: {e}", model.display()))?);
+    let sha = sha256_file(model)?;
     let backbone_sha = std::fs::read(backbone).map(|b| sha256_hex(&b)).unwrap_or_default();
     let version = env!("CARGO_PKG_VERSION").to_string();
     let rooms: Vec<Vec<String>> = sets.iter().map(|s| room_list(s)).collect::<Result<_, _>>()?;
@@ -734,10 +734,7 @@ pub struct PolicyFlights {
 pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<PolicyFlights>> {
     use anyhow::{Context, bail};
     let all_rooms = room_list(&o.rooms)?;
-    let positions = match o.shard {
-        Some(s) => s.positions(all_rooms.len()),
-        None => (0..all_rooms.len()).collect(),
-    };
+    let positions = crate::shard::Shard::positions_of(o.shard, all_rooms.len());
     let rooms: Vec<String> = positions.iter().map(|&i| all_rooms[i].clone()).collect();
     if o.update_card && o.shard.is_some() {
         bail!("--update-card records a whole evaluation: give it to `crossroom merge`'s run, not to a shard");

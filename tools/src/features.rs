@@ -109,10 +109,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
         return Err(err(dir, format!("--strips {} must be between 1 and the camera's width", opts.strips)));
     }
     let out_name = |traj: &str| if opts.rgb_only { rgb_file(traj) } else { feature_file(traj) };
-    let todo: Vec<usize> = match opts.shard {
-        Some(s) => s.positions(m.trajectories.len()),
-        None => (0..m.trajectories.len()).collect(),
-    };
+    let todo = Shard::positions_of(opts.shard, m.trajectories.len());
     let next = Mutex::new(0usize);
     let done = Mutex::new(0usize);
     let errors: Mutex<Vec<DatasetError>> = Mutex::new(vec![]);
@@ -241,10 +238,7 @@ fn write_index(
 }
 
 fn manifest_sha(dir: &Path) -> Result<String, DatasetError> {
-    let p = Manifest::path(dir);
-    std::fs::read(&p)
-        .map(|b| sha256_hex(&b))
-        .map_err(|source| DatasetError::Io { path: p.display().to_string(), source })
+    crate::dataset::sha256_file(&Manifest::path(dir))
 }
 
 /// The backbone features' parts' prefix (`parts/features-K-of-N.json`, then `features.json`).
@@ -286,14 +280,18 @@ crate::shard::impl_part!(FeaturesPart, FEATURES_PART_KIND, FEATURES_PART_SCHEMA,
 pub fn merge_features(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     use anyhow::bail;
     let mut written = Vec::new();
+    let mut manifest = None;
     for prefix in [FEATURES_PART_PREFIX, RGB_PART_PREFIX] {
         let Some(parts) = load_parts::<FeaturesPart>(dir, prefix)? else { continue };
-        let m = Manifest::read(dir)?;
-        let sha = manifest_sha(dir)?;
+        // Read once for both indexes.
+        let (m, sha) = match &manifest {
+            Some(x) => x,
+            None => manifest.insert((Manifest::read(dir)?, manifest_sha(dir)?)),
+        };
         let head = &parts[0];
         let mut files = serde_json::Map::new();
         for p in &parts {
-            if p.manifest_sha256 != sha || p.trajectories != m.trajectories.len() {
+            if p.manifest_sha256 != *sha || p.trajectories != m.trajectories.len() {
                 bail!(
                     "shard {} ({prefix}) featurised another data set than {}'s manifest (rerun it)",
                     p.shard,
@@ -314,8 +312,7 @@ pub fn merge_features(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         for e in &m.trajectories {
             let f = if prefix == RGB_PART_PREFIX { rgb_file(&e.file) } else { feature_file(&e.file) };
             let Some(sha) = files.remove(&f) else { bail!("{f}: in no {prefix} part (rerun its shard)") };
-            let bytes = std::fs::read(dir.join(&f)).map_err(|e| anyhow::anyhow!("{}: {e}", dir.join(&f).display()))?;
-            if serde_json::Value::String(sha256_hex(&bytes)) != sha {
+            if serde_json::Value::String(crate::dataset::sha256_file(&dir.join(&f))?) != sha {
                 bail!("{}: changed since its shard wrote it (rerun the shard)", dir.join(&f).display());
             }
             ordered.insert(f, sha);
@@ -519,10 +516,7 @@ impl std::fmt::Display for FeatureReport {
 /// `crossroom features`: [`featurise`] with a progress bar and a report.
 pub fn featurise_with_progress(dir: &Path, opts: &FeatureOptions) -> Result<FeatureReport, DatasetError> {
     let m = Manifest::verify(dir)?;
-    let todo = match opts.shard {
-        Some(s) => s.positions(m.trajectories.len()),
-        None => (0..m.trajectories.len()).collect(),
-    };
+    let todo = Shard::positions_of(opts.shard, m.trajectories.len());
     let frames_of = |t: &usize| m.trajectories[*t].frames;
     let frames = todo.iter().map(|t| opts.limit_frames.map_or(frames_of(t), |l| l.min(frames_of(t)))).sum();
     let bar = crate::progress::bar(todo.iter().map(frames_of).sum(), "frames");

@@ -313,7 +313,7 @@ pub fn merge_record(dir: &Path) -> anyhow::Result<Option<Manifest>> {
                 head.shard
             );
         }
-        let want = p.shard.positions(p.trajectories);
+        let want = p.shard.positions(head.trajectories);
         if p.entries.len() != want.len() || p.entries.iter().zip(&want).any(|(e, &i)| e.file != file_name(i)) {
             bail!("shard {}: its part does not list the shard's trajectories (rerun it)", p.shard);
         }
@@ -326,14 +326,7 @@ pub fn merge_record(dir: &Path) -> anyhow::Result<Option<Manifest>> {
         bail!("{}: the parts do not cover the recording's {} trajectories", dir.display(), head.trajectories);
     }
     // The files the parts name must be the files on disk, before a manifest says so.
-    for e in &entries {
-        let path = dir.join(&e.file);
-        let bytes = std::fs::read(&path).map_err(|err| anyhow::anyhow!("{}: {err}", path.display()))?;
-        let d = TrajectoryData::from_bytes(&bytes, &path)?;
-        if sha256_hex(&bytes) != e.sha256 || d.len() != e.frames {
-            bail!("{}: not the file its shard recorded (rerun the shard)", path.display());
-        }
-    }
+    Manifest::verify_entries(dir, &entries)?;
     Ok(Some(Manifest::write(dir, head.spec.clone(), head.spec_hash.clone(), entries)?))
 }
 

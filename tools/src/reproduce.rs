@@ -299,6 +299,14 @@ pub fn selected(o: &ReproduceOptions, all: Vec<Variant>) -> Result<Vec<Variant>>
     Ok(all.into_iter().filter(|v| o.only.contains(&v.name)).collect())
 }
 
+/// `ROW:SEED` (`crossroom reproduce --train`), e.g. `lstm-ww20:0`.
+pub fn parse_row_seed(s: &str) -> Result<(String, u64), String> {
+    match s.rsplit_once(':').map(|(n, k)| (n, k.parse::<u64>())) {
+        Some((n, Ok(k))) if !n.is_empty() => Ok((n.to_string(), k)),
+        _ => Err(format!("`{s}`: expected ROW:SEED, e.g. lstm-ww20:0")),
+    }
+}
+
 /// The data set directory of `table` in `out` (`data-rc1`, `data-rc2`).
 pub fn data_dir(table: Table, out: &Path) -> PathBuf {
     out.join(match table {

@@ -66,6 +66,16 @@ impl Shard {
         (self.index..n).step_by(self.count).collect()
     }
 
+    /// Whether position `i` is this shard's.
+    pub fn takes(&self, i: usize) -> bool {
+        i % self.count == self.index
+    }
+
+    /// The positions `shard` takes of `n` items: all of them without a shard.
+    pub fn positions_of(shard: Option<Shard>, n: usize) -> Vec<usize> {
+        shard.map_or_else(|| (0..n).collect(), |s| s.positions(n))
+    }
+
     /// The eval part file of this shard in `dir`.
     pub fn part_path(&self, dir: &Path) -> PathBuf {
         self.part_file(dir, EVAL_PART_PREFIX)

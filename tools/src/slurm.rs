@@ -386,6 +386,30 @@ fn script(plan: &Plan, res: &Resources, j: &Job, dir: &Path) -> String {
     s
 }
 
+/// Where the jobs run and what they run when `crossroom slurm` is called here: the current
+/// directory, and `crossroom` (absolute), by default this program.
+pub fn here(crossroom: Option<&Path>) -> Result<(PathBuf, PathBuf)> {
+    let workdir = std::env::current_dir()?;
+    let binary = match crossroom {
+        Some(c) => std::path::absolute(c)?,
+        None => std::env::current_exe()?,
+    };
+    Ok((workdir, binary))
+}
+
+/// [`emit`] into `dir`, and with `submit` also [`submit`]: what to tell the user (the
+/// scripts, then each job's name and id).
+pub fn emit_and_submit(plan: &Plan, res: &Resources, dir: &Path, submit_too: bool) -> Result<String> {
+    let script = emit(plan, res, dir)?;
+    let mut out = format!("{} jobs → {} (submit with: {})", plan.jobs.len(), dir.display(), script.display());
+    if submit_too {
+        for (name, id) in submit(&script)? {
+            let _ = write!(out, "\n{name}: job {id}");
+        }
+    }
+    Ok(out)
+}
+
 /// Run `submit.sh` in `dir` (`sbatch` must be on the PATH): each job's name and id.
 pub fn submit(submit_sh: &Path) -> Result<Vec<(String, String)>> {
     let out = std::process::Command::new("bash").arg(submit_sh).output().with_context(|| "running bash")?;

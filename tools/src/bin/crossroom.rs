@@ -525,15 +525,8 @@ struct ReproduceArgs {
     /// Only train row NAME with seed SEED (NAME:SEED), recording and preparing the data set
     /// first if needed, and fly it (its flights kept for the table); no table (a Slurm
     /// train array's task).
-    #[arg(long, value_parser = parse_row_seed)]
+    #[arg(long, value_parser = crossroom_tools::reproduce::parse_row_seed)]
     train: Option<(String, u64)>,
-}
-
-fn parse_row_seed(s: &str) -> Result<(String, u64), String> {
-    match s.rsplit_once(':').map(|(n, k)| (n, k.parse::<u64>())) {
-        Some((n, Ok(k))) if !n.is_empty() => Ok((n.to_string(), k)),
-        _ => Err(format!("`{s}`: expected ROW:SEED, e.g. lstm-ww20:0")),
-    }
 }
 
 /// Parse a step's arguments as its subcommand does (`crossroom slurm STEP -- ARGS`).
@@ -738,11 +731,7 @@ fn reproduce_options(a: ReproduceArgs) -> ReproduceOptions {
 fn slurm(command: SlurmCommand) -> Result<()> {
     use crossroom_tools::slurm;
     let (SlurmCommand::Eval(s) | SlurmCommand::Dagger(s) | SlurmCommand::Reproduce(s)) = &command;
-    let workdir = std::env::current_dir()?;
-    let crossroom = match &s.crossroom {
-        Some(c) => std::path::absolute(c)?,
-        None => std::env::current_exe()?,
-    };
+    let (workdir, crossroom) = slurm::here(s.crossroom.as_deref())?;
     let plan = match &command {
         SlurmCommand::Eval(s) => {
             let a: EvalArgs = parse_step("eval", &s.args)?;
@@ -764,12 +753,6 @@ fn slurm(command: SlurmCommand) -> Result<()> {
         time: s.time.clone(),
         extra: s.sbatch.clone(),
     };
-    let submit = slurm::emit(&plan, &res, &s.emit)?;
-    outln!("{} jobs → {} (submit with: {})", plan.jobs.len(), s.emit.display(), submit.display())?;
-    if s.submit {
-        for (name, id) in slurm::submit(&submit)? {
-            outln!("{name}: job {id}")?;
-        }
-    }
+    outln!("{}", slurm::emit_and_submit(&plan, &res, &s.emit, s.submit)?)?;
     Ok(())
 }
