@@ -22,5 +22,5 @@ pub mod video;
 pub use camera::CameraConfig;
 pub use expert::{Expert, ExpertParams};
 pub use room::{Room, RoomSet, RoomSpec, Start};
-pub use sim::{FlightStatus, Observation, Sim, SimConfig, Trajectory};
+pub use sim::{BatchCommand, FlightStatus, Observation, Sim, SimBatch, SimConfig, Trajectory};
 pub use vehicle::{Control, Pose, Setpoint, VehicleParams};

@@ -149,6 +149,155 @@ struct Flight {
     touchdown_allowed: bool,
 }
 
+impl Flight {
+    /// A flight in `room` from `start`, checked to fit; `seed` drives the expert's noise.
+    fn start(config: &SimConfig, room: Room, start: Start, seed: u64) -> Result<Flight, SimError> {
+        // The hull must fit where the flight starts.
+        let he = config.vehicle.half_extents;
+        let ground_start = config.rest_height().is_some_and(|r| start.z >= 0.0 && start.z <= r);
+        let fits_z = ground_start || (start.z > he[2] && start.z < room.height - he[2]);
+        let fits_x = start.x.abs() < room.width / 2.0 - he[0].max(he[1]);
+        if !(fits_z && fits_x && start.yaw_offset.is_finite()) {
+            return Err(SimError::Config(format!(
+                "start x = {}, z = {} (yaw offset {}) does not fit room {} ({} m wide, {} m high) with the {}×{} m hull",
+                start.x,
+                start.z,
+                start.yaw_offset,
+                room.name,
+                room.width,
+                room.height,
+                2.0 * he[0],
+                2.0 * he[2]
+            )));
+        }
+        // With landing gear, a start at or under the gear's height stands on the floor.
+        let rest = config.rest_height();
+        let on_ground = rest.is_some_and(|r| start.z <= r);
+        let z = if on_ground { rest.unwrap_or(start.z) } else { start.z };
+        let yaw = std::f32::consts::FRAC_PI_2 + start.yaw_offset;
+        let physics = Physics::new(&room, config.vehicle, config.physics_hz as f32, [start.x, room.start_y, z], yaw);
+        let expert = Expert::new(&room, config.expert, config.vehicle, 1.0 / config.camera_hz as f32, seed);
+        Ok(Flight {
+            room,
+            physics,
+            expert,
+            frame: 0,
+            status: FlightStatus::Flying,
+            last: None,
+            on_ground,
+            touchdown_allowed: false,
+        })
+    }
+
+    /// Hold a physical body-velocity setpoint for one camera frame (no capture).
+    fn advance(&mut self, config: &SimConfig, sp: Setpoint) {
+        let ticks = config.physics_hz / config.camera_hz;
+        let limit = (config.time_limit_s * config.camera_hz as f32).round() as u64;
+        // Whatever is asked (a setpoint of 1e20 m/s once froze the physics), the vehicle flies
+        // within its advertised limits.
+        let sp = config.vehicle.limit(sp);
+        let gear = config.landing_gear;
+        let rest = config.rest_height().unwrap_or(0.0);
+        // With landing gear the vehicle flies on after the verdict (to land); a crash ends it.
+        let goes_on = match self.status {
+            FlightStatus::Flying => true,
+            FlightStatus::Crashed(_) => false,
+            FlightStatus::Crossed | FlightStatus::TimedOut => gear.is_some(),
+        };
+        if !goes_on {
+            return;
+        }
+        for _ in 0..ticks {
+            if self.on_ground {
+                if sp.up <= LIFT_OFF_CLIMB {
+                    continue; // motors idle on the floor
+                }
+                self.on_ground = false;
+            }
+            if let Some(s) = self.physics.step(sp) {
+                self.status = FlightStatus::Crashed(s);
+                break;
+            }
+            let pose = self.physics.pose();
+            if !pose.is_finite() {
+                self.status = FlightStatus::Crashed(Surface::Diverged);
+                break;
+            }
+            if let Some(g) = gear
+                && pose.position[2] <= rest
+                && pose.velocity[2] < 0.0
+            {
+                // The skids touch the floor: a landing if the autopilot is landing and
+                // the touchdown is gentle and level, else the gear goes through the floor.
+                let gentle = -pose.velocity[2] <= g.max_touchdown_speed
+                    && pose.roll.abs() <= g.max_touchdown_tilt
+                    && pose.pitch.abs() <= g.max_touchdown_tilt;
+                if !(self.touchdown_allowed && gentle) {
+                    self.status = FlightStatus::Crashed(Surface::Floor);
+                    break;
+                }
+                self.physics.settle(rest);
+                self.on_ground = true;
+            }
+        }
+        self.frame += 1;
+        if !self.status.is_over() {
+            if self.physics.pose().position[1] >= self.room.goal_y {
+                self.status = FlightStatus::Crossed;
+            } else if self.frame >= limit {
+                self.status = FlightStatus::TimedOut;
+            }
+        }
+    }
+
+    /// Where the camera rig is: the body's position and rotation.
+    fn eye(&self) -> ([f32; 3], nalgebra::UnitQuaternion<f32>) {
+        (self.physics.pose().position, self.physics.rotation())
+    }
+
+    /// The depth camera's image of the current pose.
+    fn depth(&self, camera: &DepthCamera) -> DepthImage {
+        let (eye, rot) = self.eye();
+        camera.capture(&self.physics, eye, &rot)
+    }
+
+    /// The observation of the current pose with these images (kept, less the RGB, for
+    /// the expert).
+    fn observe(&mut self, config: &SimConfig, rgb: Vec<RgbImage>, depth: DepthImage) -> Observation {
+        let obs = Observation {
+            frame: self.frame,
+            time: self.frame as f32 / config.camera_hz as f32,
+            pose: self.physics.pose(),
+            status: self.status,
+            rgb,
+            depth,
+            on_ground: self.on_ground,
+        };
+        self.last = Some(Observation { rgb: Vec::new(), ..obs.clone() });
+        obs
+    }
+
+    /// The expert's control for the last observation (advances the expert's state).
+    fn expert(&mut self, camera: &DepthCamera) -> Result<Control, SimError> {
+        let obs = self.last.as_ref().ok_or(SimError::NotReset)?;
+        let rot = self.physics.rotation();
+        Ok(self.expert.control(&obs.pose, camera, &obs.depth, &rot))
+    }
+}
+
+fn check_rates(config: &SimConfig) -> Result<(), SimError> {
+    if config.physics_hz == 0 || config.camera_hz == 0 || !config.physics_hz.is_multiple_of(config.camera_hz) {
+        return Err(SimError::Config(format!(
+            "physics_hz ({}) must be a positive multiple of camera_hz ({})",
+            config.physics_hz, config.camera_hz
+        )));
+    }
+    if config.time_limit_s.is_nan() || config.time_limit_s <= 0.0 {
+        return Err(SimError::Config(format!("time_limit_s must be positive, got {}", config.time_limit_s)));
+    }
+    Ok(())
+}
+
 /// The simulator.
 pub struct Sim {
     config: SimConfig,
@@ -160,15 +309,7 @@ pub struct Sim {
 impl Sim {
     /// Build a simulator; opens the graphics adapter if a camera is configured.
     pub fn new(config: SimConfig) -> Result<Self, SimError> {
-        if config.physics_hz == 0 || config.camera_hz == 0 || !config.physics_hz.is_multiple_of(config.camera_hz) {
-            return Err(SimError::Config(format!(
-                "physics_hz ({}) must be a positive multiple of camera_hz ({})",
-                config.physics_hz, config.camera_hz
-            )));
-        }
-        if config.time_limit_s.is_nan() || config.time_limit_s <= 0.0 {
-            return Err(SimError::Config(format!("time_limit_s must be positive, got {}", config.time_limit_s)));
-        }
+        check_rates(&config)?;
         let renderer = config.camera.map(Renderer::new).transpose()?;
         Ok(Sim { depth_camera: DepthCamera::new(config.depth), renderer, flight: None, config })
     }
@@ -190,46 +331,11 @@ impl Sim {
 
     /// Start a flight in `room` from `start`; `seed` drives the expert's noise.
     pub fn reset(&mut self, room: Room, start: Start, seed: u64) -> Result<Observation, SimError> {
-        // The hull must fit where the flight starts.
-        let he = self.config.vehicle.half_extents;
-        let ground_start = self.config.rest_height().is_some_and(|r| start.z >= 0.0 && start.z <= r);
-        let fits_z = ground_start || (start.z > he[2] && start.z < room.height - he[2]);
-        let fits_x = start.x.abs() < room.width / 2.0 - he[0].max(he[1]);
-        if !(fits_z && fits_x && start.yaw_offset.is_finite()) {
-            return Err(SimError::Config(format!(
-                "start x = {}, z = {} (yaw offset {}) does not fit room {} ({} m wide, {} m high) with the {}×{} m hull",
-                start.x,
-                start.z,
-                start.yaw_offset,
-                room.name,
-                room.width,
-                room.height,
-                2.0 * he[0],
-                2.0 * he[2]
-            )));
-        }
-        // With landing gear, a start at or under the gear's height stands on the floor.
-        let rest = self.config.rest_height();
-        let on_ground = rest.is_some_and(|r| start.z <= r);
-        let z = if on_ground { rest.unwrap_or(start.z) } else { start.z };
-        let yaw = std::f32::consts::FRAC_PI_2 + start.yaw_offset;
-        let physics =
-            Physics::new(&room, self.config.vehicle, self.config.physics_hz as f32, [start.x, room.start_y, z], yaw);
-        let expert =
-            Expert::new(&room, self.config.expert, self.config.vehicle, 1.0 / self.config.camera_hz as f32, seed);
+        let flight = Flight::start(&self.config, room, start, seed)?;
         if let Some(r) = self.renderer.as_mut() {
-            r.set_room(&room)?;
+            r.set_room(&flight.room)?;
         }
-        self.flight = Some(Flight {
-            room,
-            physics,
-            expert,
-            frame: 0,
-            status: FlightStatus::Flying,
-            last: None,
-            on_ground,
-            touchdown_allowed: false,
-        });
+        self.flight = Some(flight);
         self.observe()
     }
 
@@ -250,95 +356,281 @@ impl Sim {
 
     /// Hold a physical body-velocity setpoint (what MAVLink carries) for one camera frame.
     pub fn step_setpoint(&mut self, sp: Setpoint) -> Result<Observation, SimError> {
-        let ticks = self.config.physics_hz / self.config.camera_hz;
-        let limit = (self.config.time_limit_s * self.config.camera_hz as f32).round() as u64;
-        // Whatever is asked (a setpoint of 1e20 m/s once froze the physics), the vehicle flies
-        // within its advertised limits.
-        let sp = self.config.vehicle.limit(sp);
-        let gear = self.config.landing_gear;
-        let rest = self.config.rest_height().unwrap_or(0.0);
-        let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
-        // With landing gear the vehicle flies on after the verdict (to land); a crash ends it.
-        let goes_on = match f.status {
-            FlightStatus::Flying => true,
-            FlightStatus::Crashed(_) => false,
-            FlightStatus::Crossed | FlightStatus::TimedOut => gear.is_some(),
-        };
-        if goes_on {
-            for _ in 0..ticks {
-                if f.on_ground {
-                    if sp.up <= LIFT_OFF_CLIMB {
-                        continue; // motors idle on the floor
-                    }
-                    f.on_ground = false;
-                }
-                if let Some(s) = f.physics.step(sp) {
-                    f.status = FlightStatus::Crashed(s);
-                    break;
-                }
-                let pose = f.physics.pose();
-                if !pose.is_finite() {
-                    f.status = FlightStatus::Crashed(Surface::Diverged);
-                    break;
-                }
-                if let Some(g) = gear
-                    && pose.position[2] <= rest
-                    && pose.velocity[2] < 0.0
-                {
-                    // The skids touch the floor: a landing if the autopilot is landing and
-                    // the touchdown is gentle and level, else the gear goes through the floor.
-                    let gentle = -pose.velocity[2] <= g.max_touchdown_speed
-                        && pose.roll.abs() <= g.max_touchdown_tilt
-                        && pose.pitch.abs() <= g.max_touchdown_tilt;
-                    if !(f.touchdown_allowed && gentle) {
-                        f.status = FlightStatus::Crashed(Surface::Floor);
-                        break;
-                    }
-                    f.physics.settle(rest);
-                    f.on_ground = true;
-                }
-            }
-            f.frame += 1;
-            if !f.status.is_over() {
-                if f.physics.pose().position[1] >= f.room.goal_y {
-                    f.status = FlightStatus::Crossed;
-                } else if f.frame >= limit {
-                    f.status = FlightStatus::TimedOut;
-                }
-            }
-        }
+        self.flight.as_mut().ok_or(SimError::NotReset)?.advance(&self.config, sp);
         self.observe()
     }
 
     fn observe(&mut self) -> Result<Observation, SimError> {
         let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
-        let pose = f.physics.pose();
-        let rot = f.physics.rotation();
-        let depth = self.depth_camera.capture(&f.physics, pose.position, &rot);
+        let depth = f.depth(&self.depth_camera);
         let rgb = match self.renderer.as_mut() {
-            Some(r) => r.render(pose.position, &rot)?,
+            Some(r) => {
+                let (eye, rot) = f.eye();
+                r.render(eye, &rot)?
+            }
             None => Vec::new(),
         };
-        let obs = Observation {
-            frame: f.frame,
-            time: f.frame as f32 / self.config.camera_hz as f32,
-            pose,
-            status: f.status,
-            rgb,
-            depth,
-            on_ground: f.on_ground,
-        };
-        f.last = Some(Observation { rgb: Vec::new(), ..obs.clone() });
-        Ok(obs)
+        Ok(f.observe(&self.config, rgb, depth))
     }
 
     /// The expert's control for the last observation (advances the expert's state).
     pub fn expert(&mut self) -> Result<Control, SimError> {
-        let f = self.flight.as_mut().ok_or(SimError::NotReset)?;
-        let obs = f.last.as_ref().ok_or(SimError::NotReset)?;
-        let rot = f.physics.rotation();
-        Ok(f.expert.control(&obs.pose, &self.depth_camera, &obs.depth, &rot))
+        self.flight.as_mut().ok_or(SimError::NotReset)?.expert(&self.depth_camera)
     }
+}
+
+/// What one environment of a [`SimBatch`] does in a step.
+#[derive(Debug, Clone)]
+pub enum BatchCommand {
+    /// Start a flight (as [`Sim::reset`]) and observe it.
+    Reset {
+        /// The room.
+        room: Room,
+        /// Where in it.
+        start: Start,
+        /// The expert's noise.
+        seed: u64,
+    },
+    /// Hold a normalised control for one camera frame and observe (as [`Sim::step`]).
+    Control(Control),
+    /// Hold a physical setpoint for one camera frame and observe (as [`Sim::step_setpoint`]).
+    Setpoint(Setpoint),
+    /// Nothing this step: no physics, no frame.
+    Idle,
+}
+
+/// Where a [`SimBatch`]'s time went since it was built (wall seconds of each phase; the
+/// physics and depth phases run the environments on every core).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BatchTimings {
+    /// Steps taken.
+    pub steps: u64,
+    /// Frames observed (over every environment).
+    pub frames: u64,
+    /// The vehicles' physics (and resets).
+    pub physics_s: f64,
+    /// The expert's depth cameras (rapier ray casts).
+    pub depth_s: f64,
+    /// The renderer: upload, draws and the GPU's completion.
+    pub render_s: f64,
+    /// Mapping the readback and copying the pixels out.
+    pub readback_s: f64,
+}
+
+/// N simulators stepped in lockstep: each [`SimBatch::step`] advances every environment
+/// given a command (its physics on every core) and renders all their cameras in one submit
+/// and one readback. Environment k's observations are bit-identical to those of a [`Sim`]
+/// given the same commands.
+pub struct SimBatch {
+    config: SimConfig,
+    depth_camera: DepthCamera,
+    renderer: Option<Renderer>,
+    flights: Vec<Option<Flight>>,
+    timings: BatchTimings,
+}
+
+impl SimBatch {
+    /// `envs` environments (1..=[`MAX_SLOTS`](crate::camera::render::MAX_SLOTS)); opens
+    /// the graphics adapter once if a camera is configured.
+    pub fn new(config: SimConfig, envs: usize) -> Result<Self, SimError> {
+        check_rates(&config)?;
+        if !(1..=crate::camera::render::MAX_SLOTS).contains(&envs) {
+            return Err(SimError::Config(format!(
+                "a batch of {envs} environments: 1..={} allowed",
+                crate::camera::render::MAX_SLOTS
+            )));
+        }
+        let renderer = config.camera.map(|c| Renderer::with_slots(c, envs)).transpose()?;
+        Ok(SimBatch {
+            depth_camera: DepthCamera::new(config.depth),
+            renderer,
+            flights: (0..envs).map(|_| None).collect(),
+            config,
+            timings: BatchTimings::default(),
+        })
+    }
+
+    /// Configuration.
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    /// How many environments.
+    pub fn len(&self) -> usize {
+        self.flights.len()
+    }
+
+    /// Whether there are none (never: a batch has at least one).
+    pub fn is_empty(&self) -> bool {
+        self.flights.is_empty()
+    }
+
+    /// The renderer, if a camera is configured.
+    pub fn renderer(&self) -> Option<&Renderer> {
+        self.renderer.as_ref()
+    }
+
+    /// Environment `env`'s room.
+    pub fn room(&self, env: usize) -> Option<&Room> {
+        self.flights.get(env)?.as_ref().map(|f| &f.room)
+    }
+
+    /// Where the time went so far.
+    pub fn timings(&self) -> BatchTimings {
+        let mut t = self.timings;
+        if let Some(r) = &self.renderer {
+            let rt = r.timings();
+            (t.render_s, t.readback_s) = (rt.render_s, rt.readback_s);
+        }
+        t
+    }
+
+    /// As [`Sim::set_touchdown_allowed`], for environment `env`.
+    pub fn set_touchdown_allowed(&mut self, env: usize, allowed: bool) {
+        if let Some(Some(f)) = self.flights.get_mut(env) {
+            f.touchdown_allowed = allowed;
+        }
+    }
+
+    /// One lockstep step: `commands[k]` for environment k (one per environment). Returns
+    /// each environment's observation, `None` where it was idle. A reset that does not fit
+    /// its room, or a step before an environment's first reset, fails the whole step and
+    /// changes nothing.
+    pub fn step(&mut self, commands: Vec<BatchCommand>) -> Result<Vec<Option<Observation>>, SimError> {
+        if commands.len() != self.flights.len() {
+            return Err(SimError::Config(format!(
+                "{} commands for a batch of {} environments",
+                commands.len(),
+                self.flights.len()
+            )));
+        }
+        let t0 = std::time::Instant::now();
+        let config = &self.config;
+        // Check everything first, so that a bad command changes nothing.
+        let mut started: Vec<Option<Flight>> = Vec::with_capacity(commands.len());
+        for (k, c) in commands.iter().enumerate() {
+            started.push(match c {
+                BatchCommand::Reset { room, start, seed } => Some(Flight::start(config, room.clone(), *start, *seed)?),
+                BatchCommand::Control(_) | BatchCommand::Setpoint(_) if self.flights[k].is_none() => {
+                    return Err(SimError::NotReset);
+                }
+                _ => None,
+            });
+        }
+        let n = self.flights.len();
+        // Per environment: not stepped (None), reset (Some(None)) or stepped (Some(Some(sp))).
+        let mut what: Vec<Option<Option<Setpoint>>> = vec![None; commands.len()];
+        for (k, (c, new)) in commands.into_iter().zip(started).enumerate() {
+            what[k] = match c {
+                BatchCommand::Reset { .. } => {
+                    if let (Some(r), Some(f)) = (self.renderer.as_mut(), new.as_ref()) {
+                        r.set_room_at(k, &f.room)?;
+                    }
+                    self.flights[k] = new;
+                    Some(None)
+                }
+                BatchCommand::Control(control) => Some(Some(config.vehicle.setpoint(control))),
+                BatchCommand::Setpoint(sp) => Some(Some(sp)),
+                BatchCommand::Idle => None,
+            };
+        }
+        // Physics, then depth, each environment on its own (rayon spreads them on every core).
+        use rayon::prelude::*;
+        let mut envs: Vec<(usize, &mut Flight, Option<Setpoint>)> = self
+            .flights
+            .iter_mut()
+            .zip(what)
+            .enumerate()
+            .filter_map(|(k, (f, w))| Some((k, f.as_mut()?, w?)))
+            .collect();
+        envs.par_iter_mut().for_each(|(_, f, sp)| {
+            if let Some(sp) = *sp {
+                f.advance(config, sp);
+            }
+        });
+        let t1 = std::time::Instant::now();
+        let camera = &self.depth_camera;
+        let depths: Vec<DepthImage> = envs.par_iter().map(|(_, f, _)| f.depth(camera)).collect();
+        let t2 = std::time::Instant::now();
+        let mut rgb = match self.renderer.as_mut() {
+            Some(r) => {
+                let requests: Vec<_> = envs
+                    .iter()
+                    .map(|(k, f, _)| {
+                        let (eye, rot) = f.eye();
+                        (*k, eye, rot)
+                    })
+                    .collect();
+                r.render_slots(&requests)?
+            }
+            None => Vec::new(),
+        };
+        rgb.resize_with(envs.len(), Vec::new);
+        let mut out: Vec<Option<Observation>> = (0..n).map(|_| None).collect();
+        for (((k, f, _), depth), rgb) in envs.into_iter().zip(depths).zip(rgb) {
+            out[k] = Some(f.observe(config, rgb, depth));
+        }
+        let t = &mut self.timings;
+        t.steps += 1;
+        t.frames += out.iter().filter(|o| o.is_some()).count() as u64;
+        t.physics_s += (t1 - t0).as_secs_f64();
+        t.depth_s += (t2 - t1).as_secs_f64();
+        Ok(out)
+    }
+
+    /// The expert's control for environment `env`'s last observation (advances its expert).
+    pub fn expert(&mut self, env: usize) -> Result<Control, SimError> {
+        let f = self.flights.get_mut(env).and_then(|f| f.as_mut()).ok_or(SimError::NotReset)?;
+        f.expert(&self.depth_camera)
+    }
+}
+
+/// What [`bench_batch`] measured.
+#[derive(Debug, Clone, Copy)]
+pub struct BatchBench {
+    /// The batch's own split of the time.
+    pub timings: BatchTimings,
+    /// Wall seconds of the whole run.
+    pub wall_s: f64,
+    /// Camera rate, to turn frames into simulated seconds.
+    pub camera_hz: u32,
+}
+
+impl BatchBench {
+    /// Simulated seconds per wall second, over every environment.
+    pub fn real_time(&self) -> f64 {
+        self.timings.frames as f64 / self.camera_hz as f64 / self.wall_s
+    }
+
+    /// Wall seconds outside the batch's phases (the experts, the loop).
+    pub fn rest_s(&self) -> f64 {
+        let t = &self.timings;
+        self.wall_s - t.physics_s - t.depth_s - t.render_s - t.readback_s
+    }
+}
+
+/// Fly the expert in `envs` copies of `room` (each its own seed, restarted from the test
+/// start when its flight ends) in one [`SimBatch`], `seconds` simulated seconds each.
+pub fn bench_batch(room: &Room, config: &SimConfig, envs: usize, seconds: f32) -> Result<BatchBench, SimError> {
+    let mut batch = SimBatch::new(config.clone(), envs)?;
+    let frames = (seconds * config.camera_hz as f32).max(1.0) as u64 * envs as u64;
+    let reset = |seed: u64| BatchCommand::Reset { room: room.clone(), start: Start::TEST, seed };
+    let t0 = std::time::Instant::now();
+    let mut flights = envs as u64;
+    let mut obs = batch.step((0..envs as u64).map(reset).collect())?;
+    while batch.timings().frames < frames {
+        let mut commands = Vec::with_capacity(envs);
+        for (k, o) in obs.iter().enumerate() {
+            commands.push(if o.as_ref().is_none_or(|o| o.status.is_over()) {
+                flights += 1;
+                reset(flights)
+            } else {
+                BatchCommand::Control(batch.expert(k)?)
+            });
+        }
+        obs = batch.step(commands)?;
+    }
+    Ok(BatchBench { timings: batch.timings(), wall_s: t0.elapsed().as_secs_f64(), camera_hz: config.camera_hz })
 }
 
 /// One row of a flight log.

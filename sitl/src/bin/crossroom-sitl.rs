@@ -239,9 +239,13 @@ struct BenchArgs {
     /// Room id.
     #[arg(long, default_value = "rc1:9")]
     room: String,
-    /// Simulated seconds per configuration.
+    /// Simulated seconds per configuration (per environment with --batch).
     #[arg(long, default_value_t = 60.0)]
     seconds: f32,
+    /// Step this many rooms in lockstep, rendered in one submit (a comma list, e.g.
+    /// 1,4,16,64: one table row each), instead of one room at a time.
+    #[arg(long, value_delimiter = ',')]
+    batch: Vec<usize>,
     #[command(flatten)]
     camera: CameraArgs,
 }
@@ -504,6 +508,9 @@ fn serve(a: ServeArgs) -> Result<()> {
 }
 
 fn bench(a: BenchArgs) -> Result<()> {
+    if !a.batch.is_empty() {
+        return bench_batch(a);
+    }
     let room = resolve_room(&a.room, 0)?;
     let base = a.camera.config()?;
     let configs = [
@@ -547,6 +554,55 @@ fn bench(a: BenchArgs) -> Result<()> {
             wall * 1e3 / done as f64,
             done
         )?;
+    }
+    Ok(())
+}
+
+/// `bench --batch`: N rooms in lockstep through a `SimBatch`, one and three RGB cameras,
+/// with where the time went.
+fn bench_batch(a: BenchArgs) -> Result<()> {
+    let room = resolve_room(&a.room, 0)?;
+    let base = a.camera.config()?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    crossroom_io::outln!(
+        "room {}, {}x{} RGB, {} simulated s per environment, lockstep, {cores} cores; ms per frame",
+        room.name,
+        base.width,
+        base.height,
+        a.seconds
+    )?;
+    crossroom_io::outln!(
+        "{:24} {:>4} {:>9} {:>10} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8}",
+        "cameras",
+        "N",
+        "frames/s",
+        "x realtime",
+        "per core",
+        "physics",
+        "depth",
+        "render",
+        "readback",
+        "rest"
+    )?;
+    for (name, recovery) in [("1 RGB camera + depth", None), ("3 RGB cameras + depth", Some(30.0))] {
+        let camera = CameraConfig { recovery_yaw_deg: recovery.map(|d| base.recovery_yaw_deg.unwrap_or(d)), ..base };
+        let config = SimConfig { camera: Some(camera), ..SimConfig::default() };
+        for &n in &a.batch {
+            let b = crossroom_sitl::sim::bench_batch(&room, &config, n, a.seconds)?;
+            let rt = b.real_time();
+            let per = |s: f64| s * 1e3 / b.timings.frames as f64;
+            crossroom_io::outln!(
+                "{name:24} {n:>4} {:>9.0} {:>9.1}x {:>8.1}x {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}",
+                b.timings.frames as f64 / b.wall_s,
+                rt,
+                rt / cores as f64,
+                per(b.timings.physics_s),
+                per(b.timings.depth_s),
+                per(b.timings.render_s),
+                per(b.timings.readback_s),
+                per(b.rest_s())
+            )?;
+        }
     }
     Ok(())
 }

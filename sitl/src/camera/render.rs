@@ -5,6 +5,12 @@
 //! ambient + a directional sun + a point lamp, so RC2's lighting and texture changes show.
 //! All cameras of the rig render side by side into one texture (one viewport each) and come
 //! back in a single readback.
+//!
+//! A renderer holds one or more *slots* ([`Renderer::with_slots`]), each with its own room:
+//! slot k renders into layer k of a texture array, with the same viewports, uniforms and
+//! draw calls as a one-slot renderer, so its images are bit-identical to those; all the
+//! slots asked for in one [`Renderer::render_slots`] go out in one submit and come back in
+//! one readback (lavapipe spends about 0.5 ms per submit and readback whatever the size).
 
 use bytemuck::{Pod, Zeroable};
 use nalgebra::UnitQuaternion;
@@ -17,6 +23,9 @@ use crate::room::Room;
 pub const MAX_MATERIALS: usize = 16;
 /// Most boxes a room may have.
 pub const MAX_BOXES: usize = 64;
+/// Most slots (rooms rendered in one submit) a renderer may have: wgpu's downlevel limit on
+/// texture array layers.
+pub const MAX_SLOTS: usize = 256;
 const UNIFORM_STRIDE: u64 = 256;
 const FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
@@ -49,6 +58,29 @@ pub enum RenderError {
     /// Reading the image back failed.
     #[error("frame readback failed: {0}")]
     Readback(String),
+    /// A slot the renderer does not have, or too many slots asked for.
+    #[error("render slot {slot} asked for, but the renderer has {slots} (1..={MAX_SLOTS} allowed)")]
+    NoSuchSlot {
+        /// The slot asked for (or the number of slots).
+        slot: usize,
+        /// The renderer's slots.
+        slots: usize,
+    },
+}
+
+/// Where a renderer's time went since it was built: the GPU's part (upload, draws and the
+/// copy to the readback buffer, submit to completion) and the CPU's copy of the mapped
+/// pixels into [`RgbImage`]s.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RenderTimings {
+    /// Submits (one per `render_slots` call).
+    pub submits: u64,
+    /// Images rendered.
+    pub images: u64,
+    /// Seconds from upload to the GPU's completion.
+    pub render_s: f64,
+    /// Seconds mapping the readback buffer and copying the pixels out.
+    pub readback_s: f64,
 }
 
 /// One RGB8 image, row-major, top row first.
@@ -155,23 +187,35 @@ pub struct Renderer {
     bind_group: wgpu::BindGroup,
     camera_buf: wgpu::Buffer,
     scene_buf: wgpu::Buffer,
+    scene_stride: u64,
     vertices: wgpu::Buffer,
     instances: wgpu::Buffer,
-    n_instances: u32,
+    /// Boxes of each slot's room (0 before its first `set_room_at`).
+    n_instances: Vec<u32>,
     color: wgpu::Texture,
-    color_view: wgpu::TextureView,
+    /// One view per slot: layer k of `color`.
+    color_views: Vec<wgpu::TextureView>,
     depth_view: wgpu::TextureView,
     readback: wgpu::Buffer,
     padded_row: u32,
     config: CameraConfig,
     n_cameras: u32,
     adapter: String,
+    timings: RenderTimings,
 }
 
 impl Renderer {
     /// Open the first adapter wgpu finds (a GPU, or lavapipe on CPU) and set up the rig.
     pub fn new(config: CameraConfig) -> Result<Self, RenderError> {
+        Self::with_slots(config, 1)
+    }
+
+    /// [`Renderer::new`] with `slots` rooms (1..=[`MAX_SLOTS`]) rendered in one submit.
+    pub fn with_slots(config: CameraConfig, slots: usize) -> Result<Self, RenderError> {
         config.validate().map_err(RenderError::Config)?;
+        if !(1..=MAX_SLOTS).contains(&slots) {
+            return Err(RenderError::NoSuchSlot { slot: slots, slots: MAX_SLOTS });
+        }
         // Vulkan/Metal/DX12 (lavapipe on a CPU-only machine); WGPU_BACKEND overrides. GL is
         // left out by default: its EGL probing complains about missing display servers.
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
@@ -216,7 +260,7 @@ impl Renderer {
                     visibility: wgpu::ShaderStages::FRAGMENT,
                     ty: wgpu::BindingType::Buffer {
                         ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
+                        has_dynamic_offset: true,
                         min_binding_size: wgpu::BufferSize::new(size_of::<SceneUniform>() as u64),
                     },
                     count: None,
@@ -225,13 +269,14 @@ impl Renderer {
         });
         let camera_buf = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("cameras"),
-            size: UNIFORM_STRIDE * n_cameras as u64,
+            size: UNIFORM_STRIDE * n_cameras as u64 * slots as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+        let scene_stride = (size_of::<SceneUniform>() as u64).div_ceil(UNIFORM_STRIDE) * UNIFORM_STRIDE;
         let scene_buf = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("scene"),
-            size: size_of::<SceneUniform>() as u64,
+            size: scene_stride * slots as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -247,7 +292,14 @@ impl Renderer {
                         size: wgpu::BufferSize::new(size_of::<CameraUniform>() as u64),
                     }),
                 },
-                wgpu::BindGroupEntry { binding: 1, resource: scene_buf.as_entire_binding() },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &scene_buf,
+                        offset: 0,
+                        size: wgpu::BufferSize::new(size_of::<SceneUniform>() as u64),
+                    }),
+                },
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -309,7 +361,7 @@ impl Renderer {
         });
         let instances = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("boxes"),
-            size: (size_of::<Instance>() * MAX_BOXES) as u64,
+            size: (size_of::<Instance>() * MAX_BOXES * slots) as u64,
             usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -317,7 +369,7 @@ impl Renderer {
             wgpu::Extent3d { width: config.width * n_cameras, height: config.height, depth_or_array_layers: 1 };
         let color = device.create_texture(&wgpu::TextureDescriptor {
             label: Some("rig-color"),
-            size: extent,
+            size: wgpu::Extent3d { depth_or_array_layers: slots as u32, ..extent },
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
@@ -339,13 +391,24 @@ impl Renderer {
             (extent.width * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
         let readback = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
-            size: padded_row as u64 * config.height as u64,
+            size: padded_row as u64 * config.height as u64 * slots as u64,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+        let color_views = (0..slots as u32)
+            .map(|k| {
+                color.create_view(&wgpu::TextureViewDescriptor {
+                    dimension: Some(wgpu::TextureViewDimension::D2),
+                    base_array_layer: k,
+                    array_layer_count: Some(1),
+                    ..Default::default()
+                })
+            })
+            .collect();
         Ok(Renderer {
             depth_view: depth.create_view(&Default::default()),
-            color_view: color.create_view(&Default::default()),
+            color_views,
+            scene_stride,
             device,
             queue,
             pipeline,
@@ -354,14 +417,25 @@ impl Renderer {
             scene_buf,
             vertices,
             instances,
-            n_instances: 0,
+            n_instances: vec![0; slots],
             color,
             readback,
             padded_row,
             config,
             n_cameras,
             adapter: adapter_name,
+            timings: RenderTimings::default(),
         })
+    }
+
+    /// How many rooms this renderer holds.
+    pub fn slots(&self) -> usize {
+        self.n_instances.len()
+    }
+
+    /// Where the time went so far.
+    pub fn timings(&self) -> RenderTimings {
+        self.timings
     }
 
     /// The adapter in use, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, llvmpipe)`.
@@ -374,8 +448,16 @@ impl Renderer {
         &self.config
     }
 
-    /// Upload a room's geometry, materials and lighting.
+    /// Upload a room's geometry, materials and lighting (into slot 0).
     pub fn set_room(&mut self, room: &Room) -> Result<(), RenderError> {
+        self.set_room_at(0, room)
+    }
+
+    /// Upload a room's geometry, materials and lighting into `slot`.
+    pub fn set_room_at(&mut self, slot: usize, room: &Room) -> Result<(), RenderError> {
+        if slot >= self.slots() {
+            return Err(RenderError::NoSuchSlot { slot, slots: self.slots() });
+        }
         let boxes = room.boxes();
         if boxes.len() > MAX_BOXES {
             return Err(RenderError::RoomTooLarge { room: room.name.clone(), what: "boxes", limit: MAX_BOXES });
@@ -391,8 +473,9 @@ impl Renderer {
             .chain(&boxes[..shell])
             .map(|(b, m)| Instance { center: b.center(), material: *m as u32, half: b.half_extents(), _pad: 0 })
             .collect();
-        self.queue.write_buffer(&self.instances, 0, bytemuck::cast_slice(&inst));
-        self.n_instances = inst.len() as u32;
+        let at = (slot * MAX_BOXES * size_of::<Instance>()) as u64;
+        self.queue.write_buffer(&self.instances, at, bytemuck::cast_slice(&inst));
+        self.n_instances[slot] = inst.len() as u32;
         let l = &room.lighting;
         let v4 = |v: [f32; 3]| [v[0], v[1], v[2], 0.0];
         let mut scene = SceneUniform {
@@ -410,69 +493,109 @@ impl Renderer {
                 params: [m.pattern as u32 as f32, m.scale, 0.0, 0.0],
             };
         }
-        self.queue.write_buffer(&self.scene_buf, 0, bytemuck::bytes_of(&scene));
+        self.queue.write_buffer(&self.scene_buf, slot as u64 * self.scene_stride, bytemuck::bytes_of(&scene));
         Ok(())
     }
 
     /// Render every camera of the rig from a body at `eye` with rotation `body` (body →
-    /// world). Returns one image per camera: centre, then left and right recovery cameras.
+    /// world), in slot 0's room. Returns one image per camera: centre, then left and right
+    /// recovery cameras.
     pub fn render(&mut self, eye: [f32; 3], body: &UnitQuaternion<f32>) -> Result<Vec<RgbImage>, RenderError> {
+        Ok(self.render_slots(&[(0, eye, *body)])?.pop().unwrap_or_default())
+    }
+
+    /// Render the rig in each `(slot, eye, body)` asked for, all in one submit and one
+    /// readback; returns each request's images (as [`Renderer::render`] does) in order. A slot
+    /// may be asked for once per call.
+    pub fn render_slots(
+        &mut self,
+        requests: &[(usize, [f32; 3], UnitQuaternion<f32>)],
+    ) -> Result<Vec<Vec<RgbImage>>, RenderError> {
+        let slots = self.slots();
+        let mut seen = vec![false; slots];
+        for &(slot, _, _) in requests {
+            if slot >= slots || std::mem::replace(&mut seen[slot], true) {
+                return Err(RenderError::NoSuchSlot { slot, slots });
+            }
+        }
+        if requests.is_empty() {
+            return Ok(Vec::new());
+        }
+        let t0 = std::time::Instant::now();
         let (w, h) = (self.config.width, self.config.height);
+        let cams_per = self.n_cameras as usize;
         let proj = projection(self.config.vfov(), w as f32 / h as f32, 0.05, 80.0);
-        let mut cams = vec![0u8; (UNIFORM_STRIDE * self.n_cameras as u64) as usize];
-        for (i, yaw) in self.config.yaw_offsets().into_iter().enumerate() {
-            let rot = camera_rotation(body, yaw);
-            let vp = proj * view_matrix(eye, &rot);
-            let u = CameraUniform { view_proj: vp.into(), eye: [eye[0], eye[1], eye[2], 1.0] };
-            let off = i * UNIFORM_STRIDE as usize;
-            cams[off..off + size_of::<CameraUniform>()].copy_from_slice(bytemuck::bytes_of(&u));
+        let yaws = self.config.yaw_offsets();
+        let mut cams = vec![0u8; UNIFORM_STRIDE as usize * cams_per * slots];
+        for &(slot, eye, body) in requests {
+            for (i, &yaw) in yaws.iter().enumerate() {
+                let rot = camera_rotation(&body, yaw);
+                let vp = proj * view_matrix(eye, &rot);
+                let u = CameraUniform { view_proj: vp.into(), eye: [eye[0], eye[1], eye[2], 1.0] };
+                let off = (slot * cams_per + i) * UNIFORM_STRIDE as usize;
+                cams[off..off + size_of::<CameraUniform>()].copy_from_slice(bytemuck::bytes_of(&u));
+            }
         }
         self.queue.write_buffer(&self.camera_buf, 0, &cams);
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("frame") });
-        {
-            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-                label: Some("rig"),
-                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: &self.color_view,
-                    depth_slice: None,
-                    resolve_target: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(wgpu::Color::BLACK),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })],
-                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                    view: &self.depth_view,
-                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Discard }),
-                    stencil_ops: None,
-                }),
-                timestamp_writes: None,
-                occlusion_query_set: None,
-                multiview_mask: None,
-            });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_vertex_buffer(0, self.vertices.slice(..));
-            pass.set_vertex_buffer(1, self.instances.slice(..));
-            for i in 0..self.n_cameras {
-                pass.set_viewport((i * w) as f32, 0.0, w as f32, h as f32, 0.0, 1.0);
-                pass.set_bind_group(0, &self.bind_group, &[i * UNIFORM_STRIDE as u32]);
-                pass.draw(0..36, 0..self.n_instances);
+        let layer_bytes = self.padded_row as u64 * h as u64;
+        for (n, &(slot, _, _)) in requests.iter().enumerate() {
+            {
+                let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+                    label: Some("rig"),
+                    color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                        view: &self.color_views[slot],
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(wgpu::Color::BLACK),
+                            store: wgpu::StoreOp::Store,
+                        },
+                    })],
+                    depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                        view: &self.depth_view,
+                        depth_ops: Some(wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(1.0),
+                            store: wgpu::StoreOp::Discard,
+                        }),
+                        stencil_ops: None,
+                    }),
+                    timestamp_writes: None,
+                    occlusion_query_set: None,
+                    multiview_mask: None,
+                });
+                pass.set_pipeline(&self.pipeline);
+                pass.set_vertex_buffer(0, self.vertices.slice(..));
+                let first = (slot * MAX_BOXES * size_of::<Instance>()) as u64;
+                pass.set_vertex_buffer(1, self.instances.slice(first..));
+                let scene = (slot as u64 * self.scene_stride) as u32;
+                for i in 0..self.n_cameras {
+                    pass.set_viewport((i * w) as f32, 0.0, w as f32, h as f32, 0.0, 1.0);
+                    let cam = ((slot * cams_per + i as usize) * UNIFORM_STRIDE as usize) as u32;
+                    pass.set_bind_group(0, &self.bind_group, &[cam, scene]);
+                    pass.draw(0..36, 0..self.n_instances[slot]);
+                }
             }
-        }
-        enc.copy_texture_to_buffer(
-            self.color.as_image_copy(),
-            wgpu::TexelCopyBufferInfo {
-                buffer: &self.readback,
-                layout: wgpu::TexelCopyBufferLayout {
-                    offset: 0,
-                    bytes_per_row: Some(self.padded_row),
-                    rows_per_image: Some(h),
+            enc.copy_texture_to_buffer(
+                wgpu::TexelCopyTextureInfo {
+                    texture: &self.color,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d { x: 0, y: 0, z: slot as u32 },
+                    aspect: wgpu::TextureAspect::All,
                 },
-            },
-            wgpu::Extent3d { width: w * self.n_cameras, height: h, depth_or_array_layers: 1 },
-        );
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &self.readback,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: n as u64 * layer_bytes,
+                        bytes_per_row: Some(self.padded_row),
+                        rows_per_image: Some(h),
+                    },
+                },
+                wgpu::Extent3d { width: w * self.n_cameras, height: h, depth_or_array_layers: 1 },
+            );
+        }
         self.queue.submit([enc.finish()]);
-        let slice = self.readback.slice(..);
+        let slice = self.readback.slice(..requests.len() as u64 * layer_bytes);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             // The receiver outlives this callback; a send error cannot happen while we wait.
@@ -482,23 +605,34 @@ impl Renderer {
         rx.recv()
             .map_err(|e| RenderError::Readback(e.to_string()))?
             .map_err(|e| RenderError::Readback(e.to_string()))?;
-        let mut out: Vec<RgbImage> = (0..self.n_cameras)
-            .map(|_| RgbImage { width: w, height: h, data: Vec::with_capacity((w * h * 3) as usize) })
-            .collect();
+        let t1 = std::time::Instant::now();
+        let mut all = Vec::with_capacity(requests.len());
         {
             let bytes = slice.get_mapped_range().map_err(|e| RenderError::Readback(e.to_string()))?;
-            for row in 0..h as usize {
-                let line = &bytes[row * self.padded_row as usize..];
-                for (c, img) in out.iter_mut().enumerate() {
-                    let px = &line[c * w as usize * 4..(c + 1) * w as usize * 4];
-                    for p in px.chunks_exact(4) {
-                        img.data.extend_from_slice(&p[..3]);
+            for n in 0..requests.len() {
+                let layer = &bytes[n * layer_bytes as usize..];
+                let mut out: Vec<RgbImage> = (0..self.n_cameras)
+                    .map(|_| RgbImage { width: w, height: h, data: Vec::with_capacity((w * h * 3) as usize) })
+                    .collect();
+                for row in 0..h as usize {
+                    let line = &layer[row * self.padded_row as usize..];
+                    for (c, img) in out.iter_mut().enumerate() {
+                        let px = &line[c * w as usize * 4..(c + 1) * w as usize * 4];
+                        for p in px.chunks_exact(4) {
+                            img.data.extend_from_slice(&p[..3]);
+                        }
                     }
                 }
+                all.push(out);
             }
         }
         self.readback.unmap();
-        Ok(out)
+        let t = &mut self.timings;
+        t.submits += 1;
+        t.images += (requests.len() * cams_per) as u64;
+        t.render_s += (t1 - t0).as_secs_f64();
+        t.readback_s += t1.elapsed().as_secs_f64();
+        Ok(all)
     }
 }
 

@@ -272,7 +272,8 @@ struct NetArgs {
     /// Window sampling of the truncated schemes: crossroom (S-TBPTT: consecutive windows,
     /// the state carried; WW-TBPTT: frames/w windows of w/2..w frames) or paper (S-TBPTT:
     /// a window sliding one frame at a time over `batch` trajectories; WW-TBPTT: at most 500
-    /// windows of w frames). Default: the preset's.
+    /// windows of w frames) or paper-staggered (paper's, with S-TBPTT's trajectories at
+    /// staggered phases of their slide: an experiment of issue 23). Default: the preset's.
     #[arg(long)]
     sampling: Option<Sampling>,
     /// Most epochs (default: the preset's, 30 or 100).

@@ -178,6 +178,13 @@ pub enum Sampling {
     /// weights; WW-TBPTT draws windows of exactly `w` frames, each of a trajectory chosen
     /// uniformly and at a uniform start, at most [`PAPER_WINDOWS_PER_EPOCH`] an epoch.
     Paper,
+    /// The authors' scheme with the batch's trajectories at staggered phases: S-TBPTT slides
+    /// the same windows over the same trajectories in as many updates as [`Sampling::Paper`],
+    /// but trajectory k of B starts k/B of the way through its slide (and wraps round), so
+    /// that every update sees starts, walls and goals side by side instead of one phase of
+    /// the flight for hundreds of updates. WW-TBPTT is [`Sampling::Paper`]'s (its windows
+    /// are drawn at random phases already). An experiment for issue 23, not the paper's.
+    PaperStaggered,
 }
 
 /// The most windows an epoch of the authors' WW-TBPTT draws (their `max_num_windows`).
@@ -188,6 +195,7 @@ impl fmt::Display for Sampling {
         f.write_str(match self {
             Sampling::Crossroom => "crossroom",
             Sampling::Paper => "paper",
+            Sampling::PaperStaggered => "paper-staggered",
         })
     }
 }
@@ -198,7 +206,8 @@ impl FromStr for Sampling {
         match s {
             "crossroom" => Ok(Sampling::Crossroom),
             "paper" => Ok(Sampling::Paper),
-            _ => Err(format!("unknown window sampling `{s}` (expected crossroom or paper)")),
+            "paper-staggered" => Ok(Sampling::PaperStaggered),
+            _ => Err(format!("unknown window sampling `{s}` (expected crossroom, paper or paper-staggered)")),
         }
     }
 }
@@ -592,6 +601,15 @@ fn paper_sliding_windows(data: &SequenceSet, movies: &[usize], w: usize) -> Vec<
         .collect()
 }
 
+/// [`paper_sliding_windows`] with trajectory k of B rotated by k/B of the slide: batch j
+/// holds trajectory k's window of batch (j + ⌊k·n/B⌋) mod n, so every trajectory gets the
+/// same windows as the authors' scheme, in another order.
+fn staggered_sliding_windows(data: &SequenceSet, movies: &[usize], w: usize) -> Vec<Vec<Window>> {
+    let sliding = paper_sliding_windows(data, movies, w);
+    let (n, b) = (sliding.len(), movies.len());
+    (0..n).map(|j| (0..b).map(|k| sliding[(j + k * n / b) % n][k]).collect()).collect()
+}
+
 /// crossroom's WW-TBPTT windows: frames / `w` of them, each at a random frame of the data
 /// set with a random length in [w/2, w] that fits its trajectory.
 fn crossroom_random_windows(data: &SequenceSet, w: usize, rng: &mut ChaCha8Rng) -> Vec<Window> {
@@ -873,14 +891,17 @@ fn run_epoch(
                 }
                 pb.finish_and_clear();
             }
-            Scheme::STbptt if cfg.sampling == Sampling::Paper => {
+            Scheme::STbptt if cfg.sampling != Sampling::Crossroom => {
                 let nonempty = nonempty_sequences(data);
                 let movies: Vec<usize> =
                     (0..cfg.batch).map(|_| nonempty[rng.random_range(0..nonempty.len())]).collect();
                 let t = Instant::now();
                 let cache = StateCache::build_for(&net.valid(), data, &movies, device);
                 replay_s = t.elapsed().as_secs_f64();
-                let batches = paper_sliding_windows(data, &movies, cfg.window);
+                let batches = match cfg.sampling {
+                    Sampling::PaperStaggered => staggered_sliding_windows(data, &movies, cfg.window),
+                    _ => paper_sliding_windows(data, &movies, cfg.window),
+                };
                 let pb = bar(batches.len(), 0);
                 for windows in &batches {
                     let live = windows.iter().filter(|w| w.2 > 0).count();
@@ -917,7 +938,7 @@ fn run_epoch(
                 let w = cfg.window;
                 let windows = match cfg.sampling {
                     Sampling::Crossroom => crossroom_random_windows(data, w, rng),
-                    Sampling::Paper => paper_random_windows(data, w, rng),
+                    Sampling::Paper | Sampling::PaperStaggered => paper_random_windows(data, w, rng),
                 };
                 let pb = bar(windows.len().div_ceil(cfg.batch), 0);
                 for group in windows.chunks(cfg.batch) {
@@ -1102,6 +1123,31 @@ mod tests {
                 assert!(diff(&got, &want) <= SAME, "batch {k}, window {n} ({len} frames): {got:?} against {want:?}");
             }
         }
+    }
+
+    #[test]
+    fn staggered_s_tbptt_slides_the_same_windows_at_other_phases() {
+        let data = data();
+        let w = 3;
+        let movies = [0, 1, 0, 1];
+        let (paper, staggered) =
+            (paper_sliding_windows(&data, &movies, w), staggered_sliding_windows(&data, &movies, w));
+        assert_eq!(staggered.len(), paper.len(), "as many updates");
+        let n = paper.len();
+        for k in 0..movies.len() {
+            let mut a: Vec<Window> = paper.iter().map(|b| b[k]).collect();
+            let mut b: Vec<Window> = staggered.iter().map(|b| b[k]).collect();
+            // Trajectory k's slide, rotated by k/B of it.
+            assert_eq!(b[0], a[k * n / movies.len()], "trajectory {k} starts k/B of the way in");
+            a.sort_unstable();
+            b.sort_unstable();
+            assert_eq!(a, b, "trajectory {k}: the same windows");
+        }
+        // The first update sees four phases, not one.
+        let starts: std::collections::BTreeSet<usize> = staggered[0].iter().map(|w| w.1).collect();
+        assert_eq!(starts.len(), 4, "{:?}", staggered[0]);
+        // One trajectory: the authors' scheme itself.
+        assert_eq!(staggered_sliding_windows(&data, &[0], w), paper_sliding_windows(&data, &[0], w));
     }
 
     #[test]
