@@ -28,7 +28,9 @@ use crossroom_sitl::plot::{FlightPlot, RoomPanel, plot_room_grid, ramp};
 use crossroom_sitl::room::{Room, Start, resolve_room};
 use crossroom_sitl::server::{ClockMode, ServeConfig, Server, body_setpoint, normalised, stamp};
 use crossroom_sitl::sim::fly_expert;
-use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, Trajectory, TrajectoryRow};
+use crossroom_sitl::sim::{
+    BatchCommand, FlightStatus, Observation, Sim, SimBatch, SimConfig, Trajectory, TrajectoryRow,
+};
 use crossroom_sitl::vehicle::{Control, Setpoint};
 use crossroom_train::runtime::OnnxPolicy;
 use plotters::style::RGBColor;
@@ -40,7 +42,7 @@ use crate::rooms::room_list;
 pub const LOSS_WINDOW: usize = 100;
 
 /// Why an evaluation failed.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum EvalError {
     /// A file could not be read.
     #[error("{path}: {message}")]
@@ -177,7 +179,15 @@ pub struct EvalOptions {
     pub pilot: PilotConfig,
     /// Worker threads (rooms in parallel, in-process path).
     pub workers: usize,
+    /// Rooms each worker flies at once in one [`SimBatch`] (in-process path): their
+    /// cameras render in one submit. The flights do not depend on it.
+    pub batch: usize,
 }
+
+/// Rooms a worker flies at once by default: one. On the 2-core CPU machine the students
+/// cost 5–10× the rendering, and 18 RC1 rooms took 34.7 s at 1, 36.4 s at 2 and 41.8–44.7 s
+/// at 4 (`docs/benchmarks.md`); larger batches pay where rendering dominates.
+pub const DEFAULT_EVAL_BATCH: usize = 1;
 
 impl EvalOptions {
     /// The paper's test: every room from the test start, default camera and pilot.
@@ -190,6 +200,7 @@ impl EvalOptions {
             camera: CameraConfig::default(),
             pilot: PilotConfig::default(),
             workers: crate::progress::all_cores(),
+            batch: DEFAULT_EVAL_BATCH,
         }
     }
 }
@@ -310,28 +321,49 @@ impl InProcessPilot {
     }
 }
 
-/// Fly `student` through `room` in process (lockstep), the expert annotating each frame.
-fn fly_one(
-    sim: &mut Sim,
-    student: &mut FramePolicy<Box<dyn StepNet + '_>>,
-    id: &str,
-    room: Room,
+/// A student policy as the firmware runs it on camera frames.
+type Student<'a> = FramePolicy<Box<dyn StepNet + 'a>>;
+
+/// One room's crossing in process (lockstep), the expert annotating each frame: the pilot
+/// and what was flown so far.
+struct Crossing {
+    /// Its position in the evaluation's rooms.
+    index: usize,
+    id: String,
     start: Start,
-    opts: &EvalOptions,
-) -> Result<FlightEval, EvalError> {
-    student.reset();
-    let mut pilot = InProcessPilot::crossing(opts.pilot)?;
-    let vehicle = sim.config().vehicle;
-    let mut obs = sim.reset(room, start, 0).map_err(sim_err)?;
-    let mut rows = Vec::new();
-    let (mut expert, mut outputs) = (Vec::new(), Vec::new());
-    loop {
-        let e = sim.expert().map_err(sim_err)?;
+    pilot: InProcessPilot,
+    rows: Vec<TrajectoryRow>,
+    expert: Vec<[f32; CONTROLS]>,
+    outputs: Vec<[f32; CONTROLS]>,
+}
+
+impl Crossing {
+    fn new(index: usize, id: &str, start: Start, opts: &EvalOptions) -> Result<Self, EvalError> {
+        Ok(Crossing {
+            index,
+            id: id.into(),
+            start,
+            pilot: InProcessPilot::crossing(opts.pilot)?,
+            rows: Vec::new(),
+            expert: Vec::new(),
+            outputs: Vec::new(),
+        })
+    }
+
+    /// The frame `obs`, with the expert's control `e` for it: the setpoint to hold until
+    /// the next frame, or `None` when the flight is over.
+    fn frame(
+        &mut self,
+        student: &mut Student<'_>,
+        vehicle: &crossroom_sitl::VehicleParams,
+        obs: &Observation,
+        e: Control,
+    ) -> Result<Option<Setpoint>, EvalError> {
         if obs.status.is_over() {
-            rows.push(TrajectoryRow::of(&obs, Control::default()));
-            break;
+            self.rows.push(TrajectoryRow::of(obs, Control::default()));
+            return Ok(None);
         }
-        let img = &obs.rgb[0];
+        let img = obs.rgb.first().ok_or_else(|| EvalError::Sim("the simulator rendered no camera image".into()))?;
         let frame = Frame {
             rgb: &img.data,
             width: img.width as usize,
@@ -339,23 +371,28 @@ fn fly_one(
             depth: Some(&obs.depth.data),
         };
         // The student runs every frame, so that the imitation loss covers a held flight too.
-        let out = student.control(&frame).map_err(|m| EvalError::Policy { path: id.into(), message: m.to_string() })?;
-        expert.push(e.to_array());
-        outputs.push(out);
-        let sp = pilot.frame(stamp(&obs), obs.pose.yaw, &out);
-        rows.push(TrajectoryRow::of(&obs, normalised(&vehicle, sp)));
-        obs = sim.step_setpoint(sp).map_err(sim_err)?;
+        let out =
+            student.control(&frame).map_err(|m| EvalError::Policy { path: self.id.clone(), message: m.to_string() })?;
+        self.expert.push(e.to_array());
+        self.outputs.push(out);
+        let sp = self.pilot.frame(stamp(obs), obs.pose.yaw, &out);
+        self.rows.push(TrajectoryRow::of(obs, normalised(vehicle, sp)));
+        Ok(Some(sp))
     }
-    Ok(FlightEval {
-        room: id.into(),
-        trajectory: Trajectory { room: id.into(), start, seed: 0, rows },
-        expert,
-        student: outputs,
-    })
+
+    fn finish(self) -> FlightEval {
+        FlightEval {
+            room: self.id.clone(),
+            trajectory: Trajectory { room: self.id, start: self.start, seed: 0, rows: self.rows },
+            expert: self.expert,
+            student: self.outputs,
+        }
+    }
 }
 
-/// Evaluate in process, rooms spread over `opts.workers` threads; `progress(done)` after
-/// each room. Results are in the order of `opts.rooms`.
+/// Evaluate in process, rooms spread over `opts.workers` threads, each flying `opts.batch`
+/// rooms at once in a [`SimBatch`]; `progress(done)` after each room. Results are in the
+/// order of `opts.rooms`, and the same whatever the workers and the batch.
 pub fn eval_in_process(
     model: &StudentModel,
     opts: &EvalOptions,
@@ -370,48 +407,102 @@ pub fn eval_in_process(
     let results: Mutex<Vec<Option<Result<FlightEval, EvalError>>>> =
         Mutex::new((0..rooms.len()).map(|_| None).collect());
     let done = Mutex::new(0usize);
+    let workers = opts.workers.clamp(1, rooms.len().max(1));
+    // No more rooms at once than there are rooms for every worker.
+    let batch = opts.batch.clamp(1, rooms.len().div_ceil(workers).max(1));
     std::thread::scope(|s| {
-        for _ in 0..opts.workers.clamp(1, rooms.len().max(1)) {
+        for _ in 0..workers {
             s.spawn(|| {
                 let put = |i: usize, r: Result<FlightEval, EvalError>| {
                     if let Ok(mut v) = results.lock() {
                         v[i] = Some(r);
                     }
-                };
-                let setup = || -> Result<(Sim, FramePolicy<Box<dyn StepNet + '_>>), EvalError> {
-                    let sim =
-                        Sim::new(SimConfig { camera: Some(opts.camera), ..SimConfig::default() }).map_err(sim_err)?;
-                    let frame = (opts.camera.width as usize, opts.camera.height as usize);
-                    let student = FramePolicy::new(model.net()?, &opts.backbone, frame).map_err(|e| match e {
-                        FrameError::Backbone(e) => {
-                            EvalError::File { path: opts.backbone.display().to_string(), message: e.to_string() }
-                        }
-                        e => EvalError::Policy { path: "student".into(), message: e.to_string() },
-                    })?;
-                    Ok((sim, student))
-                };
-                let mut ctx = None;
-                loop {
-                    let i = match next.lock() {
-                        Ok(mut n) => {
-                            *n += 1;
-                            *n - 1
-                        }
-                        Err(_) => return,
-                    };
-                    let Some((id, room)) = rooms.get(i) else { return };
-                    if ctx.is_none() {
-                        match setup() {
-                            Ok(c) => ctx = Some(c),
-                            Err(e) => return put(i, Err(e)),
-                        }
-                    }
-                    let Some((sim, student)) = ctx.as_mut() else { return };
-                    let start = opts.starts.get(i).copied().unwrap_or(opts.start);
-                    put(i, fly_one(sim, student, id, room.clone(), start, opts));
                     if let Ok(mut d) = done.lock() {
                         *d += 1;
                         progress(*d);
+                    }
+                };
+                let take = || -> Option<usize> {
+                    let mut n = next.lock().ok()?;
+                    *n += 1;
+                    (*n - 1 < rooms.len()).then_some(*n - 1)
+                };
+                let setup = || -> Result<(SimBatch, Vec<Student<'_>>), EvalError> {
+                    let config = SimConfig { camera: Some(opts.camera), ..SimConfig::default() };
+                    let sim = SimBatch::new(config, batch).map_err(sim_err)?;
+                    let frame = (opts.camera.width as usize, opts.camera.height as usize);
+                    let students = (0..batch)
+                        .map(|_| {
+                            FramePolicy::new(model.net()?, &opts.backbone, frame).map_err(|e| match e {
+                                FrameError::Backbone(e) => EvalError::File {
+                                    path: opts.backbone.display().to_string(),
+                                    message: e.to_string(),
+                                },
+                                e => EvalError::Policy { path: "student".into(), message: e.to_string() },
+                            })
+                        })
+                        .collect::<Result<_, _>>()?;
+                    Ok((sim, students))
+                };
+                let mut first = match take() {
+                    Some(i) => Some(i),
+                    None => return,
+                };
+                let (mut sim, mut students) = match setup() {
+                    Ok(c) => c,
+                    Err(e) => return first.into_iter().for_each(|i| put(i, Err(e.clone()))),
+                };
+                let vehicle = sim.config().vehicle;
+                let mut slots: Vec<Option<Crossing>> = (0..batch).map(|_| None).collect();
+                let mut commands: Vec<BatchCommand> = vec![BatchCommand::Idle; batch];
+                loop {
+                    // Free slots take the next rooms.
+                    for (k, slot) in slots.iter_mut().enumerate() {
+                        while slot.is_none() {
+                            let Some(i) = first.take().or_else(take) else { break };
+                            let (id, room) = &rooms[i];
+                            let start = opts.starts.get(i).copied().unwrap_or(opts.start);
+                            match Crossing::new(i, id, start, opts) {
+                                Ok(c) => {
+                                    students[k].reset();
+                                    commands[k] = BatchCommand::Reset { room: room.clone(), start, seed: 0 };
+                                    *slot = Some(c);
+                                }
+                                Err(e) => put(i, Err(e)),
+                            }
+                        }
+                    }
+                    if slots.iter().all(Option::is_none) {
+                        return;
+                    }
+                    let observed = match sim.step(std::mem::replace(&mut commands, vec![BatchCommand::Idle; batch])) {
+                        Ok(o) => o,
+                        Err(e) => {
+                            // The whole batch failed: every room in it fails with the error.
+                            let e = sim_err(e);
+                            for c in slots.iter_mut().filter_map(Option::take) {
+                                put(c.index, Err(e.clone()));
+                            }
+                            continue;
+                        }
+                    };
+                    for (k, obs) in observed.into_iter().enumerate() {
+                        let (Some(obs), Some(c)) = (obs, slots[k].as_mut()) else { continue };
+                        let step =
+                            sim.expert(k).map_err(sim_err).and_then(|e| c.frame(&mut students[k], &vehicle, &obs, e));
+                        match step {
+                            Ok(Some(sp)) => commands[k] = BatchCommand::Setpoint(sp),
+                            Ok(None) => {
+                                if let Some(c) = slots[k].take() {
+                                    put(c.index, Ok(c.finish()));
+                                }
+                            }
+                            Err(e) => {
+                                if let Some(c) = slots[k].take() {
+                                    put(c.index, Err(e));
+                                }
+                            }
+                        }
                     }
                 }
             });
@@ -689,6 +780,8 @@ pub struct EvalRun {
     pub fw: Option<PathBuf>,
     /// Worker threads in process (every core).
     pub workers: Option<usize>,
+    /// Rooms each worker flies at once ([`EvalOptions::batch`]).
+    pub batch: usize,
     /// Output directory: `metrics.md`, `trajectories.png`, `flights/`.
     pub out: PathBuf,
     /// Record the results in each policy's model card.
@@ -709,6 +802,7 @@ impl EvalRun {
             full_stack: false,
             fw: None,
             workers: None,
+            batch: DEFAULT_EVAL_BATCH,
             out: PathBuf::from("out/eval"),
             update_card: false,
             shard: None,
@@ -744,6 +838,7 @@ pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<Policy
     if let Some(j) = o.workers {
         opts.workers = j.max(1);
     }
+    opts.batch = o.batch.max(1);
     let path = if o.full_stack { "full stack" } else { "in process" };
     let mut all = Vec::new();
     let mut part_policies = Vec::new();

@@ -1,7 +1,7 @@
 //! A sharded evaluation joins into the single-process one: `crossroom eval --shard K/N`
 //! parts merged by `crossroom merge` give the same flights (CSV for CSV), metrics tables and
 //! figure; an incomplete set is refused with the missing shard named; a shard rerun alone
-//! writes the same part.
+//! writes the same part. Batching the rooms (`--batch`) changes no flight either.
 
 use std::path::{Path, PathBuf};
 
@@ -43,6 +43,27 @@ fn files_under(dir: &Path) -> Vec<(String, Vec<u8>)> {
     }
     out.sort();
     out
+}
+
+#[test]
+fn rooms_flown_in_batches_fly_as_rooms_flown_one_at_a_time() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let one = EvalRun { batch: 1, workers: Some(1), ..run(&tmp.path().join("one"), None) };
+    // One worker flying three rooms at once: the fourth room takes the first slot freed.
+    let batched = EvalRun { batch: 3, workers: Some(1), ..run(&tmp.path().join("batched"), None) };
+    let (a, b) = (evaluate(&one, &|_| {}).expect("one at a time"), evaluate(&batched, &|_| {}).expect("batched"));
+    assert_eq!(a[0].table, b[0].table, "metrics table");
+    assert_eq!(a[0].flights.len(), 4);
+    for (x, y) in a[0].flights.iter().zip(&b[0].flights) {
+        assert_eq!(x.room, y.room, "in the order of the rooms");
+        assert_eq!(x.trajectory, y.trajectory, "{}: the same flight", x.room);
+        assert_eq!((&x.expert, &x.student), (&y.expert, &y.student), "{}", x.room);
+    }
+    let rows: Vec<usize> = a[0].flights.iter().map(|f| f.trajectory.rows.len()).collect();
+    assert!(
+        rows.iter().any(|&r| r != rows[0]),
+        "flights of different lengths, so slots free at different steps: {rows:?}"
+    );
 }
 
 #[test]

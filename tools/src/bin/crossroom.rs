@@ -405,6 +405,10 @@ struct EvalArgs {
     /// Worker threads for the in-process path.
     #[arg(long)]
     jobs: Option<usize>,
+    /// Rooms each worker flies at once, their cameras rendered in one submit (in-process
+    /// path; the flights do not depend on it).
+    #[arg(long, default_value_t = crossroom_tools::eval::DEFAULT_EVAL_BATCH)]
+    batch: usize,
     /// Output directory: metrics.md, trajectories.png, flights/.
     #[arg(long, default_value = "out/eval")]
     out: PathBuf,
@@ -645,6 +649,7 @@ fn run(cli: Cli) -> Result<()> {
                 full_stack: a.full_stack,
                 fw: a.fw,
                 workers: a.jobs,
+                batch: a.batch,
                 out: a.out,
                 update_card: a.update_card,
                 shard: a.shard,
