@@ -185,8 +185,8 @@ pub struct EvalOptions {
 }
 
 /// Rooms a worker flies at once by default: one. On the 2-core CPU machine the students
-/// cost 5–10× the rendering, and 18 RC1 rooms took 34.7 s at 1, 36.4 s at 2 and 41.8–44.7 s
-/// at 4 (`docs/benchmarks.md`); larger batches pay where rendering dominates.
+/// cost 5–10× the rendering, and 18 RC1 rooms took 34.7–38.6 s at 1, 36.4 s at 2 and
+/// 41.8–44.7 s at 4 (`docs/benchmarks.md`); larger batches pay where rendering dominates.
 pub const DEFAULT_EVAL_BATCH: usize = 1;
 
 impl EvalOptions {

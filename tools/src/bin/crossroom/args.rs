@@ -1,28 +1,20 @@
-//! `crossroom`: the workflow's steps on the command line. Each subcommand maps its
-//! arguments onto a step's options (`crossroom_tools::*`) and prints what the step returns.
+//! The command line of `crossroom`: clap's structs for every subcommand and the parsers of
+//! their values. `main.rs` maps them onto the steps' options.
 
-use std::path::PathBuf;
-
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
-use crossroom_io::{outln, print};
 use crossroom_sitl::room::Start;
-use crossroom_tools::dagger::DaggerOptions;
-use crossroom_tools::eval::EvalRun;
-use crossroom_tools::export::{Checkpoint, ExportOptions};
-use crossroom_tools::features::FeatureOptions;
-use crossroom_tools::golden::GoldenOptions;
-use crossroom_tools::quantize::QuantizeOptions;
-use crossroom_tools::record::DatasetSpec;
-use crossroom_tools::reproduce::{ReproduceOptions, Table};
+use crossroom_tools::export::Checkpoint;
+use crossroom_tools::reproduce::Table;
 use crossroom_tools::sequences::InputKind;
-use crossroom_tools::train::{Overrides, Preset, TrainOptions, TrainSettings};
+use crossroom_tools::train::{Overrides, Preset, TrainSettings};
 use crossroom_train::net::Arch;
 use crossroom_train::{Sampling, Scheme};
+use std::path::PathBuf;
 
 /// The defaults every step shares.
-const D: TrainSettings = TrainSettings::DEFAULT;
-const BACKBONE: &str = "models/mobilenet_v2_features.onnx";
+pub(crate) const D: TrainSettings = TrainSettings::DEFAULT;
+pub(crate) const BACKBONE: &str = "models/mobilenet_v2_features.onnx";
 
 #[derive(Parser)]
 #[command(
@@ -30,13 +22,13 @@ const BACKBONE: &str = "models/mobilenet_v2_features.onnx";
     version,
     about = "crossroom tools: record expert data, featurise, train, export, quantize, eval, DAgger, reproduce"
 )]
-struct Cli {
+pub(crate) struct Cli {
     #[command(subcommand)]
-    command: Command,
+    pub(crate) command: Command,
 }
 
 #[derive(Subcommand)]
-enum Command {
+pub(crate) enum Command {
     /// Fly the expert over a data-set spec and write the data set (resumable).
     Record(RecordArgs),
     /// Render every frame of a data set, run the backbone, write features (resumable).
@@ -92,7 +84,7 @@ enum Command {
 }
 
 #[derive(Subcommand)]
-enum SlurmCommand {
+pub(crate) enum SlurmCommand {
     /// `crossroom eval ARGS`: an array of --shards shards, then `crossroom merge OUT`.
     Eval(SlurmArgs),
     /// `crossroom dagger ARGS`: iteration 0, then per iteration its rollouts as an array of
@@ -104,103 +96,103 @@ enum SlurmCommand {
 }
 
 #[derive(Args)]
-struct SlurmArgs {
+pub(crate) struct SlurmArgs {
     /// Where the scripts, submit.sh and the jobs' logs go.
     #[arg(long)]
-    emit: PathBuf,
+    pub(crate) emit: PathBuf,
     /// Also submit the chain (sbatch must be on the PATH) and print the job ids.
     #[arg(long)]
-    submit: bool,
+    pub(crate) submit: bool,
     /// Array tasks of each sharded step.
     #[arg(long, default_value_t = 4)]
-    shards: usize,
+    pub(crate) shards: usize,
     /// Cores of every job (each step's --jobs follows it).
     #[arg(long, default_value_t = 2)]
-    cpus_per_task: usize,
+    pub(crate) cpus_per_task: usize,
     /// GPUs (--gres=gpu:G) of the steps that render: features, evaluation shards, DAgger's
     /// rollouts.
     #[arg(long, default_value_t = 0)]
-    gpus: usize,
+    pub(crate) gpus: usize,
     /// Slurm partition.
     #[arg(long)]
-    partition: Option<String>,
+    pub(crate) partition: Option<String>,
     /// Time limit of every job (e.g. 2:00:00).
     #[arg(long)]
-    time: Option<String>,
+    pub(crate) time: Option<String>,
     /// More #SBATCH options, e.g. --sbatch-arg=--account=lab (several allowed).
     #[arg(long = "sbatch-arg", allow_hyphen_values = true)]
-    sbatch: Vec<String>,
+    pub(crate) sbatch: Vec<String>,
     /// The crossroom binary the jobs run (default: this one; it must be where the nodes see it).
     #[arg(long)]
-    crossroom: Option<PathBuf>,
+    pub(crate) crossroom: Option<PathBuf>,
     /// The step's own arguments, after `--` (as `crossroom eval|dagger|reproduce` takes them).
     #[arg(last = true, required = true)]
-    args: Vec<String>,
+    pub(crate) args: Vec<String>,
 }
 
 #[derive(Args)]
-struct RecordArgs {
+pub(crate) struct RecordArgs {
     /// rc1 (108 trajectories) or rc2 (5 training rooms, one random start each).
     #[arg(long)]
-    set: Option<String>,
+    pub(crate) set: Option<String>,
     /// A data-set spec file (TOML or JSON) instead of --set.
     #[arg(long)]
-    spec: Option<PathBuf>,
+    pub(crate) spec: Option<PathBuf>,
     /// Seed.
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(crate) seed: u64,
     /// Output directory.
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Worker threads (default: all cores).
     #[arg(long)]
-    jobs: Option<usize>,
+    pub(crate) jobs: Option<usize>,
     /// Record only shard K of N (every N-th trajectory from the K-th) and write
     /// OUT/parts/record-K-of-N.json instead of the manifest; `crossroom merge OUT` joins them.
     #[arg(long)]
-    shard: Option<crossroom_tools::shard::Shard>,
+    pub(crate) shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Args)]
-struct FeaturesArgs {
+pub(crate) struct FeaturesArgs {
     /// The data-set directory (from `crossroom record`).
-    dir: PathBuf,
+    pub(crate) dir: PathBuf,
     /// Backbone ONNX.
     #[arg(long, default_value = BACKBONE)]
-    backbone: PathBuf,
+    pub(crate) backbone: PathBuf,
     /// Also the left/right recovery cameras.
     #[arg(long)]
-    recovery: bool,
+    pub(crate) recovery: bool,
     /// Only the first N frames of each trajectory (quick checks).
     #[arg(long)]
-    limit_frames: Option<usize>,
+    pub(crate) limit_frames: Option<usize>,
     /// Also store the centre image resized to WxH RGB8 (`rgb`), e.g. 128x72 for the
     /// end-to-end network.
     #[arg(long, value_parser = parse_size)]
-    raw_rgb: Option<(usize, usize)>,
+    pub(crate) raw_rgb: Option<(usize, usize)>,
     /// Only render the centre image resized to WxH RGB8, without the backbone
     /// (`rgb-NNNN.safetensors`, for `crossroom train --input rgb`), e.g. 128x72. With
     /// --recovery also the recovery cameras' images (`crossroom train --input rgb
     /// --recovery`).
     #[arg(long, conflicts_with_all = ["raw_rgb"], value_parser = parse_size)]
-    rgb_only: Option<(usize, usize)>,
+    pub(crate) rgb_only: Option<(usize, usize)>,
     /// Cut each camera image into K vertical strips before the backbone and keep each
     /// strip's 1280 features, left to right (K × 1280 a view): where across the image a
     /// thing is survives the global pool. 1 is the paper's features. Featurise a
     /// fresh copy of the data set (its manifest and trajectories) to keep both.
     #[arg(long, default_value_t = 1)]
-    strips: usize,
+    pub(crate) strips: usize,
     /// Worker threads (default: all cores).
     #[arg(long)]
-    jobs: Option<usize>,
+    pub(crate) jobs: Option<usize>,
     /// Only shard K of N of the trajectories; DIR/parts/features-K-of-N.json (or rgb-…)
     /// instead of the index, which `crossroom merge DIR` writes.
     #[arg(long)]
-    shard: Option<crossroom_tools::shard::Shard>,
+    pub(crate) shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Subcommand)]
-enum DatasetCommand {
+pub(crate) enum DatasetCommand {
     /// Verify a data set against its manifest and print counts and control histograms.
     Inspect {
         /// The data-set directory.
@@ -236,61 +228,61 @@ enum DatasetCommand {
 
 /// The network and its data (shared by `train` and `dagger`).
 #[derive(Args)]
-struct NetArgs {
+pub(crate) struct NetArgs {
     /// Network: fc, fc5 or lstm.
     #[arg(long, default_value_t = D.net)]
-    net: Arch,
+    pub(crate) net: Arch,
     /// LSTM scheme: f-bptt, s-tbptt or ww-tbptt.
     #[arg(long, default_value_t = D.scheme)]
-    scheme: Scheme,
+    pub(crate) scheme: Scheme,
     /// Window size of the truncated schemes (5, 10, 20, 40 in the paper).
     #[arg(long, default_value_t = D.window)]
-    window: usize,
+    pub(crate) window: usize,
     /// Input: backbone features, the clean depth image, or the RGB image (`rgb`: the
     /// end-to-end network, the paper's conv encoder before the fc or lstm head).
     #[arg(long, default_value_t = D.input)]
-    input: InputKind,
+    pub(crate) input: InputKind,
     /// Keep every K-th frame (end-to-end fc only: thins the data set, which is costly to
     /// train on at 128x72).
     #[arg(long, default_value_t = D.frame_stride)]
-    frame_stride: usize,
+    pub(crate) frame_stride: usize,
     /// Image augmentation factor (end-to-end fc only; the paper's "augmented" end FC used 8):
     /// each frame is trained on K times an epoch, once as recorded and K − 1 times mirrored
     /// (with the mirrored control) at random and under random exposure, contrast, colour and
     /// noise. 1 is none.
     #[arg(long, default_value_t = D.augment)]
-    augment: usize,
+    pub(crate) augment: usize,
     /// Add the recovery cameras' views and labels.
     #[arg(long)]
-    recovery: bool,
+    pub(crate) recovery: bool,
     /// Optimisation settings: crossroom (lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32, early
     /// stop after 5) or paper (the authors' code: lr 1e-4 to epoch 50, then ÷1.15 an
     /// epoch, 100 epochs, lstm batch 5, global-norm clip 5, init ±0.1, their window
     /// sampling; early stop after 20). Options given beside it win.
     #[arg(long, default_value_t = Preset::Crossroom)]
-    preset: Preset,
+    pub(crate) preset: Preset,
     /// Window sampling of the truncated schemes: crossroom (S-TBPTT: consecutive windows,
     /// the state carried; WW-TBPTT: frames/w windows of w/2..w frames) or paper (S-TBPTT:
     /// a window sliding one frame at a time over `batch` trajectories; WW-TBPTT: at most 500
     /// windows of w frames) or paper-staggered (paper's, with S-TBPTT's trajectories at
     /// staggered phases of their slide: an experiment of issue 23). Default: the preset's.
     #[arg(long)]
-    sampling: Option<Sampling>,
+    pub(crate) sampling: Option<Sampling>,
     /// Most epochs (default: the preset's, 30 or 100).
     #[arg(long)]
-    epochs: Option<usize>,
+    pub(crate) epochs: Option<usize>,
     /// Initial learning rate (default: the preset's, 1e-3 or 1e-4).
     #[arg(long)]
-    lr: Option<f64>,
+    pub(crate) lr: Option<f64>,
     /// Seed.
     #[arg(long, default_value_t = D.seed)]
-    seed: u64,
+    pub(crate) seed: u64,
 }
 
 impl NetArgs {
     /// The settings, the preset's under the options given (`more`: those of the caller's
     /// own arguments).
-    fn settings(&self, more: Overrides) -> TrainSettings {
+    pub(crate) fn settings(&self, more: Overrides) -> TrainSettings {
         TrainSettings {
             net: self.net,
             scheme: self.scheme,
@@ -307,235 +299,235 @@ impl NetArgs {
 }
 
 #[derive(Args)]
-struct TrainArgs {
+pub(crate) struct TrainArgs {
     /// Featurised data-set directories (several are aggregated, as DAgger does).
     #[arg(long, required = true)]
-    data: Vec<PathBuf>,
+    pub(crate) data: Vec<PathBuf>,
     #[command(flatten)]
-    net: NetArgs,
+    pub(crate) net: NetArgs,
     /// Batch size: frames for fc/fc5, windows (trajectories for s-tbptt) for the lstm
     /// (default: the preset's, 32; the paper's lstm 5).
     #[arg(long)]
-    batch: Option<usize>,
+    pub(crate) batch: Option<usize>,
     /// Learning-rate factor per epoch (default: the preset's, 0.9 or 1/1.15).
     #[arg(long)]
-    lr_decay: Option<f64>,
+    pub(crate) lr_decay: Option<f64>,
     /// Gradient clipping, L2 norm (default: the preset's, 5).
     #[arg(long)]
-    clip: Option<f32>,
+    pub(crate) clip: Option<f32>,
     /// Stop after this many epochs without a better validation loss (default: the
     /// preset's, 5 or 20).
     #[arg(long)]
-    patience: Option<usize>,
+    pub(crate) patience: Option<usize>,
     /// Hidden width (default: the paper's, 400 for fc, 100 otherwise).
     #[arg(long)]
-    hidden: Option<usize>,
+    pub(crate) hidden: Option<usize>,
     /// Freeze the convolution encoder of this end-to-end ONNX policy and train only a new
     /// `--net` head on its features (`--input rgb` data sets); the result is that encoder
     /// with the new head.
     #[arg(long)]
-    encoder: Option<PathBuf>,
+    pub(crate) encoder: Option<PathBuf>,
     /// Fraction of trajectories held out for validation.
     #[arg(long, default_value_t = D.val_fraction)]
-    val_fraction: f64,
+    pub(crate) val_fraction: f64,
     /// Start from this ONNX policy (fine-tuning).
     #[arg(long)]
-    init: Option<PathBuf>,
+    pub(crate) init: Option<PathBuf>,
     /// Continue from the checkpoints in OUT.
     #[arg(long)]
-    resume: bool,
+    pub(crate) resume: bool,
     /// Output directory: model.onnx, model.json, loss.png, history.csv, checkpoints/.
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
 }
 
 #[derive(Args)]
-struct ExportArgs {
+pub(crate) struct ExportArgs {
     /// A training output directory (from `crossroom train --out`).
-    run: PathBuf,
+    pub(crate) run: PathBuf,
     /// Which weights: best (lowest validation loss) or last.
     #[arg(long, default_value_t = Checkpoint::Best)]
-    checkpoint: Checkpoint,
+    pub(crate) checkpoint: Checkpoint,
     /// Destination ONNX (its model card goes beside it as .json).
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
 }
 
 #[derive(Args)]
-struct QuantizeArgs {
+pub(crate) struct QuantizeArgs {
     /// The ONNX policy.
     #[arg(long)]
-    model: PathBuf,
+    pub(crate) model: PathBuf,
     /// A featurised data set: calibration and held-out frames come from it.
     #[arg(long)]
-    data: PathBuf,
+    pub(crate) data: PathBuf,
     /// Trajectories used for calibration (the rest, up to --holdout, are held out).
     #[arg(long, default_value_t = 16)]
-    calibration: usize,
+    pub(crate) calibration: usize,
     /// Held-out trajectories for the error report.
     #[arg(long, default_value_t = 8)]
-    holdout: usize,
+    pub(crate) holdout: usize,
     /// Output blob (default: the model's path with .q8).
     #[arg(long)]
-    out: Option<PathBuf>,
+    pub(crate) out: Option<PathBuf>,
 }
 
 #[derive(Args)]
-struct EvalArgs {
+pub(crate) struct EvalArgs {
     /// Policies to fly (.q8 int8 blobs or .onnx); each gets its colour in the figure.
     #[arg(long, required = true)]
-    policy: Vec<PathBuf>,
+    pub(crate) policy: Vec<PathBuf>,
     /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, rc2-val, rc2-test100, or a comma list of
     /// ids (rc1:4,rc2:12,FILE).
     #[arg(long, default_value = "rc1")]
-    rooms: String,
+    pub(crate) rooms: String,
     /// Start as X,Z (default: the test start 0,1.5).
     #[arg(long, value_parser = parse_start)]
-    start: Option<Start>,
+    pub(crate) start: Option<Start>,
     /// Backbone ONNX.
     #[arg(long, default_value = BACKBONE)]
-    backbone: PathBuf,
+    pub(crate) backbone: PathBuf,
     /// Fly through the full stack: the SITL server and a crossroom-fw process over MAVLink/UDP
     /// (needs .q8 policies).
     #[arg(long)]
-    full_stack: bool,
+    pub(crate) full_stack: bool,
     /// The crossroom-fw binary for --full-stack (default: beside this one).
     #[arg(long)]
-    fw: Option<PathBuf>,
+    pub(crate) fw: Option<PathBuf>,
     /// Worker threads for the in-process path.
     #[arg(long)]
-    jobs: Option<usize>,
+    pub(crate) jobs: Option<usize>,
     /// Rooms each worker flies at once, their cameras rendered in one submit (in-process
     /// path; the flights do not depend on it).
     #[arg(long, default_value_t = crossroom_tools::eval::DEFAULT_EVAL_BATCH)]
-    batch: usize,
+    pub(crate) batch: usize,
     /// Output directory: metrics.md, trajectories.png, flights/.
     #[arg(long, default_value = "out/eval")]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Record the results in each policy's model card (NAME.json beside it).
     #[arg(long)]
-    update_card: bool,
+    pub(crate) update_card: bool,
     /// Fly only shard K of N (every N-th room from the K-th; K from 0, as
     /// SLURM_ARRAY_TASK_ID) and write its flights to OUT/parts/; `crossroom merge OUT`
     /// joins the parts.
     #[arg(long)]
-    shard: Option<crossroom_tools::shard::Shard>,
+    pub(crate) shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Args)]
-struct GoldenArgs {
+pub(crate) struct GoldenArgs {
     /// The ONNX policy (its int8 blob is the same path with .q8).
     #[arg(long)]
-    model: PathBuf,
+    pub(crate) model: PathBuf,
     /// A featurised data set to take the input frames from.
     #[arg(long)]
-    data: PathBuf,
+    pub(crate) data: PathBuf,
     /// Trajectory index in the data set.
     #[arg(long, default_value_t = 0)]
-    trajectory: usize,
+    pub(crate) trajectory: usize,
     /// Frames.
     #[arg(long, default_value_t = 40)]
-    frames: usize,
+    pub(crate) frames: usize,
     /// Output (default: models/testdata/NAME.golden.safetensors).
     #[arg(long)]
-    out: Option<PathBuf>,
+    pub(crate) out: Option<PathBuf>,
 }
 
 #[derive(Args)]
-struct DaggerArgs {
+pub(crate) struct DaggerArgs {
     /// The initial data sets (e.g. RC2's 5 training rooms), featurised for `--input`;
     /// several are aggregated.
     #[arg(long, required = true)]
-    data: Vec<PathBuf>,
+    pub(crate) data: Vec<PathBuf>,
     #[command(flatten)]
-    net: NetArgs,
+    pub(crate) net: NetArgs,
     /// Iteration 0's student: this trained ONNX policy (trained on `--data`) instead of
     /// training one; with `--finetune`, iteration 1 starts from it.
     #[arg(long)]
-    student: Option<PathBuf>,
+    pub(crate) student: Option<PathBuf>,
     /// DAgger iterations.
     #[arg(long, default_value_t = 3)]
-    iterations: usize,
+    pub(crate) iterations: usize,
     /// New rooms flown per iteration, taken in order from --rooms.
     #[arg(long, default_value_t = 2)]
-    rooms_per_iteration: usize,
+    pub(crate) rooms_per_iteration: usize,
     /// Rooms the student flies for annotation.
     #[arg(long, default_value = "rc2-dagger")]
-    rooms: String,
+    pub(crate) rooms: String,
     /// Fine-tune from the previous iteration's network instead of training from scratch.
     #[arg(long)]
-    finetune: bool,
+    pub(crate) finetune: bool,
     /// Rooms each iteration is evaluated on (known) …
     #[arg(long, default_value = "rc2-known")]
-    known: String,
+    pub(crate) known: String,
     /// … and never trained on (unknown).
     #[arg(long, default_value = "rc2-unknown")]
-    unknown: String,
+    pub(crate) unknown: String,
     /// Appearance augmentation: also train on every data set's flights (the initial one and
     /// each iteration's) under this many new looks, as `crossroom dataset looks` makes them;
     /// 0 turns it off.
     #[arg(long, default_value_t = 0)]
-    looks: usize,
+    pub(crate) looks: usize,
     /// Backbone ONNX.
     #[arg(long, default_value = BACKBONE)]
-    backbone: PathBuf,
+    pub(crate) backbone: PathBuf,
     /// Train only a head on the frozen encoder of this end-to-end ONNX policy (as `train
     /// --encoder`).
     #[arg(long)]
-    encoder: Option<PathBuf>,
+    pub(crate) encoder: Option<PathBuf>,
     /// Output directory (resumable: finished iterations are kept).
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Stop after this iteration (a later run goes on from there).
     #[arg(long)]
-    until: Option<usize>,
+    pub(crate) until: Option<usize>,
     /// Only fly iteration I's new rooms (those of --shard) with iteration I − 1's student
     /// and write OUT/data-I/parts/rollout-K-of-N.json; the run that reaches iteration I
     /// joins them.
     #[arg(long, requires = "shard")]
-    rollout: Option<usize>,
+    pub(crate) rollout: Option<usize>,
     /// The shard of --rollout.
     #[arg(long, requires = "rollout")]
-    shard: Option<crossroom_tools::shard::Shard>,
+    pub(crate) shard: Option<crossroom_tools::shard::Shard>,
 }
 
 #[derive(Args)]
-struct ReproduceArgs {
+pub(crate) struct ReproduceArgs {
     /// Which of the paper's tables: 1 (RC1) or 2 (RC2).
     #[arg(long)]
-    table: Table,
+    pub(crate) table: Table,
     /// Where data sets, runs, tables and figures go (resumable: finished steps are kept).
     #[arg(long, default_value = "out/reproduce")]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Most epochs per training (default: the preset's, 30 or 100; the runs stop early on a
     /// flat validation loss).
     #[arg(long)]
-    epochs: Option<usize>,
+    pub(crate) epochs: Option<usize>,
     /// Seed of the recorded data and of the training.
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(crate) seed: u64,
     /// Train and fly every row once per seed (comma list, e.g. 0,1,2); the table gives the
     /// mean ± spread. Default: --seed.
     #[arg(long, value_delimiter = ',')]
-    seeds: Vec<u64>,
+    pub(crate) seeds: Vec<u64>,
     /// Optimisation settings of every training: crossroom or paper (as `train --preset`).
     #[arg(long, default_value_t = Preset::Crossroom)]
-    preset: Preset,
+    pub(crate) preset: Preset,
     /// Backbone ONNX.
     #[arg(long, default_value = BACKBONE)]
-    backbone: PathBuf,
+    pub(crate) backbone: PathBuf,
     /// Only these rows (by name, e.g. lstm-ww20; several allowed).
     #[arg(long)]
-    only: Vec<String>,
+    pub(crate) only: Vec<String>,
     /// Only train row NAME with seed SEED (NAME:SEED), recording and preparing the data set
     /// first if needed, and fly it (its flights kept for the table); no table (a Slurm
     /// train array's task).
     #[arg(long, value_parser = crossroom_tools::reproduce::parse_row_seed)]
-    train: Option<(String, u64)>,
+    pub(crate) train: Option<(String, u64)>,
 }
 
 /// Parse a step's arguments as its subcommand does (`crossroom slurm STEP -- ARGS`).
-fn parse_step<T: clap::Args + clap::FromArgMatches>(step: &'static str, args: &[String]) -> Result<T> {
+pub(crate) fn parse_step<T: clap::Args + clap::FromArgMatches>(step: &'static str, args: &[String]) -> Result<T> {
     let cmd = T::augment_args(clap::Command::new(step).no_binary_name(true));
     let m = cmd.try_get_matches_from(args).map_err(|e| {
         let e = e.to_string();
@@ -544,221 +536,18 @@ fn parse_step<T: clap::Args + clap::FromArgMatches>(step: &'static str, args: &[
     Ok(T::from_arg_matches(&m)?)
 }
 
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
+pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
     match s.split_once('x').map(|(w, h)| (w.parse::<usize>(), h.parse::<usize>())) {
         Some((Ok(w), Ok(h))) if (1..=1024).contains(&w) && (1..=1024).contains(&h) => Ok((w, h)),
         _ => Err(format!("`{s}`: expected WxH within 1..1024, e.g. 128x72")),
     }
 }
 
-fn parse_start(s: &str) -> Result<Start, String> {
+pub(crate) fn parse_start(s: &str) -> Result<Start, String> {
     let v: Vec<f32> =
         s.split(',').map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|e| e.to_string())?;
     match v[..] {
         [x, z] if x.is_finite() && z.is_finite() => Ok(Start { x, z, yaw_offset: 0.0 }),
         _ => Err(format!("`{s}`: expected X,Z")),
     }
-}
-
-fn main() {
-    crossroom_sitl::camera::render::quiet_headless_vulkan();
-    if let Err(e) = run(Cli::parse()) {
-        eprintln!("error: {e:#}");
-        std::process::exit(1);
-    }
-}
-
-fn run(cli: Cli) -> Result<()> {
-    use crossroom_tools as t;
-    match cli.command {
-        Command::Record(a) => {
-            let spec = match (a.set, a.spec) {
-                (Some(s), None) => DatasetSpec::set(&s, a.seed),
-                (None, Some(p)) => DatasetSpec::load(&p)?,
-                _ => bail!("pass exactly one of --set rc1|rc2 and --spec FILE"),
-            };
-            let jobs = a.jobs.unwrap_or_else(t::progress::all_cores);
-            match a.shard {
-                Some(s) => outln!("{}", t::record::record_shard_with_progress(&spec, &a.out, s, jobs)?)?,
-                None => outln!("{}", t::record::record_with_progress(&spec, &a.out, jobs)?)?,
-            }
-        }
-        Command::Features(a) => {
-            let opts = FeatureOptions {
-                recovery: a.recovery,
-                limit_frames: a.limit_frames,
-                raw_rgb: a.raw_rgb.or(a.rgb_only),
-                rgb_only: a.rgb_only.is_some(),
-                strips: a.strips,
-                shard: a.shard,
-                workers: a.jobs.unwrap_or_else(t::progress::all_cores),
-                ..FeatureOptions::new(a.backbone)
-            };
-            outln!("{}", t::features::featurise_with_progress(&a.dir, &opts)?)?;
-        }
-        Command::Dataset { command: DatasetCommand::Looks { dir, out, looks, seed, mirror } } => {
-            let m = t::augment::add_copies(&dir, &out, looks, seed, mirror)?;
-            outln!(
-                "{}: {} trajectories ({looks} looks of each of {}'s), {} frames; featurise it with `crossroom features {}`",
-                out.display(),
-                m.trajectories.len(),
-                dir.display(),
-                m.frames,
-                out.display()
-            )?;
-        }
-        Command::Dataset { command: DatasetCommand::Inspect { dir, montage, montage_out } } => {
-            // Printed once at the end, and quietly into a closed pipe (`inspect DIR | head -1`).
-            print(&t::dataset::inspect(&dir, montage, montage_out)?)?;
-        }
-        Command::Train(a) => {
-            let given = Overrides {
-                batch: a.batch,
-                lr_decay: a.lr_decay,
-                clip: a.clip,
-                patience: a.patience,
-                ..Overrides::default()
-            };
-            let settings = TrainSettings { hidden: a.hidden, val_fraction: a.val_fraction, ..a.net.settings(given) };
-            let o =
-                TrainOptions { data: a.data, out: a.out, init: a.init, resume: a.resume, encoder: a.encoder, settings };
-            outln!("{}", t::train::train(&o)?)?;
-        }
-        Command::Export(a) => {
-            let o = ExportOptions { run: a.run, checkpoint: a.checkpoint, out: a.out };
-            let from = t::export::export(&o)?;
-            outln!("{} → {} (+ {})", from.display(), o.out.display(), o.out.with_extension("json").display())?;
-        }
-        Command::Quantize(a) => {
-            let o = QuantizeOptions {
-                calibration: a.calibration,
-                holdout: a.holdout,
-                out: a.out,
-                ..QuantizeOptions::new(a.model, a.data)
-            };
-            outln!("{}", t::quantize::quantize_model(&o)?)?;
-        }
-        Command::Upgrade { blobs } => {
-            for b in &blobs {
-                outln!("{}", t::quantize::upgrade_blob(b)?)?;
-            }
-        }
-        Command::Eval(a) => {
-            let o = EvalRun {
-                start: a.start.unwrap_or(Start::TEST),
-                full_stack: a.full_stack,
-                fw: a.fw,
-                workers: a.jobs,
-                batch: a.batch,
-                out: a.out,
-                update_card: a.update_card,
-                shard: a.shard,
-                ..EvalRun::new(a.policy, &a.rooms, a.backbone)
-            };
-            t::eval::evaluate(&o, &|table| {
-                let _ = print(table);
-            })?;
-            match o.shard {
-                Some(s) => outln!("part: {}", s.part_path(&o.out).display())?,
-                None => outln!(
-                    "metrics: {}\ntrajectories: {}",
-                    o.out.join("metrics.md").display(),
-                    o.out.join("trajectories.png").display()
-                )?,
-            }
-        }
-        Command::Merge { dir } => {
-            let m = t::merge::merge(&dir)?;
-            print(&m.to_string())?;
-            if !m.eval.is_empty() {
-                outln!(
-                    "metrics: {}\ntrajectories: {}",
-                    dir.join("metrics.md").display(),
-                    dir.join("trajectories.png").display()
-                )?;
-            }
-        }
-        Command::Slurm { command } => slurm(command)?,
-        Command::Golden(a) => {
-            let o = GoldenOptions {
-                trajectory: a.trajectory,
-                frames: a.frames,
-                out: a.out,
-                ..GoldenOptions::new(a.model, a.data)
-            };
-            let (out, n) = t::golden::golden(&o)?;
-            outln!("{n} frames of {} → {}", o.data.display(), out.display())?;
-        }
-        Command::Dagger(a) => {
-            let o = DaggerOptions {
-                student: a.student,
-                iterations: a.iterations,
-                rooms_per_iteration: a.rooms_per_iteration,
-                rooms: a.rooms,
-                finetune: a.finetune,
-                known: a.known,
-                unknown: a.unknown,
-                looks: a.looks,
-                encoder: a.encoder,
-                until: a.until,
-                rollout: a.rollout.zip(a.shard),
-                train: a.net.settings(Overrides::default()),
-                ..DaggerOptions::new(a.data, a.out, a.backbone)
-            };
-            outln!("{}", t::dagger::dagger(&o)?)?;
-        }
-        Command::Curves { runs, out } => {
-            t::train::plot_validation_curves(&runs, &out)?;
-            outln!("{}", out.display())?;
-        }
-        Command::Reproduce(a) => {
-            let o = reproduce_options(a);
-            let r = t::reproduce::reproduce(&o).with_context(|| format!("reproducing into {}", o.out.display()))?;
-            outln!("{r}")?;
-        }
-    }
-    Ok(())
-}
-
-fn reproduce_options(a: ReproduceArgs) -> ReproduceOptions {
-    ReproduceOptions {
-        epochs: a.epochs,
-        seed: a.seed,
-        seeds: a.seeds,
-        preset: a.preset,
-        only: a.only,
-        train_one: a.train,
-        ..ReproduceOptions::new(a.table, a.out, a.backbone)
-    }
-}
-
-/// `crossroom slurm STEP`: the step's arguments checked as the step takes them, its chain
-/// written (and submitted).
-fn slurm(command: SlurmCommand) -> Result<()> {
-    use crossroom_tools::slurm;
-    let (SlurmCommand::Eval(s) | SlurmCommand::Dagger(s) | SlurmCommand::Reproduce(s)) = &command;
-    let (workdir, crossroom) = slurm::here(s.crossroom.as_deref())?;
-    let plan = match &command {
-        SlurmCommand::Eval(s) => {
-            let a: EvalArgs = parse_step("eval", &s.args)?;
-            slurm::eval_plan(&s.args, &a.out, s.shards, workdir, crossroom)?
-        }
-        SlurmCommand::Dagger(s) => {
-            let a: DaggerArgs = parse_step("dagger", &s.args)?;
-            slurm::dagger_plan(&s.args, a.iterations, a.rooms_per_iteration, s.shards, workdir, crossroom)?
-        }
-        SlurmCommand::Reproduce(s) => {
-            let o = reproduce_options(parse_step("reproduce", &s.args)?);
-            slurm::reproduce_plan(&slurm::reproduce_chain(&o, s.args.clone())?, s.shards, workdir, crossroom)?
-        }
-    };
-    let res = slurm::Resources {
-        cpus_per_task: s.cpus_per_task,
-        gpus: s.gpus,
-        partition: s.partition.clone(),
-        time: s.time.clone(),
-        extra: s.sbatch.clone(),
-    };
-    outln!("{}", slurm::emit_and_submit(&plan, &res, &s.emit, s.submit)?)?;
-    Ok(())
 }
