@@ -18,7 +18,7 @@ use std::sync::Mutex;
 use crossroom_firmware::backbone::{Backbone, FEATURES};
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::camera::depth::{DepthCamera, DepthConfig};
-use crossroom_sitl::camera::render::Renderer;
+use crossroom_sitl::camera::render::{MAX_SLOTS, Renderer};
 use crossroom_sitl::room::resolve_room;
 use crossroom_sitl::sim::SimConfig;
 use crossroom_sitl::vehicle::Physics;
@@ -28,6 +28,11 @@ use safetensors::tensor::{Dtype, TensorView};
 use crate::dataset::{DatasetError, Manifest, TrajectoryData, sha256_hex};
 use crate::record::DatasetSpec;
 use crate::shard::{Part, Shard, load_parts};
+
+/// Frames rendered in one submit by default: lavapipe's fixed cost per submit and readback
+/// (about 0.5 ms) is spread over them, and 16 was the fastest batch of `crossroom-sitl bench
+/// --batch`.
+pub const DEFAULT_RENDER_BATCH: usize = 16;
 
 /// Options of a featurisation run.
 #[derive(Debug, Clone)]
@@ -45,6 +50,9 @@ pub struct FeatureOptions {
     pub raw_rgb: Option<(usize, usize)>,
     /// Worker threads.
     pub workers: usize,
+    /// Frames of a trajectory each worker renders in one submit and one readback
+    /// ([`Renderer::render_slots`]); the images do not depend on it.
+    pub render_batch: usize,
     /// Only the resized RGB images (`raw_rgb`), without the backbone: `rgb-NNNN.safetensors`
     /// beside the trajectories, for the end-to-end networks; with `recovery` every camera's.
     pub rgb_only: bool,
@@ -69,6 +77,7 @@ impl FeatureOptions {
             limit_frames: None,
             raw_rgb: None,
             workers: crate::progress::all_cores(),
+            render_batch: DEFAULT_RENDER_BATCH,
             rgb_only: false,
             strips: 1,
             shard: None,
@@ -130,7 +139,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                         Err(e) => return fail(err(&opts.backbone, e)),
                     }
                 };
-                let mut renderer = match Renderer::new(camera) {
+                let mut renderer = match Renderer::with_slots(camera, opts.render_batch.clamp(1, MAX_SLOTS)) {
                     Ok(r) => r,
                     Err(e) => return fail(err(Path::new("renderer"), e)),
                 };
@@ -375,7 +384,10 @@ fn one(
     let path = dir.join(file);
     let t = TrajectoryData::load(&path)?;
     let room = resolve_room(room_id, seed).map_err(|e| err(&path, e))?;
-    renderer.set_room(&room).map_err(|e| err(&path, e))?;
+    // Every slot holds the room: a batch of the trajectory's frames renders in one submit.
+    for slot in 0..renderer.slots() {
+        renderer.set_room_at(slot, &room).map_err(|e| err(&path, e))?;
+    }
     let cfg = SimConfig::default();
     let physics = Physics::new(&room, cfg.vehicle, cfg.physics_hz as f32, [0.0, room.start_y, 1.0], 0.0);
     let depth_cam = DepthCamera::new(DepthConfig::default());
@@ -387,29 +399,44 @@ fn one(
     // Resized images: the centre camera's, and with `rgb_only` every camera's.
     let raw_cams = if backbone.is_none() { cams } else { 1 };
     let mut raw: Vec<Vec<u8>> = vec![Vec::new(); raw_cams];
-    for p in &t.pose[..n] {
-        // The body rotation as the simulator composes it (pitch positive nose up).
-        let rot = UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]);
-        let eye = [p[0], p[1], p[2]];
-        let images = renderer.render(eye, &rot).map_err(|e| err(&path, e))?;
-        if let Some(backbone) = backbone {
-            for (k, img) in images.iter().enumerate() {
-                let f = backbone
-                    .strip_features(&img.data, img.width as usize, img.height as usize, opts.strips)
-                    .map_err(|e| err(&path, e))?;
-                feats[k].extend_from_slice(&f);
+    // The body rotation as the simulator composes it (pitch positive nose up).
+    let pose = |p: &[f32; 6]| ([p[0], p[1], p[2]], UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]));
+    for chunk in t.pose[..n].chunks(renderer.slots()) {
+        let requests: Vec<_> = chunk
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let (eye, rot) = pose(p);
+                (k, eye, rot)
+            })
+            .collect();
+        let rendered = renderer.render_slots(&requests).map_err(|e| err(&path, e))?;
+        for ((_, eye, rot), images) in requests.into_iter().zip(rendered) {
+            if let Some(backbone) = backbone {
+                for (k, img) in images.iter().enumerate() {
+                    let f = backbone
+                        .strip_features(&img.data, img.width as usize, img.height as usize, opts.strips)
+                        .map_err(|e| err(&path, e))?;
+                    feats[k].extend_from_slice(&f);
+                }
             }
-        }
-        if let Some((w, h)) = opts.raw_rgb {
-            for (img, out) in images.iter().zip(raw.iter_mut()) {
-                out.extend(
-                    crossroom_firmware::backbone::resize_rgb(&img.data, img.width as usize, img.height as usize, w, h)
+            if let Some((w, h)) = opts.raw_rgb {
+                for (img, out) in images.iter().zip(raw.iter_mut()) {
+                    out.extend(
+                        crossroom_firmware::backbone::resize_rgb(
+                            &img.data,
+                            img.width as usize,
+                            img.height as usize,
+                            w,
+                            h,
+                        )
                         .map_err(|e| err(&path, e))?,
-                );
+                    );
+                }
             }
-        }
-        if backbone.is_some() {
-            depth.extend(depth_cam.capture(&physics, eye, &rot).data);
+            if backbone.is_some() {
+                depth.extend(depth_cam.capture(&physics, eye, &rot).data);
+            }
         }
     }
     let bytes_of = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();

@@ -185,6 +185,9 @@ pub(crate) struct FeaturesArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub(crate) jobs: Option<usize>,
+    /// Frames each worker renders in one submit (the images do not depend on it).
+    #[arg(long, default_value_t = crossroom_tools::features::DEFAULT_RENDER_BATCH)]
+    pub(crate) render_batch: usize,
     /// Only shard K of N of the trajectories; DIR/parts/features-K-of-N.json (or rgb-…)
     /// instead of the index, which `crossroom merge DIR` writes.
     #[arg(long)]

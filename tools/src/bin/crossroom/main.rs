@@ -51,6 +51,7 @@ fn run(cli: Cli) -> Result<()> {
                 strips: a.strips,
                 shard: a.shard,
                 workers: a.jobs.unwrap_or_else(t::progress::all_cores),
+                render_batch: a.render_batch,
                 ..FeatureOptions::new(a.backbone)
             };
             outln!("{}", t::features::featurise_with_progress(&a.dir, &opts)?)?;
