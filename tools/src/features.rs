@@ -29,10 +29,11 @@ use crate::dataset::{DatasetError, Manifest, TrajectoryData, sha256_hex};
 use crate::record::DatasetSpec;
 use crate::shard::{Part, Shard, load_parts};
 
-/// Frames rendered in one submit by default: lavapipe's fixed cost per submit and readback
-/// (about 0.5 ms) is spread over them, and 16 was the fastest batch of `crossroom-sitl bench
-/// --batch`.
-pub const DEFAULT_RENDER_BATCH: usize = 16;
+/// Frames rendered in one submit by default: one. On the 2-core CPU machine two workers
+/// already hide lavapipe's fixed cost per submit from each other (RC1's 21 600 first frames,
+/// RGB only: 14.0 s at 1, 14.3 s at 4, 15.1 s at 16); one worker gains from a batch (22.1 s
+/// at 1, 19.8 s at 16), and so should a GPU, whose submits cost more than its drawing.
+pub const DEFAULT_RENDER_BATCH: usize = 1;
 
 /// Options of a featurisation run.
 #[derive(Debug, Clone)]
