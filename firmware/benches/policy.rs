@@ -109,6 +109,7 @@ fn main() {
         );
     }
     end_to_end();
+    gate_kernel();
 }
 
 fn end_to_end() {
@@ -162,4 +163,39 @@ fn end_to_end() {
         blob.len(),
         std::mem::size_of::<ConvScratch>()
     );
+}
+
+/// The LSTM's gate matrix-vector product alone (`quant::dot_i8_x4`, four rows at a time) on
+/// matrices of 1 280 columns: 100 rows (128 KB, within L2) to 400 (the first layer's gates,
+/// 512 KB, as large as this machine's L2) and 1 600 (2 MB, from L3 or memory). A rate that
+/// falls as the matrix grows is the memory's limit, not the kernel's. Without `std` the
+/// AVX2 kernel is not detected and the portable one runs.
+fn gate_kernel() {
+    use crossroom_firmware::quant::dot_i8_x4;
+    let cols = 1280;
+    let x: Vec<i8> = (0..cols).map(|i| ((i * 37) % 255) as i8).collect();
+    for rows in [100usize, 200, 400, 800, 1600] {
+        // Weights in −127..=127, as the quantiser writes them (a row holding −128 is
+        // computed again by the portable kernel).
+        let wt: Vec<u8> =
+            (0..rows * cols).map(|i| ((((i * 2654435761usize) >> 7) % 255) as i16 - 127) as i8 as u8).collect();
+        let mut acc = [0i32; 4];
+        let us = time(
+            || {
+                for r in (0..rows).step_by(4) {
+                    let row = |k: usize| &wt[(r + k) * cols..(r + k + 1) * cols];
+                    let a = dot_i8_x4(black_box(&x), [row(0), row(1), row(2), row(3)]);
+                    acc[0] = acc[0].wrapping_add(a[0]);
+                }
+            },
+            if rows <= 400 { 20_000 } else { 4_000 },
+        );
+        black_box(acc);
+        let macs = (rows * cols) as f64;
+        println!(
+            "gate kernel {rows:>5} x {cols} ({:>5} KB): {us:8.2} µs, {:6.1} GMAC/s",
+            rows * cols / 1024,
+            macs / us / 1e3
+        );
+    }
 }
