@@ -510,7 +510,12 @@ impl SimBatch {
         let mut started: Vec<Option<Flight>> = Vec::with_capacity(commands.len());
         for (k, c) in commands.iter().enumerate() {
             started.push(match c {
-                BatchCommand::Reset { room, start, seed } => Some(Flight::start(config, room.clone(), *start, *seed)?),
+                BatchCommand::Reset { room, start, seed } => {
+                    if self.renderer.is_some() {
+                        Renderer::check_room(room)?;
+                    }
+                    Some(Flight::start(config, room.clone(), *start, *seed)?)
+                }
                 BatchCommand::Control(_) | BatchCommand::Setpoint(_) if self.flights[k].is_none() => {
                     return Err(SimError::NotReset);
                 }
@@ -612,6 +617,9 @@ impl BatchBench {
 /// Fly the expert in `envs` copies of `room` (each its own seed, restarted from the test
 /// start when its flight ends) in one [`SimBatch`], `seconds` simulated seconds each.
 pub fn bench_batch(room: &Room, config: &SimConfig, envs: usize, seconds: f32) -> Result<BatchBench, SimError> {
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0) {
+        return Err(SimError::Config(format!("{seconds} simulated seconds: between 0 and a day, please")));
+    }
     let mut batch = SimBatch::new(config.clone(), envs)?;
     let frames = (seconds * config.camera_hz as f32).max(1.0) as u64 * envs as u64;
     let reset = |seed: u64| BatchCommand::Reset { room: room.clone(), start: Start::TEST, seed };

@@ -117,3 +117,23 @@ fn bad_commands_are_refused_and_change_nothing() {
         got = batch.step(vec![BatchCommand::Idle, BatchCommand::Control(c)]);
     }
 }
+
+#[test]
+fn slots_past_the_device_limits_are_refused_not_panicked() {
+    use crossroom_sitl::camera::render::{RenderError, Renderer};
+    let small = CameraConfig { width: 32, height: 24, hfov_deg: 80.0, recovery_yaw_deg: None };
+    assert!(matches!(Renderer::with_slots(small, 0), Err(RenderError::TooManySlots { slots: 0, .. })));
+    assert!(matches!(Renderer::with_slots(small, 257), Err(RenderError::TooManySlots { slots: 257, .. })));
+    // 256 rigs of three 640 × 480 cameras would need a 943 MB readback buffer.
+    let large = CameraConfig { width: 640, height: 480, hfov_deg: 80.0, recovery_yaw_deg: Some(30.0) };
+    match Renderer::with_slots(large, 256) {
+        Err(RenderError::TooManySlots { slots: 256, why }) => assert!(why.contains("readback"), "{why}"),
+        Err(e) => panic!("another error: {e}"),
+        Ok(_) => panic!("a 943 MB readback buffer was accepted"),
+    }
+    let mut r = Renderer::with_slots(small, 2).expect("a renderer (install mesa-vulkan-drivers)");
+    let rot = nalgebra::UnitQuaternion::identity();
+    assert!(matches!(r.render_slots(&[(2, [0.0; 3], rot)]), Err(RenderError::NoSuchSlot { slot: 2, slots: 2 })));
+    assert!(matches!(r.render_slots(&[(1, [0.0; 3], rot), (1, [0.0; 3], rot)]), Err(RenderError::DuplicateSlot(1))));
+    assert!(r.render_slots(&[]).expect("nothing to render").is_empty());
+}

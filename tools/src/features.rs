@@ -18,7 +18,7 @@ use std::sync::Mutex;
 use crossroom_firmware::backbone::{Backbone, FEATURES};
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::camera::depth::{DepthCamera, DepthConfig};
-use crossroom_sitl::camera::render::{MAX_SLOTS, Renderer};
+use crossroom_sitl::camera::render::Renderer;
 use crossroom_sitl::room::resolve_room;
 use crossroom_sitl::sim::SimConfig;
 use crossroom_sitl::vehicle::Physics;
@@ -140,7 +140,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                         Err(e) => return fail(err(&opts.backbone, e)),
                     }
                 };
-                let mut renderer = match Renderer::with_slots(camera, opts.render_batch.clamp(1, MAX_SLOTS)) {
+                let mut renderer = match Renderer::with_slots(camera, opts.render_batch) {
                     Ok(r) => r,
                     Err(e) => return fail(err(Path::new("renderer"), e)),
                 };

@@ -58,13 +58,24 @@ pub enum RenderError {
     /// Reading the image back failed.
     #[error("frame readback failed: {0}")]
     Readback(String),
-    /// A slot the renderer does not have, or too many slots asked for.
-    #[error("render slot {slot} asked for, but the renderer has {slots} (1..={MAX_SLOTS} allowed)")]
+    /// A slot the renderer does not have.
+    #[error("render slot {slot} asked for, but the renderer has {slots}")]
     NoSuchSlot {
-        /// The slot asked for (or the number of slots).
+        /// The slot asked for.
         slot: usize,
         /// The renderer's slots.
         slots: usize,
+    },
+    /// The same slot asked for twice in one `render_slots` call.
+    #[error("render slot {0} asked for twice in one render")]
+    DuplicateSlot(usize),
+    /// More slots than the renderer can hold, or than fit the device's buffers.
+    #[error("{slots} render slots asked for: {why}")]
+    TooManySlots {
+        /// The slots asked for.
+        slots: usize,
+        /// Which limit they pass.
+        why: String,
     },
 }
 
@@ -214,7 +225,7 @@ impl Renderer {
     pub fn with_slots(config: CameraConfig, slots: usize) -> Result<Self, RenderError> {
         config.validate().map_err(RenderError::Config)?;
         if !(1..=MAX_SLOTS).contains(&slots) {
-            return Err(RenderError::NoSuchSlot { slot: slots, slots: MAX_SLOTS });
+            return Err(RenderError::TooManySlots { slots, why: format!("1..={MAX_SLOTS} allowed") });
         }
         // Vulkan/Metal/DX12 (lavapipe on a CPU-only machine); WGPU_BACKEND overrides. GL is
         // left out by default: its EGL probing complains about missing display servers.
@@ -238,6 +249,29 @@ impl Renderer {
         .map_err(|e| RenderError::Device(e.to_string()))?;
 
         let n_cameras = config.yaw_offsets().len() as u32;
+        // wgpu reports a resource past the device's limits to its error handler, which
+        // panics: check them here and say which one a request passes.
+        let limits = device.limits();
+        let row = (config.width * n_cameras * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
+            * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+        let readback_bytes = row as u64 * config.height as u64 * slots as u64;
+        if config.width * n_cameras > limits.max_texture_dimension_2d {
+            return Err(RenderError::Config(format!(
+                "{} cameras of {} pixels side by side are wider than the device's {}-pixel textures",
+                n_cameras, config.width, limits.max_texture_dimension_2d
+            )));
+        }
+        if slots as u32 > limits.max_texture_array_layers {
+            let why = format!("the device holds {} texture layers", limits.max_texture_array_layers);
+            return Err(RenderError::TooManySlots { slots, why });
+        }
+        if readback_bytes > limits.max_buffer_size {
+            let why = format!(
+                "their readback would take {readback_bytes} bytes, more than the device's {}-byte buffers",
+                limits.max_buffer_size
+            );
+            return Err(RenderError::TooManySlots { slots, why });
+        }
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("camera.wgsl"),
             source: wgpu::ShaderSource::Wgsl(include_str!("render.wgsl").into()),
@@ -453,18 +487,25 @@ impl Renderer {
         self.set_room_at(0, room)
     }
 
-    /// Upload a room's geometry, materials and lighting into `slot`.
-    pub fn set_room_at(&mut self, slot: usize, room: &Room) -> Result<(), RenderError> {
-        if slot >= self.slots() {
-            return Err(RenderError::NoSuchSlot { slot, slots: self.slots() });
-        }
-        let boxes = room.boxes();
-        if boxes.len() > MAX_BOXES {
+    /// Whether `room` fits the renderer's fixed tables (what [`Renderer::set_room_at`]
+    /// checks first).
+    pub fn check_room(room: &Room) -> Result<(), RenderError> {
+        if room.boxes().len() > MAX_BOXES {
             return Err(RenderError::RoomTooLarge { room: room.name.clone(), what: "boxes", limit: MAX_BOXES });
         }
         if room.materials.len() > MAX_MATERIALS {
             return Err(RenderError::RoomTooLarge { room: room.name.clone(), what: "materials", limit: MAX_MATERIALS });
         }
+        Ok(())
+    }
+
+    /// Upload a room's geometry, materials and lighting into `slot`.
+    pub fn set_room_at(&mut self, slot: usize, room: &Room) -> Result<(), RenderError> {
+        if slot >= self.slots() {
+            return Err(RenderError::NoSuchSlot { slot, slots: self.slots() });
+        }
+        Self::check_room(room)?;
+        let boxes = room.boxes();
         // Obstacles first, then the shell: nearer surfaces drawn first let the depth test
         // reject most of the shell's fragments before shading (lavapipe shades per fragment).
         let shell = boxes.len().min(6);
@@ -514,8 +555,11 @@ impl Renderer {
         let slots = self.slots();
         let mut seen = vec![false; slots];
         for &(slot, _, _) in requests {
-            if slot >= slots || std::mem::replace(&mut seen[slot], true) {
+            if slot >= slots {
                 return Err(RenderError::NoSuchSlot { slot, slots });
+            }
+            if std::mem::replace(&mut seen[slot], true) {
+                return Err(RenderError::DuplicateSlot(slot));
             }
         }
         if requests.is_empty() {

@@ -180,7 +180,8 @@ pub enum Sampling {
     Paper,
     /// The authors' scheme with the batch's trajectories at staggered phases: S-TBPTT slides
     /// the same windows over the same trajectories in as many updates as [`Sampling::Paper`],
-    /// but trajectory k of B starts k/B of the way through its slide (and wraps round), so
+    /// but trajectory k of B starts k/B of the way through the batch's slide (the longest
+    /// trajectory's, its own empty tail included) and wraps round, so
     /// that every update sees starts, walls and goals side by side instead of one phase of
     /// the flight for hundreds of updates. WW-TBPTT is [`Sampling::Paper`]'s (its windows
     /// are drawn at random phases already). An experiment for issue 23, not the paper's.
@@ -601,9 +602,10 @@ fn paper_sliding_windows(data: &SequenceSet, movies: &[usize], w: usize) -> Vec<
         .collect()
 }
 
-/// [`paper_sliding_windows`] with trajectory k of B rotated by k/B of the slide: batch j
-/// holds trajectory k's window of batch (j + ⌊k·n/B⌋) mod n, so every trajectory gets the
-/// same windows as the authors' scheme, in another order.
+/// [`paper_sliding_windows`] with trajectory k of B rotated by k/B of the batch's slide (n
+/// updates, the longest trajectory's): update j holds trajectory k's window of update
+/// (j + ⌊k·n/B⌋) mod n, so every trajectory gets the same windows as the authors' scheme,
+/// in another order. A shorter trajectory's empty windows past its end rotate with it.
 fn staggered_sliding_windows(data: &SequenceSet, movies: &[usize], w: usize) -> Vec<Vec<Window>> {
     let sliding = paper_sliding_windows(data, movies, w);
     let (n, b) = (sliding.len(), movies.len());

@@ -186,7 +186,7 @@ pub(crate) struct FeaturesArgs {
     #[arg(long)]
     pub(crate) jobs: Option<usize>,
     /// Frames each worker renders in one submit (the images do not depend on it).
-    #[arg(long, default_value_t = crossroom_tools::features::DEFAULT_RENDER_BATCH)]
+    #[arg(long, default_value_t = crossroom_tools::features::DEFAULT_RENDER_BATCH, value_parser = slots())]
     pub(crate) render_batch: usize,
     /// Only shard K of N of the trajectories; DIR/parts/features-K-of-N.json (or rgb-…)
     /// instead of the index, which `crossroom merge DIR` writes.
@@ -402,7 +402,7 @@ pub(crate) struct EvalArgs {
     pub(crate) jobs: Option<usize>,
     /// Rooms each worker flies at once, their cameras rendered in one submit (in-process
     /// path; the flights do not depend on it).
-    #[arg(long, default_value_t = crossroom_tools::eval::DEFAULT_EVAL_BATCH)]
+    #[arg(long, default_value_t = crossroom_tools::eval::DEFAULT_EVAL_BATCH, value_parser = slots())]
     pub(crate) batch: usize,
     /// Output directory: metrics.md, trajectories.png, flights/.
     #[arg(long, default_value = "out/eval")]
@@ -553,4 +553,9 @@ pub(crate) fn parse_start(s: &str) -> Result<Start, String> {
         [x, z] if x.is_finite() && z.is_finite() => Ok(Start { x, z, yaw_offset: 0.0 }),
         _ => Err(format!("`{s}`: expected X,Z")),
     }
+}
+
+/// A number of rooms or frames rendered in one submit: 1 to the renderer's most slots.
+fn slots() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::<usize>::new().range(1..=crossroom_sitl::camera::render::MAX_SLOTS as u64)
 }
