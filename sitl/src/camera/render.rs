@@ -570,7 +570,10 @@ impl Renderer {
         let cams_per = self.n_cameras as usize;
         let proj = projection(self.config.vfov(), w as f32 / h as f32, 0.05, 80.0);
         let yaws = self.config.yaw_offsets();
-        let mut cams = vec![0u8; UNIFORM_STRIDE as usize * cams_per * slots];
+        // Uniforms up to the highest slot asked for only: a one-room render of a large
+        // renderer uploads one rig's, not every slot's.
+        let used = requests.iter().map(|r| r.0 + 1).max().unwrap_or(0);
+        let mut cams = vec![0u8; UNIFORM_STRIDE as usize * cams_per * used];
         for &(slot, eye, body) in requests {
             for (i, &yaw) in yaws.iter().enumerate() {
                 let rot = camera_rotation(&body, yaw);
