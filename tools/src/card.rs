@@ -112,6 +112,9 @@ pub struct TrainingRecord {
     /// is the head's, on the encoder's features).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frozen_encoder: Option<String>,
+    /// Where it computed (flex, the CPU, for cards written before the choice existed).
+    #[serde(default)]
+    pub backend: crossroom_train::ComputeBackend,
     /// Epochs run.
     pub epochs_run: usize,
     /// Stopped by early stopping.

@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use crossroom_sitl::plot::plot_lines;
 use crossroom_train::net::{Arch, FrozenEncoder, NetConfig};
-use crossroom_train::{Checkpoints, ClipScope, Sampling, Scheme, TrainConfig, TrainReport, onnx};
+use crossroom_train::{Checkpoints, ClipScope, ComputeBackend, Sampling, Scheme, TrainConfig, TrainReport, onnx};
 use plotters::style::RGBColor;
 
 use crate::card::{DataRecord, Metrics, ModelCard, TrainingRecord, finite};
@@ -62,6 +62,8 @@ pub struct TrainSettings {
     pub clip_scope: ClipScope,
     /// Initial weights uniform in ± this (None: ±1/√fan-in).
     pub init_scale: Option<f32>,
+    /// Where the training computes (burn-flex on the CPU).
+    pub backend: ComputeBackend,
 }
 
 impl TrainSettings {
@@ -88,6 +90,7 @@ impl TrainSettings {
         lr_hold: 0,
         clip_scope: ClipScope::PerTensor,
         init_scale: None,
+        backend: ComputeBackend::Flex,
     };
 
     /// The authors' settings, as far as the paper and their code (`kkelchte/autopilot_p2_t7`
@@ -119,7 +122,11 @@ impl TrainSettings {
             Preset::Crossroom => TrainSettings::DEFAULT,
             Preset::Paper => TrainSettings::PAPER,
         };
-        let batch = if self.net == Arch::Lstm { p.batch } else { TrainSettings::DEFAULT.batch };
+        let batch = match (self.net, preset) {
+            (Arch::Lstm, _) => p.batch,
+            (_, Preset::Crossroom) if self.input != InputKind::Rgb => FRAME_BATCH,
+            _ => TrainSettings::DEFAULT.batch,
+        };
         TrainSettings {
             epochs: p.epochs,
             batch,
@@ -173,14 +180,23 @@ impl TrainSettings {
     }
 }
 
+/// The batch of the frame-wise networks (fc, fc5) on backbone features or depth under the
+/// crossroom preset. At 64 rather than 32, burn's per-step work (Adam's elementwise passes,
+/// thread wake-ups) is spread over twice the frames: `crossroom train --net fc` on RC1, 20
+/// epochs, took 120–130 s against 207–233 s, with validation losses 0.0335, 0.0342, 0.0327
+/// against 0.0342, 0.0359, 0.0332 for seeds 0, 1, 2 (`docs/benchmarks.md`). The end-to-end
+/// fc keeps 32: its step is the convolutions', not the optimiser's.
+pub const FRAME_BATCH: usize = 64;
+
 /// The batch of the authors' lstm runs (`condor_task.sh`: `bsize='5'`).
 pub const PAPER_LSTM_BATCH: usize = 5;
 
 /// A named set of optimisation settings; options given beside it win.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Preset {
-    /// crossroom's defaults: lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32, early stopping
-    /// after 5 (they converge in far fewer epochs here).
+    /// crossroom's defaults: lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32 ([`FRAME_BATCH`]
+    /// for fc and fc5 on features or depth), early stopping after 5 (they converge in far
+    /// fewer epochs here).
     #[default]
     Crossroom,
     /// The authors' ([`TrainSettings::PAPER`]).
@@ -382,7 +398,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         val.frames()
     );
     let ck = Checkpoints { dir: Some(o.out.join("checkpoints")), resume: o.resume };
-    let report = crossroom_train::train(&cfg, &train_set, &val, init.as_ref(), &ck, &Device::flex())?;
+    let report = crossroom_train::train(&cfg, &train_set, &val, init.as_ref(), &ck, &s.backend.device()?)?;
     let wall_s = t0.elapsed().as_secs_f64();
     write_history(&o.out, &report, &cfg, !val.seqs.is_empty())?;
     let (policy, architecture) = match &frozen {
@@ -405,6 +421,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         val_frames: val.frames(),
         init: o.init.as_ref().map(|p| p.display().to_string()),
         frozen_encoder: o.encoder.as_ref().map(|p| p.display().to_string()),
+        backend: s.backend,
         epochs_run: report.history.len(),
         stopped_early: report.stopped_early,
         wall_s,
@@ -510,4 +527,25 @@ pub fn plot_validation_curves(runs: &[PathBuf], out: &Path) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     plot_lines("validation loss per epoch", "epoch", "validation loss", &series, out)
         .with_context(|| format!("writing {}", out.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_give_each_network_its_batch() {
+        let on = |net, input, preset| TrainSettings { net, input, ..TrainSettings::DEFAULT }.with_preset(preset).batch;
+        use {Arch::*, InputKind::*, Preset::*};
+        assert_eq!(on(Fc, Features, Crossroom), FRAME_BATCH);
+        assert_eq!(on(Fc5, Depth, Crossroom), FRAME_BATCH);
+        assert_eq!(on(Fc, Rgb, Crossroom), 32, "the end-to-end fc keeps 32");
+        assert_eq!(on(Lstm, Features, Crossroom), 32);
+        assert_eq!(on(Lstm, Features, Paper), PAPER_LSTM_BATCH);
+        assert_eq!(on(Fc, Features, Paper), 32, "the paper preset's fc keeps 32");
+        // A batch given on the command line wins.
+        let given = Overrides { batch: Some(7), ..Overrides::default() };
+        let s = TrainSettings { net: Fc, ..TrainSettings::DEFAULT }.with_preset_and(Crossroom, given);
+        assert_eq!(s.batch, 7);
+    }
 }

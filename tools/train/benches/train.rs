@@ -5,12 +5,13 @@
 //! The end-to-end fc (the paper's conv encoder on 128 × 72 RGB, batch 32) in samples per
 //! second.
 //!
-//! `cargo bench -p crossroom-train --bench train` (`-- e2e` for the end-to-end network only)
+//! `cargo bench -p crossroom-train --bench train` (`-- e2e` for the end-to-end network only;
+//! `-- --backend=wgpu e2e` on burn's GPU backend instead of flex)
 
 use burn::tensor::Device;
 use crossroom_firmware::policy::PolicyInput;
 use crossroom_train::net::{Arch, E2E_IMAGE, NetConfig};
-use crossroom_train::{Checkpoints, Scheme, Sequence, SequenceSet, TrainConfig, train};
+use crossroom_train::{Checkpoints, ComputeBackend, Scheme, Sequence, SequenceSet, TrainConfig, train};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -32,10 +33,14 @@ fn main() {
     let d = 1280;
     let set = data(32, 400, d);
     let empty = SequenceSet::default();
-    let dev = Device::flex();
+    let backend: ComputeBackend = std::env::args()
+        .find_map(|a| a.strip_prefix("--backend=").map(str::to_owned))
+        .map_or(Ok(ComputeBackend::Flex), |b| b.parse())
+        .expect("--backend=flex or --backend=wgpu");
+    let dev: Device = backend.device().expect("the backend's device");
     // `cargo bench --bench train -- lstm` runs only the networks whose name contains `lstm`.
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
-    println!("training throughput, D = {d}, batch 32, window 20, {} frames per epoch", set.frames());
+    println!("training throughput on {backend}, D = {d}, batch 32, window 20, {} frames per epoch", set.frames());
     for (kind, scheme) in [
         (Arch::Fc, Scheme::WwTbptt),
         (Arch::Fc5, Scheme::WwTbptt),

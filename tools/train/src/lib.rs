@@ -8,12 +8,14 @@
 //! the int8 blob.
 
 pub mod augment;
+pub mod backend;
 pub mod checkpoint;
 pub mod net;
 pub mod onnx;
 pub mod runtime;
 pub mod trainer;
 
+pub use backend::ComputeBackend;
 pub use net::{Arch, ControlNet, NetConfig};
 pub use trainer::{
     Checkpoints, ClipScope, EpochStats, PAPER_WINDOWS_PER_EPOCH, Sampling, Scheme, Sequence, SequenceSet, TrainConfig,

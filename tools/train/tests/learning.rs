@@ -266,3 +266,39 @@ fn augmented_training_mirrors_the_label_with_the_image() {
     let e = train(&zero, &train_set, &val, None, &Checkpoints::default(), &dev).expect_err("zero");
     assert!(e.to_string().contains("at least 1"), "{e}");
 }
+
+/// How far the GPU's first-epoch loss may stray from the CPU's from the same weights on the
+/// same batches: the kernels sum in other orders and fuse other multiply-adds, so the runs
+/// part by rounding, which Adam's steps grow (about 1 % after an epoch here, 10 % after three).
+const WGPU_FIRST_EPOCH_TOLERANCE: f64 = 0.03;
+
+/// burn's wgpu backend (here whatever Vulkan the machine has; lavapipe in CI) trains the
+/// end-to-end fc and the lstm as the CPU does: the same first-epoch loss within rounding,
+/// then falling, and a network better than the mean. Short runs: lavapipe is slow.
+#[test]
+fn the_gpu_backend_trains_as_the_cpu_does() {
+    let gpu = crossroom_train::ComputeBackend::Wgpu.device().expect("a Vulkan adapter (lavapipe will do)");
+    let check = |what: &str, cpu: &crossroom_train::TrainReport, gpu: &crossroom_train::TrainReport| {
+        let losses = |r: &crossroom_train::TrainReport| r.history.iter().map(|e| e.train_loss).collect::<Vec<_>>();
+        let (c, g) = (losses(cpu), losses(gpu));
+        eprintln!("{what}: training losses cpu {c:?}, gpu {g:?}; gpu validation {:.4}", gpu.best_val);
+        assert_eq!(c.len(), g.len(), "{what}: as many epochs");
+        let rel = (c[0] - g[0]).abs() / c[0];
+        assert!(rel < WGPU_FIRST_EPOCH_TOLERANCE, "{what}: first epoch cpu {} gpu {}", c[0], g[0]);
+        assert!(g.windows(2).all(|w| w[1] < w[0]), "{what}: the gpu's training loss falls: {g:?}");
+        assert!(gpu.best_val < gpu.baseline_val, "{what} on wgpu: {} vs the mean {}", gpu.best_val, gpu.baseline_val);
+    };
+    let size = (32, 16);
+    let (train_set, val) = (bar_images(12, 11, size, 0, None), bar_images(4, 12, size, 0, None));
+    let mut c = bar_config(size);
+    c.epochs = 3;
+    let on_cpu = train(&c, &train_set, &val, None, &Checkpoints::default(), &Device::flex()).expect("cpu");
+    let on_gpu = train(&c, &train_set, &val, None, &Checkpoints::default(), &gpu).expect("gpu");
+    check("end-to-end fc", &on_cpu, &on_gpu);
+    let (seqs, val) = (synthetic(24, 80, 4), synthetic(4, 80, 5));
+    let mut c = config(Arch::Lstm);
+    c.epochs = 6;
+    let on_cpu = train(&c, &seqs, &val, None, &Checkpoints::default(), &Device::flex()).expect("cpu");
+    let on_gpu = train(&c, &seqs, &val, None, &Checkpoints::default(), &gpu).expect("gpu");
+    check("lstm", &on_cpu, &on_gpu);
+}

@@ -9,7 +9,7 @@ use crossroom_tools::reproduce::Table;
 use crossroom_tools::sequences::InputKind;
 use crossroom_tools::train::{Overrides, Preset, TrainSettings};
 use crossroom_train::net::Arch;
-use crossroom_train::{Sampling, Scheme};
+use crossroom_train::{ComputeBackend, Sampling, Scheme};
 use std::path::PathBuf;
 
 /// The defaults every step shares.
@@ -258,7 +258,8 @@ pub(crate) struct NetArgs {
     /// Add the recovery cameras' views and labels.
     #[arg(long)]
     pub(crate) recovery: bool,
-    /// Optimisation settings: crossroom (lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32, early
+    /// Optimisation settings: crossroom (lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32 (64 for
+    /// fc/fc5 on features or depth), early
     /// stop after 5) or paper (the authors' code: lr 1e-4 to epoch 50, then ÷1.15 an
     /// epoch, 100 epochs, lstm batch 5, global-norm clip 5, init ±0.1, their window
     /// sampling; early stop after 20). Options given beside it win.
@@ -280,6 +281,11 @@ pub(crate) struct NetArgs {
     /// Seed.
     #[arg(long, default_value_t = D.seed)]
     pub(crate) seed: u64,
+    /// Where training computes: flex (burn on the CPU, every core) or wgpu (burn on the
+    /// machine's GPU through Vulkan, Metal or DX12; a software Vulkan such as lavapipe works,
+    /// slowly).
+    #[arg(long, default_value_t = D.backend)]
+    pub(crate) backend: ComputeBackend,
 }
 
 impl NetArgs {
@@ -295,6 +301,7 @@ impl NetArgs {
             augment: self.augment,
             recovery: self.recovery,
             seed: self.seed,
+            backend: self.backend,
             ..D
         }
         .with_preset_and(self.preset, Overrides { sampling: self.sampling, epochs: self.epochs, lr: self.lr, ..more })
@@ -309,7 +316,7 @@ pub(crate) struct TrainArgs {
     #[command(flatten)]
     pub(crate) net: NetArgs,
     /// Batch size: frames for fc/fc5, windows (trajectories for s-tbptt) for the lstm
-    /// (default: the preset's, 32; the paper's lstm 5).
+    /// (default: the preset's, 32, and 64 for fc/fc5 on features or depth; the paper's lstm 5).
     #[arg(long)]
     pub(crate) batch: Option<usize>,
     /// Learning-rate factor per epoch (default: the preset's, 0.9 or 1/1.15).
