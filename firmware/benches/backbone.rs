@@ -1,11 +1,12 @@
 //! Benchmark: MobileNetV2 features through tract-onnx on one core, at 224 × 224, 160 × 120
-//! (the default camera) and 128 × 128, including the shared preprocessing. Run:
+//! (the default camera) and 128 × 128, including the shared preprocessing, then at 160 × 120
+//! with 1 to 16 images a call (`Backbone::load_batched`). Run:
 //! `cargo bench -p crossroom-firmware --features backbone --bench backbone`.
 
 use std::path::Path;
 use std::time::Instant;
 
-use crossroom_firmware::backbone::Backbone;
+use crossroom_firmware::backbone::{Backbone, RgbView};
 
 fn main() {
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx");
@@ -25,6 +26,20 @@ fn main() {
         println!(
             "  input {w:3}x{h:<3}  {:6.2} ms per frame (160x120 camera frame, resize + normalise + inference)",
             t.elapsed().as_secs_f64() * 1e3 / n as f64
+        );
+    }
+    for batch in [1usize, 4, 8, 16] {
+        let b = Backbone::load_batched(&model, cw, ch, batch).expect("load");
+        let images = vec![RgbView { data: &rgb, width: cw, height: ch }; batch];
+        b.features(&images).expect("warm up");
+        let calls = (48 / batch).max(3);
+        let t = Instant::now();
+        for _ in 0..calls {
+            std::hint::black_box(b.features(&images).expect("run"));
+        }
+        println!(
+            "  input 160x120, batch {batch:2}  {:6.2} ms per image",
+            t.elapsed().as_secs_f64() * 1e3 / (calls * batch) as f64
         );
     }
 }

@@ -41,6 +41,8 @@ pub enum BackboneError {
         /// The image's width.
         width: usize,
     },
+    /// A batch of no images was asked for.
+    BadBatch,
     /// Inference failed.
     Run(String),
 }
@@ -55,6 +57,7 @@ impl fmt::Display for BackboneError {
             BackboneError::BadStrips { strips, width } => {
                 write!(f, "cannot cut a {width}-pixel-wide image into {strips} strips (1 to {width})")
             }
+            BackboneError::BadBatch => write!(f, "a backbone batch holds at least one image"),
             BackboneError::Run(m) => write!(f, "backbone inference failed: {m}"),
         }
     }
@@ -139,40 +142,63 @@ pub struct BackboneOutput {
     pub logits: Vec<f32>,
 }
 
-/// MobileNetV2 on tract, optimised for one input size.
+/// One RGB8 image (row-major, top row first) of any size, as the backbone takes it.
+#[derive(Debug, Clone, Copy)]
+pub struct RgbView<'a> {
+    /// `width × height × 3` bytes.
+    pub data: &'a [u8],
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+}
+
+/// MobileNetV2 on tract, optimised for one input size and a fixed batch of images a call.
 pub struct Backbone {
     plan: std::sync::Arc<TypedRunnableModel>,
     width: usize,
     height: usize,
+    batch: usize,
 }
 
 impl Backbone {
     /// Load the ONNX model and optimise it for `width × height` inputs (the size images are
-    /// resized to).
+    /// resized to), one image a call.
     pub fn load(path: &Path, width: usize, height: usize) -> Result<Self, BackboneError> {
+        Self::load_batched(path, width, height, 1)
+    }
+
+    /// As [`Backbone::load`], optimised for `batch` images a call: [`Backbone::features`]
+    /// runs its images `batch` at a time (the last call padded with zeros). Each image's
+    /// features are the same, bit for bit, as one at a time (a test): the batch only shares
+    /// the work of each layer between images.
+    pub fn load_batched(path: &Path, width: usize, height: usize, batch: usize) -> Result<Self, BackboneError> {
         let err = |e: TractError| BackboneError::Model { path: path.display().to_string(), message: format!("{e:#}") };
         if !path.exists() {
             return Err(BackboneError::Model { path: path.display().to_string(), message: "no such file".into() });
         }
+        if batch == 0 {
+            return Err(BackboneError::BadBatch);
+        }
         let plan = tract_onnx::onnx()
             .model_for_path(path)
             .map_err(err)?
-            .with_input_fact(0, f32::fact([1, 3, height, width]).into())
+            .with_input_fact(0, f32::fact([batch, 3, height, width]).into())
             .map_err(err)?
             .into_optimized()
             .map_err(err)?
             .into_runnable()
             .map_err(err)?;
-        let b = Backbone { plan, width, height };
+        let b = Backbone { plan, width, height, batch };
         // Check the graph is the expected one: two outputs of the right sizes.
         let probe = b
-            .run_preprocessed(vec![0.0; 3 * width * height])
+            .run_preprocessed(vec![0.0; batch * 3 * width * height])
             .map_err(|e| BackboneError::Model { path: path.display().to_string(), message: e.to_string() })?;
-        if probe.features.len() != FEATURES || probe.logits.len() != CLASSES {
+        if probe.features.len() != batch * FEATURES || probe.logits.len() != batch * CLASSES {
             return Err(BackboneError::Model {
                 path: path.display().to_string(),
                 message: format!(
-                    "outputs have {} and {} values, expected {FEATURES} and {CLASSES}",
+                    "outputs have {} and {} values for {batch} images, expected {FEATURES} and {CLASSES} each",
                     probe.features.len(),
                     probe.logits.len()
                 ),
@@ -186,10 +212,38 @@ impl Backbone {
         (self.width, self.height)
     }
 
+    /// Images a call (the plan's fixed batch dimension).
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
     /// Features and logits of an RGB8 image of any size.
     pub fn run(&self, rgb: &[u8], width: usize, height: usize) -> Result<BackboneOutput, BackboneError> {
-        let x = preprocess(rgb, width, height, self.width, self.height)?;
-        self.run_preprocessed(x)
+        let mut x = preprocess(rgb, width, height, self.width, self.height)?;
+        // A batched plan takes its batch: the other images are zeros.
+        x.resize(self.batch * x.len(), 0.0);
+        let mut out = self.run_preprocessed(x)?;
+        out.features.truncate(FEATURES);
+        out.logits.truncate(CLASSES);
+        Ok(out)
+    }
+
+    /// The features of every image, concatenated in order: `images.len()` × [`FEATURES`]
+    /// values, [`Backbone::batch`] images a call.
+    pub fn features(&self, images: &[RgbView<'_>]) -> Result<Vec<f32>, BackboneError> {
+        let plane = 3 * self.width * self.height;
+        let mut out = Vec::with_capacity(images.len() * FEATURES);
+        let mut x = Vec::with_capacity(self.batch * plane);
+        for chunk in images.chunks(self.batch) {
+            x.clear();
+            for img in chunk {
+                x.extend(preprocess(img.data, img.width, img.height, self.width, self.height)?);
+            }
+            x.resize(self.batch * plane, 0.0);
+            let f = self.run_preprocessed(std::mem::take(&mut x))?.features;
+            out.extend_from_slice(&f[..chunk.len() * FEATURES]);
+        }
+        Ok(out)
     }
 
     /// The features of an RGB8 image cut into `strips` vertical strips of equal width (the
@@ -204,32 +258,44 @@ impl Backbone {
         height: usize,
         strips: usize,
     ) -> Result<Vec<f32>, BackboneError> {
-        let expected = width * height * 3;
-        if rgb.len() != expected {
-            return Err(BackboneError::BadImage { len: rgb.len(), expected });
-        }
-        if strips == 0 || strips > width {
-            return Err(BackboneError::BadStrips { strips, width });
+        self.strip_features_of(&[RgbView { data: rgb, width, height }], strips)
+    }
+
+    /// [`Backbone::strip_features`] of every image, concatenated in order: `images.len()` ×
+    /// `strips` × [`FEATURES`] values, the strips of all the images batched together.
+    pub fn strip_features_of(&self, images: &[RgbView<'_>], strips: usize) -> Result<Vec<f32>, BackboneError> {
+        for img in images {
+            let expected = img.width * img.height * 3;
+            if img.data.len() != expected {
+                return Err(BackboneError::BadImage { len: img.data.len(), expected });
+            }
+            if strips == 0 || strips > img.width {
+                return Err(BackboneError::BadStrips { strips, width: img.width });
+            }
         }
         if strips == 1 {
-            return Ok(self.run(rgb, width, height)?.features);
+            return self.features(images);
         }
-        let mut out = Vec::with_capacity(strips * FEATURES);
-        let mut strip = Vec::with_capacity(expected);
-        for k in 0..strips {
-            let (x0, x1) = (k * width / strips, if k + 1 == strips { width } else { (k + 1) * width / strips });
-            strip.clear();
-            for row in rgb.chunks_exact(width * 3) {
-                strip.extend_from_slice(&row[x0 * 3..x1 * 3]);
+        let mut cut: Vec<(Vec<u8>, usize, usize)> = Vec::with_capacity(images.len() * strips);
+        for img in images {
+            let (width, height) = (img.width, img.height);
+            for k in 0..strips {
+                let (x0, x1) = (k * width / strips, if k + 1 == strips { width } else { (k + 1) * width / strips });
+                let mut strip = Vec::with_capacity((x1 - x0) * height * 3);
+                for row in img.data.chunks_exact(width * 3) {
+                    strip.extend_from_slice(&row[x0 * 3..x1 * 3]);
+                }
+                cut.push((strip, x1 - x0, height));
             }
-            out.extend(self.run(&strip, x1 - x0, height)?.features);
         }
-        Ok(out)
+        let views: Vec<RgbView<'_>> =
+            cut.iter().map(|(data, width, height)| RgbView { data, width: *width, height: *height }).collect();
+        self.features(&views)
     }
 
     fn run_preprocessed(&self, x: Vec<f32>) -> Result<BackboneOutput, BackboneError> {
         let run = |e: TractError| BackboneError::Run(format!("{e:#}"));
-        let input = tract_ndarray::Array4::from_shape_vec((1, 3, self.height, self.width), x)
+        let input = tract_ndarray::Array4::from_shape_vec((self.batch, 3, self.height, self.width), x)
             .map_err(|e| BackboneError::Run(e.to_string()))?;
         let out = self.plan.run(tvec!(Tensor::from(input).into())).map_err(run)?;
         let take = |i: usize| -> Result<Vec<f32>, BackboneError> {

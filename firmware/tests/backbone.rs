@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crossroom_firmware::backbone::{Backbone, BackboneError, FEATURES, argmax, preprocess};
+use crossroom_firmware::backbone::{Backbone, BackboneError, FEATURES, RgbView, argmax, preprocess};
 
 fn models() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
@@ -99,4 +99,37 @@ fn strip_features_are_each_strips_features_left_to_right() {
     assert!(matches!(b.strip_features(&rgb[1..], w, h, 2), Err(BackboneError::BadImage { .. })));
     let e = b.strip_features(&rgb, w, h, w + 1).expect_err("too many strips");
     assert!(e.to_string().contains(&format!("{w}-pixel-wide image into {} strips", w + 1)), "{e}");
+}
+
+#[test]
+fn a_batch_gives_each_image_its_own_features_bit_for_bit() {
+    let model = models().join("mobilenet_v2_features.onnx");
+    let (cat, cw, chh) = load_png(&models().join("testdata/chelsea.png"));
+    let (cup, uw, uh) = load_png(&models().join("testdata/coffee.png"));
+    let (w, h) = (80, 60);
+    let one = Backbone::load(&model, w, h).expect("load backbone");
+    let three = Backbone::load_batched(&model, w, h, 3).expect("load batched backbone");
+    assert_eq!(three.batch(), 3);
+    // Four images: a full batch of three, then one padded with zeros.
+    let mirrored_cat = mirrored(&cat, cw);
+    let images = [
+        RgbView { data: &cat, width: cw, height: chh },
+        RgbView { data: &cup, width: uw, height: uh },
+        RgbView { data: &mirrored_cat, width: cw, height: chh },
+        RgbView { data: &cup, width: uw, height: uh },
+    ];
+    let batched = three.features(&images).expect("batched features");
+    let single: Vec<f32> =
+        images.iter().flat_map(|i| one.run(i.data, i.width, i.height).expect("one image").features).collect();
+    assert_eq!(batched.len(), 4 * FEATURES);
+    assert!(batched == single, "batched features differ from one image at a time");
+    assert_ne!(batched[..FEATURES], batched[FEATURES..2 * FEATURES], "different images, different features");
+    // Strips batch too, and `run` on a batched plan is the single image's.
+    let strips = three.strip_features_of(&images[..2], 2).expect("strips");
+    let want = [one.strip_features(&cat, cw, chh, 2).expect("cat"), one.strip_features(&cup, uw, uh, 2).expect("cup")]
+        .concat();
+    assert!(strips == want, "batched strip features differ");
+    assert!(three.run(&cup, uw, uh).expect("run") == one.run(&cup, uw, uh).expect("run"));
+    assert!(three.features(&[]).expect("no images").is_empty());
+    assert!(matches!(Backbone::load_batched(&model, w, h, 0), Err(BackboneError::BadBatch)));
 }

@@ -5,12 +5,16 @@
 //! * [`camera`] — the wgpu RGB camera rig and the expert's ray-cast depth camera;
 //! * [`expert`] — the behaviour-arbitration expert;
 //! * [`sim`] — the lockstep stepping API used by the other crates;
+//! * [`fleet`] — many expert flights on every core, written as CSV and PNG;
+//! * [`bench`] — the simulator's lockstep throughput, one room or a batch;
 //! * [`plot`] — top and side views of rooms and flights as PNG;
 //! * [`server`] — the MAVLink autopilot and camera endpoint (`crossroom-sitl serve`);
 //! * `video` (feature `video`) — the camera as a GStreamer video stream (`serve --video-out`).
 
+pub mod bench;
 pub mod camera;
 pub mod expert;
+pub mod fleet;
 pub mod plot;
 pub mod room;
 pub mod server;

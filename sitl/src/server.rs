@@ -303,6 +303,35 @@ pub struct ServeOutcome {
     pub stats: ServeStats,
 }
 
+/// One line, as `crossroom-sitl serve` prints it: the flight (room, outcome, progress,
+/// digest), then every counter by name.
+impl std::fmt::Display for ServeOutcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (t, s) = (&self.trajectory, &self.stats);
+        write!(
+            f,
+            "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {} foreign {} rate_limited {} bad_signature {} takeoffs {} landings {} final_z {:.2}",
+            t.room,
+            format!("{:?}", t.outcome()).to_lowercase(),
+            t.max_y(),
+            t.rows.len(),
+            t.digest(),
+            s.frames_sent,
+            s.setpoints,
+            s.setpoints_refused,
+            s.lockstep_timeouts,
+            s.failsafes,
+            s.injected_drops,
+            s.foreign,
+            s.rate_limited,
+            s.bad_signature,
+            s.takeoffs,
+            s.landings,
+            t.rows.last().map_or(f32::NAN, |r| r.pose.position[2])
+        )
+    }
+}
+
 /// The flight modes emulated (each autopilot uses its own subset).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Mode {

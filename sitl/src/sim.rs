@@ -590,57 +590,6 @@ impl SimBatch {
     }
 }
 
-/// What [`bench_batch`] measured.
-#[derive(Debug, Clone, Copy)]
-pub struct BatchBench {
-    /// The batch's own split of the time.
-    pub timings: BatchTimings,
-    /// Wall seconds of the whole run.
-    pub wall_s: f64,
-    /// Camera rate, to turn frames into simulated seconds.
-    pub camera_hz: u32,
-}
-
-impl BatchBench {
-    /// Simulated seconds per wall second, over every environment.
-    pub fn real_time(&self) -> f64 {
-        self.timings.frames as f64 / self.camera_hz as f64 / self.wall_s
-    }
-
-    /// Wall seconds outside the batch's phases (the experts, the loop).
-    pub fn rest_s(&self) -> f64 {
-        let t = &self.timings;
-        self.wall_s - t.physics_s - t.depth_s - t.render_s - t.readback_s
-    }
-}
-
-/// Fly the expert in `envs` copies of `room` (each its own seed, restarted from the test
-/// start when its flight ends) in one [`SimBatch`], `seconds` simulated seconds each.
-pub fn bench_batch(room: &Room, config: &SimConfig, envs: usize, seconds: f32) -> Result<BatchBench, SimError> {
-    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 86_400.0) {
-        return Err(SimError::Config(format!("{seconds} simulated seconds: between 0 and a day, please")));
-    }
-    let mut batch = SimBatch::new(config.clone(), envs)?;
-    let frames = (seconds * config.camera_hz as f32).max(1.0) as u64 * envs as u64;
-    let reset = |seed: u64| BatchCommand::Reset { room: room.clone(), start: Start::TEST, seed };
-    let t0 = std::time::Instant::now();
-    let mut flights = envs as u64;
-    let mut obs = batch.step((0..envs as u64).map(reset).collect())?;
-    while batch.timings().frames < frames {
-        let mut commands = Vec::with_capacity(envs);
-        for (k, o) in obs.iter().enumerate() {
-            commands.push(if o.as_ref().is_none_or(|o| o.status.is_over()) {
-                flights += 1;
-                reset(flights)
-            } else {
-                BatchCommand::Control(batch.expert(k)?)
-            });
-        }
-        obs = batch.step(commands)?;
-    }
-    Ok(BatchBench { timings: batch.timings(), wall_s: t0.elapsed().as_secs_f64(), camera_hz: config.camera_hz })
-}
-
 /// One row of a flight log.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryRow {

@@ -15,10 +15,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use crossroom_firmware::backbone::{Backbone, FEATURES};
+use crossroom_firmware::backbone::{Backbone, FEATURES, RgbView};
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::camera::depth::{DepthCamera, DepthConfig};
-use crossroom_sitl::camera::render::Renderer;
+use crossroom_sitl::camera::render::{Renderer, RgbImage};
 use crossroom_sitl::room::resolve_room;
 use crossroom_sitl::sim::SimConfig;
 use crossroom_sitl::vehicle::Physics;
@@ -34,6 +34,12 @@ use crate::shard::{Part, Shard, load_parts};
 /// RGB only: 14.0 s at 1, 14.3 s at 4, 15.1 s at 16); one worker gains from a batch (22.1 s
 /// at 1, 19.8 s at 16), and so should a GPU, whose submits cost more than its drawing.
 pub const DEFAULT_RENDER_BATCH: usize = 1;
+
+/// Images the backbone runs in one call by default (its plan's fixed batch dimension).
+pub const DEFAULT_BACKBONE_BATCH: usize = 1;
+
+/// Rendered batches a worker's renderer may run ahead of its backbone.
+const RENDER_QUEUE: usize = 4;
 
 /// Options of a featurisation run.
 #[derive(Debug, Clone)]
@@ -54,6 +60,9 @@ pub struct FeatureOptions {
     /// Frames of a trajectory each worker renders in one submit and one readback
     /// ([`Renderer::render_slots`]); the images do not depend on it.
     pub render_batch: usize,
+    /// Images the backbone runs in one call ([`Backbone::load_batched`]); the features do
+    /// not depend on it.
+    pub backbone_batch: usize,
     /// Only the resized RGB images (`raw_rgb`), without the backbone: `rgb-NNNN.safetensors`
     /// beside the trajectories, for the end-to-end networks; with `recovery` every camera's.
     pub rgb_only: bool,
@@ -79,6 +88,7 @@ impl FeatureOptions {
             raw_rgb: None,
             workers: crate::progress::all_cores(),
             render_batch: DEFAULT_RENDER_BATCH,
+            backbone_batch: DEFAULT_BACKBONE_BATCH,
             rgb_only: false,
             strips: 1,
             shard: None,
@@ -115,6 +125,9 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
     if opts.rgb_only && opts.raw_rgb.is_none() {
         return Err(err(dir, "RGB-only extraction needs an image size (--rgb-only WxH)"));
     }
+    if opts.backbone_batch == 0 {
+        return Err(err(dir, "--backbone-batch must be at least 1"));
+    }
     if opts.strips == 0 || opts.strips > camera.width as usize {
         return Err(err(dir, format!("--strips {} must be between 1 and the camera's width", opts.strips)));
     }
@@ -135,7 +148,7 @@ pub fn featurise(dir: &Path, opts: &FeatureOptions, progress: &(dyn Fn(usize) + 
                 let backbone = if opts.rgb_only {
                     None
                 } else {
-                    match Backbone::load(&opts.backbone, cw / opts.strips, ch) {
+                    match Backbone::load_batched(&opts.backbone, cw / opts.strips, ch, opts.backbone_batch) {
                         Ok(b) => Some(b),
                         Err(e) => return fail(err(&opts.backbone, e)),
                     }
@@ -402,43 +415,84 @@ fn one(
     let mut raw: Vec<Vec<u8>> = vec![Vec::new(); raw_cams];
     // The body rotation as the simulator composes it (pitch positive nose up).
     let pose = |p: &[f32; 6]| ([p[0], p[1], p[2]], UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]));
-    for chunk in t.pose[..n].chunks(renderer.slots()) {
-        let requests: Vec<_> = chunk
-            .iter()
-            .enumerate()
-            .map(|(k, p)| {
-                let (eye, rot) = pose(p);
-                (k, eye, rot)
-            })
-            .collect();
-        let rendered = renderer.render_slots(&requests).map_err(|e| err(&path, e))?;
-        for ((_, eye, rot), images) in requests.into_iter().zip(rendered) {
-            if let Some(backbone) = backbone {
-                for (k, img) in images.iter().enumerate() {
-                    let f = backbone
-                        .strip_features(&img.data, img.width as usize, img.height as usize, opts.strips)
-                        .map_err(|e| err(&path, e))?;
-                    feats[k].extend_from_slice(&f);
+    // A pipeline: this worker's renderer draws the next frames (a bounded queue ahead) while
+    // the backbone runs on the last ones, which matters where the renderer is a GPU.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<Vec<RgbImage>>>(RENDER_QUEUE);
+    let poses = &t.pose[..n];
+    let path = path.as_path();
+    let mut frame = 0usize;
+    let rendering = std::thread::scope(|scope| -> Result<(), DatasetError> {
+        let renderer_thread = scope.spawn(move || -> Result<(), DatasetError> {
+            for chunk in poses.chunks(renderer.slots()) {
+                let requests: Vec<_> = chunk
+                    .iter()
+                    .enumerate()
+                    .map(|(k, p)| {
+                        let (eye, rot) = pose(p);
+                        (k, eye, rot)
+                    })
+                    .collect();
+                let rendered = renderer.render_slots(&requests).map_err(|e| err(path, e))?;
+                if tx.send(rendered).is_err() {
+                    // The backbone side stopped on an error of its own, which it reports.
+                    return Ok(());
                 }
             }
-            if let Some((w, h)) = opts.raw_rgb {
-                for (img, out) in images.iter().zip(raw.iter_mut()) {
-                    out.extend(
-                        crossroom_firmware::backbone::resize_rgb(
-                            &img.data,
-                            img.width as usize,
-                            img.height as usize,
-                            w,
-                            h,
-                        )
-                        .map_err(|e| err(&path, e))?,
-                    );
+            Ok(())
+        });
+        // Images waiting for the backbone, with their camera: run `backbone_batch` at a time.
+        let mut pending: Vec<(usize, RgbImage)> = Vec::new();
+        let flush = |pending: &mut Vec<(usize, RgbImage)>, feats: &mut Vec<Vec<f32>>| -> Result<(), DatasetError> {
+            let Some(backbone) = backbone else { return Ok(()) };
+            let views: Vec<RgbView<'_>> = pending
+                .iter()
+                .map(|(_, img)| RgbView { data: &img.data, width: img.width as usize, height: img.height as usize })
+                .collect();
+            let f = backbone.strip_features_of(&views, opts.strips).map_err(|e| err(path, e))?;
+            for ((k, _), f) in pending.iter().zip(f.chunks_exact(dim)) {
+                feats[*k].extend_from_slice(f);
+            }
+            pending.clear();
+            Ok(())
+        };
+        let consumed = (|| -> Result<(), DatasetError> {
+            for rendered in rx.iter() {
+                for images in rendered {
+                    let (eye, rot) = pose(&poses[frame]);
+                    frame += 1;
+                    if let Some((w, h)) = opts.raw_rgb {
+                        for (img, out) in images.iter().zip(raw.iter_mut()) {
+                            out.extend(
+                                crossroom_firmware::backbone::resize_rgb(
+                                    &img.data,
+                                    img.width as usize,
+                                    img.height as usize,
+                                    w,
+                                    h,
+                                )
+                                .map_err(|e| err(path, e))?,
+                            );
+                        }
+                    }
+                    if backbone.is_some() {
+                        depth.extend(depth_cam.capture(&physics, eye, &rot).data);
+                        pending.extend(images.into_iter().enumerate());
+                        if pending.len() * opts.strips >= opts.backbone_batch {
+                            flush(&mut pending, &mut feats)?;
+                        }
+                    }
                 }
             }
-            if backbone.is_some() {
-                depth.extend(depth_cam.capture(&physics, eye, &rot).data);
-            }
-        }
+            flush(&mut pending, &mut feats)
+        })();
+        // Stop the renderer (if it is still drawing) before waiting for it.
+        drop(rx);
+        let rendered = renderer_thread.join().map_err(|_| err(path, "the renderer thread panicked"))?;
+        consumed.and(rendered)
+    });
+    rendering?;
+    if frame != n {
+        return Err(err(path, "the renderer stopped before the trajectory's last frame"));
     }
     let bytes_of = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let names = ["center", "left", "right"];
@@ -446,11 +500,11 @@ fn one(
         let (w, h) = opts.raw_rgb.unwrap_or((0, 0));
         let mut views = Vec::new();
         for (name, r) in RGB_VIEWS.iter().zip(&raw) {
-            views.push((name.to_string(), TensorView::new(Dtype::U8, vec![n, h, w, 3], r).map_err(|e| err(&path, e))?));
+            views.push((name.to_string(), TensorView::new(Dtype::U8, vec![n, h, w, 3], r).map_err(|e| err(path, e))?));
         }
         let meta: HashMap<String, String> =
             HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);
-        return safetensors::serialize(views, Some(meta)).map_err(|e| err(&path, e));
+        return safetensors::serialize(views, Some(meta)).map_err(|e| err(path, e));
     }
     let bufs: Vec<(String, Vec<u8>, Vec<usize>)> = feats
         .iter()
@@ -460,17 +514,17 @@ fn one(
         .collect();
     let mut views = Vec::new();
     for (name, b, shape) in &bufs {
-        views.push((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b).map_err(|e| err(&path, e))?));
+        views.push((name.clone(), TensorView::new(Dtype::F32, shape.clone(), b).map_err(|e| err(path, e))?));
     }
     if let Some((w, h)) = opts.raw_rgb {
         views.push((
             "rgb".to_string(),
-            TensorView::new(Dtype::U8, vec![n, h, w, 3], &raw[0]).map_err(|e| err(&path, e))?,
+            TensorView::new(Dtype::U8, vec![n, h, w, 3], &raw[0]).map_err(|e| err(path, e))?,
         ));
     }
     let meta: HashMap<String, String> =
         HashMap::from([("crossroom".to_string(), format!("{{\"trajectory\":\"{file}\"}}"))]);
-    safetensors::serialize(views, Some(meta)).map_err(|e| err(&path, e))
+    safetensors::serialize(views, Some(meta)).map_err(|e| err(path, e))
 }
 
 /// A PNG montage of `count` frames spread over the data set, each captioned with its

@@ -194,11 +194,14 @@ fn features_are_rendered_deterministically_and_resume() {
         workers: 2,
         // Three frames a submit: a batch of three and one of one over each trajectory's four.
         render_batch: 3,
+        // Five images a backbone call: 12 images (4 frames × 3 cameras) in 5, 5 and a padded 2.
+        backbone_batch: 5,
         ..FeatureOptions::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mobilenet_v2_features.onnx"))
     };
     featurise(&a, &opts, &|_| {}).expect("features a");
-    // One worker rendering one frame a submit: the same bytes.
-    featurise(&b, &FeatureOptions { workers: 1, render_batch: 1, ..opts.clone() }, &|_| {}).expect("features b");
+    // One worker rendering one frame a submit, the backbone on one image a call: the same bytes.
+    featurise(&b, &FeatureOptions { workers: 1, render_batch: 1, backbone_batch: 1, ..opts.clone() }, &|_| {})
+        .expect("features b");
     let m = Manifest::verify(&a).expect("manifest");
     let f0 = feature_file(&m.trajectories[0].file);
     let bytes = std::fs::read(a.join(&f0)).expect("feature file");

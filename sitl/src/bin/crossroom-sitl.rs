@@ -1,16 +1,15 @@
 //! `crossroom-sitl`: fly the expert, render camera frames, print room specs, benchmark.
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
+use crossroom_sitl::bench;
 use crossroom_sitl::camera::CameraConfig;
 use crossroom_sitl::camera::render::Renderer;
-use crossroom_sitl::plot::{FlightPlot, plot_room, ramp};
+use crossroom_sitl::fleet::{ExpertFleet, start_label};
 use crossroom_sitl::room::{Room, RoomSet, Start, resolve_room};
-use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, Trajectory, fly_expert};
+use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -276,10 +275,6 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn start_label(s: &Start) -> String {
-    format!("x{:+.1}_z{:.1}", s.x, s.z)
-}
-
 fn fly(a: FlyArgs) -> Result<()> {
     let rooms = a.select.resolve()?;
     let starts: Vec<Start> = if a.all_starts {
@@ -294,57 +289,25 @@ fn fly(a: FlyArgs) -> Result<()> {
     if a.no_noise {
         config.expert.noise = None;
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let jobs: Vec<(usize, Start)> = (0..rooms.len()).flat_map(|r| starts.iter().map(move |s| (r, *s))).collect();
-    let bar = ProgressBar::new(jobs.len() as u64).with_style(
+    let fleet = ExpertFleet {
+        rooms,
+        starts,
+        config,
+        seed: a.seed,
+        max_frames: a.max_frames,
+        workers: a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+    };
+    let bar = ProgressBar::new((fleet.rooms.len() * fleet.starts.len()) as u64).with_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} flights {elapsed} {msg}")
             .unwrap_or(ProgressStyle::default_bar()),
     );
-    let queue = Mutex::new(jobs.iter().enumerate());
-    let results: Mutex<Vec<Option<Trajectory>>> = Mutex::new(vec![None; jobs.len()]);
-    let workers = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
-    std::thread::scope(|scope| -> Result<()> {
-        let handles: Vec<_> = (0..workers)
-            .map(|_| {
-                scope.spawn(|| -> Result<()> {
-                    let mut sim = Sim::new(config.clone())?;
-                    loop {
-                        let next = queue.lock().map_err(|_| anyhow::anyhow!("worker panicked"))?.next();
-                        let Some((i, (r, start))) = next else { return Ok(()) };
-                        let t = fly_expert(&mut sim, rooms[*r].clone(), *start, a.seed, a.max_frames)?;
-                        crossroom_io::write_atomic(
-                            &a.out.join(format!("{}-{}.csv", rooms[*r].name.replace(':', "-"), start_label(start))),
-                            t.to_csv().as_bytes(),
-                        )?;
-                        bar.inc(1);
-                        results.lock().map_err(|_| anyhow::anyhow!("worker panicked"))?[i] = Some(t);
-                    }
-                })
-            })
-            .collect();
-        for h in handles {
-            h.join().map_err(|_| anyhow::anyhow!("a flight worker panicked"))??;
-        }
-        Ok(())
-    })?;
+    let flown = fleet.fly(&a.out, &|| bar.inc(1))?;
     bar.finish_and_clear();
-    let results: Vec<Trajectory> =
-        results.into_inner().map_err(|_| anyhow::anyhow!("worker panicked"))?.into_iter().flatten().collect();
-    let mut crossed = 0;
-    for (ri, room) in rooms.iter().enumerate() {
-        let flights: Vec<&Trajectory> =
-            results.iter().zip(&jobs).filter(|(_, (r, _))| *r == ri).map(|(t, _)| t).collect();
-        let n = flights.len().max(2) - 1;
-        let plots: Vec<FlightPlot> = flights
-            .iter()
-            .enumerate()
-            .map(|(k, t)| FlightPlot { trajectory: t, color: ramp(k as f32 / n as f32), label: start_label(&t.start) })
-            .collect();
-        let png = a.out.join(format!("{}.png", room.name.replace(':', "-")));
-        plot_room(room, &plots, &png).with_context(|| format!("writing {}", png.display()))?;
-        for t in flights {
-            let ok = t.outcome() == FlightStatus::Crossed;
-            crossed += ok as usize;
+    let (mut crossed, mut flights) = (0, 0);
+    for (room, trajectories) in fleet.rooms.iter().zip(&flown) {
+        for t in trajectories {
+            crossed += (t.outcome() == FlightStatus::Crossed) as usize;
+            flights += 1;
             crossroom_io::outln!(
                 "{:8} {:12} {:>16} max_y {:6.2} frames {:4} digest {}",
                 room.name,
@@ -357,8 +320,8 @@ fn fly(a: FlyArgs) -> Result<()> {
         }
     }
     crossroom_io::outln!("plots and trajectories in {}", a.out.display())?;
-    crossroom_io::outln!("{crossed}/{} crossed", results.len())?;
-    if crossed != results.len() && a.max_frames.is_none() {
+    crossroom_io::outln!("{crossed}/{flights} crossed")?;
+    if crossed != flights && a.max_frames.is_none() {
         std::process::exit(2);
     }
     Ok(())
@@ -393,10 +356,7 @@ fn render(a: RenderArgs) -> Result<()> {
         );
         let cam = crossroom_sitl::camera::depth::DepthCamera::new(cfg.depth);
         let d = cam.capture(&phys, [x, y, z], &rot);
-        let grey: Vec<u8> = d.data.iter().flat_map(|v| [(255.0 * (1.0 - v / d.range)) as u8; 3]).collect();
-        crossroom_sitl::camera::render::RgbImage { width: d.width, height: d.height, data: grey }
-            .save_png(&dp)
-            .with_context(|| format!("writing {}", dp.display()))?;
+        d.to_grey().save_png(&dp).with_context(|| format!("writing {}", dp.display()))?;
         crossroom_io::outln!("wrote {} ({}x{} depth, range {})", dp.display(), d.width, d.height, d.range)?;
     }
     Ok(())
@@ -483,27 +443,7 @@ fn serve(a: ServeArgs) -> Result<()> {
     if let Some(path) = &a.log {
         crossroom_io::write_atomic(path, t.to_csv().as_bytes())?;
     }
-    let s = out.stats;
-    crossroom_io::outln!(
-        "{} {} max_y {:.2} frames {} digest {} | frames_sent {} setpoints {} refused {} lockstep_timeouts {} failsafes {} injected_drops {} foreign {} rate_limited {} bad_signature {} takeoffs {} landings {} final_z {:.2}",
-        t.room,
-        format!("{:?}", t.outcome()).to_lowercase(),
-        t.max_y(),
-        t.rows.len(),
-        t.digest(),
-        s.frames_sent,
-        s.setpoints,
-        s.setpoints_refused,
-        s.lockstep_timeouts,
-        s.failsafes,
-        s.injected_drops,
-        s.foreign,
-        s.rate_limited,
-        s.bad_signature,
-        s.takeoffs,
-        s.landings,
-        t.rows.last().map_or(f32::NAN, |r| r.pose.position[2])
-    )?;
+    crossroom_io::outln!("{out}")?;
     Ok(())
 }
 
@@ -513,14 +453,6 @@ fn bench(a: BenchArgs) -> Result<()> {
     }
     let room = resolve_room(&a.room, 0)?;
     let base = a.camera.config()?;
-    let configs = [
-        ("expert depth only", None),
-        ("1 RGB camera + depth", Some(CameraConfig { recovery_yaw_deg: None, ..base })),
-        (
-            "3 RGB cameras + depth",
-            Some(CameraConfig { recovery_yaw_deg: Some(base.recovery_yaw_deg.unwrap_or(30.0)), ..base }),
-        ),
-    ];
     crossroom_io::outln!(
         "room {}, {}x{} RGB, {} simulated s per row, lockstep, one thread",
         room.name,
@@ -528,31 +460,16 @@ fn bench(a: BenchArgs) -> Result<()> {
         base.height,
         a.seconds
     )?;
-    for (name, cam) in configs {
-        let config = SimConfig { camera: cam, ..SimConfig::default() };
-        let frames = (a.seconds * config.camera_hz as f32) as u64;
-        let mut sim = Sim::new(config.clone())?;
-        if let Some(r) = sim.renderer() {
-            crossroom_io::outln!("  adapter: {}", r.adapter())?;
+    for (name, camera) in bench::rigs(base) {
+        let b = bench::bench_lockstep(&room, &SimConfig { camera, ..SimConfig::default() }, a.seconds)?;
+        if let Some(adapter) = &b.adapter {
+            crossroom_io::outln!("  adapter: {adapter}")?;
         }
-        let mut done = 0u64;
-        let t0 = Instant::now();
-        let mut status = sim.reset(room.clone(), Start::TEST, 0)?.status;
-        while done < frames {
-            if status.is_over() {
-                sim.reset(room.clone(), Start::TEST, done)?;
-            }
-            let c = sim.expert()?;
-            status = sim.step(c)?.status;
-            done += 1;
-        }
-        let wall = t0.elapsed().as_secs_f64();
-        let sim_s = done as f64 / config.camera_hz as f64;
         crossroom_io::outln!(
             "{name:24} {:8.1}x real time  ({:.3} ms per frame, {} frames)",
-            sim_s / wall,
-            wall * 1e3 / done as f64,
-            done
+            b.real_time(),
+            b.ms_per_frame(),
+            b.frames
         )?;
     }
     Ok(())
@@ -584,11 +501,10 @@ fn bench_batch(a: BenchArgs) -> Result<()> {
         "readback",
         "rest"
     )?;
-    for (name, recovery) in [("1 RGB camera + depth", None), ("3 RGB cameras + depth", Some(30.0))] {
-        let camera = CameraConfig { recovery_yaw_deg: recovery.map(|d| base.recovery_yaw_deg.unwrap_or(d)), ..base };
-        let config = SimConfig { camera: Some(camera), ..SimConfig::default() };
+    for (name, camera) in bench::rigs(base).into_iter().skip(1) {
+        let config = SimConfig { camera, ..SimConfig::default() };
         for &n in &a.batch {
-            let b = crossroom_sitl::sim::bench_batch(&room, &config, n, a.seconds)?;
+            let b = bench::bench_batch(&room, &config, n, a.seconds)?;
             let rt = b.real_time();
             let per = |s: f64| s * 1e3 / b.timings.frames as f64;
             crossroom_io::outln!(

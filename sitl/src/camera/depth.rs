@@ -47,6 +47,17 @@ impl DepthImage {
     pub fn at(&self, u: u32, v: u32) -> f32 {
         self.data[(v * self.width + u) as usize]
     }
+
+    /// The image for people to look at: grey, near bright, the range and beyond black.
+    pub fn to_grey(&self) -> crate::camera::render::RgbImage {
+        let range = if self.range > 0.0 { self.range } else { 1.0 };
+        let grey = |v: f32| (255.0 * (1.0 - v / range)).clamp(0.0, 255.0) as u8;
+        crate::camera::render::RgbImage {
+            width: self.width,
+            height: self.height,
+            data: self.data.iter().flat_map(|&v| [grey(v); 3]).collect(),
+        }
+    }
 }
 
 /// The depth camera: precomputed ray directions in the camera frame.

@@ -188,6 +188,9 @@ pub(crate) struct FeaturesArgs {
     /// Frames each worker renders in one submit (the images do not depend on it).
     #[arg(long, default_value_t = crossroom_tools::features::DEFAULT_RENDER_BATCH, value_parser = slots())]
     pub(crate) render_batch: usize,
+    /// Images the backbone runs in one call (the features do not depend on it).
+    #[arg(long, default_value_t = crossroom_tools::features::DEFAULT_BACKBONE_BATCH, value_parser = slots())]
+    pub(crate) backbone_batch: usize,
     /// Only shard K of N of the trajectories; DIR/parts/features-K-of-N.json (or rgb-…)
     /// instead of the index, which `crossroom merge DIR` writes.
     #[arg(long)]

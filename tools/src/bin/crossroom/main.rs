@@ -52,6 +52,7 @@ fn run(cli: Cli) -> Result<()> {
                 shard: a.shard,
                 workers: a.jobs.unwrap_or_else(t::progress::all_cores),
                 render_batch: a.render_batch,
+                backbone_batch: a.backbone_batch,
                 ..FeatureOptions::new(a.backbone)
             };
             outln!("{}", t::features::featurise_with_progress(&a.dir, &opts)?)?;
