@@ -110,11 +110,23 @@ pub fn preprocess(
     out_h: usize,
 ) -> Result<Vec<f32>, BackboneError> {
     let mut out = vec![0.0f32; 3 * out_w * out_h];
+    preprocess_into(rgb, width, height, out_w, out_h, &mut out)?;
+    Ok(out)
+}
+
+/// [`preprocess`] into `out` (`3 × out_w × out_h` values), for a batch's slot.
+fn preprocess_into(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    out_w: usize,
+    out_h: usize,
+    out: &mut [f32],
+) -> Result<(), BackboneError> {
     let plane = out_w * out_h;
     bilinear(rgb, width, height, out_w, out_h, |x, y, c, v| {
         out[c * plane + y * out_w + x] = (v / 255.0 - MEAN[c]) / STD[c];
-    })?;
-    Ok(out)
+    })
 }
 
 /// RGB8 resized the same way to `out_w × out_h` RGB8 (the end-to-end network's raw input,
@@ -233,14 +245,13 @@ impl Backbone {
     pub fn features(&self, images: &[RgbView<'_>]) -> Result<Vec<f32>, BackboneError> {
         let plane = 3 * self.width * self.height;
         let mut out = Vec::with_capacity(images.len() * FEATURES);
-        let mut x = Vec::with_capacity(self.batch * plane);
         for chunk in images.chunks(self.batch) {
-            x.clear();
-            for img in chunk {
-                x.extend(preprocess(img.data, img.width, img.height, self.width, self.height)?);
+            // The unused slots of the last call stay zero.
+            let mut x = vec![0.0; self.batch * plane];
+            for (img, slot) in chunk.iter().zip(x.chunks_exact_mut(plane)) {
+                preprocess_into(img.data, img.width, img.height, self.width, self.height, slot)?;
             }
-            x.resize(self.batch * plane, 0.0);
-            let f = self.run_preprocessed(std::mem::take(&mut x))?.features;
+            let f = self.run_preprocessed(x)?.features;
             out.extend_from_slice(&f[..chunk.len() * FEATURES]);
         }
         Ok(out)

@@ -417,7 +417,9 @@ fn one(
     let pose = |p: &[f32; 6]| ([p[0], p[1], p[2]], UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]));
     // A pipeline: this worker's renderer draws the next frames (a bounded queue ahead) while
     // the backbone runs on the last ones, which matters where the renderer is a GPU.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<Vec<RgbImage>>>(RENDER_QUEUE);
+    // Each frame's camera pose goes with its images (the expert's depth is taken there).
+    type Rendered = Vec<(([f32; 3], UnitQuaternion<f32>), Vec<RgbImage>)>;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Rendered>(RENDER_QUEUE);
     let poses = &t.pose[..n];
     let path = path.as_path();
     let mut frame = 0usize;
@@ -432,7 +434,8 @@ fn one(
                         (k, eye, rot)
                     })
                     .collect();
-                let rendered = renderer.render_slots(&requests).map_err(|e| err(path, e))?;
+                let images = renderer.render_slots(&requests).map_err(|e| err(path, e))?;
+                let rendered = requests.into_iter().map(|(_, eye, rot)| (eye, rot)).zip(images).collect();
                 if tx.send(rendered).is_err() {
                     // The backbone side stopped on an error of its own, which it reports.
                     return Ok(());
@@ -457,8 +460,7 @@ fn one(
         };
         let consumed = (|| -> Result<(), DatasetError> {
             for rendered in rx.iter() {
-                for images in rendered {
-                    let (eye, rot) = pose(&poses[frame]);
+                for ((eye, rot), images) in rendered {
                     frame += 1;
                     if let Some((w, h)) = opts.raw_rgb {
                         for (img, out) in images.iter().zip(raw.iter_mut()) {
