@@ -31,6 +31,31 @@ fn setpoint_strategy() -> impl Strategy<Value = MavMessage> {
         .prop_map(|(t, f, r, d, y)| messages::setpoint(t, BodyVelocity { forward: f, right: r, down: d, yaw_rate: y }))
 }
 
+/// No event is conjured from bytes that cannot hold it. Every event (a frame or a reject)
+/// starts at its own start marker, since the parser's buffer start only moves forward, with
+/// at least a whole 10-byte header after it (a header with unknown incompat flags is
+/// rejected as soon as it is in); accepted frames never overlap and each takes at least the
+/// 12 bytes of an empty MAVLink 2 frame.
+fn assert_events_fit(bytes: &[u8], ok: u32, bad: u32) {
+    let starts = bytes.iter().enumerate().filter(|&(i, &b)| b == 0xFD && i + 10 <= bytes.len()).count();
+    assert!((ok + bad) as usize <= starts, "{} events from {starts} start markers with a header after them", ok + bad);
+    assert!(ok as usize * 12 <= bytes.len(), "{ok} frames from {} bytes", bytes.len());
+}
+
+#[test]
+fn a_header_with_unknown_flags_is_one_reject_from_ten_bytes() {
+    // Found by the property test below: the reject comes as soon as the header is in.
+    let bytes = [0xFD, 0, 2, 0, 0, 0, 0, 0, 0, 0];
+    let mut p = FrameParser::new();
+    let (mut ok, mut bad) = (0u32, 0u32);
+    for c in bytes.chunks(1) {
+        p.feed(c, |r| if r.is_ok() { ok += 1 } else { bad += 1 });
+    }
+    assert_eq!((ok, bad), (0, 1));
+    assert_eq!(p.stats().unsupported_flags, 1);
+    assert_events_fit(&bytes, ok, bad);
+}
+
 proptest! {
     #[test]
     fn encoded_messages_round_trip_in_any_chunking(
@@ -55,11 +80,10 @@ proptest! {
             p.feed(c, |r| if r.is_ok() { ok += 1 } else { bad += 1 });
         }
         let s = p.stats();
-        // What the parser reports to its caller and what it counts agree, and no frame is
-        // conjured from fewer bytes than a MAVLink 2 frame has (12).
+        // What the parser reports to its caller and what it counts agree.
         prop_assert_eq!(s.frames, ok);
         prop_assert_eq!(s.bad_crc + s.unknown_message + s.malformed + s.unsupported_flags, bad);
-        prop_assert!((ok + bad) as usize * 12 <= bytes.len(), "{} frames from {} bytes", ok + bad, bytes.len());
+        assert_events_fit(&bytes, ok, bad);
         prop_assert!(s.skipped_bytes as usize <= bytes.len());
     }
 
