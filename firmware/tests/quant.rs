@@ -57,20 +57,23 @@ proptest! {
 
     #[test]
     fn conv_relu_pool_matches_real_convolution(
-        in_c in 1usize..4,
-        out_c in 1usize..4,
+        in_c in 1usize..9,
+        out_c in 1usize..10,
         k_i in 0usize..3,
         h in 2usize..11,
         w in 2usize..11,
         zp in -128i32..0,
         seed in any::<u64>(),
+        with_minus128 in any::<bool>(),
     ) {
         let k = [1, 3, 5][k_i];
         let s = ConvShape { in_channels: in_c, out_channels: out_c, kernel: k, height: h, width: w };
         let mut st = seed | 1;
         let mut rnd = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; (st >> 33) as i64 };
         let xq: Vec<i8> = (0..s.input_len()).map(|_| (rnd() % 256 - 128) as i8).collect();
-        let wq: Vec<u8> = (0..s.weight_len()).map(|_| (rnd() % 255 - 127) as i8 as u8).collect();
+        // With −128 weights the layer takes the kernel that checks for them.
+        let span = if with_minus128 { 256 } else { 255 };
+        let wq: Vec<u8> = (0..s.weight_len()).map(|_| (rnd() % span - (span - 128)) as i8 as u8).collect();
         let bias: Vec<i32> = (0..out_c).map(|_| (rnd() % 20_001 - 10_000) as i32).collect();
         let (sx, sw) = (0.02f64, 0.01f64);
         let out_q = QParams::from_range(0.0, 60.0 * sx as f32 * sw as f32 * (in_c * k * k) as f32);
@@ -85,6 +88,26 @@ proptest! {
         for o in 0..out_c {
             for py in 0..oh {
                 for px in 0..ow {
+                    // Bit for bit: the integer convolution written out term by term (the
+                    // image's border contributes nothing at its zero point), pooled, then
+                    // requantised as the kernel does.
+                    let mut exact = i32::MIN;
+                    for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                        let (yy, xx) = ((2 * py + dy) as i64, (2 * px + dx) as i64);
+                        let mut v = bias[o];
+                        for c in 0..in_c {
+                            for ky in 0..k as i64 {
+                                for kx in 0..k as i64 {
+                                    let (sy, sxp) = (yy + ky - p, xx + kx - p);
+                                    if sy < 0 || sxp < 0 || sy >= h as i64 || sxp >= w as i64 { continue; }
+                                    let xv = xq[c * h * w + sy as usize * w + sxp as usize] as i32 - zp;
+                                    v += xv * wq[((o * in_c + c) * k + ky as usize) * k + kx as usize] as i8 as i32;
+                                }
+                            }
+                        }
+                        exact = exact.max(v);
+                    }
+                    prop_assert_eq!(y[o * oh * ow + py * ow + px], quant::requantize_i8(exact, m, out_q.zero_point, true));
                     let mut best = f64::NEG_INFINITY;
                     for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
                         let (yy, xx) = ((2 * py + dy) as i64, (2 * px + dx) as i64);

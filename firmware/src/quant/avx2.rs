@@ -15,10 +15,10 @@
 #![allow(unsafe_code)]
 
 use core::arch::x86_64::{
-    __m256i, _mm_add_epi32, _mm_cvtsi128_si32, _mm_shuffle_epi32, _mm256_abs_epi8, _mm256_add_epi32,
-    _mm256_castsi256_si128, _mm256_cmpeq_epi8, _mm256_extracti128_si256, _mm256_loadu_si256, _mm256_madd_epi16,
-    _mm256_maddubs_epi16, _mm256_or_si256, _mm256_set1_epi8, _mm256_set1_epi16, _mm256_setzero_si256, _mm256_sign_epi8,
-    _mm256_testz_si256,
+    __m256i, _mm_add_epi32, _mm_cvtsi128_si32, _mm_shuffle_epi32, _mm_storeu_si128, _mm256_abs_epi8, _mm256_add_epi32,
+    _mm256_castsi256_si128, _mm256_cmpeq_epi8, _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_loadu_si256,
+    _mm256_madd_epi16, _mm256_maddubs_epi16, _mm256_or_si256, _mm256_set1_epi8, _mm256_set1_epi16,
+    _mm256_setzero_si256, _mm256_sign_epi8, _mm256_testz_si256,
 };
 
 const LANES: usize = 32;
@@ -97,4 +97,93 @@ pub(super) fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
         hsum(a2) + tail(x, r2, split, n),
         hsum(a3) + tail(x, r3, split, n),
     ]
+}
+
+/// The four i32 sums of four vectors' lanes, in order.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn hsum4(a0: __m256i, a1: __m256i, a2: __m256i, a3: __m256i) -> [i32; 4] {
+    let s = _mm256_hadd_epi32(_mm256_hadd_epi32(a0, a1), _mm256_hadd_epi32(a2, a3));
+    let s = _mm_add_epi32(_mm256_castsi256_si128(s), _mm256_extracti128_si256::<1>(s));
+    let mut out = [0i32; 4];
+    // SAFETY: `out` is 16 bytes, storeu has no alignment requirement.
+    unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), s) };
+    out
+}
+
+/// |x| · (sign(x)·w) for 32 byte pairs, summed into eight i32 lanes of `acc` (no −128
+/// check: the caller has ruled out −128 weights wherever an activation is negative).
+#[inline]
+#[target_feature(enable = "avx2")]
+fn step_unchecked(acc: __m256i, ax: __m256i, x: __m256i, w: __m256i) -> __m256i {
+    let pairs = _mm256_maddubs_epi16(ax, _mm256_sign_epi8(w, x));
+    _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, _mm256_set1_epi16(1)))
+}
+
+/// [`super::conv_dots_x4`] on AVX2: two patches at a time against the four rows, so each
+/// weight chunk is loaded once for two patches and each patch chunk once for four rows
+/// (eight accumulators). Exact only where no weight the patches meet with a negative
+/// activation is −128; [`super::conv_dots_x4`] checks the weights before calling it.
+#[target_feature(enable = "avx2")]
+pub(super) fn conv_dots_x4(
+    patches: &[i8],
+    stride: usize,
+    cols: usize,
+    rows: [&[u8]; 4],
+    out: &mut [i32],
+    bias: [i32; 4],
+) {
+    let chunks = stride / LANES;
+    let n = cols.min(patches.len() / stride.max(1));
+    let to = out.len() / 4;
+    if chunks == 0 || rows.iter().any(|r| r.len() < chunks * LANES) || n > to {
+        return;
+    }
+    let mut put = |xx: usize, d: [i32; 4]| {
+        for j in 0..4 {
+            out[j * to + xx] = d[j].wrapping_add(bias[j]);
+        }
+    };
+    let [r0, r1, r2, r3] = rows;
+    let z = _mm256_setzero_si256();
+    let mut xx = 0;
+    while xx + 2 <= n {
+        let (pa, pb) = (&patches[xx * stride..(xx + 1) * stride], &patches[(xx + 1) * stride..(xx + 2) * stride]);
+        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+        let (mut b0, mut b1, mut b2, mut b3) = (z, z, z, z);
+        for c in 0..chunks {
+            let i = c * LANES;
+            let (xa, xb) = (load_i8(pa, i), load_i8(pb, i));
+            let (ya, yb) = (_mm256_abs_epi8(xa), _mm256_abs_epi8(xb));
+            let w = load(r0, i);
+            a0 = step_unchecked(a0, ya, xa, w);
+            b0 = step_unchecked(b0, yb, xb, w);
+            let w = load(r1, i);
+            a1 = step_unchecked(a1, ya, xa, w);
+            b1 = step_unchecked(b1, yb, xb, w);
+            let w = load(r2, i);
+            a2 = step_unchecked(a2, ya, xa, w);
+            b2 = step_unchecked(b2, yb, xb, w);
+            let w = load(r3, i);
+            a3 = step_unchecked(a3, ya, xa, w);
+            b3 = step_unchecked(b3, yb, xb, w);
+        }
+        put(xx, hsum4(a0, a1, a2, a3));
+        put(xx + 1, hsum4(b0, b1, b2, b3));
+        xx += 2;
+    }
+    if xx < n {
+        let pa = &patches[xx * stride..(xx + 1) * stride];
+        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+        for c in 0..chunks {
+            let i = c * LANES;
+            let xa = load_i8(pa, i);
+            let ya = _mm256_abs_epi8(xa);
+            a0 = step_unchecked(a0, ya, xa, load(r0, i));
+            a1 = step_unchecked(a1, ya, xa, load(r1, i));
+            a2 = step_unchecked(a2, ya, xa, load(r2, i));
+            a3 = step_unchecked(a3, ya, xa, load(r3, i));
+        }
+        put(xx, hsum4(a0, a1, a2, a3));
+    }
 }

@@ -77,8 +77,10 @@ impl Multiplier {
         }
         let total = total.min(62) as u32;
         let half = 1i64 << (total - 1);
-        // Round half away from zero.
-        let r = if prod >= 0 { (prod + half) >> total } else { -((-prod + half) >> total) };
+        // Round half away from zero: on the magnitude, then the sign back, without a branch
+        // (the sign of a convolution's accumulator is not predictable). |prod| < 2^62.
+        let sign = prod >> 63;
+        let r = ((((prod ^ sign) - sign) + half) >> total ^ sign) - sign;
         r.clamp(i32::MIN as i64, i32::MAX as i64) as i32
     }
 }
@@ -283,6 +285,10 @@ impl core::error::Error for BufferTooSmall {}
 /// folded zero point at most as much again, so the accumulator stays inside i32.
 pub const MAX_CONV_TERMS: usize = 32_768;
 
+/// Output channels of a convolution whose folded biases [`conv_relu_pool`] keeps on its
+/// stack.
+const BIAS_CACHE: usize = 256;
+
 /// Length of one padded patch (and weight row) of `terms` values in [`conv_relu_pool`]:
 /// rounded up to the dot product's 32 lanes.
 pub const fn conv_patch_stride(terms: usize) -> usize {
@@ -293,11 +299,14 @@ pub const fn conv_patch_stride(terms: usize) -> usize {
 /// `in_zp`, `w` the int8 weights `[out][in][k][k]` as bytes, `bias(o)` the bias in
 /// accumulator units, `mult(o)` the requantisation to the output scale. Scratch: `patches`
 /// holds one output row's input patches (`width · conv_patch_stride(in·k·k)` values;
-/// padding is the zero point, so folding `−in_zp·Σw` into the bias is exact), `wrow` one
-/// weight row padded the same way, `acc` two rows of accumulators for every
-/// output channel (`2 · out · width`). Each output is one [`dot_i8`] of a patch with a weight row, as a dense layer's.
-/// Pooling takes the maximum accumulator: requantisation is monotonic, so this equals
-/// pooling after it. Writes `[out][h/2][w/2]` int8 at zero point `out_zp`.
+/// padding is the zero point, so folding `−in_zp·Σw` into the bias is exact), `wrow` at
+/// least one weight row padded the same way (the last rows, copied so that no read runs
+/// past `w`), `acc` two rows of accumulators for every output channel
+/// (`2 · out · width`). Each output is a dot
+/// product of a patch with a weight row, as a dense layer's, four output channels at a time
+/// ([`dot_i8_x4`]: each patch is read once for four weight rows). Pooling takes the maximum
+/// accumulator: requantisation is monotonic, so this equals pooling after it. Writes
+/// `[out][h/2][w/2]` int8 at zero point `out_zp`.
 #[allow(clippy::too_many_arguments)]
 pub fn conv_relu_pool(
     s: ConvShape,
@@ -312,15 +321,15 @@ pub fn conv_relu_pool(
     acc: &mut [i32],
     y: &mut [i8],
 ) -> Result<(), BufferTooSmall> {
-    let (h, wd, k, c_in) = (s.height, s.width, s.kernel, s.in_channels);
+    let (wd, k, c_in, c_out) = (s.width, s.kernel, s.in_channels, s.out_channels);
     let terms = c_in * k * k;
-    // Rows padded with zeros to whole SIMD chunks: the dot product then has no scalar tail.
+    // Patches padded with zeros to whole SIMD chunks: the dot product then has no scalar tail.
     let stride = conv_patch_stride(terms);
     if x.len() < s.input_len()
         || w.len() < s.weight_len()
         || patches.len() < wd * stride
         || wrow.len() < stride
-        || acc.len() < 2 * s.out_channels * wd
+        || acc.len() < 2 * c_out * wd
         || y.len() < s.output_len()
         || k % 2 == 0
         || terms > MAX_CONV_TERMS
@@ -328,53 +337,66 @@ pub fn conv_relu_pool(
     {
         return Err(BufferTooSmall);
     }
-    let p = k / 2;
     let (oh, ow) = (s.out_height(), s.out_width());
-    let plane = h * wd;
-    let pad = in_zp as i8;
+    let weights = &w[..s.weight_len()];
+    // The fast kernel skips the −128 check (see `conv_dots_x4`): look once a call.
+    let exact_fast = !weights.contains(&0x80);
+    let fold =
+        |o: usize| in_zp.wrapping_mul(weights[o * terms..(o + 1) * terms].iter().map(|&v| v as i8 as i32).sum::<i32>());
+    // Each channel's bias with the zero point folded in, once a call for up to
+    // `BIAS_CACHE` channels (1 KB of stack), else again for every row.
+    let mut cached = [0i32; BIAS_CACHE];
+    for (o, b) in cached.iter_mut().enumerate().take(c_out) {
+        *b = bias(o).wrapping_sub(fold(o));
+    }
+    let bias_of = |o: usize| if o < BIAS_CACHE { cached[o] } else { bias(o).wrapping_sub(fold(o)) };
+    // Weight rows `stride` long, read in place: a row runs into the next one, which the
+    // patch's zero tail cancels. The rows that would run past the weights are copied,
+    // zero-padded, into `wrow` (the last row, or the last few of very short rows).
+    let spill = (0..c_out).find(|&o| o * terms + stride > weights.len()).unwrap_or(c_out);
+    let copies = (c_out - spill).min(wrow.len() / stride);
+    for (j, o) in (spill..spill + copies).enumerate() {
+        let dst = &mut wrow[j * stride..(j + 1) * stride];
+        dst[..terms].copy_from_slice(&weights[o * terms..(o + 1) * terms]);
+        dst[terms..].fill(0);
+    }
+    let cols = 2 * ow;
     for py in 0..oh {
         for r in 0..2 {
-            let yy = 2 * py + r;
-            // The patches of output row `yy`, laid out [x][c][ky][kx] like a weight row.
-            for xx in 0..wd {
-                let patch = &mut patches[xx * stride..(xx + 1) * stride];
-                patch[terms..].fill(0);
-                for c in 0..c_in {
-                    for ky in 0..k {
-                        let dst = &mut patch[(c * k + ky) * k..(c * k + ky + 1) * k];
-                        let sy = (yy + ky).wrapping_sub(p);
-                        if sy >= h {
-                            dst.fill(pad);
-                            continue;
-                        }
-                        let row = &x[c * plane + sy * wd..c * plane + (sy + 1) * wd];
-                        if xx >= p && xx + k - p <= wd {
-                            // Inside the image: one row copy.
-                            dst.copy_from_slice(&row[xx - p..xx - p + k]);
-                            continue;
-                        }
-                        for (kx, d) in dst.iter_mut().enumerate() {
-                            let sx = (xx + kx).wrapping_sub(p);
-                            *d = if sx < wd { row[sx] } else { pad };
+            build_patches(s, x, in_zp as i8, 2 * py + r, stride, patches);
+            let acc = &mut acc[r * c_out * wd..(r + 1) * c_out * wd];
+            let mut o = 0;
+            while o < c_out {
+                let group = (c_out - o).min(4);
+                let b: [i32; 4] = core::array::from_fn(|j| if j < group { bias_of(o + j) } else { 0 });
+                let row = |o: usize| {
+                    if o < spill {
+                        weights.get(o * terms..o * terms + stride)
+                    } else {
+                        wrow.get((o - spill) * stride..(o - spill + 1) * stride)
+                    }
+                };
+                let out = &mut acc[o * wd..(o + group) * wd];
+                match (group, row(o), row(o + 1), row(o + 2), row(o + 3)) {
+                    (4, Some(r0), Some(r1), Some(r2), Some(r3)) => {
+                        conv_dots_x4(&patches[..cols * stride], stride, [r0, r1, r2, r3], out, b, exact_fast);
+                    }
+                    _ => {
+                        // A last group of fewer than four channels, or rows too long for `wrow`.
+                        for j in 0..group {
+                            let wr = &weights[(o + j) * terms..(o + j + 1) * terms];
+                            for xx in 0..cols {
+                                let d = dot_i8(&patches[xx * stride..xx * stride + terms], wr);
+                                out[j * wd + xx] = d.wrapping_add(b[j]);
+                            }
                         }
                     }
                 }
-            }
-            for o in 0..s.out_channels {
-                wrow[..terms].copy_from_slice(&w[o * terms..(o + 1) * terms]);
-                wrow[terms..stride].fill(0);
-                let wr = &wrow[..stride];
-                let fold = in_zp.wrapping_mul(wr.iter().map(|&v| v as i8 as i32).sum::<i32>());
-                let b = bias(o).wrapping_sub(fold);
-                let a = &mut acc[(r * s.out_channels + o) * wd..(r * s.out_channels + o + 1) * wd];
-                // Only the pooled columns are needed; odd widths drop the last one.
-                for (xx, v) in a.iter_mut().enumerate().take(2 * ow) {
-                    *v = dot_i8(&patches[xx * stride..(xx + 1) * stride], wr).wrapping_add(b);
-                }
+                o += group;
             }
         }
-        let (r0, r1) = acc.split_at(s.out_channels * wd);
-        for o in 0..s.out_channels {
+        let (r0, r1) = acc.split_at(c_out * wd);
+        for o in 0..c_out {
             let m = mult(o);
             let (a0, a1) = (&r0[o * wd..(o + 1) * wd], &r1[o * wd..(o + 1) * wd]);
             let out = &mut y[o * oh * ow + py * ow..o * oh * ow + (py + 1) * ow];
@@ -385,4 +407,94 @@ pub fn conv_relu_pool(
         }
     }
     Ok(())
+}
+
+/// The dot products of `patches.len() / stride` consecutive patches with four weight rows
+/// (each at least `stride` long; `stride` a multiple of 32), plus `bias`: patch `xx` with
+/// row `j` goes to `out[j · out.len() / 4 + xx]`. With `no_min_weight` (no weight of the
+/// rows is −128) AVX2 runs two patches at a time without the −128 check; otherwise each
+/// patch goes through [`dot_i8_x4`]. Same integers either way.
+fn conv_dots_x4(patches: &[i8], stride: usize, rows: [&[u8]; 4], out: &mut [i32], bias: [i32; 4], no_min_weight: bool) {
+    let cols = patches.len() / stride;
+    let to = out.len() / 4;
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if no_min_weight
+        && stride.is_multiple_of(32)
+        && cols <= to
+        && rows.iter().all(|r| r.len() >= stride)
+        && std::is_x86_feature_detected!("avx2")
+    {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        #[allow(unsafe_code)]
+        unsafe {
+            avx2::conv_dots_x4(patches, stride, cols, rows, out, bias)
+        };
+        return;
+    }
+    let _ = no_min_weight;
+    let rows = rows.map(|r| &r[..stride.min(r.len())]);
+    for xx in 0..cols.min(to) {
+        let d = dot_i8_x4(&patches[xx * stride..(xx + 1) * stride], rows);
+        for j in 0..4 {
+            out[j * to + xx] = d[j].wrapping_add(bias[j]);
+        }
+    }
+}
+
+/// The input patches of output row `yy` (of the pooled columns), laid out `[x][c][ky][kx]`
+/// like a weight row, each `stride` long with a zero tail; outside the image they hold the
+/// zero point `pad`. The caller has checked the buffer sizes.
+fn build_patches(s: ConvShape, x: &[i8], pad: i8, yy: usize, stride: usize, patches: &mut [i8]) {
+    let (h, wd, k, c_in) = (s.height, s.width, s.kernel, s.in_channels);
+    let terms = c_in * k * k;
+    let p = k / 2;
+    let plane = h * wd;
+    let cols = 2 * s.out_width();
+    for c in 0..c_in {
+        for ky in 0..k {
+            let line = (c * k + ky) * k;
+            let sy = (yy + ky).wrapping_sub(p);
+            if sy >= h {
+                for xx in 0..cols {
+                    patches[xx * stride + line..xx * stride + line + k].fill(pad);
+                }
+                continue;
+            }
+            let start = c * plane + sy * wd;
+            // Interior columns: one k-byte window of the source row each. Lines are written
+            // in order and the zero tail last, so a window may be written 8 bytes wide: what
+            // lands past it is the same patch's later lines or tail, written again after.
+            // Only a window whose 8 bytes would cross into the next patch is copied exactly.
+            let (lo, hi) = (p.min(cols), (wd + p + 1).saturating_sub(k).min(cols).max(p.min(cols)));
+            let wide = k <= 8 && line + 8 <= stride;
+            let mut xx = lo;
+            if wide && lo < hi {
+                // Whole 8-byte windows while both sides have them (all but the last few
+                // columns of the last row): one move each, no per-column bounds checks.
+                let dst = patches[lo * stride + line..].chunks_mut(stride);
+                let src = x[start + lo - p..].windows(8);
+                for (d, w) in dst.zip(src).take(hi - lo) {
+                    let (Some(d), Ok(w)) = (d.get_mut(..8), <&[i8; 8]>::try_from(w)) else { break };
+                    d.copy_from_slice(w);
+                    xx += 1;
+                }
+            }
+            for xx in xx..hi {
+                let (from, at) = (start + xx - p, xx * stride + line);
+                patches[at..at + k].copy_from_slice(&x[from..from + k]);
+            }
+            // Border columns: zero point outside the image.
+            let src = &x[start..start + wd];
+            for xx in (0..lo).chain(hi..cols) {
+                let dst = &mut patches[xx * stride + line..xx * stride + line + k];
+                for (kx, d) in dst.iter_mut().enumerate() {
+                    let sx = (xx + kx).wrapping_sub(p);
+                    *d = if sx < wd { src[sx] } else { pad };
+                }
+            }
+        }
+    }
+    for xx in 0..cols {
+        patches[xx * stride + terms..(xx + 1) * stride].fill(0);
+    }
 }
