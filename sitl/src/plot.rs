@@ -225,6 +225,50 @@ pub fn plot_lines(title: &str, x_desc: &str, y_desc: &str, series: &[Series], pa
     .map_err(std::io::Error::other)
 }
 
+/// A chart of few measured points (learning curves): each series a line through its points
+/// with a marker on each, y linear from 0 to `y_max`, x from 0. Written atomically.
+pub fn plot_points(
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[Series],
+    y_max: f32,
+    path: &Path,
+) -> std::io::Result<()> {
+    register_font();
+    crossroom_io::write_atomic_with(path, |tmp| -> std::io::Result<()> {
+        let root = BitMapBackend::new(tmp, (800, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let x1 = series.iter().flat_map(|s| s.2.iter()).map(|p| p.0).fold(1.0f32, f32::max) * 1.1;
+        let mut c = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0f32..x1, 0.0f32..y_max)
+            .map_err(err)?;
+        c.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(err)?;
+        for (label, color, p) in series {
+            let color = *color;
+            let pts: Vec<(f32, f32)> = p.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+            c.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
+                .map_err(err)?
+                .label(label.clone())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2)));
+            c.draw_series(pts.iter().map(|&q| Circle::new(q, 4, color.filled()))).map_err(err)?;
+        }
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK.mix(0.3))
+            .draw()
+            .map_err(err)?;
+        root.present().map_err(err)?;
+        Ok(())
+    })
+    .map_err(std::io::Error::other)
+}
+
 /// The series, mesh and legend of [`plot_lines`] on chart `c` (either y scale).
 fn draw_lines<'a, Y>(
     mut c: ChartContext<'a, BitMapBackend<'a>, Cartesian2d<plotters::coord::types::RangedCoordf32, Y>>,

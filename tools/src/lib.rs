@@ -28,6 +28,7 @@ pub mod eval;
 pub mod export;
 pub mod features;
 pub mod golden;
+pub mod learning;
 pub mod merge;
 pub mod progress;
 pub mod quantize;

@@ -144,46 +144,36 @@ pub(super) fn conv_dots_x4(
             out[j * to + xx] = d[j].wrapping_add(bias[j]);
         }
     };
-    let [r0, r1, r2, r3] = rows;
     let z = _mm256_setzero_si256();
     let mut xx = 0;
     while xx + 2 <= n {
         let (pa, pb) = (&patches[xx * stride..(xx + 1) * stride], &patches[(xx + 1) * stride..(xx + 2) * stride]);
-        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
-        let (mut b0, mut b1, mut b2, mut b3) = (z, z, z, z);
+        let (mut a, mut b) = ([z; 4], [z; 4]);
         for c in 0..chunks {
             let i = c * LANES;
             let (xa, xb) = (load_i8(pa, i), load_i8(pb, i));
             let (ya, yb) = (_mm256_abs_epi8(xa), _mm256_abs_epi8(xb));
-            let w = load(r0, i);
-            a0 = step_unchecked(a0, ya, xa, w);
-            b0 = step_unchecked(b0, yb, xb, w);
-            let w = load(r1, i);
-            a1 = step_unchecked(a1, ya, xa, w);
-            b1 = step_unchecked(b1, yb, xb, w);
-            let w = load(r2, i);
-            a2 = step_unchecked(a2, ya, xa, w);
-            b2 = step_unchecked(b2, yb, xb, w);
-            let w = load(r3, i);
-            a3 = step_unchecked(a3, ya, xa, w);
-            b3 = step_unchecked(b3, yb, xb, w);
+            for j in 0..4 {
+                let w = load(rows[j], i);
+                a[j] = step_unchecked(a[j], ya, xa, w);
+                b[j] = step_unchecked(b[j], yb, xb, w);
+            }
         }
-        put(xx, hsum4(a0, a1, a2, a3));
-        put(xx + 1, hsum4(b0, b1, b2, b3));
+        put(xx, hsum4(a[0], a[1], a[2], a[3]));
+        put(xx + 1, hsum4(b[0], b[1], b[2], b[3]));
         xx += 2;
     }
     if xx < n {
         let pa = &patches[xx * stride..(xx + 1) * stride];
-        let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+        let mut a = [z; 4];
         for c in 0..chunks {
             let i = c * LANES;
             let xa = load_i8(pa, i);
             let ya = _mm256_abs_epi8(xa);
-            a0 = step_unchecked(a0, ya, xa, load(r0, i));
-            a1 = step_unchecked(a1, ya, xa, load(r1, i));
-            a2 = step_unchecked(a2, ya, xa, load(r2, i));
-            a3 = step_unchecked(a3, ya, xa, load(r3, i));
+            for j in 0..4 {
+                a[j] = step_unchecked(a[j], ya, xa, load(rows[j], i));
+            }
         }
-        put(xx, hsum4(a0, a1, a2, a3));
+        put(xx, hsum4(a[0], a[1], a[2], a[3]));
     }
 }

@@ -81,6 +81,20 @@ pub(crate) enum Command {
         #[arg(long, default_value = "curves.png")]
         out: PathBuf,
     },
+    /// Plot policies' success on a room set against the rooms they trained on (a learning
+    /// curve, from their model cards: `eval --update-card` records the flights), one line per
+    /// architecture, and print the points as a table.
+    LearningCurve {
+        /// Policies (.onnx or .q8 with their NAME.json card, or training run directories).
+        #[arg(required = true)]
+        models: Vec<PathBuf>,
+        /// The room set whose flights are plotted (choose on rc2-val, never on rc2-test100).
+        #[arg(long, default_value = "rc2-val")]
+        rooms: String,
+        /// The PNG to write.
+        #[arg(long, default_value = "learning-curve.png")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]

@@ -172,6 +172,11 @@ fn run(cli: Cli) -> Result<()> {
             t::train::plot_validation_curves(&runs, &out)?;
             outln!("{}", out.display())?;
         }
+        Command::LearningCurve { models, rooms, out } => {
+            let points = t::learning::points(&models, &rooms)?;
+            t::learning::plot(&points, &rooms, &out)?;
+            outln!("{}{}", t::learning::table(&points), out.display())?;
+        }
         Command::Reproduce(a) => {
             let o = reproduce_options(a);
             let r = t::reproduce::reproduce(&o).with_context(|| format!("reproducing into {}", o.out.display()))?;
