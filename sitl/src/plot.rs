@@ -247,7 +247,13 @@ pub fn plot_points(
             .y_label_area_size(56)
             .build_cartesian_2d(0.0f32..x1, 0.0f32..y_max)
             .map_err(err)?;
-        c.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(err)?;
+        c.configure_mesh()
+            .x_desc(x_desc)
+            .y_desc(y_desc)
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .draw()
+            .map_err(err)?;
         for (label, color, p) in series {
             let color = *color;
             let pts: Vec<(f32, f32)> = p.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();

@@ -2,7 +2,8 @@
 //! process over MAVLink/UDP, lockstep) it crosses an RC1 room, and the in-process
 //! evaluation of the same blob gives the same trajectory frame for frame; the float ONNX
 //! policy the blob was quantised from ends the flight the same way. The shipped RC2
-//! end-to-end fc crosses a room it never trained on.
+//! end-to-end fc crosses a room it never trained on, and an rc2-val room through the full
+//! stack as in process.
 
 use crossroom_sitl::sim::FlightStatus;
 use crossroom_tools::eval::{EvalOptions, StudentModel, eval_full_stack, eval_in_process};
@@ -63,4 +64,22 @@ fn the_shipped_rc2_end_to_end_fc_crosses_a_room_it_never_trained_on() {
     let model = StudentModel::load(&crossroom_tests::workspace().join("models/policy_rc2_e2e_fc.q8")).expect("blob");
     let f = eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0);
     assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {UNKNOWN_ROOM}; max y {}", f.max_y());
+}
+
+#[test]
+fn the_shipped_rc2_end_to_end_fc_crosses_an_rc2_val_room_through_the_full_stack_as_in_process() {
+    // rc2:2022 is in rc2-val, where no policy trains (record, train and dagger refuse it).
+    // Of the 20 rc2-val rooms this blob crossed in process (docs/results.md), it is the one
+    // it crossed most cleanly (imitation loss 0.10), so the test is about the stack.
+    const VAL_ROOM: &str = "rc2:2022";
+    let policy = crossroom_tests::workspace().join("models/policy_rc2_e2e_fc.q8");
+    let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
+    let mut opts = EvalOptions::new(vec![VAL_ROOM.to_string()], backbone);
+    opts.workers = 1;
+    let stack = eval_full_stack(&crossroom_tests::fw_binary(), &policy, &opts, &|_| {}).expect("full-stack flight");
+    let f = &stack[0];
+    assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {VAL_ROOM}; max y {}", f.max_y());
+    let model = StudentModel::load(&policy).expect("blob");
+    let local = eval_in_process(&model, &opts, &|_| {}).expect("in-process flight").remove(0);
+    assert_eq!(local.trajectory.digest(), f.trajectory.digest(), "the full stack flies {VAL_ROOM} as in process");
 }
