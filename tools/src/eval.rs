@@ -813,7 +813,8 @@ impl EvalRun {
 /// One policy's evaluation.
 #[derive(Debug, Clone)]
 pub struct PolicyFlights {
-    /// Its file name.
+    /// The name it goes by: its file name, with directories where two are alike
+    /// ([`policy_names`]).
     pub name: String,
     /// Its flights, in the order of the rooms.
     pub flights: Vec<FlightEval>,
@@ -821,6 +822,31 @@ pub struct PolicyFlights {
     pub table: String,
     /// Wall time (s).
     pub wall_s: f64,
+}
+
+/// The names policies go by in an evaluation's tables, figure and `flights/` directories:
+/// their file names, with as many parent directories as it takes to tell apart policies
+/// whose file names are the same (`runs/a/model.q8` and `runs/b/model.q8` become
+/// `a/model.q8` and `b/model.q8`), so that no flight is written over another's.
+pub fn policy_names(paths: &[PathBuf]) -> Vec<String> {
+    let parts: Vec<Vec<String>> = paths
+        .iter()
+        .map(|p| p.components().rev().map(|c| c.as_os_str().to_string_lossy().to_string()).collect())
+        .collect();
+    let name = |k: usize, depth: usize| {
+        let mut v: Vec<&str> = parts[k].iter().take(depth).map(String::as_str).collect();
+        v.reverse();
+        v.join("/")
+    };
+    (0..paths.len())
+        .map(|k| {
+            let most = parts[k].len().max(1);
+            let depth = (1..=most)
+                .find(|&d| (0..paths.len()).all(|j| j == k || paths[j] == paths[k] || name(j, d) != name(k, d)))
+                .unwrap_or(most);
+            name(k, depth)
+        })
+        .collect()
 }
 
 /// `crossroom eval`: fly every policy, write `metrics.md`, one CSV per flight, the figure
@@ -842,8 +868,7 @@ pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<Policy
     let path = if o.full_stack { "full stack" } else { "in process" };
     let mut all = Vec::new();
     let mut part_policies = Vec::new();
-    for p in &o.policies {
-        let name = p.file_name().map_or_else(|| p.display().to_string(), |f| f.to_string_lossy().to_string());
+    for (p, name) in o.policies.iter().zip(policy_names(&o.policies)) {
         let model = StudentModel::load(p)?;
         let t0 = std::time::Instant::now();
         let pb = crate::progress::bar(rooms.len(), "rooms");
@@ -939,7 +964,9 @@ fn write_results(
             p.wall_s,
             crate::progress::machine()
         );
-        write_flights(&out.join("flights").join(p.name.replace('.', "_")), &p.flights)?;
+        // One directory per policy, its name made of file-name-safe characters only.
+        let dir: String = p.name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+        write_flights(&out.join("flights").join(dir), &p.flights)?;
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     crossroom_io::write_atomic(&out.join("metrics.md"), md.as_bytes())?;
@@ -967,4 +994,22 @@ pub fn merge_eval(dir: &Path) -> anyhow::Result<Vec<PolicyFlights>> {
         .collect();
     write_results(dir, &head.rooms_spec, &head.rooms, start, path, &all, Some(head.shard.count))?;
     Ok(all)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn policies_with_the_same_file_name_are_told_apart_by_their_directories() {
+        let names = |ps: &[&str]| policy_names(&ps.iter().map(PathBuf::from).collect::<Vec<_>>());
+        assert_eq!(names(&["models/policy_fc.q8", "models/policy_lstm.q8"]), ["policy_fc.q8", "policy_lstm.q8"]);
+        assert_eq!(
+            names(&["runs/fc25/model.q8", "runs/fc50/model.q8", "models/policy_fc.q8"]),
+            ["fc25/model.q8", "fc50/model.q8", "policy_fc.q8"]
+        );
+        assert_eq!(names(&["a/x/model.q8", "b/x/model.q8"]), ["a/x/model.q8", "b/x/model.q8"]);
+        // The same file twice is one name (its flights are the same flights).
+        assert_eq!(names(&["m/p.q8", "m/p.q8"]), ["p.q8", "p.q8"]);
+    }
 }
