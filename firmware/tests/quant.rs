@@ -59,29 +59,36 @@ proptest! {
     fn conv_relu_pool_matches_real_convolution(
         in_c in 1usize..9,
         out_c in 1usize..10,
-        k_i in 0usize..3,
+        k_i in 0usize..4,
         h in 2usize..11,
         w in 2usize..11,
-        zp in -128i32..0,
+        zp in -128i32..128,
         seed in any::<u64>(),
         with_minus128 in any::<bool>(),
+        wrow_rows in 1usize..5,
     ) {
-        let k = [1, 3, 5][k_i];
+        let k = [1, 3, 5, 7][k_i];
         let s = ConvShape { in_channels: in_c, out_channels: out_c, kernel: k, height: h, width: w };
         let mut st = seed | 1;
         let mut rnd = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; (st >> 33) as i64 };
         let xq: Vec<i8> = (0..s.input_len()).map(|_| (rnd() % 256 - 128) as i8).collect();
         // With −128 weights the layer takes the kernel that checks for them.
         let span = if with_minus128 { 256 } else { 255 };
-        let wq: Vec<u8> = (0..s.weight_len()).map(|_| (rnd() % span - (span - 128)) as i8 as u8).collect();
+        let mut wq: Vec<u8> = (0..s.weight_len()).map(|_| (rnd() % span - (span - 128)) as i8 as u8).collect();
+        if with_minus128 {
+            let i = rnd() as usize % wq.len();
+            wq[i] = 0x80;
+        }
         let bias: Vec<i32> = (0..out_c).map(|_| (rnd() % 20_001 - 10_000) as i32).collect();
         let (sx, sw) = (0.02f64, 0.01f64);
         let out_q = QParams::from_range(0.0, 60.0 * sx as f32 * sw as f32 * (in_c * k * k) as f32);
         let m = Multiplier::from_real(sx * sw / out_q.scale as f64).expect("range");
         let stride = quant::conv_patch_stride(in_c * k * k);
-        let mut patches = vec![0i8; w * stride];
-        let mut wrow = vec![0u8; stride];
-        let mut acc = vec![0i32; 2 * out_c * w];
+        // Scratch as a previous layer left it (garbage), and room in `wrow` for 1 to 4 of the
+        // last rows (the policy's holds many).
+        let mut patches = vec![-128i8; w * stride];
+        let mut wrow = vec![0x80u8; wrow_rows * stride];
+        let mut acc = vec![0x5a5a_5a5ai32; 2 * out_c * w];
         let mut y = vec![0i8; s.output_len()];
         quant::conv_relu_pool(s, &xq, zp, &wq, |o| bias[o], |_| m, out_q.zero_point, &mut patches, &mut wrow, &mut acc, &mut y).expect("fits");
         let (oh, ow, p) = (h / 2, w / 2, (k / 2) as i64);
@@ -211,4 +218,17 @@ proptest! {
             prop_assert!((hg - hf).abs() <= HIDDEN_TOL, "h: {hg} vs {hf}");
         }
     }
+}
+
+#[test]
+fn a_convolution_with_no_input_channels_gives_its_biases() {
+    // No terms: every output is its channel's bias through ReLU and requantisation.
+    let s = ConvShape { in_channels: 0, out_channels: 5, kernel: 1, height: 2, width: 2 };
+    let m = Multiplier::from_real(0.5).expect("range");
+    let bias = [-4, 0, 6, 100, 1000];
+    let (mut patches, mut wrow, mut acc, mut y) = ([0i8; 0], [0u8; 0], [7i32; 20], [0i8; 5]);
+    quant::conv_relu_pool(s, &[], 0, &[], |o| bias[o], |_| m, -128, &mut patches, &mut wrow, &mut acc, &mut y)
+        .expect("empty layer");
+    let want: Vec<i8> = bias.iter().map(|&b| quant::requantize_i8(b, m, -128, true)).collect();
+    assert_eq!(y.to_vec(), want);
 }

@@ -849,6 +849,24 @@ pub fn policy_names(paths: &[PathBuf]) -> Vec<String> {
         .collect()
 }
 
+/// One `flights/` directory name per policy name: file-name-safe characters only (others
+/// become `_`, so `policy_fc.q8` → `policy_fc_q8`), and a `-2`, `-3`… where two names would
+/// still meet, so that no policy's flights are written over another's.
+pub fn flight_dirs<'a>(names: impl IntoIterator<Item = &'a str>) -> Vec<String> {
+    let mut taken = std::collections::BTreeSet::new();
+    names
+        .into_iter()
+        .map(|n| {
+            let base: String = n.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+            let dir =
+                (1..).map(|k| if k == 1 { base.clone() } else { format!("{base}-{k}") }).find(|d| !taken.contains(d));
+            let dir = dir.unwrap_or(base);
+            taken.insert(dir.clone());
+            dir
+        })
+        .collect()
+}
+
 /// `crossroom eval`: fly every policy, write `metrics.md`, one CSV per flight, the figure
 /// and (with `update_card`) the cards. `report(line)` sees each policy's table as it is done.
 pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<PolicyFlights>> {
@@ -955,7 +973,8 @@ fn write_results(
 ) -> anyhow::Result<()> {
     use anyhow::Context;
     let mut md = String::new();
-    for p in all {
+    let dirs = flight_dirs(all.iter().map(|p| p.name.as_str()));
+    for (p, dir) in all.iter().zip(dirs) {
         let over = shards.map(|n| format!(" summed over {n} shards")).unwrap_or_default();
         md += &format!(
             "## {} ({path})\n\n{}\nwall time {:.1} s{over} on {}\n\n",
@@ -964,8 +983,6 @@ fn write_results(
             p.wall_s,
             crate::progress::machine()
         );
-        // One directory per policy, its name made of file-name-safe characters only.
-        let dir: String = p.name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
         write_flights(&out.join("flights").join(dir), &p.flights)?;
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -1011,5 +1028,11 @@ mod tests {
         assert_eq!(names(&["a/x/model.q8", "b/x/model.q8"]), ["a/x/model.q8", "b/x/model.q8"]);
         // The same file twice is one name (its flights are the same flights).
         assert_eq!(names(&["m/p.q8", "m/p.q8"]), ["p.q8", "p.q8"]);
+    }
+
+    #[test]
+    fn flight_directories_never_meet() {
+        let dirs = flight_dirs(["a/model.q8", "b/model.q8", "a_model.q8", "é.q8", "è.q8", "policy_fc.q8"]);
+        assert_eq!(dirs, ["a_model_q8", "b_model_q8", "a_model_q8-2", "__q8", "__q8-2", "policy_fc_q8"]);
     }
 }

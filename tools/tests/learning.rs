@@ -33,10 +33,15 @@ fn int8_in_process_flights_are_preferred_and_bad_records_refused() {
     // A set that is a prefix of another's name is not confused with it.
     assert!(learning::success_on(&card, "rc2", "m").expect("parses").is_none());
 
-    let mut only_float = card.clone();
-    only_float.metrics.flights.retain(|k, _| k.starts_with("rc2-known float"));
-    let (key, c, n) = learning::success_on(&only_float, "rc2-known", "m").expect("parses").expect("flown");
-    assert_eq!((key.as_str(), c, n), ("rc2-known float in process", 3, 5));
+    // Without in-process int8 flights, the full stack's come before float ones.
+    let mut no_in_process = card.clone();
+    no_in_process.metrics.flights.retain(|k, _| k != "rc2-unknown int8 in process");
+    no_in_process.metrics.flights.get_mut("rc2-unknown float in process").expect("record").success = "1/4".into();
+    let (key, c, n) = learning::success_on(&no_in_process, "rc2-unknown", "m").expect("parses").expect("flown");
+    assert_eq!((key.as_str(), c, n), ("rc2-unknown int8 full stack", 3, 4));
+    no_in_process.metrics.flights.retain(|k, _| k.starts_with("rc2-unknown float"));
+    let (key, c, _) = learning::success_on(&no_in_process, "rc2-unknown", "m").expect("parses").expect("flown");
+    assert_eq!((key.as_str(), c), ("rc2-unknown float in process", 1));
 
     let mut bad = card.clone();
     bad.metrics.flights.get_mut("rc2-unknown int8 in process").expect("record").success = "5/4".into();

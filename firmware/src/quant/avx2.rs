@@ -29,7 +29,8 @@ const LANES: usize = 32;
 fn load(s: &[u8], i: usize) -> __m256i {
     debug_assert!(i + LANES <= s.len());
     // SAFETY: `i + 32 <= s.len()` in every caller (the loops run over whole 32-byte chunks
-    // below `split`), and loadu has no alignment requirement.
+    // below `split`, or below a `stride` no longer than the slice), and loadu has no
+    // alignment requirement.
     unsafe { _mm256_loadu_si256(s.as_ptr().add(i).cast()) }
 }
 
@@ -124,6 +125,8 @@ fn step_unchecked(acc: __m256i, ax: __m256i, x: __m256i, w: __m256i) -> __m256i 
 /// weight chunk is loaded once for two patches and each patch chunk once for four rows
 /// (eight accumulators). Exact only where no weight the patches meet with a negative
 /// activation is −128; [`super::conv_dots_x4`] checks the weights before calling it.
+/// `false` (nothing written) for a stride that is not whole chunks, rows shorter than it or
+/// `out` too short for `cols`: the caller then takes the portable loop.
 #[target_feature(enable = "avx2")]
 pub(super) fn conv_dots_x4(
     patches: &[i8],
@@ -132,12 +135,12 @@ pub(super) fn conv_dots_x4(
     rows: [&[u8]; 4],
     out: &mut [i32],
     bias: [i32; 4],
-) {
+) -> bool {
     let chunks = stride / LANES;
     let n = cols.min(patches.len() / stride.max(1));
     let to = out.len() / 4;
-    if chunks == 0 || rows.iter().any(|r| r.len() < chunks * LANES) || n > to {
-        return;
+    if chunks == 0 || chunks * LANES != stride || rows.iter().any(|r| r.len() < stride) || n > to {
+        return false;
     }
     let mut put = |xx: usize, d: [i32; 4]| {
         for j in 0..4 {
@@ -176,4 +179,5 @@ pub(super) fn conv_dots_x4(
         }
         put(xx, hsum4(a[0], a[1], a[2], a[3]));
     }
+    true
 }

@@ -78,7 +78,7 @@ impl Multiplier {
         let total = total.min(62) as u32;
         let half = 1i64 << (total - 1);
         // Round half away from zero: on the magnitude, then the sign back, without a branch
-        // (the sign of a convolution's accumulator is not predictable). |prod| < 2^62.
+        // (the sign of a convolution's accumulator is not predictable). |prod| ≤ 2^62.
         let sign = prod >> 63;
         let r = ((((prod ^ sign) - sign) + half) >> total ^ sign) - sign;
         r.clamp(i32::MIN as i64, i32::MAX as i64) as i32
@@ -354,7 +354,8 @@ pub fn conv_relu_pool(
     // patch's zero tail cancels. The rows that would run past the weights are copied,
     // zero-padded, into `wrow` (the last row, or the last few of very short rows).
     let spill = (0..c_out).find(|&o| o * terms + stride > weights.len()).unwrap_or(c_out);
-    let copies = (c_out - spill).min(wrow.len() / stride);
+    // (A layer with no terms, `stride` 0, copies nothing and takes the scalar arm below.)
+    let copies = wrow.len().checked_div(stride).map_or(0, |n| n.min(c_out - spill));
     for (j, o) in (spill..spill + copies).enumerate() {
         let dst = &mut wrow[j * stride..(j + 1) * stride];
         dst[..terms].copy_from_slice(&weights[o * terms..(o + 1) * terms]);
@@ -378,7 +379,7 @@ pub fn conv_relu_pool(
                 };
                 let out = &mut acc[o * wd..(o + group) * wd];
                 match (group, row(o), row(o + 1), row(o + 2), row(o + 3)) {
-                    (4, Some(r0), Some(r1), Some(r2), Some(r3)) => {
+                    (4, Some(r0), Some(r1), Some(r2), Some(r3)) if stride > 0 => {
                         conv_dots_x4(&patches[..cols * stride], stride, [r0, r1, r2, r3], out, b, exact_fast);
                     }
                     _ => {
@@ -415,7 +416,7 @@ pub fn conv_relu_pool(
 /// rows is −128) AVX2 runs two patches at a time without the −128 check; otherwise each
 /// patch goes through [`dot_i8_x4`]. Same integers either way.
 fn conv_dots_x4(patches: &[i8], stride: usize, rows: [&[u8]; 4], out: &mut [i32], bias: [i32; 4], no_min_weight: bool) {
-    let cols = patches.len() / stride;
+    let cols = patches.len().checked_div(stride).unwrap_or(0);
     let to = out.len() / 4;
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if no_min_weight
@@ -426,10 +427,9 @@ fn conv_dots_x4(patches: &[i8], stride: usize, rows: [&[u8]; 4], out: &mut [i32]
     {
         // SAFETY: the CPU supports AVX2 (checked just above).
         #[allow(unsafe_code)]
-        unsafe {
-            avx2::conv_dots_x4(patches, stride, cols, rows, out, bias)
-        };
-        return;
+        if unsafe { avx2::conv_dots_x4(patches, stride, cols, rows, out, bias) } {
+            return;
+        }
     }
     let _ = no_min_weight;
     let rows = rows.map(|r| &r[..stride.min(r.len())]);
