@@ -6,25 +6,32 @@
 //! stack as in process.
 
 use crossroom_sitl::sim::FlightStatus;
-use crossroom_tools::eval::{EvalOptions, StudentModel, eval_full_stack, eval_in_process};
+use crossroom_tools::eval::{EvalOptions, FlightEval, StudentModel, eval_full_stack, eval_in_process};
 
 /// The room flown (the shipped lstm crosses it in the in-process evaluation).
 const ROOM: &str = "rc1:1";
 
-#[test]
-fn the_shipped_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
-    let policy = crossroom_tests::workspace().join("models/policy_lstm.q8");
+/// One room from the test start, on one worker.
+fn one_room(room: &str) -> EvalOptions {
     let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
-    let mut opts = EvalOptions::new(vec![ROOM.to_string()], backbone);
-    opts.workers = 1;
-    let stack = eval_full_stack(&crossroom_tests::fw_binary(), &policy, &opts, &|_| {}).expect("full-stack flight");
-    let f = &stack[0];
-    assert_eq!(f.outcome(), FlightStatus::Crossed, "the shipped lstm should cross {ROOM}; max y {}", f.max_y());
-    assert!(f.imitation_loss().is_finite());
+    EvalOptions { workers: 1, ..EvalOptions::new(vec![room.to_string()], backbone) }
+}
 
+/// The shipped blob `models/NAME` flown in `room` through the full stack, then in process.
+fn full_stack_and_in_process(name: &str, room: &str) -> (FlightEval, FlightEval) {
+    let policy = crossroom_tests::workspace().join("models").join(name);
+    let opts = one_room(room);
+    let stack = eval_full_stack(&crossroom_tests::fw_binary(), &policy, &opts, &|_| {}).expect("full-stack flight");
     let model = StudentModel::load(&policy).expect("blob");
     let local = eval_in_process(&model, &opts, &|_| {}).expect("in-process flight");
-    let l = &local[0];
+    (stack.into_iter().next().expect("one flight"), local.into_iter().next().expect("one flight"))
+}
+
+#[test]
+fn the_shipped_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
+    let (f, l) = full_stack_and_in_process("policy_lstm.q8", ROOM);
+    assert_eq!(f.outcome(), FlightStatus::Crossed, "the shipped lstm should cross {ROOM}; max y {}", f.max_y());
+    assert!(f.imitation_loss().is_finite());
     assert_eq!(l.trajectory.rows.len(), f.trajectory.rows.len(), "same number of frames");
     for (a, b) in l.trajectory.rows.iter().zip(&f.trajectory.rows) {
         assert_eq!(a.pose, b.pose, "frame {} differs between in-process and full stack", a.frame);
@@ -35,9 +42,7 @@ fn the_shipped_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
 
 #[test]
 fn the_float_policy_ends_the_flight_as_the_int8_one_does() {
-    let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
-    let mut opts = EvalOptions::new(vec![ROOM.to_string()], backbone);
-    opts.workers = 1;
+    let opts = one_room(ROOM);
     let fly = |file: &str| {
         let model = StudentModel::load(&crossroom_tests::workspace().join("models").join(file)).expect("model");
         eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0)
@@ -58,9 +63,7 @@ fn the_shipped_rc2_end_to_end_fc_crosses_a_room_it_never_trained_on() {
     // rc2:14 is one of the paper's four unknown RC2 rooms: neither the recorded flights nor
     // the DAgger flights the policy trained on were flown there.
     const UNKNOWN_ROOM: &str = "rc2:14";
-    let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
-    let mut opts = EvalOptions::new(vec![UNKNOWN_ROOM.to_string()], backbone);
-    opts.workers = 1;
+    let opts = one_room(UNKNOWN_ROOM);
     let model = StudentModel::load(&crossroom_tests::workspace().join("models/policy_rc2_e2e_fc.q8")).expect("blob");
     let f = eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0);
     assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {UNKNOWN_ROOM}; max y {}", f.max_y());
@@ -72,14 +75,7 @@ fn the_shipped_rc2_end_to_end_fc_crosses_an_rc2_val_room_through_the_full_stack_
     // Of the 20 rc2-val rooms this blob crossed in process (docs/results.md), it is the one
     // it crossed most cleanly (imitation loss 0.10), so the test is about the stack.
     const VAL_ROOM: &str = "rc2:2022";
-    let policy = crossroom_tests::workspace().join("models/policy_rc2_e2e_fc.q8");
-    let backbone = crossroom_tests::workspace().join("models/mobilenet_v2_features.onnx");
-    let mut opts = EvalOptions::new(vec![VAL_ROOM.to_string()], backbone);
-    opts.workers = 1;
-    let stack = eval_full_stack(&crossroom_tests::fw_binary(), &policy, &opts, &|_| {}).expect("full-stack flight");
-    let f = &stack[0];
+    let (f, local) = full_stack_and_in_process("policy_rc2_e2e_fc.q8", VAL_ROOM);
     assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {VAL_ROOM}; max y {}", f.max_y());
-    let model = StudentModel::load(&policy).expect("blob");
-    let local = eval_in_process(&model, &opts, &|_| {}).expect("in-process flight").remove(0);
     assert_eq!(local.trajectory.digest(), f.trajectory.digest(), "the full stack flies {VAL_ROOM} as in process");
 }

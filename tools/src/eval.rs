@@ -858,10 +858,11 @@ pub fn flight_dirs<'a>(names: impl IntoIterator<Item = &'a str>) -> Vec<String> 
         .into_iter()
         .map(|n| {
             let base: String = n.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
-            let dir =
-                (1..).map(|k| if k == 1 { base.clone() } else { format!("{base}-{k}") }).find(|d| !taken.contains(d));
-            let dir = dir.unwrap_or(base);
-            taken.insert(dir.clone());
+            let (mut dir, mut k) = (base.clone(), 1);
+            while !taken.insert(dir.clone()) {
+                k += 1;
+                dir = format!("{base}-{k}");
+            }
             dir
         })
         .collect()

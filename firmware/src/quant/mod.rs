@@ -418,13 +418,10 @@ pub fn conv_relu_pool(
 fn conv_dots_x4(patches: &[i8], stride: usize, rows: [&[u8]; 4], out: &mut [i32], bias: [i32; 4], no_min_weight: bool) {
     let cols = patches.len().checked_div(stride).unwrap_or(0);
     let to = out.len() / 4;
+    // The AVX2 kernel checks the stride, the rows and `out` itself, and declines (false)
+    // what it cannot take.
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if no_min_weight
-        && stride.is_multiple_of(32)
-        && cols <= to
-        && rows.iter().all(|r| r.len() >= stride)
-        && std::is_x86_feature_detected!("avx2")
-    {
+    if no_min_weight && std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2 (checked just above).
         #[allow(unsafe_code)]
         if unsafe { avx2::conv_dots_x4(patches, stride, cols, rows, out, bias) } {
