@@ -95,9 +95,41 @@ pub struct Expert {
     vehicle: VehicleParams,
     goals: Vec<Goal>,
     next: usize,
-    noise: f32,
+    noise: OuNoise,
+}
+
+/// An Ornstein–Uhlenbeck process sampled once per camera frame on its own seeded stream
+/// (exact discretisation, so the noise does not depend on the frame rate's step size).
+#[derive(Debug, Clone)]
+pub struct OuNoise {
+    params: Option<NoiseParams>,
+    value: f32,
     rng: ChaCha8Rng,
     frame_dt: f32,
+}
+
+impl OuNoise {
+    /// The process `params` (`None`: always zero) at frames of `frame_dt` seconds, seeded by
+    /// `seed`; it starts at zero.
+    pub fn new(params: Option<NoiseParams>, frame_dt: f32, seed: u64) -> Self {
+        OuNoise { params, value: 0.0, rng: ChaCha8Rng::seed_from_u64(seed), frame_dt }
+    }
+
+    /// The next frame's value.
+    pub fn sample(&mut self) -> f32 {
+        let Some(n) = self.params else { return 0.0 };
+        let a = (-n.theta * self.frame_dt).exp();
+        let gauss = self.gaussian();
+        self.value = a * self.value + n.std * (1.0 - a * a).sqrt() * gauss;
+        self.value
+    }
+
+    fn gaussian(&mut self) -> f32 {
+        // Box–Muller on the seeded stream: stable across platforms and rand versions.
+        let u1: f32 = self.rng.random::<f32>().max(1e-7);
+        let u2: f32 = self.rng.random();
+        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    }
 }
 
 /// What the avoidance behaviour concluded from one depth image.
@@ -131,7 +163,7 @@ impl Expert {
                 }
             })
             .collect();
-        Expert { params, vehicle, goals, next: 0, noise: 0.0, rng: ChaCha8Rng::seed_from_u64(seed), frame_dt }
+        Expert { params, vehicle, goals, next: 0, noise: OuNoise::new(params.noise, frame_dt, seed) }
     }
 
     /// Parameters.
@@ -202,22 +234,12 @@ impl Expert {
         let k = p.obstacle_weight * av.activation;
         let mut yaw = (1.0 - k) * yaw_goal + k * av.yaw;
         let vz = (1.0 - k) * vz_goal + k * av.vz;
-        if let Some(n) = p.noise {
-            // Exact discretisation of the OU process at the frame rate.
-            let a = (-n.theta * self.frame_dt).exp();
-            let gauss = self.gaussian();
-            self.noise = a * self.noise + n.std * (1.0 - a * a).sqrt() * gauss;
-            yaw += self.noise;
+        if p.noise.is_some() {
+            // (Not `+= 0.0` when off: that would turn a −0.0 command into +0.0.)
+            yaw += self.noise.sample();
         }
         // Slow down while avoiding and while turning hard toward a waypoint.
         let speed = p.forward_speed * (1.0 - 0.6 * av.activation) * (1.0 - 0.5 * e_yaw.abs().min(1.0));
         Control { vx: speed / self.vehicle.max_speed, vz, yaw_rate: yaw, ..Default::default() }.clamped()
-    }
-
-    fn gaussian(&mut self) -> f32 {
-        // Box–Muller on the seeded stream: stable across platforms and rand versions.
-        let u1: f32 = self.rng.random::<f32>().max(1e-7);
-        let u2: f32 = self.rng.random();
-        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
     }
 }

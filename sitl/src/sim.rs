@@ -10,7 +10,7 @@ use sha2::{Digest, Sha256};
 use crate::camera::CameraConfig;
 use crate::camera::depth::{DepthCamera, DepthConfig, DepthImage};
 use crate::camera::render::{RenderError, Renderer, RgbImage};
-use crate::expert::{Expert, ExpertParams};
+use crate::expert::{Expert, ExpertParams, NoiseParams, OuNoise};
 use crate::room::{Room, Start};
 use crate::vehicle::{Control, Physics, Pose, Setpoint, Surface, VehicleParams};
 
@@ -698,7 +698,29 @@ pub fn fly_expert(
     seed: u64,
     max_frames: Option<u64>,
 ) -> Result<Trajectory, SimError> {
+    fly_expert_exploring(sim, room, start, seed, max_frames, None)
+}
+
+/// Seed offset of the vertical exploration noise: its own stream, apart from the expert's.
+const VERTICAL_NOISE_STREAM: u64 = 0x7e27_1ca1_d0a2_7b01;
+
+/// [`fly_expert`], with the vehicle flown off the expert's height by an Ornstein–Uhlenbeck
+/// disturbance on the vertical command (`vertical`, in normalised vz units; `None` flies
+/// as the expert commands). Each row keeps the expert's own command as its label, not the
+/// disturbed one the vehicle flew: the data then hold states the expert never visits
+/// (too low, too high) labelled with the expert's way back, the noise injection of DART
+/// (Laskey et al., CoRL 2017) on the axis a camera-only student drifts along.
+pub fn fly_expert_exploring(
+    sim: &mut Sim,
+    room: Room,
+    start: Start,
+    seed: u64,
+    max_frames: Option<u64>,
+    vertical: Option<NoiseParams>,
+) -> Result<Trajectory, SimError> {
     let name = room.name.clone();
+    let dt = 1.0 / sim.config().camera_hz as f32;
+    let mut push = OuNoise::new(vertical, dt, seed ^ VERTICAL_NOISE_STREAM);
     let mut obs = sim.reset(room, start, seed)?;
     let mut rows = Vec::new();
     loop {
@@ -707,7 +729,9 @@ pub fn fly_expert(
         if obs.status.is_over() || max_frames.is_some_and(|m| obs.frame >= m) {
             break;
         }
-        obs = sim.step(control)?;
+        let flown =
+            if vertical.is_some() { Control { vz: control.vz + push.sample(), ..control }.clamped() } else { control };
+        obs = sim.step(flown)?;
     }
     Ok(Trajectory { room: name, start, seed, rows })
 }

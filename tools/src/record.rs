@@ -3,8 +3,9 @@
 use std::path::Path;
 use std::sync::Mutex;
 
+use crossroom_sitl::expert::NoiseParams;
 use crossroom_sitl::room::{RoomSet, Start, resolve_room};
-use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, TrajectoryRow, fly_expert};
+use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, TrajectoryRow, fly_expert_exploring};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -43,6 +44,12 @@ pub struct DatasetSpec {
     /// off gives labels that are a function of the state alone).
     #[serde(default = "default_expert_noise")]
     pub expert_noise: bool,
+    /// Vertical exploration (DART-style noise injection): the vehicle flies the expert's
+    /// command plus this Ornstein–Uhlenbeck disturbance on vz (normalised units, `theta` in
+    /// 1/s), so that it wanders off the expert's height; the labels stay the expert's own
+    /// commands, its way back. Absent: the expert flies as it commands.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vertical_noise: Option<NoiseParams>,
     /// Set when the data set is another one's flights under new looks
     /// (`crossroom dataset looks`), not a recording.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -90,6 +97,7 @@ impl DatasetSpec {
             recovery_yaw_deg: default_recovery_yaw(),
             recovery_s: default_recovery_s(),
             expert_noise: true,
+            vertical_noise: None,
             looks: None,
         }
     }
@@ -135,6 +143,14 @@ pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
         return Err(bad(format!(
             "this spec describes {}'s flights under new looks: make it with `crossroom dataset looks`, not by recording",
             l.source
+        )));
+    }
+    if let Some(n) = spec.vertical_noise
+        && !(n.std.is_finite() && n.std >= 0.0 && n.theta.is_finite() && n.theta > 0.0)
+    {
+        return Err(bad(format!(
+            "vertical_noise: std must be finite and ≥ 0 and theta finite and > 0 (1/s), got std {} and theta {}",
+            n.std, n.theta
         )));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
@@ -215,7 +231,8 @@ impl TrajectoryData {
 /// Fly one job and build its data.
 pub fn record_one(sim: &mut Sim, job: &Job, spec: &DatasetSpec, spec_hash: &str) -> Result<TrajectoryData, String> {
     let room = resolve_room(&job.room, spec.seed).map_err(|e| e.to_string())?;
-    let t = fly_expert(sim, room, job.start, job.seed, None).map_err(|e| e.to_string())?;
+    let t =
+        fly_expert_exploring(sim, room, job.start, job.seed, None, spec.vertical_noise).map_err(|e| e.to_string())?;
     let max_yaw = sim.config().vehicle.max_yaw_rate;
     let turn = recovery_turn(spec, max_yaw);
     let mut d = TrajectoryData::default();

@@ -364,3 +364,77 @@ fn training_on_a_small_recorded_rc1_subset_beats_predicting_the_mean() {
 const FRAMES: usize = 450;
 /// "Well below": the trained fc's validation loss must be under this fraction of the baseline.
 const BELOW_MEAN: f64 = 0.8;
+
+/// One flight of rc2:12 from (0, 1.5) with the expert's yaw noise off, with and without the
+/// vertical exploration noise `vertical` (a TOML inline table, or none).
+fn flight_of_rc2_12(name: &str, vertical: Option<&str>) -> TrajectoryData {
+    let d = tmp(name);
+    std::fs::create_dir_all(&d).expect("dir");
+    let spec_path = d.join("spec.toml");
+    let mut toml = "rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\nseed = 7\nexpert_noise = false\n".to_string();
+    if let Some(v) = vertical {
+        toml += &format!("vertical_noise = {v}\n");
+    }
+    std::fs::write(&spec_path, toml).expect("spec");
+    let spec = DatasetSpec::load(&spec_path).expect("load spec");
+    let out = d.join("data");
+    let m = record(&spec, &out, 1, &|_, _| {}).expect("record");
+    TrajectoryData::load(&out.join(&m.trajectories[0].file)).expect("load")
+}
+
+#[test]
+fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
+    let clean = flight_of_rc2_12("vz-clean", None);
+    let noisy = flight_of_rc2_12("vz-noisy", Some("{ theta = 0.5, std = 0.2 }"));
+    let again = flight_of_rc2_12("vz-again", Some("{ theta = 0.5, std = 0.2 }"));
+    assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
+    // For every frame of the disturbed flight, the undisturbed flight's frame nearest along
+    // the room: how far the vehicle is off the expert's own height there, and how the
+    // expert's label differs from the one it gave on its own path.
+    let (mut low, mut high) = (Vec::new(), Vec::new());
+    let mut furthest = 0.0f32;
+    for (p, c) in noisy.pose.iter().zip(&noisy.control) {
+        let j = (0..clean.len())
+            .min_by(|&a, &b| (clean.pose[a][1] - p[1]).abs().total_cmp(&(clean.pose[b][1] - p[1]).abs()))
+            .expect("a clean frame");
+        let off = p[2] - clean.pose[j][2];
+        furthest = furthest.max(off.abs());
+        let dvz = c[2] - clean.control[j][2];
+        if off < -0.15 {
+            low.push(dvz);
+        } else if off > 0.15 {
+            high.push(dvz);
+        }
+    }
+    assert!(furthest > 0.3, "the disturbance took the vehicle only {furthest} m off the expert's height");
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    assert!(low.len() + high.len() >= 50, "{} frames below and {} above the expert's height", low.len(), high.len());
+    // The labels are the expert's commands from where the vehicle is: climb when low,
+    // descend when high (not the disturbed command it flew).
+    if !low.is_empty() {
+        assert!(
+            mean(&low) > 0.0,
+            "below its height the expert's labels climb less than on its own path: {}",
+            mean(&low)
+        );
+    }
+    if !high.is_empty() {
+        assert!(
+            mean(&high) < 0.0,
+            "above its height the expert's labels descend less than on its own path: {}",
+            mean(&high)
+        );
+    }
+    // No vertical noise, no change: the spec hashes (and records) as before the option.
+    let spec = serde_json::to_value(DatasetSpec::set("rc2", 0)).expect("json");
+    assert!(spec.get("vertical_noise").is_none(), "{spec}");
+    for bad in ["{ theta = 0.5, std = -0.1 }", "{ theta = 0.0, std = 0.1 }", "{ theta = nan, std = 0.1 }"] {
+        let d = tmp("vz-bad");
+        std::fs::create_dir_all(&d).expect("dir");
+        let p = d.join("spec.toml");
+        std::fs::write(&p, format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\nvertical_noise = {bad}\n"))
+            .expect("spec");
+        let e = plan(&DatasetSpec::load(&p).expect("load")).expect_err(bad);
+        assert!(e.to_string().contains("vertical_noise"), "{bad}: {e}");
+    }
+}
