@@ -156,6 +156,16 @@ fn the_extra_rc2_rooms_specs_plan_one_flight_in_each_new_room() {
         let want: Vec<String> = (first..end).map(|i| format!("rc2:{i}")).collect();
         assert_eq!(rooms, want.iter().map(String::as_str).collect::<Vec<_>>(), "{file}");
     }
+    // rc2-4000-v1..v8: the learning curve's quarters q1..q8 (rooms, starts, seeds), flown
+    // with vertical exploration noise.
+    let specs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs");
+    for q in 1..=8 {
+        let load = |kind: &str| DatasetSpec::load(&specs.join(format!("rc2-4000-{kind}{q}.toml"))).expect("spec");
+        let (clean, noisy) = (load("q"), load("v"));
+        assert!(clean.vertical_noise.is_none() && noisy.vertical_noise.is_some(), "q{q} / v{q}");
+        assert_eq!(DatasetSpec { vertical_noise: None, ..noisy.clone() }, clean, "v{q} is q{q} with vertical noise");
+        assert_eq!(plan(&noisy).expect("plan"), plan(&clean).expect("plan"), "v{q}: the same flights as q{q}");
+    }
 }
 
 #[test]
