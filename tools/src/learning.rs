@@ -94,7 +94,8 @@ pub fn training_rooms(card: &ModelCard) -> Option<usize> {
     Some(rooms.len())
 }
 
-/// The line a card's policy belongs to: its network and what it sees.
+/// The line a card's policy belongs to: its network, what it sees and whether its data
+/// was flown with vertical exploration noise.
 pub fn series_of(card: &ModelCard) -> String {
     let a = &card.architecture;
     let frozen = card.training.as_ref().is_some_and(|t| t.frozen_encoder.is_some());
@@ -104,7 +105,13 @@ pub fn series_of(card: &ModelCard) -> String {
         other => format!("on {other}"),
     };
     let recovery = if card.recovery_cameras { ", recovery cameras" } else { "" };
-    format!("{} {what}{recovery}", a.kind)
+    // Data flown with vertical exploration noise is another line: other training states.
+    let vertical = card
+        .training
+        .as_ref()
+        .is_some_and(|t| t.data.iter().any(|d| d.spec.as_ref().is_some_and(|s| s.vertical_noise.is_some())));
+    let vertical = if vertical { ", vertical noise" } else { "" };
+    format!("{} {what}{recovery}{vertical}", a.kind)
 }
 
 /// The card's flights on `rooms`, preferring int8 in process, then int8 through the full

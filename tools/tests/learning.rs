@@ -23,6 +23,11 @@ fn rooms_are_counted_once_across_expert_and_dagger_data() {
     t.data.push(again);
     assert_eq!(learning::training_rooms(&twice), Some(190));
     assert_eq!(learning::series_of(&card), "fc end to end, recovery cameras");
+    // Data flown with vertical exploration noise puts a policy on a line of its own.
+    let mut vertical = card.clone();
+    let spec = vertical.training.as_mut().expect("training").data[1].spec.as_mut().expect("spec");
+    spec.vertical_noise = Some(crossroom_sitl::expert::NoiseParams { theta: 0.5, std: 0.15 });
+    assert_eq!(learning::series_of(&vertical), "fc end to end, recovery cameras, vertical noise");
 }
 
 #[test]
