@@ -115,13 +115,14 @@ impl OuNoise {
         OuNoise { params, value: 0.0, rng: ChaCha8Rng::seed_from_u64(seed), frame_dt }
     }
 
-    /// The next frame's value.
-    pub fn sample(&mut self) -> f32 {
-        let Some(n) = self.params else { return 0.0 };
+    /// `x` plus the next frame's value; `x` itself, bit for bit, when the process is off
+    /// (not `x + 0.0`, which would turn −0.0 into +0.0).
+    pub fn add_to(&mut self, x: f32) -> f32 {
+        let Some(n) = self.params else { return x };
         let a = (-n.theta * self.frame_dt).exp();
         let gauss = self.gaussian();
         self.value = a * self.value + n.std * (1.0 - a * a).sqrt() * gauss;
-        self.value
+        x + self.value
     }
 
     fn gaussian(&mut self) -> f32 {
@@ -232,12 +233,8 @@ impl Expert {
         let vz_goal = ((tz - z) / t).clamp(-p.max_climb, p.max_climb) / self.vehicle.max_vertical_speed;
         let av = self.avoidance(camera, depth, rot, pose.yaw);
         let k = p.obstacle_weight * av.activation;
-        let mut yaw = (1.0 - k) * yaw_goal + k * av.yaw;
+        let yaw = self.noise.add_to((1.0 - k) * yaw_goal + k * av.yaw);
         let vz = (1.0 - k) * vz_goal + k * av.vz;
-        if p.noise.is_some() {
-            // (Not `+= 0.0` when off: that would turn a −0.0 command into +0.0.)
-            yaw += self.noise.sample();
-        }
         // Slow down while avoiding and while turning hard toward a waypoint.
         let speed = p.forward_speed * (1.0 - 0.6 * av.activation) * (1.0 - 0.5 * e_yaw.abs().min(1.0));
         Control { vx: speed / self.vehicle.max_speed, vz, yaw_rate: yaw, ..Default::default() }.clamped()

@@ -729,9 +729,9 @@ pub fn fly_expert_exploring(
         if obs.status.is_over() || max_frames.is_some_and(|m| obs.frame >= m) {
             break;
         }
-        let flown =
-            if vertical.is_some() { Control { vz: control.vz + push.sample(), ..control }.clamped() } else { control };
-        obs = sim.step(flown)?;
+        // The expert's command is already within limits: clamping again changes nothing
+        // when the disturbance is off.
+        obs = sim.step(Control { vz: push.add_to(control.vz), ..control }.clamped())?;
     }
     Ok(Trajectory { room: name, start, seed, rows })
 }
