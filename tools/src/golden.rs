@@ -1,5 +1,5 @@
 //! `crossroom golden`: freeze a model's behaviour on recorded frames as a test set
-//! (`models/testdata/NAME.golden.safetensors`), which `tools/tests/models.rs` replays: the
+//! (`models/testdata/NAME.golden.safetensors`), which `tools/tests/tools/models.rs` replays: the
 //! input frames, the float model's outputs (tract) and the int8 blob's.
 
 use std::path::PathBuf;
