@@ -698,29 +698,42 @@ pub fn fly_expert(
     seed: u64,
     max_frames: Option<u64>,
 ) -> Result<Trajectory, SimError> {
-    fly_expert_exploring(sim, room, start, seed, max_frames, None)
+    fly_expert_exploring(sim, room, start, seed, max_frames, Exploration::default())
 }
 
 /// Seed offset of the vertical exploration noise: its own stream, apart from the expert's.
 const VERTICAL_NOISE_STREAM: u64 = 0x7e27_1ca1_d0a2_7b01;
+/// Seed offset of the yaw-rate exploration noise: a third stream.
+const YAW_RATE_NOISE_STREAM: u64 = 0x3a9d_52c4_e1f0_86b3;
 
-/// [`fly_expert`], with the vehicle flown off the expert's height by an Ornstein–Uhlenbeck
-/// disturbance on the vertical command (`vertical`, in normalised vz units; `None` flies
-/// as the expert commands). Each row keeps the expert's own command as its label, not the
-/// disturbed one the vehicle flew: the data then hold states the expert never visits
-/// (too low, too high) labelled with the expert's way back, the noise injection of DART
-/// (Laskey et al., CoRL 2017) on the axis a camera-only student drifts along.
+/// Disturbances the vehicle flies on top of the expert's command while the expert is
+/// recorded (each an Ornstein–Uhlenbeck process in normalised command units; `None` is off).
+/// The labels stay the expert's own commands: the data then hold states the expert never
+/// visits, labelled with its way back, the noise injection of DART (Laskey et al., CoRL
+/// 2017) on the axes a camera-only student drifts along.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Exploration {
+    /// On the vertical command: the vehicle wanders off the expert's height.
+    pub vertical: Option<NoiseParams>,
+    /// On the yaw-rate command: the vehicle wanders off the expert's heading, the states a
+    /// recovery camera imitates with a fixed yaw.
+    pub yaw_rate: Option<NoiseParams>,
+}
+
+/// [`fly_expert`], with the vehicle flown off the expert's path by `exploration`. Each row
+/// keeps the expert's own command as its label, not the disturbed one the vehicle flew.
 pub fn fly_expert_exploring(
     sim: &mut Sim,
     room: Room,
     start: Start,
     seed: u64,
     max_frames: Option<u64>,
-    vertical: Option<NoiseParams>,
+    exploration: Exploration,
 ) -> Result<Trajectory, SimError> {
     let name = room.name.clone();
     let dt = 1.0 / sim.config().camera_hz as f32;
-    let mut push = OuNoise::new(vertical, dt, seed ^ VERTICAL_NOISE_STREAM);
+    let mut push_vz = OuNoise::new(exploration.vertical, dt, seed ^ VERTICAL_NOISE_STREAM);
+    let mut push_yaw = OuNoise::new(exploration.yaw_rate, dt, seed ^ YAW_RATE_NOISE_STREAM);
     let mut obs = sim.reset(room, start, seed)?;
     let mut rows = Vec::new();
     loop {
@@ -730,8 +743,9 @@ pub fn fly_expert_exploring(
             break;
         }
         // The expert's command is already within limits: clamping again changes nothing
-        // when the disturbance is off.
-        obs = sim.step(Control { vz: push.add_to(control.vz), ..control }.clamped())?;
+        // when the disturbances are off.
+        let flown = Control { vz: push_vz.add_to(control.vz), yaw_rate: push_yaw.add_to(control.yaw_rate), ..control };
+        obs = sim.step(flown.clamped())?;
     }
     Ok(Trajectory { room: name, start, seed, rows })
 }

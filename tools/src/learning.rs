@@ -10,6 +10,7 @@ use crossroom_firmware::policy::PolicyInput;
 use crossroom_sitl::plot::{Series, plot_points};
 
 use crate::card::{CardError, FlightRecord, ModelCard};
+use crate::record::DatasetSpec;
 use crate::train::PALETTE;
 
 /// Why a learning curve could not be drawn.
@@ -95,7 +96,7 @@ pub fn training_rooms(card: &ModelCard) -> Option<usize> {
 }
 
 /// The line a card's policy belongs to: its network, what it sees and whether its data
-/// was flown with vertical exploration noise.
+/// was flown with vertical or yaw exploration noise.
 pub fn series_of(card: &ModelCard) -> String {
     let a = &card.architecture;
     let frozen = card.training.as_ref().is_some_and(|t| t.frozen_encoder.is_some());
@@ -105,13 +106,13 @@ pub fn series_of(card: &ModelCard) -> String {
         other => format!("on {other}"),
     };
     let recovery = if card.recovery_cameras { ", recovery cameras" } else { "" };
-    // Data flown with vertical exploration noise is another line: other training states.
-    let vertical = card
-        .training
-        .as_ref()
-        .is_some_and(|t| t.data.iter().any(|d| d.spec.as_ref().is_some_and(|s| s.vertical_noise.is_some())));
-    let vertical = if vertical { ", vertical noise" } else { "" };
-    format!("{} {what}{recovery}{vertical}", a.kind)
+    // Data flown with exploration noise is another line: other training states.
+    let explored = |which: fn(&DatasetSpec) -> bool| {
+        card.training.as_ref().is_some_and(|t| t.data.iter().any(|d| d.spec.as_ref().is_some_and(which)))
+    };
+    let vertical = if explored(|s| s.vertical_noise.is_some()) { ", vertical noise" } else { "" };
+    let yaw = if explored(|s| s.yaw_rate_noise.is_some()) { ", yaw noise" } else { "" };
+    format!("{} {what}{recovery}{vertical}{yaw}", a.kind)
 }
 
 /// The card's flights on `rooms`, preferring int8 in process, then int8 through the full

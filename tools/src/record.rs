@@ -5,7 +5,7 @@ use std::sync::Mutex;
 
 use crossroom_sitl::expert::NoiseParams;
 use crossroom_sitl::room::{RoomSet, Start, resolve_room};
-use crossroom_sitl::sim::{FlightStatus, Sim, SimConfig, TrajectoryRow, fly_expert_exploring};
+use crossroom_sitl::sim::{Exploration, FlightStatus, Sim, SimConfig, TrajectoryRow, fly_expert_exploring};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -50,6 +50,11 @@ pub struct DatasetSpec {
     /// commands, its way back. Absent: the expert flies as it commands.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vertical_noise: Option<NoiseParams>,
+    /// Yaw exploration, the same on the yaw-rate command (normalised units): the vehicle
+    /// wanders off the expert's heading and the labels turn it back, the states a recovery
+    /// camera shows with a fixed yaw. Absent: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub yaw_rate_noise: Option<NoiseParams>,
     /// Set when the data set is another one's flights under new looks
     /// (`crossroom dataset looks`), not a recording.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -98,6 +103,7 @@ impl DatasetSpec {
             recovery_s: default_recovery_s(),
             expert_noise: true,
             vertical_noise: None,
+            yaw_rate_noise: None,
             looks: None,
         }
     }
@@ -145,13 +151,15 @@ pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
             l.source
         )));
     }
-    if let Some(n) = spec.vertical_noise
-        && !(n.std.is_finite() && n.std >= 0.0 && n.theta.is_finite() && n.theta > 0.0)
-    {
-        return Err(bad(format!(
-            "vertical_noise: std must be finite and ≥ 0 and theta finite and > 0 (1/s), got std {} and theta {}",
-            n.std, n.theta
-        )));
+    for (field, noise) in [("vertical_noise", spec.vertical_noise), ("yaw_rate_noise", spec.yaw_rate_noise)] {
+        if let Some(n) = noise
+            && !(n.std.is_finite() && n.std >= 0.0 && n.theta.is_finite() && n.theta > 0.0)
+        {
+            return Err(bad(format!(
+                "{field}: std must be finite and ≥ 0 and theta finite and > 0 (1/s), got std {} and theta {}",
+                n.std, n.theta
+            )));
+        }
     }
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
     let noise = spec.yaw_noise_deg.to_radians();
@@ -231,8 +239,8 @@ impl TrajectoryData {
 /// Fly one job and build its data.
 pub fn record_one(sim: &mut Sim, job: &Job, spec: &DatasetSpec, spec_hash: &str) -> Result<TrajectoryData, String> {
     let room = resolve_room(&job.room, spec.seed).map_err(|e| e.to_string())?;
-    let t =
-        fly_expert_exploring(sim, room, job.start, job.seed, None, spec.vertical_noise).map_err(|e| e.to_string())?;
+    let exploration = Exploration { vertical: spec.vertical_noise, yaw_rate: spec.yaw_rate_noise };
+    let t = fly_expert_exploring(sim, room, job.start, job.seed, None, exploration).map_err(|e| e.to_string())?;
     let max_yaw = sim.config().vehicle.max_yaw_rate;
     let turn = recovery_turn(spec, max_yaw);
     let mut d = TrajectoryData::default();

@@ -28,6 +28,9 @@ fn rooms_are_counted_once_across_expert_and_dagger_data() {
     let spec = vertical.training.as_mut().expect("training").data[1].spec.as_mut().expect("spec");
     spec.vertical_noise = Some(crossroom_sitl::expert::NoiseParams { theta: 0.5, std: 0.15 });
     assert_eq!(learning::series_of(&vertical), "fc end to end, recovery cameras, vertical noise");
+    let spec = vertical.training.as_mut().expect("training").data[0].spec.as_mut().expect("spec");
+    spec.yaw_rate_noise = Some(crossroom_sitl::expert::NoiseParams { theta: 0.5, std: 0.2 });
+    assert_eq!(learning::series_of(&vertical), "fc end to end, recovery cameras, vertical noise, yaw noise");
 }
 
 #[test]

@@ -157,7 +157,7 @@ fn the_extra_rc2_rooms_specs_plan_one_flight_in_each_new_room() {
         assert_eq!(rooms, want.iter().map(String::as_str).collect::<Vec<_>>(), "{file}");
     }
     // rc2-4000-v1..v8: the learning curve's quarters q1..q8 (rooms, starts, seeds), flown
-    // with vertical exploration noise.
+    // with vertical exploration noise; y1..y8 with yaw exploration noise as well.
     let specs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs");
     for q in 1..=8 {
         let load = |kind: &str| DatasetSpec::load(&specs.join(format!("rc2-4000-{kind}{q}.toml"))).expect("spec");
@@ -165,6 +165,10 @@ fn the_extra_rc2_rooms_specs_plan_one_flight_in_each_new_room() {
         assert!(clean.vertical_noise.is_none() && noisy.vertical_noise.is_some(), "q{q} / v{q}");
         assert_eq!(DatasetSpec { vertical_noise: None, ..noisy.clone() }, clean, "v{q} is q{q} with vertical noise");
         assert_eq!(plan(&noisy).expect("plan"), plan(&clean).expect("plan"), "v{q}: the same flights as q{q}");
+        // rc2-4000-y1..y8: v1..v8 with yaw exploration noise too.
+        let yawed = load("y");
+        assert!(noisy.yaw_rate_noise.is_none() && yawed.yaw_rate_noise.is_some(), "v{q} / y{q}");
+        assert_eq!(DatasetSpec { yaw_rate_noise: None, ..yawed.clone() }, noisy, "y{q} is v{q} with yaw noise");
     }
 }
 
@@ -378,13 +382,16 @@ const BELOW_MEAN: f64 = 0.8;
 /// One flight of rc2:12 from (0, 1.5) with the expert's yaw noise off, with and without the
 /// vertical exploration noise `vertical` (a TOML inline table, or none).
 fn flight_of_rc2_12(name: &str, vertical: Option<&str>) -> TrajectoryData {
+    flight_of_rc2_12_with(name, &vertical.map(|v| format!("vertical_noise = {v}\n")).unwrap_or_default())
+}
+
+/// One flight of rc2:12 from (0, 1.5) with the expert's yaw noise off and `extra` TOML lines
+/// in its spec.
+fn flight_of_rc2_12_with(name: &str, extra: &str) -> TrajectoryData {
     let d = tmp(name);
     std::fs::create_dir_all(&d).expect("dir");
     let spec_path = d.join("spec.toml");
-    let mut toml = "rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\nseed = 7\nexpert_noise = false\n".to_string();
-    if let Some(v) = vertical {
-        toml += &format!("vertical_noise = {v}\n");
-    }
+    let toml = format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\nseed = 7\nexpert_noise = false\n{extra}");
     std::fs::write(&spec_path, toml).expect("spec");
     let spec = DatasetSpec::load(&spec_path).expect("load spec");
     let out = d.join("data");
@@ -438,13 +445,65 @@ fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
     // No vertical noise, no change: the spec hashes (and records) as before the option.
     let spec = serde_json::to_value(DatasetSpec::set("rc2", 0)).expect("json");
     assert!(spec.get("vertical_noise").is_none(), "{spec}");
-    for bad in ["{ theta = 0.5, std = -0.1 }", "{ theta = 0.0, std = 0.1 }", "{ theta = nan, std = 0.1 }"] {
-        let d = tmp("vz-bad");
-        std::fs::create_dir_all(&d).expect("dir");
-        let p = d.join("spec.toml");
-        std::fs::write(&p, format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\nvertical_noise = {bad}\n"))
-            .expect("spec");
-        let e = plan(&DatasetSpec::load(&p).expect("load")).expect_err(bad);
-        assert!(e.to_string().contains("vertical_noise"), "{bad}: {e}");
+    for field in ["vertical_noise", "yaw_rate_noise"] {
+        for bad in ["{ theta = 0.5, std = -0.1 }", "{ theta = 0.0, std = 0.1 }", "{ theta = nan, std = 0.1 }"] {
+            let d = tmp("vz-bad");
+            std::fs::create_dir_all(&d).expect("dir");
+            let p = d.join("spec.toml");
+            std::fs::write(&p, format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\n{field} = {bad}\n"))
+                .expect("spec");
+            let e = plan(&DatasetSpec::load(&p).expect("load")).expect_err(bad);
+            assert!(e.to_string().contains(field), "{field} = {bad}: {e}");
+        }
     }
+}
+
+#[test]
+fn yaw_exploration_flies_off_the_experts_heading_and_labels_the_turn_back() {
+    let clean = flight_of_rc2_12("yaw-clean", None);
+    let noisy = flight_of_rc2_12_with("yaw-noisy", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
+    let again = flight_of_rc2_12_with("yaw-again", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
+    assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
+    assert_ne!(noisy.pose, clean.pose, "the disturbance changed the flight");
+    assert_eq!(noisy.flags.last(), clean.flags.last(), "the expert still ends its flight as it does undisturbed");
+    // Against the undisturbed flight's frame nearest along the room: how far the heading is
+    // turned off the expert's own (yaw, index 5; + is anticlockwise), and how its yaw-rate
+    // label (index 5; + turns anticlockwise) differs from the one it gave there.
+    let wrap = |a: f32| (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
+    let (mut left, mut right) = (Vec::new(), Vec::new());
+    let mut furthest = 0.0f32;
+    for (p, c) in noisy.pose.iter().zip(&noisy.control) {
+        let j = (0..clean.len())
+            .min_by(|&a, &b| (clean.pose[a][1] - p[1]).abs().total_cmp(&(clean.pose[b][1] - p[1]).abs()))
+            .expect("a clean frame");
+        let off = wrap(p[5] - clean.pose[j][5]);
+        furthest = furthest.max(off.abs());
+        let turn = c[5] - clean.control[j][5];
+        if off > 0.15 {
+            left.push(turn);
+        } else if off < -0.15 {
+            right.push(turn);
+        }
+    }
+    assert!(furthest > 0.3, "the disturbance turned the vehicle only {furthest} rad off the expert's heading");
+    assert!(left.len() + right.len() >= 50, "{} frames turned left and {} right", left.len(), right.len());
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    // Turned left of its heading, the expert's label turns right (and the other way): the
+    // expert's command from where the vehicle points, not the disturbed one it flew.
+    if !left.is_empty() {
+        assert!(
+            mean(&left) < 0.0,
+            "turned left, the expert's labels turn right less than on its path: {}",
+            mean(&left)
+        );
+    }
+    if !right.is_empty() {
+        assert!(
+            mean(&right) > 0.0,
+            "turned right, the expert's labels turn left less than on its path: {}",
+            mean(&right)
+        );
+    }
+    let spec = serde_json::to_value(DatasetSpec::set("rc2", 0)).expect("json");
+    assert!(spec.get("yaw_rate_noise").is_none(), "{spec}");
 }
