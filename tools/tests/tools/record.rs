@@ -379,15 +379,9 @@ const FRAMES: usize = 450;
 /// "Well below": the trained fc's validation loss must be under this fraction of the baseline.
 const BELOW_MEAN: f64 = 0.8;
 
-/// One flight of rc2:12 from (0, 1.5) with the expert's yaw noise off, with and without the
-/// vertical exploration noise `vertical` (a TOML inline table, or none).
-fn flight_of_rc2_12(name: &str, vertical: Option<&str>) -> TrajectoryData {
-    flight_of_rc2_12_with(name, &vertical.map(|v| format!("vertical_noise = {v}\n")).unwrap_or_default())
-}
-
 /// One flight of rc2:12 from (0, 1.5) with the expert's yaw noise off and `extra` TOML lines
-/// in its spec.
-fn flight_of_rc2_12_with(name: &str, extra: &str) -> TrajectoryData {
+/// in its spec (an exploration noise, or none).
+fn flight_of_rc2_12(name: &str, extra: &str) -> TrajectoryData {
     let d = tmp(name);
     std::fs::create_dir_all(&d).expect("dir");
     let spec_path = d.join("spec.toml");
@@ -399,30 +393,42 @@ fn flight_of_rc2_12_with(name: &str, extra: &str) -> TrajectoryData {
     TrajectoryData::load(&out.join(&m.trajectories[0].file)).expect("load")
 }
 
-#[test]
-fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
-    let clean = flight_of_rc2_12("vz-clean", None);
-    let noisy = flight_of_rc2_12("vz-noisy", Some("{ theta = 0.5, std = 0.2 }"));
-    let again = flight_of_rc2_12("vz-again", Some("{ theta = 0.5, std = 0.2 }"));
-    assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
-    // For every frame of the disturbed flight, the undisturbed flight's frame nearest along
-    // the room: how far the vehicle is off the expert's own height there, and how the
-    // expert's label differs from the one it gave on its own path.
-    let (mut low, mut high) = (Vec::new(), Vec::new());
+/// For every frame of the disturbed flight, the undisturbed flight's frame nearest along the
+/// room: how far the vehicle is off the expert's own path there on pose index `axis`
+/// (measured by `off`), and how the expert's label on the same index (z and vz are 2, yaw
+/// and yaw rate 5) differs from the one it gave on its own path. Returns the largest |offset|
+/// and the label differences of the frames more than 0.15 below and above.
+fn off_the_experts_path(
+    noisy: &TrajectoryData,
+    clean: &TrajectoryData,
+    axis: usize,
+    off: impl Fn(f32) -> f32,
+) -> (f32, Vec<f32>, Vec<f32>) {
+    let (mut below, mut above) = (Vec::new(), Vec::new());
     let mut furthest = 0.0f32;
     for (p, c) in noisy.pose.iter().zip(&noisy.control) {
         let j = (0..clean.len())
             .min_by(|&a, &b| (clean.pose[a][1] - p[1]).abs().total_cmp(&(clean.pose[b][1] - p[1]).abs()))
             .expect("a clean frame");
-        let off = p[2] - clean.pose[j][2];
-        furthest = furthest.max(off.abs());
-        let dvz = c[2] - clean.control[j][2];
-        if off < -0.15 {
-            low.push(dvz);
-        } else if off > 0.15 {
-            high.push(dvz);
+        let o = off(p[axis] - clean.pose[j][axis]);
+        furthest = furthest.max(o.abs());
+        let label = c[axis] - clean.control[j][axis];
+        if o < -0.15 {
+            below.push(label);
+        } else if o > 0.15 {
+            above.push(label);
         }
     }
+    (furthest, below, above)
+}
+
+#[test]
+fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
+    let clean = flight_of_rc2_12("vz-clean", "");
+    let noisy = flight_of_rc2_12("vz-noisy", "vertical_noise = { theta = 0.5, std = 0.2 }\n");
+    let again = flight_of_rc2_12("vz-again", "vertical_noise = { theta = 0.5, std = 0.2 }\n");
+    assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
+    let (furthest, low, high) = off_the_experts_path(&noisy, &clean, 2, |dz| dz);
     assert!(furthest > 0.3, "the disturbance took the vehicle only {furthest} m off the expert's height");
     let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
     assert!(low.len() + high.len() >= 50, "{} frames below and {} above the expert's height", low.len(), high.len());
@@ -460,31 +466,16 @@ fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
 
 #[test]
 fn yaw_exploration_flies_off_the_experts_heading_and_labels_the_turn_back() {
-    let clean = flight_of_rc2_12("yaw-clean", None);
-    let noisy = flight_of_rc2_12_with("yaw-noisy", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
-    let again = flight_of_rc2_12_with("yaw-again", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
+    let clean = flight_of_rc2_12("yaw-clean", "");
+    let noisy = flight_of_rc2_12("yaw-noisy", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
+    let again = flight_of_rc2_12("yaw-again", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
     assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
     assert_ne!(noisy.pose, clean.pose, "the disturbance changed the flight");
     assert_eq!(noisy.flags.last(), clean.flags.last(), "the expert still ends its flight as it does undisturbed");
-    // Against the undisturbed flight's frame nearest along the room: how far the heading is
-    // turned off the expert's own (yaw, index 5; + is anticlockwise), and how its yaw-rate
-    // label (index 5; + turns anticlockwise) differs from the one it gave there.
+    // Yaw + is anticlockwise, and a + yaw-rate label turns anticlockwise: turned left of the
+    // expert's heading is above it.
     let wrap = |a: f32| (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
-    let (mut left, mut right) = (Vec::new(), Vec::new());
-    let mut furthest = 0.0f32;
-    for (p, c) in noisy.pose.iter().zip(&noisy.control) {
-        let j = (0..clean.len())
-            .min_by(|&a, &b| (clean.pose[a][1] - p[1]).abs().total_cmp(&(clean.pose[b][1] - p[1]).abs()))
-            .expect("a clean frame");
-        let off = wrap(p[5] - clean.pose[j][5]);
-        furthest = furthest.max(off.abs());
-        let turn = c[5] - clean.control[j][5];
-        if off > 0.15 {
-            left.push(turn);
-        } else if off < -0.15 {
-            right.push(turn);
-        }
-    }
+    let (furthest, right, left) = off_the_experts_path(&noisy, &clean, 5, wrap);
     assert!(furthest > 0.3, "the disturbance turned the vehicle only {furthest} rad off the expert's heading");
     assert!(left.len() + right.len() >= 50, "{} frames turned left and {} right", left.len(), right.len());
     let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
