@@ -6,9 +6,16 @@ use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, Flo
 use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyError, PolicyInput};
 use proptest::prelude::*;
 
-/// RMS control error of the int8 policy relative to the float policy's RMS output, over a
-/// sequence of frames from the calibration distribution.
-const POLICY_REL_RMS_TOL: f32 = 0.05;
+/// RMS control error of the int8 policy relative to the RMS output of the same float network
+/// with its weights rounded to int8 ([`FloatPolicy::with_int8_weights`]), over held-out
+/// frames from the calibration distribution: the kernels' own error (activation rounding,
+/// gate tables, fixed-point LSTM state). Worst of 300 random networks: 0.025 (LSTM).
+const KERNEL_REL_RMS_TOL: f32 = 0.05;
+/// The same against the float network itself: the kernels' error plus the weight rounding,
+/// which a near-integrating LSTM unit (forget gate close to 1) amplifies over a sequence.
+/// Worst of 300 random networks: 0.035; one case proptest found in CI: 0.064, of which
+/// 0.061 is the weight rounding alone (its entry in `policy.proptest-regressions`).
+const POLICY_REL_RMS_TOL: f32 = 0.1;
 /// End-to-end policies: RMS control error relative to the RMS frame-to-frame variation of
 /// the float controls (the encoder's requantised convolutions add error).
 const E2E_REL_RMS_TOL: f32 = 0.1;
@@ -102,8 +109,10 @@ proptest! {
         let cal: Vec<Vec<Vec<f32>>> = all.iter().map(|s| s[..60].to_vec()).collect();
         let blob = net.quantize(&cal).expect("quantize");
         let test = all[0][60..].to_vec();
-        let e = rel_rms(&net, &blob, &test);
-        prop_assert!(e < POLICY_REL_RMS_TOL, "{arch:?} d={d}: relative RMS error {e}");
+        let kernel = rel_rms(&net.with_int8_weights(), &blob, &test);
+        prop_assert!(kernel < KERNEL_REL_RMS_TOL, "{arch:?} d={d}: relative RMS error {kernel} against the int8-weight float network");
+        let total = rel_rms(&net, &blob, &test);
+        prop_assert!(total < POLICY_REL_RMS_TOL, "{arch:?} d={d}: relative RMS error {total} against the float network");
     }
 
     #[test]

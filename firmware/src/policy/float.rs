@@ -505,6 +505,37 @@ impl FloatPolicy {
     }
 }
 
+impl FloatPolicy {
+    /// This network with every weight row rounded to int8 exactly as [`FloatPolicy::quantize`]
+    /// rounds it, the arithmetic left in float. The int8 policy is held to this reference to
+    /// tell the kernels' error (activations, gate tables, fixed-point state) from the
+    /// weight rounding, which no kernel can undo and which a near-integrating LSTM unit can
+    /// amplify over a sequence.
+    pub fn with_int8_weights(&self) -> FloatPolicy {
+        let round = |w: &[f32], rows: usize| -> Vec<f32> {
+            let cols = w.len().checked_div(rows).unwrap_or(0);
+            let (q, s) = per_channel(w, rows, cols);
+            q.iter().enumerate().map(|(k, &v)| (v as f64 * s[k / cols.max(1)]) as f32).collect()
+        };
+        let mut net = self.clone();
+        if let Some(e) = &mut net.encoder {
+            for c in &mut e.convs {
+                c.w = round(&c.w, c.out_channels);
+            }
+        }
+        for l in &mut net.layers {
+            match l {
+                FloatLayer::Dense(d) => d.w = round(&d.w, d.outputs),
+                FloatLayer::Lstm(l) => {
+                    l.wx = round(&l.wx, 4 * l.hidden);
+                    l.wh = round(&l.wh, 4 * l.hidden);
+                }
+            }
+        }
+        net
+    }
+}
+
 fn mult(real: f64, layer: usize) -> Result<Multiplier, String> {
     Multiplier::from_real(real).ok_or_else(|| format!("layer {layer}: requantisation scale {real} out of range"))
 }
