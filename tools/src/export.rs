@@ -100,7 +100,7 @@ pub fn export(o: &ExportOptions) -> Result<PathBuf> {
             let src = if model.is_file() { model } else { PathBuf::from(encoder) };
             let bytes = read_model_file(&src).with_context(|| format!("reading the encoder, {}", src.display()))?;
             let outer = onnx::import(&bytes).with_context(|| src.display().to_string())?;
-            let frozen = crossroom_train::net::FrozenEncoder::of(&outer, &burn::tensor::Device::flex())?;
+            let frozen = crossroom_train::net::FrozenEncoder::of(&outer)?;
             frozen.compose(&policy).with_context(|| format!("{} on the encoder of {}", ck.display(), src.display()))?
         }
         None => policy,

@@ -211,7 +211,10 @@ fn load_views(
                     images.extend(FloatEncoder::image_input(&rgb[t * w * h * 3..(t + 1) * w * h * 3], w, h));
                 }
                 match encoder {
-                    Some(e) => x.extend(e.encode(&images)),
+                    Some(e) => x.extend(e.encode(&images).map_err(|e| DatasetError::Features {
+                        what: format!("the frozen encoder on {}", path.display()),
+                        message: e.to_string(),
+                    })?),
                     None => x.extend(images),
                 }
             }

@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use burn::tensor::Device;
 use crossroom_sitl::plot::plot_lines;
 use crossroom_train::net::{Arch, FrozenEncoder, NetConfig};
 use crossroom_train::{Checkpoints, ClipScope, ComputeBackend, Sampling, Scheme, TrainConfig, TrainReport, onnx};
@@ -449,7 +448,7 @@ fn frozen_encoder(path: &Path, net: &NetConfig, s: &TrainSettings) -> Result<Fro
     if policy.input != net.input {
         bail!("--encoder {} takes {}, the data sets hold {}", path.display(), policy.input, net.input);
     }
-    FrozenEncoder::of(&policy, &Device::flex()).with_context(|| format!("--encoder {}", path.display()))
+    FrozenEncoder::of(&policy).with_context(|| format!("--encoder {}", path.display()))
 }
 
 /// `loss.png` and `history.csv`.

@@ -295,7 +295,7 @@ fn a_head_trained_on_a_frozen_encoder_keeps_the_encoder_and_learns() {
     assert_eq!(lstm.card.architecture.input, policy.input);
 
     // The composed policy is the encoder then the head, frame for frame.
-    let frozen = FrozenEncoder::of(&enc_policy, &burn::tensor::Device::flex()).expect("encoder");
+    let frozen = FrozenEncoder::of(&enc_policy).expect("encoder");
     let cached = data.join("encoded").join(frozen.sha256()).join("rgb-0000.safetensors");
     assert!(cached.is_file(), "the features were not kept for the next run: {}", cached.display());
     let head_only = frozen.head_of(&policy).expect("head");
@@ -303,7 +303,7 @@ fn a_head_trained_on_a_frozen_encoder_keeps_the_encoder_and_learns() {
     let flights = crossroom_tools::sequences::load_rgb_sequences(&data, 1, None, 0).expect("flights");
     let (mut s_full, mut s_head) = (policy.new_state(), head_only.new_state());
     for img in seqs.seqs[0].x.chunks(seqs.dim) {
-        let features = frozen.encode(img);
+        let features = frozen.encode(img).expect("encode");
         let (a, b) = (policy.step(&mut s_full, img), head_only.step(&mut s_head, &features));
         let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(diff < 1e-4, "composed {a:?} against encoder + head {b:?}");

@@ -5,15 +5,23 @@
 //! The end-to-end fc (the paper's conv encoder on 128 × 72 RGB, batch 32) in samples per
 //! second.
 //!
-//! `cargo bench -p crossroom-train --bench train` (`-- e2e` for the end-to-end network only;
-//! `-- --backend=wgpu e2e` on burn's GPU backend instead of flex)
+//! Encoding images with a frozen end-to-end encoder (what `crossroom train --encoder` does to
+//! every image of its data sets first), in images per second: on tract, as it runs, and
+//! burn's forward pass of the same encoder, as it ran before.
+//!
+//! `cargo bench -p crossroom-train --bench train` (`-- e2e` for the end-to-end network only,
+//! `-- encode` for the encoders; `-- --backend=wgpu e2e` on burn's GPU backend instead of
+//! flex)
 
 use burn::tensor::Device;
+use burn::tensor::{Tensor, TensorData};
 use crossroom_firmware::policy::PolicyInput;
-use crossroom_train::net::{Arch, E2E_IMAGE, NetConfig};
+use crossroom_train::net::{Arch, ControlNet, E2E_IMAGE, NetConfig, values};
+use crossroom_train::runtime::OnnxEncoder;
 use crossroom_train::{Checkpoints, ComputeBackend, Scheme, Sequence, SequenceSet, TrainConfig, train};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
 
 fn data(seqs: usize, len: usize, dim: usize) -> SequenceSet {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -81,6 +89,32 @@ fn main() {
             "samples/s",
             e.seconds,
             images.frames()
+        );
+    }
+    if filter.as_ref().is_none_or(|f| "encode".contains(f.as_str())) {
+        let (w, h) = E2E_IMAGE;
+        let cfg = NetConfig::end_to_end(Arch::Fc, w, h).expect("config");
+        let net = ControlNet::init(&cfg, 1, &dev);
+        let float = net.to_float(&cfg);
+        let encoder = float.encoder.as_ref().expect("an encoder");
+        let d = encoder.input_len();
+        let n = 512;
+        let images = data(1, n, d).seqs.remove(0).x;
+        let tract = OnnxEncoder::new(encoder, 1).expect("tract encoder");
+        let t = Instant::now();
+        let features = tract.encode(&images).expect("encode");
+        let tract_rate = n as f64 / t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let mut burn_features = Vec::with_capacity(features.len());
+        for chunk in images.chunks(64 * d) {
+            let x = Tensor::<2>::from_data(TensorData::new(chunk.to_vec(), [chunk.len() / d, d]), &dev);
+            burn_features.extend(values(&net.encode(x)));
+        }
+        let burn_rate = n as f64 / t.elapsed().as_secs_f64();
+        let diff = features.iter().zip(&burn_features).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        println!(
+            "{:16} {tract_rate:9.1} {:15} on tract (one a call), {burn_rate:.1} on burn (64 a call); {n} images of {w}x{h}, features differ by {diff:.1e} at most",
+            "encode", "images/s"
         );
     }
 }

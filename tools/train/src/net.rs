@@ -325,7 +325,7 @@ impl ControlNet {
 
     /// The encoder on `x` `[N, 3·H·W]` (channel-major images) → `[N, features]`; the
     /// identity for feature networks.
-    fn encode(&self, x: Tensor<2>) -> Tensor<2> {
+    pub fn encode(&self, x: Tensor<2>) -> Tensor<2> {
         let Some((w, h)) = self.image else { return x };
         let n = x.dims()[0];
         let mut y = x.reshape([n, 3, h, w]);
@@ -521,17 +521,17 @@ pub fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 pub struct FrozenEncoder {
     /// The weights, as the policy file holds them.
     pub float: FloatEncoder,
-    net: ControlNet,
-    device: Device,
+    runtime: crate::runtime::OnnxEncoder,
 }
 
-/// Images encoded per call (bounds the im2col buffers: the first convolution's patches of 64
-/// images of 128 × 72 take about 180 MB).
-const ENCODE_BATCH: usize = 64;
+/// Images tract encodes per call: one, the calls spread over the cores. Batches of 4 and 16
+/// ran at 0.57× and 0.45× the rate of single images on the 2-core machine (the larger
+/// convolution buffers leave the cache).
+const ENCODE_BATCH: usize = 1;
 
 impl FrozenEncoder {
-    /// The encoder of `policy` (an end-to-end policy), on `device`.
-    pub fn of(policy: &FloatPolicy, device: &Device) -> Result<Self, TrainError> {
+    /// The encoder of `policy` (an end-to-end policy).
+    pub fn of(policy: &FloatPolicy) -> Result<Self, TrainError> {
         policy.validate().map_err(TrainError::Model)?;
         let Some(e) = &policy.encoder else {
             return Err(TrainError::Model(format!(
@@ -539,17 +539,8 @@ impl FrozenEncoder {
                 policy.input
             )));
         };
-        let conv = e
-            .convs
-            .iter()
-            .enumerate()
-            .map(|(k, c)| ConvLayer {
-                weight: param(c.w.clone(), [c.out_channels, c.in_channels, c.kernel, c.kernel], device, conv_id(k, 0)),
-                bias: param(c.b.clone(), [c.out_channels], device, conv_id(k, 1)),
-            })
-            .collect();
-        let net = ControlNet { conv, image: Some((e.width, e.height)), lstm: Vec::new(), dense: Vec::new() };
-        Ok(FrozenEncoder { float: e.clone(), net, device: device.clone() })
+        let runtime = crate::runtime::OnnxEncoder::new(e, ENCODE_BATCH)?;
+        Ok(FrozenEncoder { float: e.clone(), runtime })
     }
 
     /// Features per image.
@@ -585,15 +576,8 @@ impl FrozenEncoder {
 
     /// Encode images (each [`FloatEncoder::input_len`] values, channel-major, as
     /// [`FloatEncoder::image_input`] makes them) → `[N, features]`, row-major.
-    pub fn encode(&self, images: &[f32]) -> Vec<f32> {
-        let d = self.float.input_len();
-        let mut out = Vec::with_capacity(images.len() / d.max(1) * self.features());
-        for chunk in images.chunks(ENCODE_BATCH * d) {
-            let n = chunk.len() / d;
-            let x = Tensor::<2>::from_data(TensorData::new(chunk[..n * d].to_vec(), [n, d]), &self.device);
-            out.extend(values(&self.net.encode(x)));
-        }
-        out
+    pub fn encode(&self, images: &[f32]) -> Result<Vec<f32>, TrainError> {
+        self.runtime.encode(images)
     }
 
     /// The end-to-end policy made of this encoder and `head`, a policy trained on its

@@ -291,6 +291,34 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
     Ok(model.encode_to_vec())
 }
 
+/// The convolution encoder of an end-to-end policy alone, as ONNX: `x` `[N, 3·H·W]` (the
+/// images as [`FloatEncoder::image_input`] makes them) → `features` `[N, F]`, the same nodes
+/// as in [`export`]'s end-to-end graphs. A frozen encoder runs it on tract.
+pub fn export_encoder(e: &FloatEncoder) -> Result<Vec<u8>, TrainError> {
+    if e.convs.is_empty() || e.output_len() == 0 {
+        return Err(TrainError::Model("the encoder has no convolution or no output".into()));
+    }
+    let (mut nodes, mut inits) = (Vec::new(), Vec::new());
+    encoder_nodes(e, "x", &mut nodes, &mut inits);
+    nodes.push(node("Identity", "enc.features", &["enc.out"], &["features"], vec![]));
+    let model = pb::ModelProto {
+        ir_version: IR_VERSION,
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: OPSET }],
+        producer_name: "crossroom".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        graph: Some(pb::GraphProto {
+            node: nodes,
+            name: "crossroom_encoder".into(),
+            initializer: inits,
+            input: vec![value_info("x", &[Dim::Sym("N"), Dim::Fixed(e.input_len())])],
+            output: vec![value_info("features", &[Dim::Sym("N"), Dim::Fixed(e.output_len())])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    Ok(model.encode_to_vec())
+}
+
 /// The metadata entries of an ONNX model.
 pub fn metadata(bytes: &[u8]) -> Result<BTreeMap<String, String>, TrainError> {
     let model = pb::ModelProto::decode(bytes).map_err(|e| TrainError::Onnx(format!("not an ONNX model: {e}")))?;

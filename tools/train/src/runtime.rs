@@ -1,11 +1,14 @@
 //! Running an exported policy on tract-onnx: the parity reference for export, the float
-//! baseline the int8 firmware is timed against, and a float policy for evaluation flights.
+//! baseline the int8 firmware is timed against, a float policy for evaluation flights, and
+//! the frozen encoder that turns a data set's images into a head's features.
 
 use tract_onnx::prelude::*;
 
 use crate::TrainError;
 use crate::onnx;
+use crossroom_firmware::policy::float::FloatEncoder;
 use crossroom_firmware::policy::{Arch, PolicyInput};
+use rayon::prelude::*;
 
 type Plan = std::sync::Arc<TypedRunnableModel>;
 
@@ -105,5 +108,69 @@ impl OnnxPolicy {
             }
         };
         Ok(OnnxOutput { y: take(0)?, hn: take(1)?, cn: take(2)? })
+    }
+}
+
+/// An end-to-end policy's convolution encoder on tract, `batch` images a call, the calls
+/// spread over rayon's threads. Encoding a data set is the slow part of training a head on a
+/// frozen encoder, and tract's convolutions, one image a call, beat burn's batched forward
+/// pass on the CPU (`cargo bench -p crossroom-train --bench train -- encode`).
+#[derive(Debug)]
+pub struct OnnxEncoder {
+    plan: Plan,
+    batch: usize,
+    input_len: usize,
+    features: usize,
+}
+
+impl OnnxEncoder {
+    /// `encoder` ([`crate::onnx::export_encoder`]) optimised for batches of `batch` images.
+    pub fn new(encoder: &FloatEncoder, batch: usize) -> Result<Self, TrainError> {
+        if batch == 0 {
+            return Err(TrainError::Model("an encoder batch of 0 images".into()));
+        }
+        let bytes = onnx::export_encoder(encoder)?;
+        let (input_len, features) = (encoder.input_len(), encoder.output_len());
+        let plan = tract_onnx::onnx()
+            .model_for_read(&mut &bytes[..])
+            .map_err(err)?
+            .with_input_fact(0, f32::fact([batch, input_len]).into())
+            .map_err(err)?
+            .into_optimized()
+            .map_err(err)?
+            .into_runnable()
+            .map_err(err)?;
+        Ok(OnnxEncoder { plan, batch, input_len, features })
+    }
+
+    /// Features per image.
+    pub fn features(&self) -> usize {
+        self.features
+    }
+
+    /// `images` (a whole number of images, each `3·H·W` values) → `[N, features]`,
+    /// row-major. A last partial batch is padded with black images whose features are
+    /// dropped.
+    pub fn encode(&self, images: &[f32]) -> Result<Vec<f32>, TrainError> {
+        if !images.len().is_multiple_of(self.input_len) {
+            return Err(TrainError::Data(format!(
+                "{} values are not a whole number of {}-value images",
+                images.len(),
+                self.input_len
+            )));
+        }
+        let parts: Vec<Vec<f32>> = images
+            .par_chunks(self.batch * self.input_len)
+            .map(|chunk| {
+                let n = chunk.len() / self.input_len;
+                let mut x = chunk.to_vec();
+                x.resize(self.batch * self.input_len, 0.0);
+                let x = Tensor::from_shape(&[self.batch, self.input_len], &x).map_err(err)?;
+                let out = self.plan.run(tvec!(x.into())).map_err(err)?;
+                let y = out[0].to_plain_array_view::<f32>().map_err(err)?;
+                Ok(y.iter().take(n * self.features).copied().collect())
+            })
+            .collect::<Result<_, TrainError>>()?;
+        Ok(parts.concat())
     }
 }

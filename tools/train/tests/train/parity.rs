@@ -7,7 +7,7 @@ use crossroom_firmware::policy::PolicyInput;
 use crossroom_firmware::policy::float::FloatPolicy;
 use crossroom_train::net::{Arch, ControlNet, LayerState, NetConfig, values};
 use crossroom_train::onnx;
-use crossroom_train::runtime::OnnxPolicy;
+use crossroom_train::runtime::{OnnxEncoder, OnnxPolicy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
@@ -182,6 +182,32 @@ fn end_to_end_networks_match_tract_and_the_float_reference() {
     // fc5 cannot be end to end; a too-small image is refused.
     assert!(NetConfig::end_to_end(Arch::Fc5, 32, 16).is_err());
     assert!(NetConfig::end_to_end(Arch::Fc, 8, 8).expect_err("small").to_string().contains("too small"));
+}
+
+#[test]
+fn the_frozen_encoder_on_tract_gives_the_float_references_features_for_any_number_of_images() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let (cfg, n, _) = e2e_net(Arch::Fc, 23);
+    let float = n.to_float(&cfg);
+    let e = float.encoder.as_ref().expect("an end-to-end net has an encoder");
+    let (d, f) = (e.input_len(), e.output_len());
+    let tract = OnnxEncoder::new(e, 4).expect("tract loads the encoder");
+    assert_eq!(tract.features(), f);
+    // Fewer than a batch, a whole batch, several and a part: the padding is dropped.
+    for images in [1usize, 4, 9] {
+        let x = rand_image(&mut rng, images * d);
+        let got = tract.encode(&x).expect("encode");
+        assert_eq!(got.len(), images * f, "{images} images");
+        for (k, (image, features)) in x.chunks(d).zip(got.chunks(f)).enumerate() {
+            let want = e.forward_traced(image, |_, _| {});
+            let diff = max_diff(features, &want);
+            assert!(diff < PARITY_TOL, "image {k} of {images}: tract differs from the float reference by {diff}");
+        }
+    }
+    assert!(tract.encode(&[]).expect("no images").is_empty());
+    let err = tract.encode(&vec![0.5; d + 1]).expect_err("a partial image").to_string();
+    assert!(err.contains("whole number"), "{err}");
+    assert!(OnnxEncoder::new(e, 0).is_err(), "a batch of 0 images");
 }
 
 fn python() -> PathBuf {
