@@ -324,7 +324,8 @@ impl ControlNet {
     }
 
     /// The encoder on `x` `[N, 3·H·W]` (channel-major images) → `[N, features]`; the
-    /// identity for feature networks.
+    /// identity for feature networks. (Public for the benchmark that sets it against the
+    /// frozen encoder on tract.)
     pub fn encode(&self, x: Tensor<2>) -> Tensor<2> {
         let Some((w, h)) = self.image else { return x };
         let n = x.dims()[0];
@@ -525,8 +526,8 @@ pub struct FrozenEncoder {
 }
 
 /// Images tract encodes per call: one, the calls spread over the cores. Batches of 4 and 16
-/// ran at 0.57× and 0.45× the rate of single images on the 2-core machine (the larger
-/// convolution buffers leave the cache).
+/// ran at 0.57× and 0.45× the rate of single images on the 2-core machine (measured beside
+/// a build, as ratios; why is not measured).
 const ENCODE_BATCH: usize = 1;
 
 impl FrozenEncoder {
