@@ -422,12 +422,19 @@ fn off_the_experts_path(
     (furthest, below, above)
 }
 
+/// The expert's flight of rc2:12 without and with `noise` (a spec line), the noisy one
+/// checked to be the same bytes when recorded again from the same spec.
+fn clean_and_noisy_flights(name: &str, noise: &str) -> (TrajectoryData, TrajectoryData) {
+    let clean = flight_of_rc2_12(&format!("{name}-clean"), "");
+    let noisy = flight_of_rc2_12(&format!("{name}-noisy"), noise);
+    let again = flight_of_rc2_12(&format!("{name}-again"), noise);
+    assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
+    (clean, noisy)
+}
+
 #[test]
 fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
-    let clean = flight_of_rc2_12("vz-clean", "");
-    let noisy = flight_of_rc2_12("vz-noisy", "vertical_noise = { theta = 0.5, std = 0.2 }\n");
-    let again = flight_of_rc2_12("vz-again", "vertical_noise = { theta = 0.5, std = 0.2 }\n");
-    assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
+    let (clean, noisy) = clean_and_noisy_flights("vz", "vertical_noise = { theta = 0.5, std = 0.2 }\n");
     let (furthest, low, high) = off_the_experts_path(&noisy, &clean, 2, |dz| dz);
     assert!(furthest > 0.3, "the disturbance took the vehicle only {furthest} m off the expert's height");
     let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
@@ -466,10 +473,7 @@ fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
 
 #[test]
 fn yaw_exploration_flies_off_the_experts_heading_and_labels_the_turn_back() {
-    let clean = flight_of_rc2_12("yaw-clean", "");
-    let noisy = flight_of_rc2_12("yaw-noisy", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
-    let again = flight_of_rc2_12("yaw-again", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
-    assert_eq!(noisy.to_bytes().expect("bytes"), again.to_bytes().expect("bytes"), "same spec, same flight");
+    let (clean, noisy) = clean_and_noisy_flights("yaw", "yaw_rate_noise = { theta = 0.5, std = 0.3 }\n");
     assert_ne!(noisy.pose, clean.pose, "the disturbance changed the flight");
     assert_eq!(noisy.flags.last(), clean.flags.last(), "the expert still ends its flight as it does undisturbed");
     // Yaw + is anticlockwise, and a + yaw-rate label turns anticlockwise: turned left of the

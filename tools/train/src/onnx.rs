@@ -272,23 +272,29 @@ pub fn export(policy: &FloatPolicy, meta: &BTreeMap<String, String>) -> Result<V
         props.push(pb::StringStringEntryProto { key: META_IMAGE.into(), value: format!("{}x{}", e.width, e.height) });
     }
     props.extend(meta.iter().map(|(k, v)| pb::StringStringEntryProto { key: k.clone(), value: v.clone() }));
-    let model = pb::ModelProto {
+    let graph = pb::GraphProto {
+        node: nodes,
+        name: format!("crossroom_{kind}"),
+        initializer: inits,
+        input: inputs,
+        output: outputs,
+        ..Default::default()
+    };
+    Ok(model_bytes(graph, props))
+}
+
+/// A model of `graph` at [`OPSET`] and [`IR_VERSION`], with `props` as its metadata.
+fn model_bytes(graph: pb::GraphProto, props: Vec<pb::StringStringEntryProto>) -> Vec<u8> {
+    pb::ModelProto {
         ir_version: IR_VERSION,
         opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: OPSET }],
         producer_name: "crossroom".into(),
         producer_version: env!("CARGO_PKG_VERSION").into(),
-        graph: Some(pb::GraphProto {
-            node: nodes,
-            name: format!("crossroom_{kind}"),
-            initializer: inits,
-            input: inputs,
-            output: outputs,
-            ..Default::default()
-        }),
+        graph: Some(graph),
         metadata_props: props,
         ..Default::default()
-    };
-    Ok(model.encode_to_vec())
+    }
+    .encode_to_vec()
 }
 
 /// The convolution encoder of an end-to-end policy alone, as ONNX: `x` `[N, 3·H·W]` (the
@@ -301,22 +307,15 @@ pub fn export_encoder(e: &FloatEncoder) -> Result<Vec<u8>, TrainError> {
     let (mut nodes, mut inits) = (Vec::new(), Vec::new());
     encoder_nodes(e, "x", &mut nodes, &mut inits);
     nodes.push(node("Identity", "enc.features", &["enc.out"], &["features"], vec![]));
-    let model = pb::ModelProto {
-        ir_version: IR_VERSION,
-        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: OPSET }],
-        producer_name: "crossroom".into(),
-        producer_version: env!("CARGO_PKG_VERSION").into(),
-        graph: Some(pb::GraphProto {
-            node: nodes,
-            name: "crossroom_encoder".into(),
-            initializer: inits,
-            input: vec![value_info("x", &[Dim::Sym("N"), Dim::Fixed(e.input_len())])],
-            output: vec![value_info("features", &[Dim::Sym("N"), Dim::Fixed(e.output_len())])],
-            ..Default::default()
-        }),
+    let graph = pb::GraphProto {
+        node: nodes,
+        name: "crossroom_encoder".into(),
+        initializer: inits,
+        input: vec![value_info("x", &[Dim::Sym("N"), Dim::Fixed(e.input_len())])],
+        output: vec![value_info("features", &[Dim::Sym("N"), Dim::Fixed(e.output_len())])],
         ..Default::default()
     };
-    Ok(model.encode_to_vec())
+    Ok(model_bytes(graph, Vec::new()))
 }
 
 /// The metadata entries of an ONNX model.

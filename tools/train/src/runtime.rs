@@ -163,9 +163,15 @@ impl OnnxEncoder {
             .par_chunks(self.batch * self.input_len)
             .map(|chunk| {
                 let n = chunk.len() / self.input_len;
-                let mut x = chunk.to_vec();
-                x.resize(self.batch * self.input_len, 0.0);
-                let x = Tensor::from_shape(&[self.batch, self.input_len], &x).map_err(err)?;
+                // Only a last, partial batch is copied, to be padded.
+                let padded;
+                let full = if n == self.batch {
+                    chunk
+                } else {
+                    padded = [chunk, &vec![0.0; (self.batch - n) * self.input_len]].concat();
+                    &padded
+                };
+                let x = Tensor::from_shape(&[self.batch, self.input_len], full).map_err(err)?;
                 let out = self.plan.run(tvec!(x.into())).map_err(err)?;
                 let y = out[0].to_plain_array_view::<f32>().map_err(err)?;
                 Ok(y.iter().take(n * self.features).copied().collect())
