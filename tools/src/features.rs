@@ -385,6 +385,12 @@ fn check_strips(path: &Path, strips: usize) -> Result<(), DatasetError> {
     Ok(())
 }
 
+/// A recorded pose `[x, y, z, roll, pitch, yaw]` as the camera's eye and the body rotation
+/// the simulator composes from it (pitch positive nose up).
+pub fn camera_pose(p: &[f32; 6]) -> ([f32; 3], UnitQuaternion<f32>) {
+    ([p[0], p[1], p[2]], UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]))
+}
+
 fn one(
     dir: &Path,
     file: &str,
@@ -413,8 +419,7 @@ fn one(
     // Resized images: the centre camera's, and with `rgb_only` every camera's.
     let raw_cams = if backbone.is_none() { cams } else { 1 };
     let mut raw: Vec<Vec<u8>> = vec![Vec::new(); raw_cams];
-    // The body rotation as the simulator composes it (pitch positive nose up).
-    let pose = |p: &[f32; 6]| ([p[0], p[1], p[2]], UnitQuaternion::from_euler_angles(p[3], -p[4], p[5]));
+    let pose = camera_pose;
     // A pipeline: this worker's renderer draws the next frames (a bounded queue ahead) while
     // the backbone runs on the last ones, which matters where the renderer is a GPU.
     // Each frame's camera pose goes with its images (the expert's depth is taken there).

@@ -66,7 +66,12 @@ pub fn golden(o: &GoldenOptions) -> Result<(PathBuf, usize)> {
     let n = o.frames.min(s.len());
     let set = SequenceSet {
         dim: all.dim,
-        seqs: vec![Sequence { x: s.x[..n * all.dim].to_vec(), y: s.y[..n * CONTROLS].to_vec(), source: 0 }],
+        seqs: vec![Sequence {
+            x: s.x[..n * all.dim].to_vec(),
+            y: s.y[..n * CONTROLS].to_vec(),
+            source: 0,
+            depth: Vec::new(),
+        }],
     };
     let g = golden_set(&blob, &onnx_bytes, &set)?;
     let name = o.model.file_stem().map_or("policy".into(), |s| s.to_string_lossy().to_string());

@@ -24,6 +24,7 @@ pub mod augment;
 pub mod card;
 pub mod dagger;
 pub mod dataset;
+pub mod depth_labels;
 pub mod eval;
 pub mod export;
 pub mod features;

@@ -135,7 +135,19 @@ pub fn load_rgb_views(
     source_offset: usize,
     recovery: bool,
 ) -> Result<SequenceSet, DatasetError> {
-    load_views(dir, stride, max_frames, source_offset, recovery, None)
+    load_views(dir, stride, max_frames, source_offset, recovery, None, false)
+}
+
+/// [`load_rgb_views`] with the expert's depth image at each centre-camera frame
+/// ([`Sequence::depth`], from `crossroom dataset depth`), the auxiliary depth loss's target;
+/// the recovery views have none.
+pub fn load_rgb_views_with_depth(
+    dir: &Path,
+    stride: usize,
+    source_offset: usize,
+    recovery: bool,
+) -> Result<SequenceSet, DatasetError> {
+    load_views(dir, stride, None, source_offset, recovery, None, true)
 }
 
 /// [`load_rgb_views`] of every frame through a frozen `encoder`: the sequences hold its
@@ -147,7 +159,7 @@ pub fn load_encoded_views(
     recovery: bool,
     encoder: &FrozenEncoder,
 ) -> Result<SequenceSet, DatasetError> {
-    load_views(dir, 1, None, source_offset, recovery, Some(encoder))
+    load_views(dir, 1, None, source_offset, recovery, Some(encoder), false)
 }
 
 fn load_views(
@@ -157,6 +169,7 @@ fn load_views(
     source_offset: usize,
     recovery: bool,
     encoder: Option<&FrozenEncoder>,
+    with_depth: bool,
 ) -> Result<SequenceSet, DatasetError> {
     let m = Manifest::verify(dir)?;
     let stride = stride.max(1);
@@ -177,7 +190,7 @@ fn load_views(
                 let frames = x.len() / c.features;
                 set.dim = c.features;
                 let y = labels[..frames].iter().flat_map(|r| r.iter().copied()).collect();
-                set.seqs.push(Sequence { x, y, source: source_offset + i });
+                set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new() });
             }
             continue;
         }
@@ -222,7 +235,20 @@ fn load_views(
             if cache.is_some() {
                 encoded.push(x.clone());
             }
-            set.seqs.push(Sequence { x, y, source: source_offset + i });
+            let depth = if with_depth && view == RGB_VIEWS[0] {
+                let all = crate::depth_labels::load_depth_labels(dir, &e.file)?;
+                let n = crossroom_train::net::DEPTH_PIXELS;
+                if all.len() != traj.len() * n {
+                    return Err(corrupt(
+                        &dir.join(crate::depth_labels::depth_file(&e.file)),
+                        format!("{} depth images for {} frames", all.len() / n, traj.len()),
+                    ));
+                }
+                keep.iter().flat_map(|&t| all[t * n..(t + 1) * n].iter().copied()).collect()
+            } else {
+                Vec::new()
+            };
+            set.seqs.push(Sequence { x, y, source: source_offset + i, depth });
         }
         if let Some(c) = &cache {
             c.store(views, &encoded)?;
@@ -348,7 +374,7 @@ pub fn load_sequences(
             };
             let y: Vec<f32> = labels[..frames].iter().flat_map(|r| r.iter().copied()).collect();
             debug_assert_eq!(y.len(), frames * CONTROLS);
-            set.seqs.push(Sequence { x, y, source: source_offset + i });
+            set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new() });
         }
     }
     Ok(set)
@@ -377,10 +403,17 @@ pub fn load_data_sets(
     input: InputKind,
     recovery: bool,
     stride: usize,
+    depth: bool,
 ) -> Result<SequenceSet, DatasetError> {
+    if depth && input != InputKind::Rgb {
+        return Err(DatasetError::Features {
+            what: "the depth labels".into(),
+            message: format!("are targets for an encoder of RGB images, not for {input} data"),
+        });
+    }
     aggregate(dirs, |d| {
         if input == InputKind::Rgb {
-            load_rgb_views(d, stride, None, 0, recovery)
+            load_views(d, stride, None, 0, recovery, None, depth)
         } else {
             load_sequences(d, input, recovery, 0)
         }

@@ -63,6 +63,9 @@ pub struct TrainSettings {
     pub init_scale: Option<f32>,
     /// Where the training computes (burn-flex on the CPU).
     pub backend: ComputeBackend,
+    /// Weight of the auxiliary depth loss (0: none; the end-to-end fc only, on data sets
+    /// with depth labels; see [`TrainConfig::depth_aux`]).
+    pub depth_aux: f32,
 }
 
 impl TrainSettings {
@@ -90,6 +93,7 @@ impl TrainSettings {
         clip_scope: ClipScope::PerTensor,
         init_scale: None,
         backend: ComputeBackend::Flex,
+        depth_aux: 0.0,
     };
 
     /// The authors' settings, as far as the paper and their code (`kkelchte/autopilot_p2_t7`
@@ -339,6 +343,14 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
     if s.augment == 0 || (s.augment > 1 && (s.input != InputKind::Rgb || s.net != Arch::Fc)) {
         bail!("--augment {} is for the end-to-end fc (--input rgb --net fc) only, and at least 1", s.augment);
     }
+    if !(s.depth_aux >= 0.0 && s.depth_aux.is_finite())
+        || (s.depth_aux > 0.0 && (s.input != InputKind::Rgb || s.net != Arch::Fc || o.encoder.is_some()))
+    {
+        bail!(
+            "--depth-aux {} shapes the encoder of the end-to-end fc (--input rgb --net fc, no --encoder), and is 0 or more",
+            s.depth_aux
+        );
+    }
     let t0 = Instant::now();
     let records = data_records(&o.data)?;
     let mut net = net_config(&o.data, s)?;
@@ -353,7 +365,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
             eprintln!("encoding the data sets' images with the frozen encoder ({} features an image)", e.features());
             load_encoded_data_sets(&o.data, s.recovery, e)?
         }
-        None => load_data_sets(&o.data, s.input, s.recovery, s.frame_stride)?,
+        None => load_data_sets(&o.data, s.input, s.recovery, s.frame_stride, s.depth_aux > 0.0)?,
     };
     let (train_set, val) = all.split(s.val_fraction, s.seed);
     let cfg = TrainConfig {
@@ -372,6 +384,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         lr_hold: s.lr_hold,
         clip_scope: s.clip_scope,
         init_scale: s.init_scale,
+        depth_aux: s.depth_aux,
     };
     let init = match &o.init {
         Some(p) => {

@@ -317,6 +317,40 @@ fn features_are_rendered_deterministically_and_resume() {
         crossroom_tools::sequences::load_rgb_views(&b, 2, None, 0, true).expect("strided").seqs.len(),
         3 * m.trajectories.len()
     );
+    // Depth labels (`crossroom dataset depth`): every frame's depth image, the one the
+    // feature file holds for its first four frames, loaded beside the centre camera's
+    // images only (the recovery cameras look elsewhere).
+    use crossroom_tools::depth_labels::{depth_file, label_depth, load_depth_labels};
+    let px = 32 * 24;
+    let r = label_depth(&b, 2, &|_| {}).expect("depth labels");
+    assert_eq!((r.labelled, r.kept, r.frames), (m.trajectories.len(), 0, m.frames));
+    let labels = load_depth_labels(&b, &m.trajectories[0].file).expect("labels");
+    assert_eq!(labels.len(), m.trajectories[0].frames * px);
+    let featured: Vec<f32> = st
+        .tensor("depth")
+        .expect("depth")
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    assert_eq!(labels[..4 * px], featured[..], "the feature file's depth of the same frames");
+    assert!(labels.iter().all(|d| *d > 0.0 && *d <= 4.0) && labels.iter().any(|d| *d < 3.0));
+    let again = label_depth(&b, 1, &|_| {}).expect("rerun");
+    assert_eq!((again.labelled, again.kept), (0, m.trajectories.len()), "a rerun keeps current labels");
+    let with = crossroom_tools::sequences::load_rgb_views_with_depth(&b, 2, 0, true).expect("with depth");
+    let frames_0_and_2: Vec<f32> = labels[..px].iter().chain(&labels[2 * px..3 * px]).copied().collect();
+    assert_eq!(with.seqs[0].depth, frames_0_and_2, "every second frame's depth with every second image");
+    assert!(with.seqs[1].depth.is_empty() && with.seqs[2].depth.is_empty(), "recovery views have none");
+    // Another trajectory's labels are refused, and a rerun labels the trajectory again.
+    let (f0, f1) = (depth_file(&m.trajectories[0].file), depth_file(&m.trajectories[1].file));
+    std::fs::copy(b.join(&f1), b.join(&f0)).expect("copy labels");
+    let e = load_depth_labels(&b, &m.trajectories[0].file).expect_err("another trajectory's labels");
+    assert!(e.to_string().contains("another recording"), "{e}");
+    assert_eq!(label_depth(&b, 2, &|_| {}).expect("relabel").labelled, 1);
+    assert_eq!(load_depth_labels(&b, &m.trajectories[0].file).expect("relabelled"), labels);
+    // A data set without labels names the command that makes them.
+    let e = load_depth_labels(&a, &m.trajectories[0].file).expect_err("unlabelled");
+    assert!(e.to_string().contains("crossroom dataset depth"), "{e}");
     // A montage of frames with labels, for the eye.
     let png = a.join("montage.png");
     let n = crossroom_tools::features::montage(&a, 6, &png).expect("montage");

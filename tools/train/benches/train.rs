@@ -32,6 +32,7 @@ fn data(seqs: usize, len: usize, dim: usize) -> SequenceSet {
                 x: (0..len * dim).map(|_| rng.random_range(0.0f32..1.0)).collect(),
                 y: (0..len * 6).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
                 source: i,
+                depth: Vec::new(),
             })
             .collect(),
     }

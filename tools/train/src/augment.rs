@@ -24,13 +24,15 @@ pub const MAX_NOISE: f32 = 0.035;
 
 /// Augment one frame in place: `x` is the channel-major `[3][height][width]` image in [0, 1]
 /// (as [`FloatEncoder::image_input`](crossroom_firmware::policy::float::FloatEncoder::image_input)
-/// makes it) and `y` its 6 controls. Values are clamped to [0, 1] afterwards.
-pub fn augment_frame(x: &mut [f32], y: &mut [f32; CONTROLS], width: usize, height: usize, rng: &mut impl Rng) {
+/// makes it) and `y` its 6 controls. Values are clamped to [0, 1] afterwards. Returns
+/// whether the frame was mirrored (what goes with it, a depth target, must be too).
+pub fn augment_frame(x: &mut [f32], y: &mut [f32; CONTROLS], width: usize, height: usize, rng: &mut impl Rng) -> bool {
     let plane = width * height;
     if x.len() != 3 * plane || width == 0 {
-        return;
+        return false;
     }
-    if rng.random_bool(MIRROR_CHANCE) {
+    let mirrored = rng.random_bool(MIRROR_CHANCE);
+    if mirrored {
         for row in x.chunks_exact_mut(width) {
             row.reverse();
         }
@@ -46,6 +48,7 @@ pub fn augment_frame(x: &mut [f32], y: &mut [f32; CONTROLS], width: usize, heigh
             *v = (((*v - mean) * contrast + mean) * gain + brightness + noise).clamp(0.0, 1.0);
         }
     }
+    mirrored
 }
 
 #[cfg(test)]
@@ -65,10 +68,11 @@ mod tests {
         let (mut mirrored, mut plain) = (0, 0);
         for seed in 0..64 {
             let (mut x, mut y) = frame();
-            augment_frame(&mut x, &mut y, 4, 2, &mut ChaCha8Rng::seed_from_u64(seed));
+            let said = augment_frame(&mut x, &mut y, 4, 2, &mut ChaCha8Rng::seed_from_u64(seed));
             assert!(x.iter().all(|v| (0.0..=1.0).contains(v)));
             let left: f32 = x.chunks_exact(4).map(|r| r[0] + r[1]).sum();
             let right: f32 = x.chunks_exact(4).map(|r| r[2] + r[3]).sum();
+            assert_eq!(said, left > right, "seed {seed}: it says whether it mirrored");
             if left > right {
                 assert_eq!(y, mirror_control(frame().1), "seed {seed}: the image is mirrored, so is the control");
                 mirrored += 1;

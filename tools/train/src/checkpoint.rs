@@ -51,6 +51,10 @@ pub struct SetFiles {
     pub optimizer: SetFile,
     /// The best weights so far (absent until an epoch was scored).
     pub best: Option<SetFile>,
+    /// The last epoch's training-only weights, which the ONNX does not hold (the auxiliary
+    /// depth head; absent without one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aux: Option<SetFile>,
 }
 
 /// `state.json`.
@@ -80,6 +84,8 @@ pub struct Loaded {
     pub optimizer: Vec<u8>,
     /// The best weights (ONNX), if any.
     pub best: Option<Vec<u8>>,
+    /// The training-only weights ([`SetFiles::aux`]), if the run has them.
+    pub aux: Option<Vec<u8>>,
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
@@ -97,13 +103,14 @@ fn put(dir: &Path, name: String, bytes: &[u8]) -> Result<SetFile, TrainError> {
 }
 
 /// Commit epoch `epoch`'s set: `best` is `Some` when this epoch's weights are the best so
-/// far (else the previous set's best stays referenced).
+/// far (else the previous set's best stays referenced); `aux` the training-only weights.
 pub fn save(
     dir: &Path,
     epoch: usize,
     last: &[u8],
     best: Option<&[u8]>,
     optimizer: &[u8],
+    aux: Option<&[u8]>,
     mut state: CheckpointState,
 ) -> Result<(), TrainError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
@@ -118,17 +125,21 @@ pub fn save(
         eprintln!("{ABORT_IN_CHECKPOINT_ENV}={epoch}: aborting in the middle of the checkpoint");
         std::process::abort();
     }
-    let files = SetFiles { last, optimizer, best };
+    let aux = aux.map(|a| put(dir, format!("aux-{epoch:04}.safetensors"), a)).transpose()?;
+    let files = SetFiles { last, optimizer, best, aux };
     state.files = Some(files.clone());
     let text = serde_json::to_vec_pretty(&state).map_err(|e| TrainError::Io(e.to_string()))?;
     crossroom_io::write_atomic(&dir.join(STATE), &text)?;
     // Committed: the files of earlier sets (and of a set a crash left uncommitted) go.
-    let keep = [&files.last.name, &files.optimizer.name].into_iter().chain(files.best.as_ref().map(|b| &b.name));
+    let keep = [&files.last.name, &files.optimizer.name]
+        .into_iter()
+        .chain(files.best.as_ref().map(|b| &b.name))
+        .chain(files.aux.as_ref().map(|a| &a.name));
     let keep: Vec<&String> = keep.collect();
     if let Ok(entries) = std::fs::read_dir(dir) {
         for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().to_string();
-            let ours = ["last-", "optimizer-", "best-"].iter().any(|p| name.starts_with(p));
+            let ours = ["last-", "optimizer-", "best-", "aux-"].iter().any(|p| name.starts_with(p));
             if ours && !keep.contains(&&name) {
                 let _ = std::fs::remove_file(e.path());
             }
@@ -166,19 +177,20 @@ pub fn load(dir: &Path) -> Result<Option<Loaded>, TrainError> {
     // A run killed mid-checkpoint left its temporaries: they are not part of any set.
     crossroom_io::remove_stale_temporaries(dir, crossroom_io::STALE_TEMPORARY).map_err(io_err(dir))?;
     let Some(state) = read_state(dir)? else { return Ok(None) };
-    let (last, optimizer, best) = match &state.files {
+    let (last, optimizer, best, aux) = match &state.files {
         Some(f) => (
             read_checked(dir, &f.last)?,
             read_checked(dir, &f.optimizer)?,
             f.best.as_ref().map(|b| read_checked(dir, b)).transpose()?,
+            f.aux.as_ref().map(|a| read_checked(dir, a)).transpose()?,
         ),
         None => {
             let read = |n: &str| std::fs::read(dir.join(n)).map_err(io_err(&dir.join(n)));
             let best = if dir.join("best.onnx").exists() { Some(read("best.onnx")?) } else { None };
-            (read("last.onnx")?, read("optimizer.bin")?, best)
+            (read("last.onnx")?, read("optimizer.bin")?, best, None)
         }
     };
-    Ok(Some(Loaded { state, last, optimizer, best }))
+    Ok(Some(Loaded { state, last, optimizer, best, aux }))
 }
 
 /// The weights file of a run's checkpoints: `best` or else the last (`crossroom export`).

@@ -31,6 +31,12 @@ pub const E2E_CONVS: [(usize, usize); 4] = [(12, 5), (24, 5), (48, 5), (64, 3)];
 /// The end-to-end networks' image size (width, height).
 pub const E2E_IMAGE: (usize, usize) = (128, 72);
 
+/// Pixels of the depth image the auxiliary depth head predicts: the expert's 32 × 24.
+pub const DEPTH_PIXELS: usize =
+    crossroom_firmware::policy::input::DEPTH_IMAGE.0 * crossroom_firmware::policy::input::DEPTH_IMAGE.1;
+/// The depth camera's range (m): depth targets are divided by it, to [0, 1].
+pub const DEPTH_RANGE_M: f32 = 4.0;
+
 /// Which control network: the firmware's architecture enum, the one the blob, the ONNX
 /// export and the model card name.
 pub use crossroom_firmware::policy::Arch;
@@ -232,6 +238,9 @@ pub struct ControlNet {
     pub lstm: Vec<LstmLayer>,
     /// Dense layers; ReLU after each but the last.
     pub dense: Vec<Dense>,
+    /// The auxiliary depth head (training only, never exported): encoder features →
+    /// [`DEPTH_PIXELS`] depths as fractions of [`DEPTH_RANGE_M`].
+    pub depth: Option<Dense>,
 }
 
 /// The recurrent state of a whole network (one entry per LSTM layer).
@@ -260,6 +269,9 @@ fn dense_id(layer: usize, k: u64) -> u64 {
 fn conv_id(layer: usize, k: u64) -> u64 {
     3000 + 10 * layer as u64 + k
 }
+
+/// The depth head's weight id (its bias is the next).
+const DEPTH_ID: u64 = 4000;
 
 /// LSTM forget-gate bias at initialisation (the authors' 0.9).
 pub const FORGET_BIAS: f32 = 0.9;
@@ -320,7 +332,84 @@ impl ControlNet {
             weight: param(uniform(&mut rng, width * CONTROLS, bound), [width, CONTROLS], device, dense_id(k, 0)),
             bias: param(vec![0.0; CONTROLS], [CONTROLS], device, dense_id(k, 1)),
         });
-        ControlNet { conv, image: cfg.image(), lstm, dense }
+        ControlNet { conv, image: cfg.image(), lstm, dense, depth: None }
+    }
+
+    /// `self` with a freshly initialised auxiliary depth head (deterministic in `seed`), the
+    /// one [`TrainConfig::depth_aux`](crate::TrainConfig::depth_aux) trains.
+    pub fn with_depth_head(mut self, seed: u64, device: &Device) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xde97);
+        let width = self.encoded_dim();
+        let bound = 1.0 / (width as f32).sqrt();
+        self.depth = Some(Dense {
+            weight: param(uniform(&mut rng, width * DEPTH_PIXELS, bound), [width, DEPTH_PIXELS], device, DEPTH_ID),
+            bias: param(vec![0.5; DEPTH_PIXELS], [DEPTH_PIXELS], device, DEPTH_ID + 1),
+        });
+        self
+    }
+
+    /// The depth head's weights as safetensors (`weight` `[features, DEPTH_PIXELS]`, `bias`
+    /// `[DEPTH_PIXELS]`, f32), for a checkpoint; `None` without the head.
+    pub fn depth_head_bytes(&self) -> Result<Option<Vec<u8>>, TrainError> {
+        let Some(d) = &self.depth else { return Ok(None) };
+        let (w, b) = (d.weight.val(), d.bias.val());
+        let le = |v: Vec<f32>| v.into_iter().flat_map(f32::to_le_bytes).collect::<Vec<u8>>();
+        let (wb, bb) = (le(values(&w)), le(values(&b)));
+        let bad = |e: safetensors::SafeTensorError| TrainError::Io(format!("the depth head: {e}"));
+        let views = [
+            (
+                "weight",
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, w.dims().to_vec(), &wb).map_err(bad)?,
+            ),
+            (
+                "bias",
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, b.dims().to_vec(), &bb).map_err(bad)?,
+            ),
+        ];
+        safetensors::serialize(views, None).map(Some).map_err(bad)
+    }
+
+    /// `self` with the depth head read from [`Self::depth_head_bytes`] (resuming a run).
+    pub fn with_depth_head_from(mut self, bytes: &[u8], device: &Device) -> Result<Self, TrainError> {
+        let bad = |m: String| TrainError::Io(format!("the checkpoint's depth head: {m}"));
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+        let width = self.encoded_dim();
+        let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, TrainError> {
+            let v = st.tensor(name).map_err(|e| bad(e.to_string()))?;
+            if v.dtype() != safetensors::Dtype::F32 || v.shape() != shape {
+                return Err(bad(format!("`{name}` is {:?} {:?}, not f32 {shape:?}", v.dtype(), v.shape())));
+            }
+            Ok(v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+        };
+        let (w, b) = (read("weight", &[width, DEPTH_PIXELS])?, read("bias", &[DEPTH_PIXELS])?);
+        self.depth = Some(Dense {
+            weight: param(w, [width, DEPTH_PIXELS], device, DEPTH_ID),
+            bias: param(b, [DEPTH_PIXELS], device, DEPTH_ID + 1),
+        });
+        Ok(self)
+    }
+
+    /// Features per frame after the encoder (the input width of the first head layer).
+    fn encoded_dim(&self) -> usize {
+        match (self.lstm.first(), self.dense.first()) {
+            (Some(l), _) => l.wx.val().dims()[0],
+            (None, Some(d)) => d.weight.val().dims()[0],
+            (None, None) => 0,
+        }
+    }
+
+    /// The auxiliary depth head's prediction `[N, DEPTH_PIXELS]` from encoder features
+    /// `[N, features]`, if the network has the head.
+    pub fn predict_depth(&self, features: Tensor<2>) -> Option<Tensor<2>> {
+        self.depth.as_ref().map(|d| d.forward(features))
+    }
+
+    /// Frame-wise networks with the depth head: `x` → (controls `[N, 6]`, depth `[N,
+    /// DEPTH_PIXELS]` or `None` without the head), one encoder pass for both.
+    pub fn forward_frames_with_depth(&self, x: Tensor<2>) -> (Tensor<2>, Option<Tensor<2>>) {
+        let f = self.encode(x);
+        let depth = self.predict_depth(f.clone());
+        (self.head(f), depth)
     }
 
     /// The encoder on `x` `[N, 3·H·W]` (channel-major images) → `[N, features]`; the
@@ -494,7 +583,10 @@ impl ControlNet {
         if kind == Arch::Lstm && dense.len() != 1 {
             return Err(TrainError::Model("an lstm network must end in exactly one dense layer".into()));
         }
-        Ok((NetConfig { kind, input: policy.input, hidden, layers }, ControlNet { conv, image, lstm, dense }))
+        Ok((
+            NetConfig { kind, input: policy.input, hidden, layers },
+            ControlNet { conv, image, lstm, dense, depth: None },
+        ))
     }
 }
 

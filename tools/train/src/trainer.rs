@@ -18,7 +18,7 @@ use std::str::FromStr;
 use std::time::Instant;
 
 use crate::checkpoint::{self, CheckpointState};
-use crate::net::{Arch, ControlNet, LayerState, NetConfig, NetState};
+use crate::net::{Arch, ControlNet, DEPTH_PIXELS, DEPTH_RANGE_M, LayerState, NetConfig, NetState};
 use crate::{TrainError, onnx};
 
 /// One trajectory's inputs and targets.
@@ -31,6 +31,10 @@ pub struct Sequence {
     /// Which recorded trajectory it comes from (recovery views share their trajectory's id),
     /// so the validation split never leaks a trajectory.
     pub source: usize,
+    /// `[T][DEPTH_PIXELS]` the expert's depth image at each frame in metres (the target of
+    /// the auxiliary depth loss, [`TrainConfig::depth_aux`]), or empty where there is none
+    /// (feature data, recovery views).
+    pub depth: Vec<f32>,
 }
 
 impl Sequence {
@@ -73,7 +77,14 @@ impl SequenceSet {
                     self.dim
                 )));
             }
-            if s.x.iter().chain(&s.y).any(|v| !v.is_finite()) {
+            if !s.depth.is_empty() && s.depth.len() != s.len() * DEPTH_PIXELS {
+                return Err(TrainError::Data(format!(
+                    "sequence {i}: {} depth values for {} frames of {DEPTH_PIXELS} pixels",
+                    s.depth.len(),
+                    s.len()
+                )));
+            }
+            if s.x.iter().chain(&s.y).chain(&s.depth).any(|v| !v.is_finite()) {
                 return Err(TrainError::Data(format!("sequence {i} holds a non-finite value")));
             }
         }
@@ -268,6 +279,13 @@ pub struct TrainConfig {
     /// [`FORGET_BIAS`](crate::net::FORGET_BIAS); the authors' 0.1) instead of ±1/√fan-in.
     #[serde(default)]
     pub init_scale: Option<f32>,
+    /// Weight of the auxiliary depth loss of an end-to-end fc (0: none): a dense layer from
+    /// the encoder's features predicts the expert's depth image ([`DEPTH_PIXELS`], as a
+    /// fraction of [`DEPTH_RANGE_M`]), and its mean squared error times this joins the control
+    /// loss. The layer only shapes the encoder: it is not exported, and validation scores
+    /// the control loss alone.
+    #[serde(default)]
+    pub depth_aux: f32,
 }
 
 fn no_augmentation() -> usize {
@@ -295,6 +313,7 @@ impl TrainConfig {
             lr_hold: 0,
             clip_scope: ClipScope::PerTensor,
             init_scale: None,
+            depth_aux: 0.0,
         }
     }
 
@@ -322,6 +341,15 @@ impl TrainConfig {
             && !(k > 0.0 && k.is_finite())
         {
             return Err(TrainError::Config(format!("the initialisation scale must be positive, not {k}")));
+        }
+        if !(self.depth_aux >= 0.0 && self.depth_aux.is_finite()) {
+            return Err(TrainError::Config(format!("the depth loss weight must be 0 or more, not {}", self.depth_aux)));
+        }
+        if self.depth_aux > 0.0 && (self.net.image().is_none() || self.net.kind != Arch::Fc) {
+            return Err(TrainError::Config(format!(
+                "the auxiliary depth loss shapes the encoder of an end-to-end fc, not a {} on {}",
+                self.net.kind, self.net.input
+            )));
         }
         if self.augment == 0 {
             return Err(TrainError::Config("the augmentation factor must be at least 1 (1: none)".into()));
@@ -398,6 +426,9 @@ pub fn train(
     crate::init_compute_threads();
     train.validate()?;
     cfg.check(train)?;
+    if cfg.depth_aux > 0.0 && train.seqs.iter().all(|s| s.depth.is_empty()) {
+        return Err(TrainError::Data("the auxiliary depth loss needs depth labels, and no sequence has them".into()));
+    }
     if !val.seqs.is_empty() {
         val.validate()?;
         cfg.check(val)?;
@@ -416,6 +447,9 @@ pub fn train(
         }
         None => ControlNet::init_scaled(&cfg.net, cfg.seed, cfg.init_scale, &ad),
     };
+    if cfg.depth_aux > 0.0 {
+        net = net.with_depth_head(cfg.seed, &ad);
+    }
     let per_tensor = match cfg.clip_scope {
         ClipScope::PerTensor => Some(GradientClippingConfig::Norm(cfg.clip)),
         ClipScope::Global => None,
@@ -437,6 +471,13 @@ pub fn train(
             )));
         }
         net = ControlNet::from_float(&onnx::import(&set.last)?, &ad)?.1;
+        if cfg.depth_aux > 0.0 {
+            let aux = set
+                .aux
+                .as_deref()
+                .ok_or_else(|| TrainError::Io(format!("{} holds no depth head for the depth loss", dir.display())))?;
+            net = net.with_depth_head_from(aux, &ad)?;
+        }
         optim = optim
             .from_bytes(burn::tensor::Bytes::from_bytes_vec(set.optimizer))
             .map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
@@ -489,7 +530,8 @@ pub fn train(
             let ob = optim.clone().into_bytes().map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
             let state =
                 CheckpointState { config: cfg.clone(), history: history.clone(), best_epoch, best_val, files: None };
-            checkpoint::save(dir, epoch, &last, new_best.as_deref(), &ob[..], state)?;
+            let aux = net.depth_head_bytes()?;
+            checkpoint::save(dir, epoch, &last, new_best.as_deref(), &ob[..], aux.as_deref(), state)?;
         }
     }
     let policy = best.ok_or_else(|| TrainError::Config("no epoch was run".into()))?;
@@ -555,29 +597,67 @@ fn frame_batch(data: &SequenceSet, chunk: &[(usize, usize)], frames: usize, d: &
 }
 
 /// [`frame_batch`] of single images `(sequence, frame, copy)`, every copy but the first
-/// augmented (`image` is the end-to-end network's (width, height)).
+/// augmented (`image` is the end-to-end network's (width, height)), and which of them the
+/// augmentation mirrored.
 fn augmented_batch(
     data: &SequenceSet,
     chunk: &[(usize, usize, usize)],
     image: (usize, usize),
     rng: &mut ChaCha8Rng,
     d: &Device,
-) -> (Tensor<2>, Tensor<2>) {
+) -> (Tensor<2>, Tensor<2>, Vec<bool>) {
     let dim = data.dim;
     let mut x = Vec::with_capacity(chunk.len() * dim);
     let mut y = Vec::with_capacity(chunk.len() * CONTROLS);
+    let mut mirrored = Vec::with_capacity(chunk.len());
     for &(i, t, copy) in chunk {
         let s = &data.seqs[i];
         let mut img = s.x[t * dim..(t + 1) * dim].to_vec();
         let mut label = [0.0f32; CONTROLS];
         label.copy_from_slice(&s.y[t * CONTROLS..(t + 1) * CONTROLS]);
-        if copy > 0 {
-            crate::augment::augment_frame(&mut img, &mut label, image.0, image.1, rng);
-        }
+        mirrored.push(copy > 0 && crate::augment::augment_frame(&mut img, &mut label, image.0, image.1, rng));
         x.extend_from_slice(&img);
         y.extend_from_slice(&label);
     }
-    (tensor2(x, [chunk.len(), dim], d), tensor2(y, [chunk.len(), CONTROLS], d))
+    (tensor2(x, [chunk.len(), dim], d), tensor2(y, [chunk.len(), CONTROLS], d), mirrored)
+}
+
+/// The depth targets `[B, DEPTH_PIXELS]` (fractions of [`DEPTH_RANGE_M`], mirrored where
+/// the image was) and a mask `[B, 1]` of the samples that have them; `None` if none has.
+fn depth_batch(
+    data: &SequenceSet,
+    chunk: &[(usize, usize, usize)],
+    mirrored: &[bool],
+    d: &Device,
+) -> Option<(Tensor<2>, Tensor<2>)> {
+    if chunk.iter().all(|&(i, _, _)| data.seqs[i].depth.is_empty()) {
+        return None;
+    }
+    let width = crossroom_firmware::policy::input::DEPTH_IMAGE.0;
+    let mut target = vec![0.0f32; chunk.len() * DEPTH_PIXELS];
+    let mut mask = vec![0.0f32; chunk.len()];
+    for (k, (&(i, t, _), &flip)) in chunk.iter().zip(mirrored).enumerate() {
+        let s = &data.seqs[i];
+        if s.depth.is_empty() {
+            continue;
+        }
+        let out = &mut target[k * DEPTH_PIXELS..(k + 1) * DEPTH_PIXELS];
+        for (o, v) in out.iter_mut().zip(&s.depth[t * DEPTH_PIXELS..(t + 1) * DEPTH_PIXELS]) {
+            *o = v / DEPTH_RANGE_M;
+        }
+        if flip {
+            out.chunks_exact_mut(width).for_each(<[f32]>::reverse);
+        }
+        mask[k] = 1.0;
+    }
+    Some((tensor2(target, [chunk.len(), DEPTH_PIXELS], d), tensor2(mask, [chunk.len(), 1], d)))
+}
+
+/// The auxiliary depth loss: the mean squared error per pixel over the masked samples.
+fn depth_loss(pred: Tensor<2>, target: Tensor<2>, mask: Tensor<2>) -> Tensor<1> {
+    let per_sample = (pred - target).powi_scalar(2).mean_dim(1);
+    let total = mask.clone().sum();
+    (per_sample * mask).sum() / total
 }
 
 /// The indices of the sequences with at least one frame (`validate` ensures there is one).
@@ -838,14 +918,18 @@ fn run_epoch(
     let mut steps = 0usize;
     let mut samples = 0usize;
     let mut replay_s = 0.0;
-    let mut step = |net: &mut ControlNet, loss: Tensor<1>, n: usize| -> f64 {
-        let v = loss.clone().into_scalar::<f32>() as f64;
+    // `control`: the control loss where `loss` also holds the auxiliary depth loss; the
+    // epoch's training loss stays the control loss either way, comparable across runs.
+    let mut step = |net: &mut ControlNet, loss: Tensor<1>, control: Option<Tensor<1>>, n: usize| -> f64 {
+        let v = control.unwrap_or_else(|| loss.clone()).into_scalar::<f32>() as f64;
         let mut grads = GradientsParams::from_grads(loss.backward(), &*net);
         if cfg.clip_scope == ClipScope::Global {
             clip_global_norm(&mut grads, net, cfg.clip);
         }
-        let taken =
-            std::mem::replace(net, ControlNet { conv: Vec::new(), image: None, lstm: Vec::new(), dense: Vec::new() });
+        let taken = std::mem::replace(
+            net,
+            ControlNet { conv: Vec::new(), image: None, lstm: Vec::new(), dense: Vec::new(), depth: None },
+        );
         *net = optim.step(lr, taken, grads);
         losses += v;
         steps += 1;
@@ -863,15 +947,29 @@ fn run_epoch(
             idx.shuffle(rng);
             let pb = bar(idx.len().div_ceil(cfg.batch), 0);
             for chunk in idx.chunks(cfg.batch) {
-                let (x, y) = match cfg.net.image() {
+                let (x, y, mirrored) = match cfg.net.image() {
                     Some(image) if copies > 1 => augmented_batch(data, chunk, image, rng, ad),
                     _ => {
                         let plain: Vec<(usize, usize)> = chunk.iter().map(|&(i, t, _)| (i, t)).collect();
-                        frame_batch(data, &plain, frames, ad)
+                        let (x, y) = frame_batch(data, &plain, frames, ad);
+                        (x, y, vec![false; chunk.len()])
                     }
                 };
-                let l = loss_2norm(net.forward_frames(x), y, None);
-                let v = step(net, l, chunk.len());
+                let v = match depth_batch(data, chunk, &mirrored, ad).filter(|_| cfg.depth_aux > 0.0) {
+                    Some((target, mask)) => {
+                        let (pred, depth) = net.forward_frames_with_depth(x);
+                        let control = loss_2norm(pred, y, None);
+                        let total = match depth {
+                            Some(d) => control.clone() + depth_loss(d, target, mask).mul_scalar(cfg.depth_aux),
+                            None => control.clone(),
+                        };
+                        step(net, total, Some(control), chunk.len())
+                    }
+                    None => {
+                        let l = loss_2norm(net.forward_frames(x), y, None);
+                        step(net, l, None, chunk.len())
+                    }
+                };
                 pb.inc(1);
                 pb.set_message(format!("loss {v:.4}"));
             }
@@ -887,7 +985,7 @@ fn run_epoch(
                     let windows: Vec<Window> = group.iter().map(|&i| (i, 0, data.seqs[i].len())).collect();
                     let (x, y, m) = window_batch(data, &windows, ad);
                     let (pred, _) = net.forward_seq(x, net.zero_state(windows.len(), ad));
-                    let v = step(net, loss_2norm(pred, y, Some(m)), windows.len());
+                    let v = step(net, loss_2norm(pred, y, Some(m)), None, windows.len());
                     pb.inc(1);
                     pb.set_message(format!("loss {v:.4}"));
                 }
@@ -909,7 +1007,7 @@ fn run_epoch(
                     let live = windows.iter().filter(|w| w.2 > 0).count();
                     let (x, y, m) = window_batch(data, windows, ad);
                     let (pred, _) = net.forward_seq(x, cache.initial(windows, ad));
-                    let v = step(net, loss_2norm(pred, y, Some(m)), live);
+                    let v = step(net, loss_2norm(pred, y, Some(m)), None, live);
                     pb.inc(1);
                     pb.set_message(format!("loss {v:.4}"));
                 }
@@ -926,7 +1024,7 @@ fn run_epoch(
                 let pb = bar(total, 0);
                 for group in order.chunks(cfg.batch) {
                     stbptt_group(net, data, group, w, ad, |net, loss, live, _| {
-                        let v = step(net, loss, live);
+                        let v = step(net, loss, None, live);
                         pb.inc(1);
                         pb.set_message(format!("loss {v:.4}"));
                     });
@@ -947,7 +1045,7 @@ fn run_epoch(
                     let (x, y, m) = window_batch(data, group, ad);
                     let init = cache.initial(group, ad);
                     let (pred, _) = net.forward_seq(x, init);
-                    let v = step(net, loss_2norm(pred, y, Some(m)), group.len());
+                    let v = step(net, loss_2norm(pred, y, Some(m)), None, group.len());
                     pb.inc(1);
                     pb.set_message(format!("loss {v:.4}"));
                 }
@@ -1008,6 +1106,7 @@ mod tests {
                 x: (0..n * 3).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
                 y: (0..n * CONTROLS).map(|_| rng.random_range(-0.5f32..0.5)).collect(),
                 source: i,
+                depth: Vec::new(),
             })
             .collect();
         SequenceSet { dim: 3, seqs }
@@ -1169,7 +1268,12 @@ mod tests {
         assert_eq!(starts.into_iter().collect::<Vec<_>>(), (0..=10 - w).collect::<Vec<_>>());
         let long = SequenceSet {
             dim: 1,
-            seqs: vec![Sequence { x: vec![0.0; 20_000], y: vec![0.0; 20_000 * CONTROLS], source: 0 }],
+            seqs: vec![Sequence {
+                x: vec![0.0; 20_000],
+                y: vec![0.0; 20_000 * CONTROLS],
+                source: 0,
+                depth: Vec::new(),
+            }],
         };
         assert_eq!(paper_random_windows(&long, 5, &mut rng).len(), PAPER_WINDOWS_PER_EPOCH);
         // A trajectory shorter than the window gives one window of its whole length.

@@ -213,6 +213,16 @@ pub(crate) struct FeaturesArgs {
 
 #[derive(Subcommand)]
 pub(crate) enum DatasetCommand {
+    /// Write the expert's depth image at every recorded frame (`depth-NNNN.safetensors`, 32x24,
+    /// ray-cast from the recorded poses, no renderer): the targets of `crossroom train
+    /// --depth-aux`. Reruns keep the labels of unchanged trajectories.
+    Depth {
+        /// The data-set directory.
+        dir: PathBuf,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
     /// Verify a data set against its manifest and print counts and control histograms.
     Inspect {
         /// The data-set directory.
@@ -275,6 +285,12 @@ pub(crate) struct NetArgs {
     /// Add the recovery cameras' views and labels.
     #[arg(long)]
     pub(crate) recovery: bool,
+    /// Weight of an auxiliary depth loss (end-to-end fc only): a training-only head predicts
+    /// the expert's 32x24 depth image from the encoder's features, and its mean squared error
+    /// (depth as a fraction of the 4 m range) times W joins the control loss. The data sets
+    /// need depth labels (`crossroom dataset depth DIR`). 0 is none.
+    #[arg(long, default_value_t = D.depth_aux, value_name = "W")]
+    pub(crate) depth_aux: f32,
     /// Optimisation settings: crossroom (lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32 (64 for
     /// fc/fc5 on features or depth), early
     /// stop after 5) or paper (the authors' code: lr 1e-4 to epoch 50, then ÷1.15 an
@@ -319,6 +335,7 @@ impl NetArgs {
             recovery: self.recovery,
             seed: self.seed,
             backend: self.backend,
+            depth_aux: self.depth_aux,
             ..D
         }
         .with_preset_and(self.preset, Overrides { sampling: self.sampling, epochs: self.epochs, lr: self.lr, ..more })

@@ -68,6 +68,10 @@ fn run(cli: Cli) -> Result<()> {
                 out.display()
             )?;
         }
+        Command::Dataset { command: DatasetCommand::Depth { dir, jobs } } => {
+            let workers = jobs.unwrap_or_else(t::progress::all_cores);
+            outln!("{}", t::depth_labels::label_depth_with_progress(&dir, workers)?)?;
+        }
         Command::Dataset { command: DatasetCommand::Inspect { dir, montage, montage_out } } => {
             // Printed once at the end, and quietly into a closed pipe (`inspect DIR | head -1`).
             print(&t::dataset::inspect(&dir, montage, montage_out)?)?;

@@ -28,6 +28,7 @@ fn tiny(seqs: usize, len: usize) -> SequenceSet {
                     x: (0..n * 3).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
                     y: (0..n * 6).map(|_| rng.random_range(-0.5f32..0.5)).collect(),
                     source: i,
+                    depth: Vec::new(),
                 }
             })
             .collect(),
