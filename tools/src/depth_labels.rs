@@ -165,11 +165,10 @@ pub fn load_depth_labels(dir: &Path, traj_file: &str) -> Result<Vec<f32>, Datase
         ));
     }
     let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
-    let v = st.tensor("depth").map_err(|e| corrupt(&path, e))?;
-    if v.dtype() != Dtype::F32 || v.shape().len() != 3 || v.shape()[1..] != [24, 32] {
-        return Err(corrupt(&path, format!("`depth` is {:?} {:?}, not f32 [T, 24, 32]", v.dtype(), v.shape())));
+    let (shape, depth) = crate::sequences::f32s(&st, "depth", &path)?;
+    if shape.len() != 3 || shape[1..] != [24, 32] {
+        return Err(corrupt(&path, format!("`depth` is {shape:?}, not [T, 24, 32]")));
     }
-    let depth: Vec<f32> = v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
     if depth.iter().any(|d| !d.is_finite()) {
         return Err(corrupt(&path, "`depth` holds a value that is not finite"));
     }

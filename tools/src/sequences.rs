@@ -52,7 +52,8 @@ fn corrupt(path: &Path, m: impl ToString) -> DatasetError {
     DatasetError::Corrupt { path: path.display().to_string(), message: m.to_string() }
 }
 
-fn f32s(st: &SafeTensors<'_>, name: &str, path: &Path) -> Result<(Vec<usize>, Vec<f32>), DatasetError> {
+/// The f32 tensor `name` of a safetensors file at `path`: its shape and values.
+pub(crate) fn f32s(st: &SafeTensors<'_>, name: &str, path: &Path) -> Result<(Vec<usize>, Vec<f32>), DatasetError> {
     let v = st.tensor(name).map_err(|e| corrupt(path, format!("{name}: {e}")))?;
     if v.dtype() != Dtype::F32 {
         return Err(corrupt(path, format!("{name}: expected f32, got {:?}", v.dtype())));

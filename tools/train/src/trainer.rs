@@ -1349,4 +1349,30 @@ mod tests {
             assert!(values(&dl.bias.val()).iter().all(|v| *v == 0.0));
         }
     }
+
+    /// The depth targets of a batch: scaled to the range, mirrored with their image, and
+    /// masked where a sequence has none.
+    #[test]
+    fn depth_targets_follow_their_images() {
+        let width = crossroom_firmware::policy::input::DEPTH_IMAGE.0;
+        let depth: Vec<f32> = (0..2 * DEPTH_PIXELS).map(|k| (k % 97) as f32 / 97.0 * DEPTH_RANGE_M).collect();
+        let labelled = Sequence { x: vec![0.0; 2], y: vec![0.0; 2 * CONTROLS], source: 0, depth: depth.clone() };
+        let bare = Sequence { depth: Vec::new(), source: 1, ..labelled.clone() };
+        let set = SequenceSet { dim: 1, seqs: vec![labelled, bare] };
+        let dev = Device::flex();
+        let chunk = [(0, 1, 0), (0, 1, 1), (1, 0, 0)];
+        let (target, mask) = depth_batch(&set, &chunk, &[false, true, false], &dev).expect("labelled samples");
+        let (t, m) = (values(&target), values(&mask));
+        assert_eq!(m, [1.0, 1.0, 0.0]);
+        let plain: Vec<f32> = depth[DEPTH_PIXELS..].iter().map(|d| d / DEPTH_RANGE_M).collect();
+        assert_eq!(t[..DEPTH_PIXELS], plain[..]);
+        let mirrored: Vec<f32> = plain.chunks_exact(width).flat_map(|r| r.iter().rev().copied()).collect();
+        assert_eq!(t[DEPTH_PIXELS..2 * DEPTH_PIXELS], mirrored[..]);
+        assert!(depth_batch(&set, &[(1, 0, 0)], &[false], &dev).is_none(), "no labels, no depth term");
+        // The loss counts the labelled samples only.
+        let pred = Tensor::<2>::zeros([3, DEPTH_PIXELS], &dev);
+        let expected = plain.iter().map(|v| v * v).sum::<f32>() / DEPTH_PIXELS as f32;
+        let got = depth_loss(pred, target, mask).into_scalar::<f32>();
+        assert!((got - expected).abs() < SAME, "{got} vs {expected}");
+    }
 }
