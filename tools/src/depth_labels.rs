@@ -129,12 +129,21 @@ fn label_one(dir: &Path, traj_file: &str, room_id: &str, seed: u64) -> Result<bo
     if depth.len() != t.len() * DEPTH_PIXELS {
         return Err(corrupt(&traj_path, "the depth camera is not 32 × 24"));
     }
-    let bytes: Vec<u8> = depth.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let view = TensorView::new(Dtype::F32, vec![t.len(), 24, 32], &bytes).map_err(|e| corrupt(&out, e))?;
-    let meta = HashMap::from([(TRAJECTORY_SHA.to_string(), sha)]);
-    let file = safetensors::serialize([("depth".to_string(), view)], Some(meta)).map_err(|e| corrupt(&out, e))?;
-    crossroom_io::write_atomic(&out, &file)?;
+    crossroom_io::write_atomic(&out, &depth_labels_to_bytes(&depth, &sha, &out)?)?;
     Ok(true)
+}
+
+/// A depth-label file holding `depth` (`[T][768]` in metres) made from the trajectory whose
+/// file has sha256 `trajectory_sha256` (`path` names it in errors).
+pub fn depth_labels_to_bytes(depth: &[f32], trajectory_sha256: &str, path: &Path) -> Result<Vec<u8>, DatasetError> {
+    if !depth.len().is_multiple_of(DEPTH_PIXELS) {
+        return Err(corrupt(path, format!("{} depth values are not whole 32 × 24 images", depth.len())));
+    }
+    let bytes: Vec<u8> = depth.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let view =
+        TensorView::new(Dtype::F32, vec![depth.len() / DEPTH_PIXELS, 24, 32], &bytes).map_err(|e| corrupt(path, e))?;
+    let meta = HashMap::from([(TRAJECTORY_SHA.to_string(), trajectory_sha256.to_string())]);
+    safetensors::serialize([("depth".to_string(), view)], Some(meta)).map_err(|e| corrupt(path, e))
 }
 
 /// The trajectory sha256 a label file says it was made from.
@@ -155,22 +164,30 @@ pub fn load_depth_labels(dir: &Path, traj_file: &str) -> Result<Vec<f32>, Datase
     })?;
     let traj_path = dir.join(traj_file);
     let traj_bytes = std::fs::read(&traj_path).map_err(|e| io(&traj_path, e))?;
-    if made_from(&bytes) != Some(sha256_hex(&traj_bytes)) {
-        return Err(corrupt(
-            &path,
-            format!(
-                "was made from another recording of {traj_file}: run `crossroom dataset depth {}` again",
-                dir.display()
-            ),
-        ));
+    depth_labels_from_bytes(&bytes, &sha256_hex(&traj_bytes), &path).map_err(|e| match e {
+        DatasetError::Corrupt { path, message } if message.contains("another recording") => DatasetError::Corrupt {
+            path,
+            message: format!("{message}: run `crossroom dataset depth {}` again", dir.display()),
+        },
+        e => e,
+    })
+}
+
+/// Parse a depth-label file's `bytes` (read from `path`, named in errors), made from the
+/// trajectory whose file has sha256 `trajectory_sha256`: `[T][768]` depths in metres, each
+/// finite and in [0, range].
+pub fn depth_labels_from_bytes(bytes: &[u8], trajectory_sha256: &str, path: &Path) -> Result<Vec<f32>, DatasetError> {
+    if made_from(bytes).as_deref() != Some(trajectory_sha256) {
+        return Err(corrupt(path, "was made from another recording of its trajectory"));
     }
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&path, e))?;
-    let (shape, depth) = crate::sequences::f32s(&st, "depth", &path)?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| corrupt(path, e))?;
+    let (shape, depth) = crate::sequences::f32s(&st, "depth", path)?;
     if shape.len() != 3 || shape[1..] != [24, 32] {
-        return Err(corrupt(&path, format!("`depth` is {shape:?}, not [T, 24, 32]")));
+        return Err(corrupt(path, format!("`depth` is {shape:?}, not [T, 24, 32]")));
     }
-    if depth.iter().any(|d| !d.is_finite()) {
-        return Err(corrupt(&path, "`depth` holds a value that is not finite"));
+    let range = DepthConfig::default().range;
+    if let Some(d) = depth.iter().find(|d| !(0.0..=range).contains(*d)) {
+        return Err(corrupt(path, format!("`depth` holds {d}, outside [0, {range}] m")));
     }
     Ok(depth)
 }

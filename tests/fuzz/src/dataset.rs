@@ -1,15 +1,17 @@
-//! `dataset_files`: a recorded data set's manifest (JSON) and trajectory files (safetensors),
-//! raw and edited from valid ones.
+//! `dataset_files`: a recorded data set's manifest (JSON), trajectory files and depth-label
+//! files (safetensors), raw and edited from valid ones.
 //!
 //! Checked: no panic; a manifest that parses names only files inside the data set; a
 //! trajectory that parses has as many rows of every tensor as flags, and writes back to
-//! bytes that parse to the same trajectory.
+//! bytes that parse to the same trajectory; depth labels that parse are whole 32 × 24
+//! images of depths in the camera's range.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use arbitrary::{Arbitrary, Unstructured};
 use crossroom_tools::dataset::{Entry, FORMAT, Manifest, TrajectoryData};
+use crossroom_tools::depth_labels::{depth_labels_from_bytes, depth_labels_to_bytes};
 use crossroom_tools::record::DatasetSpec;
 
 #[derive(Debug, Arbitrary)]
@@ -24,6 +26,23 @@ enum Input {
         metadata: Vec<(String, String)>,
         edits: Vec<(u16, u8)>,
     },
+    /// A depth-label file.
+    DepthLabels(Vec<u8>),
+    /// A valid depth-label file of this many frames of one depth, then byte edits.
+    EditedDepth {
+        frames: u8,
+        depth: f32,
+        edits: Vec<(u16, u8)>,
+    },
+}
+
+/// The trajectory checksum the depth-label inputs are checked against.
+const TRAJECTORY_SHA: &str = "ab";
+
+fn check_depth_labels(bytes: &[u8]) {
+    let Ok(d) = depth_labels_from_bytes(bytes, TRAJECTORY_SHA, Path::new("fuzz.safetensors")) else { return };
+    assert!(d.len().is_multiple_of(32 * 24), "whole images");
+    assert!(d.iter().all(|v| (0.0..=4.0).contains(v)), "depths in range");
 }
 
 /// A manifest holding `files` (the rest as `crossroom record` writes it).
@@ -95,12 +114,37 @@ pub fn run(data: &[u8]) {
             }
             check_trajectory(&bytes);
         }
+        Input::DepthLabels(bytes) => check_depth_labels(&bytes),
+        Input::EditedDepth { frames, depth, edits } => {
+            let values = vec![depth; frames as usize * 32 * 24];
+            let Ok(mut bytes) = depth_labels_to_bytes(&values, TRAJECTORY_SHA, Path::new("fuzz.safetensors")) else {
+                return;
+            };
+            for (at, v) in edits {
+                let i = at as usize % bytes.len();
+                bytes[i] = v;
+            }
+            check_depth_labels(&bytes);
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A written depth-label file parses back, and one made from another trajectory does not.
+    #[test]
+    fn written_depth_labels_parse_back_for_their_trajectory_only() {
+        let values: Vec<f32> = (0..2 * 32 * 24).map(|k| (k % 40) as f32 / 10.0).collect();
+        let p = Path::new("d.safetensors");
+        let bytes = depth_labels_to_bytes(&values, TRAJECTORY_SHA, p).expect("write");
+        assert_eq!(depth_labels_from_bytes(&bytes, TRAJECTORY_SHA, p).expect("read"), values);
+        assert!(depth_labels_from_bytes(&bytes, "cd", p).is_err());
+        let far = depth_labels_to_bytes(&[9.0; 32 * 24], TRAJECTORY_SHA, p).expect("write");
+        assert!(depth_labels_from_bytes(&far, TRAJECTORY_SHA, p).is_err(), "beyond the range");
+        assert!(depth_labels_to_bytes(&[1.0; 5], TRAJECTORY_SHA, p).is_err(), "not whole images");
+    }
 
     /// The built manifest is one the reader takes, so only the file names decide.
     #[test]
