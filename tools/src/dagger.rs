@@ -364,6 +364,13 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
     if o.train.input == InputKind::Depth {
         bail!("--input depth: DAgger trains on backbone features or RGB images, not the expert's depth");
     }
+    if o.train.depth_aux != 0.0 {
+        bail!(
+            "--depth-aux {}: DAgger's new flights have no depth labels; train the encoder with the depth loss \
+             (crossroom train) and run DAgger on it without",
+            o.train.depth_aux
+        );
+    }
     if let Some(s) = &o.student
         && !s.is_file()
     {

@@ -60,6 +60,14 @@ pub enum DatasetError {
         /// Why.
         message: String,
     },
+    /// A depth-label file (`crossroom dataset depth`) is missing, stale or invalid.
+    #[error("{path}: depth labels: {message}")]
+    DepthLabels {
+        /// The file.
+        path: String,
+        /// Why, and what to run.
+        message: String,
+    },
     /// Writing a file.
     #[error(transparent)]
     Write(#[from] crossroom_io::WriteError),

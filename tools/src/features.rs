@@ -96,14 +96,16 @@ impl FeatureOptions {
     }
 }
 
-/// Feature file name of trajectory file `traj`.
+/// Feature file name of trajectory file `traj`: `traj-NNNN…` → `feat-NNNN…`, any other name
+/// `feat-` + the name (never the trajectory's own name, which a write would replace).
 pub fn feature_file(traj: &str) -> String {
-    traj.replace("traj-", "feat-")
+    format!("feat-{}", traj.strip_prefix("traj-").unwrap_or(traj))
 }
 
-/// RGB-only file name of trajectory file `traj` (`crossroom features --rgb-only`).
+/// RGB-only file name of trajectory file `traj` (`crossroom features --rgb-only`), named as
+/// [`feature_file`] names.
 pub fn rgb_file(traj: &str) -> String {
-    traj.replace("traj-", "rgb-")
+    format!("rgb-{}", traj.strip_prefix("traj-").unwrap_or(traj))
 }
 
 fn err(what: &Path, m: impl ToString) -> DatasetError {

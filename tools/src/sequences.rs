@@ -237,13 +237,18 @@ fn load_views(
                 encoded.push(x.clone());
             }
             let depth = if with_depth && view == RGB_VIEWS[0] {
-                let all = crate::depth_labels::load_depth_labels(dir, &e.file)?;
+                let all = crate::depth_labels::load_depth_labels(dir, e)?;
                 let n = crossroom_train::net::DEPTH_PIXELS;
                 if all.len() != traj.len() * n {
-                    return Err(corrupt(
-                        &dir.join(crate::depth_labels::depth_file(&e.file)),
-                        format!("{} depth images for {} frames", all.len() / n, traj.len()),
-                    ));
+                    return Err(DatasetError::DepthLabels {
+                        path: dir.join(crate::depth_labels::depth_file(&e.file)).display().to_string(),
+                        message: format!(
+                            "{} depth images for {} frames: run `crossroom dataset depth {}` again",
+                            all.len() / n,
+                            traj.len(),
+                            dir.display()
+                        ),
+                    });
                 }
                 keep.iter().flat_map(|&t| all[t * n..(t + 1) * n].iter().copied()).collect()
             } else {

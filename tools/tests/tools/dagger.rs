@@ -94,6 +94,8 @@ fn dagger_refuses_an_input_it_cannot_annotate_and_a_missing_student() {
     };
     let e = run(&["--input", "depth"]);
     assert!(e.contains("--input depth"), "{e}");
+    let e = run(&["--input", "rgb", "--net", "fc", "--depth-aux", "0.3"]);
+    assert!(e.contains("--depth-aux 0.3") && e.contains("no depth labels"), "{e}");
     let e = run(&["--input", "rgb", "--net", "fc", "--student", "no-such-policy.onnx"]);
     assert!(e.contains("--student no-such-policy.onnx: no such file"), "{e}");
     std::fs::remove_dir_all(&dir).ok();

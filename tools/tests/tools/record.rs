@@ -324,7 +324,7 @@ fn features_are_rendered_deterministically_and_resume() {
     let px = 32 * 24;
     let r = label_depth(&b, 2, &|_| {}).expect("depth labels");
     assert_eq!((r.labelled, r.kept, r.frames), (m.trajectories.len(), 0, m.frames));
-    let labels = load_depth_labels(&b, &m.trajectories[0].file).expect("labels");
+    let labels = load_depth_labels(&b, &m.trajectories[0]).expect("labels");
     assert_eq!(labels.len(), m.trajectories[0].frames * px);
     let featured: Vec<f32> = st
         .tensor("depth")
@@ -344,12 +344,12 @@ fn features_are_rendered_deterministically_and_resume() {
     // Another trajectory's labels are refused, and a rerun labels the trajectory again.
     let (f0, f1) = (depth_file(&m.trajectories[0].file), depth_file(&m.trajectories[1].file));
     std::fs::copy(b.join(&f1), b.join(&f0)).expect("copy labels");
-    let e = load_depth_labels(&b, &m.trajectories[0].file).expect_err("another trajectory's labels");
+    let e = load_depth_labels(&b, &m.trajectories[0]).expect_err("another trajectory's labels");
     assert!(e.to_string().contains("another recording"), "{e}");
     assert_eq!(label_depth(&b, 2, &|_| {}).expect("relabel").labelled, 1);
-    assert_eq!(load_depth_labels(&b, &m.trajectories[0].file).expect("relabelled"), labels);
+    assert_eq!(load_depth_labels(&b, &m.trajectories[0]).expect("relabelled"), labels);
     // A data set without labels names the command that makes them.
-    let e = load_depth_labels(&a, &m.trajectories[0].file).expect_err("unlabelled");
+    let e = load_depth_labels(&a, &m.trajectories[0]).expect_err("unlabelled");
     assert!(e.to_string().contains("crossroom dataset depth"), "{e}");
     // A montage of frames with labels, for the eye.
     let png = a.join("montage.png");

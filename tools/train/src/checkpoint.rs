@@ -1,8 +1,9 @@
 //! Checkpoints that survive a crash: each epoch's files are one consistent set.
 //!
-//! An epoch writes its weights (`last-NNNN.onnx`), Adam's state (`optimizer-NNNN.bin`) and,
-//! when it is the best so far, `best-NNNN.onnx`, each crash-consistently under a name of its
-//! own; then `state.json`, which names the set's files with their sha256, replaces the
+//! An epoch writes its weights (`last-NNNN.onnx`), Adam's state (`optimizer-NNNN.bin`),
+//! when it is the best so far `best-NNNN.onnx`, and when the run trains weights the ONNX does
+//! not hold (the auxiliary depth head) `aux-NNNN.safetensors`, each crash-consistently under
+//! a name of its own; then `state.json`, which names the set's files with their sha256, replaces the
 //! previous one: that rename is the commit. Only then are the previous epoch's files
 //! removed. A crash at any moment leaves the last committed set intact, and resuming checks
 //! every file of it against `state.json` before trusting it.
@@ -121,11 +122,11 @@ pub fn save(
         Some(b) => Some(put(dir, format!("best-{epoch:04}.onnx"), b)?),
         None => previous.as_ref().and_then(|p| p.best.clone()),
     };
+    let aux = aux.map(|a| put(dir, format!("aux-{epoch:04}.safetensors"), a)).transpose()?;
     if std::env::var(ABORT_IN_CHECKPOINT_ENV).ok().and_then(|v| v.parse::<usize>().ok()) == Some(epoch) {
         eprintln!("{ABORT_IN_CHECKPOINT_ENV}={epoch}: aborting in the middle of the checkpoint");
         std::process::abort();
     }
-    let aux = aux.map(|a| put(dir, format!("aux-{epoch:04}.safetensors"), a)).transpose()?;
     let files = SetFiles { last, optimizer, best, aux };
     state.files = Some(files.clone());
     let text = serde_json::to_vec_pretty(&state).map_err(|e| TrainError::Io(e.to_string()))?;

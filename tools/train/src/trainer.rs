@@ -283,7 +283,8 @@ pub struct TrainConfig {
     /// the encoder's features predicts the expert's depth image ([`DEPTH_PIXELS`], as a
     /// fraction of [`DEPTH_RANGE_M`]), and its mean squared error times this joins the control
     /// loss. The layer only shapes the encoder: it is not exported, and validation scores
-    /// the control loss alone.
+    /// the control loss alone. With [`ClipScope::Global`] the head's gradient counts in the
+    /// one norm that is clipped, so a large depth gradient also scales the control's down.
     #[serde(default)]
     pub depth_aux: f32,
 }
@@ -955,7 +956,7 @@ fn run_epoch(
                         (x, y, vec![false; chunk.len()])
                     }
                 };
-                let v = match depth_batch(data, chunk, &mirrored, ad).filter(|_| cfg.depth_aux > 0.0) {
+                let v = match (cfg.depth_aux > 0.0).then(|| depth_batch(data, chunk, &mirrored, ad)).flatten() {
                     Some((target, mask)) => {
                         let (pred, depth) = net.forward_frames_with_depth(x);
                         let control = loss_2norm(pred, y, None);

@@ -127,7 +127,8 @@ fn a_run_with_the_depth_head_resumes_where_it_stopped() {
     assert_eq!(resumed.history.len(), 4);
     // The depth head came back with the weights: the run ends exactly where the other did.
     assert_eq!(resumed.policy, whole.policy);
-    // A checkpoint without a depth head does not resume a run with one.
+    // A checkpoint of a run without the depth loss does not resume a run with it (the
+    // settings differ).
     let plain = tempfile::tempdir().expect("tempdir");
     let pk = Checkpoints { dir: Some(plain.path().to_path_buf()), resume: true };
     let c0 = TrainConfig { depth_aux: 0.0, epochs: 1, ..c.clone() };
