@@ -3,7 +3,9 @@
 //! policy's RAM (size of `Policy`) and blob sizes; and the end-to-end fc (the paper's conv
 //! encoder on a 128 × 72 RGB image, 2 × 400 head) through the int8 encoder, with the size
 //! of its `ConvScratch`. Run:
-//! `cargo bench -p crossroom-firmware --features alloc --bench policy`.
+//! `cargo bench -p crossroom-firmware --features alloc,std --bench policy` (without `std`
+//! the SIMD kernels are not detected); `CROSSROOM_BENCH_INT8_ONLY=1` skips the slow float
+//! references.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -36,15 +38,23 @@ fn lstm(i: usize, h: usize, seed: usize) -> FloatLayer {
     })
 }
 
+/// Microseconds a call: the median of five runs of `iters` calls (after a warm-up), which
+/// neighbours on a shared machine disturb less than a single mean.
 fn time(mut f: impl FnMut(), iters: u32) -> f64 {
     for _ in 0..iters / 10 {
         f();
     }
-    let t = Instant::now();
-    for _ in 0..iters {
-        f();
-    }
-    t.elapsed().as_secs_f64() * 1e6 / iters as f64
+    let mut runs: Vec<f64> = (0..5)
+        .map(|_| {
+            let t = Instant::now();
+            for _ in 0..iters {
+                f();
+            }
+            t.elapsed().as_secs_f64() * 1e6 / iters as f64
+        })
+        .collect();
+    runs.sort_by(f64::total_cmp);
+    runs[2]
 }
 
 fn main() {
@@ -93,6 +103,10 @@ fn main() {
             },
             2000,
         );
+        if std::env::var_os("CROSSROOM_BENCH_INT8_ONLY").is_some() {
+            println!("  {name:10} int8 {q:8.1} µs/step");
+            continue;
+        }
         let mut st = net.new_state();
         let mut k = 0;
         let f = time(
@@ -165,37 +179,40 @@ fn end_to_end() {
     );
 }
 
-/// The LSTM's gate matrix-vector product alone (`quant::dot_i8_x4`, four rows at a time) on
-/// matrices of 1 280 columns: 100 rows (128 KB, within L2) to 400 (the first layer's gates,
-/// 512 KB, as large as this machine's L2) and 1 600 (2 MB, from L3 or memory). A rate that
-/// falls as the matrix grows is the memory's limit, not the kernel's. Without `std` the
-/// AVX2 kernel is not detected and the portable one runs.
+/// The LSTM's gate matrix-vector product alone (`quant::dot_i8_x4_on`, four rows at a time,
+/// on each kernel this CPU has) on matrices of 1 280 columns: 100 rows (128 KB) to 400 (the
+/// first layer's gates, 512 KB) and 1 600 (2 MB, beyond L2 on most CPUs). A rate that falls
+/// as the matrix grows is the memory's limit, not the kernel's. Without `std` only the
+/// portable kernel runs.
 fn gate_kernel() {
-    use crossroom_firmware::quant::dot_i8_x4;
+    use crossroom_firmware::quant::{DotKernel, dot_i8_x4_on};
     let cols = 1280;
     let x: Vec<i8> = (0..cols).map(|i| ((i * 37) % 255) as i8).collect();
-    for rows in [100usize, 200, 400, 800, 1600] {
-        // Weights in −127..=127, as the quantiser writes them (a row holding −128 is
-        // computed again by the portable kernel).
-        let wt: Vec<u8> =
-            (0..rows * cols).map(|i| ((((i * 2654435761usize) >> 7) % 255) as i16 - 127) as i8 as u8).collect();
-        let mut acc = [0i32; 4];
-        let us = time(
-            || {
-                for r in (0..rows).step_by(4) {
-                    let row = |k: usize| &wt[(r + k) * cols..(r + k + 1) * cols];
-                    let a = dot_i8_x4(black_box(&x), [row(0), row(1), row(2), row(3)]);
-                    acc[0] = acc[0].wrapping_add(a[0]);
-                }
-            },
-            if rows <= 400 { 20_000 } else { 4_000 },
-        );
-        black_box(acc);
-        let macs = (rows * cols) as f64;
-        println!(
-            "gate kernel {rows:>5} x {cols} ({:>5} KB): {us:8.2} µs, {:6.1} GMAC/s",
-            rows * cols / 1024,
-            macs / us / 1e3
-        );
+    for kernel in DotKernel::ALL.into_iter().filter(|k| k.is_available()) {
+        for rows in [100usize, 200, 400, 800, 1600] {
+            // Weights in −127..=127, as the quantiser writes them (with −128 the AVX2 kernel
+            // computes the row again on the portable one).
+            let wt: Vec<u8> =
+                (0..rows * cols).map(|i| ((((i * 2654435761usize) >> 7) % 255) as i16 - 127) as i8 as u8).collect();
+            let mut acc = [0i32; 4];
+            let us = time(
+                || {
+                    for r in (0..rows).step_by(4) {
+                        let row = |k: usize| &wt[(r + k) * cols..(r + k + 1) * cols];
+                        let a = dot_i8_x4_on(kernel, black_box(&x), [row(0), row(1), row(2), row(3)]);
+                        acc[0] = acc[0].wrapping_add(a.map_or(0, |a| a[0]));
+                    }
+                },
+                if rows <= 400 { 20_000 } else { 4_000 },
+            );
+            black_box(acc);
+            let macs = (rows * cols) as f64;
+            println!(
+                "gate kernel {:<10} {rows:>5} x {cols} ({:>5} KB): {us:8.2} µs, {:6.1} GMAC/s",
+                format!("{kernel:?}"),
+                rows * cols / 1024,
+                macs / us / 1e3
+            );
+        }
     }
 }

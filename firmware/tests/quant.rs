@@ -19,13 +19,13 @@ const CONV_TOL_LSB: f64 = 1.0;
 const HIDDEN_TOL: f32 = 1.0 / 128.0 + 3.0 * LUT_TOL as f32;
 
 proptest! {
-    /// The dot products the policy runs (the AVX2 kernels where the CPU has them, in std
-    /// builds) equal the portable kernel the Cortex-M4F runs, exactly, for every input:
-    /// any length (whole 32-byte chunks and a tail), any bytes, weights of −128 included
+    /// The dot products the policy runs (the AVX-512 VNNI or AVX2 kernels where the CPU has
+    /// them, in std builds) equal the portable kernel the Cortex-M4F runs, exactly, for every
+    /// input: any length (whole 32-byte chunks and a tail), any bytes, weights of −128 included
     /// (the one value the AVX2 kernels' sign trick cannot negate).
     #[test]
     fn dot_products_equal_the_portable_kernel_bit_for_bit(
-        n in 0usize..400,
+        n in 0usize..600,
         minus128 in 0usize..3,
         seed in any::<u64>(),
     ) {
@@ -48,6 +48,15 @@ proptest! {
         let portable = r.map(|w| quant::dot_i8_portable(&x, w));
         prop_assert_eq!(r.map(|w| quant::dot_i8(&x, w)), portable);
         prop_assert_eq!(quant::dot_i8_x4(&x, r), portable);
+        // Each kernel this CPU has, by name (the chosen one above is only the fastest).
+        for k in quant::DotKernel::ALL.into_iter().filter(|k| k.is_available()) {
+            prop_assert_eq!(quant::dot_i8_x4_on(k, &x, r), Some(portable), "{:?}", k);
+        }
+        // Rows of different lengths (a matrix's last group): each row its own length.
+        if n > 1 {
+            let short: [&[u8]; 4] = [&rows[0], &rows[1][..n - 1], &rows[2], &[]];
+            prop_assert_eq!(quant::dot_i8_x4(&x, short), short.map(|w| quant::dot_i8_portable(&x, w)));
+        }
         // All −128 against −127: the largest magnitudes.
         let xs = vec![i8::MIN; n];
         let ws = vec![0x81u8; n];
@@ -141,6 +150,30 @@ proptest! {
         // Buffers too small are refused, not indexed out of bounds.
         prop_assert!(quant::conv_relu_pool(s, &xq[..s.input_len() - 1], zp, &wq, |o| bias[o], |_| m, 0, &mut patches, &mut wrow, &mut acc, &mut y).is_err());
         prop_assert!(quant::conv_relu_pool(s, &xq, zp, &wq, |o| bias[o], |_| m, 0, &mut patches[1..], &mut wrow, &mut acc, &mut y).is_err());
+    }
+
+    /// A matrix-vector product (the LSTM's gates, a dense layer) equals the portable kernel
+    /// row by row: any row count (a last group of one to three rows), any row length, an
+    /// activation vector longer than the rows, a matrix that does not hold every row.
+    #[test]
+    fn matrix_vector_products_equal_the_portable_kernel(
+        rows in 0usize..40,
+        cols in 0usize..300,
+        extra in 0usize..3,
+        missing in 0usize..2,
+        seed in any::<u64>(),
+    ) {
+        let mut st = seed | 1;
+        let mut rnd = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; (st >> 24) as u8 };
+        let x: Vec<i8> = (0..cols + extra).map(|_| rnd() as i8).collect();
+        let held = rows.saturating_sub(missing);
+        let w: Vec<u8> = (0..held * cols).map(|_| rnd()).collect();
+        let mut out = vec![7i32; rows];
+        quant::dot_i8_rows(&x, &w, cols, &mut out);
+        for (r, &y) in out.iter().enumerate() {
+            let row = w.get(r * cols..(r + 1) * cols).unwrap_or(&[]);
+            prop_assert_eq!(y, quant::dot_i8_portable(&x, row), "row {}", r);
+        }
     }
 
     #[test]

@@ -290,13 +290,17 @@ impl<'a> Policy<'a> {
                     match l.output {
                         DenseOutput::Int8 { mult, shift, q } => {
                             // Zero points are folded into the biases by the quantiser.
-                            // Four rows at a time, the input read once for the four.
-                            for (o0, ys) in dst[..l.outputs].chunks_mut(4).enumerate().map(|(i, c)| (4 * i, c)) {
-                                let acc = quant::dot_i8_x4(x, four_rows(l.weights, o0, l.inputs));
-                                for (k, y) in ys.iter_mut().enumerate() {
+                            // A block of rows at a time (the input read once for four).
+                            let mut acc = [0i32; ROW_BLOCK];
+                            for (o0, ys) in
+                                dst[..l.outputs].chunks_mut(ROW_BLOCK).enumerate().map(|(i, c)| (ROW_BLOCK * i, c))
+                            {
+                                let acc = &mut acc[..ys.len()];
+                                quant::dot_i8_rows(x, rows_from(l.weights, o0, l.inputs), l.inputs, acc);
+                                for (k, (y, &a)) in ys.iter_mut().zip(acc.iter()).enumerate() {
                                     let o = o0 + k;
-                                    let acc = acc[k].wrapping_add(l.bias.i32(o));
-                                    *y = quant::requantize_i8(acc, multiplier(mult, shift, o), q.zero_point, l.relu);
+                                    let a = a.wrapping_add(l.bias.i32(o));
+                                    *y = quant::requantize_i8(a, multiplier(mult, shift, o), q.zero_point, l.relu);
                                 }
                             }
                         }
@@ -316,17 +320,21 @@ impl<'a> Policy<'a> {
                     let hdim = l.hidden;
                     let x = &self.act[cur][..width];
                     let h_prev = &self.h[lstm_index][..hdim];
-                    // Four gate rows at a time (4 · hidden of them): the input and the
-                    // hidden state are read once for the four.
-                    for g0 in (0..4 * hdim).step_by(4) {
-                        let ax = quant::dot_i8_x4(x, four_rows(l.wx, g0, l.inputs));
-                        let ah = quant::dot_i8_x4(h_prev, four_rows(l.wh, g0, hdim));
-                        for k in 0..4 {
+                    // A block of gate rows at a time (4 · hidden of them), the input and
+                    // the hidden state read once for four rows.
+                    let (mut ax, mut ah) = ([0i32; ROW_BLOCK], [0i32; ROW_BLOCK]);
+                    for (g0, gates) in
+                        self.gates[..4 * hdim].chunks_mut(ROW_BLOCK).enumerate().map(|(i, c)| (ROW_BLOCK * i, c))
+                    {
+                        let (ax, ah) = (&mut ax[..gates.len()], &mut ah[..gates.len()]);
+                        quant::dot_i8_rows(x, rows_from(l.wx, g0, l.inputs), l.inputs, ax);
+                        quant::dot_i8_rows(h_prev, rows_from(l.wh, g0, hdim), hdim, ah);
+                        for (k, (gate, (&ax, &ah))) in gates.iter_mut().zip(ax.iter().zip(ah.iter())).enumerate() {
                             let g = g0 + k;
-                            let ax = ax[k].wrapping_add(l.bias.i32(g));
+                            let ax = ax.wrapping_add(l.bias.i32(g));
                             let v = multiplier(l.mult_x, l.shift_x, g).apply(ax) as i64
-                                + multiplier(l.mult_h, l.shift_h, g).apply(ah[k]) as i64;
-                            self.gates[g] = v.clamp(i16::MIN as i64, i16::MAX as i64) as i16;
+                                + multiplier(l.mult_h, l.shift_h, g).apply(ah) as i64;
+                            *gate = v.clamp(i16::MIN as i64, i16::MAX as i64) as i16;
                         }
                     }
                     quant::lstm_cell(
@@ -349,10 +357,14 @@ impl<'a> Policy<'a> {
     }
 }
 
-/// Rows `first..first + 4` of the row-major matrix `w` of rows `n` long (a row past the
-/// end is empty; the loader has checked every matrix's size).
-fn four_rows(w: &[u8], first: usize, n: usize) -> [&[u8]; 4] {
-    core::array::from_fn(|k| w.get((first + k) * n..(first + k + 1) * n).unwrap_or(&[]))
+/// Rows of a weight matrix taken per call of [`quant::dot_i8_rows`]: the accumulators of a
+/// block live on the stack (256 bytes).
+const ROW_BLOCK: usize = 64;
+
+/// The row-major matrix `w` of rows `n` long from row `first` on (empty past the end; the
+/// loader has checked every matrix's size).
+fn rows_from(w: &[u8], first: usize, n: usize) -> &[u8] {
+    first.checked_mul(n).and_then(|a| w.get(a..)).unwrap_or(&[])
 }
 
 /// Q3.12 value of a real gate pre-activation (for the quantiser and tests).

@@ -15,6 +15,8 @@
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod avx2;
 pub mod lut;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod vnni;
 
 /// Q-format of gate pre-activations (fraction bits).
 pub const GATE_FRAC: u32 = 12;
@@ -143,16 +145,109 @@ fn dot_i8_avx2(x: &[i8], w: &[u8]) -> i32 {
 }
 
 /// Four [`dot_i8`]s of one activation vector with four weight rows (a matrix-vector
-/// product's rows four at a time: the activations are read once for the four).
+/// product's rows four at a time: the activations are read once for the four), on the
+/// fastest [`DotKernel`] this CPU has.
 #[inline]
 pub fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
+    // The SIMD kernels take rows of one length (a matrix's last group may hold empty rows).
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") && rows.iter().all(|r| r.len() == rows[0].len()) {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        #[allow(unsafe_code)]
-        return unsafe { avx2::dot_i8_x4(x, rows) };
+    if rows.iter().all(|r| r.len() == rows[0].len()) {
+        if DotKernel::Avx512Vnni.is_available() {
+            // SAFETY: the CPU supports AVX-512 F, BW and VNNI (checked just above).
+            #[allow(unsafe_code)]
+            return unsafe { vnni::dot_i8_x4(x, rows) };
+        }
+        if DotKernel::Avx2.is_available() {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            #[allow(unsafe_code)]
+            return unsafe { avx2::dot_i8_x4(x, rows) };
+        }
     }
     rows.map(|r| dot_i8_portable(x, r))
+}
+
+/// The dot products of `x` with rows `0..out.len()` of the row-major matrix `w`, rows
+/// `cols` long, into `out` (a matrix-vector product; a row that `w` does not hold, or an `x`
+/// shorter than `cols`, is taken as [`dot_i8_x4`] takes them). On AVX-512 VNNI the rows go
+/// four at a time with the activations' sum taken once for all; elsewhere through
+/// [`dot_i8_x4`]. Same integers either way.
+pub fn dot_i8_rows(x: &[i8], w: &[u8], cols: usize, out: &mut [i32]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if x.len() >= cols
+        && out.len().checked_mul(cols).is_some_and(|n| n <= w.len())
+        && DotKernel::Avx512Vnni.is_available()
+    {
+        // SAFETY: the CPU supports AVX-512 F, BW and VNNI (checked just above).
+        #[allow(unsafe_code)]
+        unsafe {
+            vnni::dot_i8_rows(&x[..cols], w, out)
+        };
+        return;
+    }
+    let row = |r: usize| r.checked_mul(cols).and_then(|a| w.get(a..a.checked_add(cols)?)).unwrap_or(&[]);
+    for (g, o) in out.chunks_mut(4).enumerate() {
+        let d = dot_i8_x4(x, [row(4 * g), row(4 * g + 1), row(4 * g + 2), row(4 * g + 3)]);
+        o.copy_from_slice(&d[..o.len()]);
+    }
+}
+
+/// The kernels [`dot_i8_x4`] chooses among at run time, fastest first. All give the same
+/// integers; tests and benchmarks name one with [`dot_i8_x4_on`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DotKernel {
+    /// AVX-512 VNNI (`vpdpbusd`), x86 std builds on CPUs that have it.
+    Avx512Vnni,
+    /// AVX2 (`vpmaddubsw`), x86 std builds.
+    Avx2,
+    /// Plain Rust, every target (the Cortex-M4F build runs only this).
+    Portable,
+}
+
+impl DotKernel {
+    /// Every kernel, fastest first.
+    pub const ALL: [DotKernel; 3] = [DotKernel::Avx512Vnni, DotKernel::Avx2, DotKernel::Portable];
+
+    /// Whether this build on this CPU can run the kernel (detected at run time; without
+    /// `std` only [`DotKernel::Portable`]).
+    #[inline]
+    pub fn is_available(self) -> bool {
+        match self {
+            DotKernel::Portable => true,
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            DotKernel::Avx2 => std::is_x86_feature_detected!("avx2"),
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            DotKernel::Avx512Vnni => {
+                std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512bw")
+                    && std::is_x86_feature_detected!("avx512vnni")
+            }
+            #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+            _ => false,
+        }
+    }
+}
+
+/// [`dot_i8_x4`] on the named kernel; `None` where this build or CPU cannot run it, or where
+/// a SIMD kernel is named for rows of different lengths (which it does not take).
+pub fn dot_i8_x4_on(kernel: DotKernel, x: &[i8], rows: [&[u8]; 4]) -> Option<[i32; 4]> {
+    if !kernel.is_available() {
+        return None;
+    }
+    match kernel {
+        DotKernel::Portable => Some(rows.map(|r| dot_i8_portable(x, r))),
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        // SAFETY: the CPU supports the kernel's instructions (checked above).
+        #[allow(unsafe_code)]
+        DotKernel::Avx512Vnni => {
+            rows.iter().all(|r| r.len() == rows[0].len()).then(|| unsafe { vnni::dot_i8_x4(x, rows) })
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        // SAFETY: as above.
+        #[allow(unsafe_code)]
+        DotKernel::Avx2 => rows.iter().all(|r| r.len() == rows[0].len()).then(|| unsafe { avx2::dot_i8_x4(x, rows) }),
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        _ => None,
+    }
 }
 
 /// The portable [`dot_i8`]: every target without AVX2 (the Cortex-M4F build among them)
