@@ -21,11 +21,12 @@ const HIDDEN_TOL: f32 = 1.0 / 128.0 + 3.0 * LUT_TOL as f32;
 proptest! {
     /// The dot products the policy runs (the AVX-512 VNNI or AVX2 kernels where the CPU has
     /// them, in std builds) equal the portable kernel the Cortex-M4F runs, exactly, for every
-    /// input: any length (whole 32-byte chunks and a tail), any bytes, weights of −128 included
-    /// (the one value the AVX2 kernels' sign trick cannot negate).
+    /// input: any length (whole 32- or 64-byte chunks and a tail), any bytes, weights of −128
+    /// included (the one value the AVX2 kernels' sign trick cannot negate).
     #[test]
     fn dot_products_equal_the_portable_kernel_bit_for_bit(
         n in 0usize..600,
+        xlen in 0usize..700,
         minus128 in 0usize..3,
         seed in any::<u64>(),
     ) {
@@ -52,16 +53,33 @@ proptest! {
         for k in quant::DotKernel::ALL.into_iter().filter(|k| k.is_available()) {
             prop_assert_eq!(quant::dot_i8_x4_on(k, &x, r), Some(portable), "{:?}", k);
         }
-        // Rows of different lengths (a matrix's last group): each row its own length.
+        // Activations shorter or longer than the rows: the common length counts.
+        let xl = xlen.min(n + 70);
+        let xs: Vec<i8> = (0..xl).map(|k| x.get(k).copied().unwrap_or(-3)).collect();
+        let want = r.map(|w| quant::dot_i8_portable(&xs, w));
+        for k in quant::DotKernel::ALL.into_iter().filter(|k| k.is_available()) {
+            prop_assert_eq!(quant::dot_i8_x4_on(k, &xs, r), Some(want), "{:?}, x {} long", k, xl);
+        }
+        // Rows of different lengths (a matrix's last group): each row its own length; the
+        // SIMD kernels decline them.
         if n > 1 {
             let short: [&[u8]; 4] = [&rows[0], &rows[1][..n - 1], &rows[2], &[]];
             prop_assert_eq!(quant::dot_i8_x4(&x, short), short.map(|w| quant::dot_i8_portable(&x, w)));
+            for k in [quant::DotKernel::Avx512Vnni, quant::DotKernel::Avx2] {
+                prop_assert_eq!(quant::dot_i8_x4_on(k, &x, short), None);
+            }
         }
-        // All −128 against −127: the largest magnitudes.
+        // The largest magnitudes: all −128 against −127, and against −128 (for VNNI all of
+        // that sum is its −128 · Σx offset), on every kernel.
         let xs = vec![i8::MIN; n];
-        let ws = vec![0x81u8; n];
-        prop_assert_eq!(quant::dot_i8(&xs, &ws), quant::dot_i8_portable(&xs, &ws));
-        prop_assert_eq!(quant::dot_i8(&xs, &ws), 128 * 127 * n as i32);
+        for (w, each) in [(0x81u8, 128 * 127), (0x80u8, 128 * 128)] {
+            let ws = vec![w; n];
+            prop_assert_eq!(quant::dot_i8(&xs, &ws), quant::dot_i8_portable(&xs, &ws));
+            prop_assert_eq!(quant::dot_i8_portable(&xs, &ws), each * n as i32);
+            for k in quant::DotKernel::ALL.into_iter().filter(|k| k.is_available()) {
+                prop_assert_eq!(quant::dot_i8_x4_on(k, &xs, [&ws; 4]), Some([each * n as i32; 4]), "{:?}", k);
+            }
+        }
     }
 
     #[test]

@@ -37,32 +37,39 @@ fn chunk_mask(i: usize, n: usize) -> __mmask64 {
     if left >= LANES { !0 } else { (1u64 << left) - 1 }
 }
 
-/// The 64 bytes of `s` at `i` (`i + 64 ≤ s.len()`, checked by the callers' loop bounds).
+/// The 64 bytes of `s` at `i`.
+///
+/// # Safety
+/// `i + 64 ≤ s.len()`, and the CPU has AVX-512 F.
 #[inline]
 #[target_feature(enable = "avx512f")]
-fn load(s: &[u8], i: usize) -> __m512i {
+unsafe fn load(s: &[u8], i: usize) -> __m512i {
     debug_assert!(i + LANES <= s.len());
-    // SAFETY: `i + 64 <= s.len()` in every caller (the loops run over whole chunks below
-    // `n ≤ s.len()`), and loadu has no alignment requirement.
+    // SAFETY: the caller keeps `i + 64 ≤ s.len()`; loadu has no alignment requirement.
     unsafe { _mm512_loadu_si512(s.as_ptr().add(i).cast()) }
 }
 
 /// The bytes of `s` at `i..i + popcount(m)` (masked lanes zero).
+///
+/// # Safety
+/// `i < s.len()`, `m` sets only lanes below `s.len() − i`, and the CPU has AVX-512 F and BW.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw")]
-fn load_masked(s: &[u8], i: usize, m: __mmask64) -> __m512i {
+unsafe fn load_masked(s: &[u8], i: usize, m: __mmask64) -> __m512i {
     debug_assert!(i + m.count_ones() as usize <= s.len());
-    // SAFETY: the callers' masks cover lanes i..n with n ≤ s.len(); a masked load reads
-    // only the lanes its mask sets and suppresses faults on the others, and it has no
-    // alignment requirement. `i < n ≤ len`, so the pointer stays within the slice.
+    // SAFETY: `i < len`, so the pointer stays within the slice; a masked load reads only the
+    // lanes its mask sets (all below `len − i`, by the caller) and suppresses faults on the
+    // others; it has no alignment requirement.
     unsafe { _mm512_maskz_loadu_epi8(m, s.as_ptr().add(i).cast()) }
 }
 
-/// The four rows' accumulators over the first `n` bytes (`n` ≤ every slice's length):
+/// The four rows' accumulators over the first `n` bytes (at most every slice's length):
 /// Σ x·(w + 128) in sixteen lanes each.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn dots4(xb: &[u8], rows: [&[u8]; 4], n: usize) -> [__m512i; 4] {
+    // Every load below stays within all five slices, whatever `n` the caller passes.
+    let n = rows.iter().fold(n.min(xb.len()), |n, r| n.min(r.len()));
     let flip = _mm512_set1_epi8(i8::MIN);
     let z = _mm512_setzero_si512();
     let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
@@ -70,33 +77,46 @@ fn dots4(xb: &[u8], rows: [&[u8]; 4], n: usize) -> [__m512i; 4] {
     let mut i = 0;
     // Whole chunks by plain loads (a masked byte load is slower), the last by a masked one.
     while i + LANES <= n {
-        let xv = load(xb, i);
-        a0 = _mm512_dpbusd_epi32(a0, _mm512_xor_si512(load(r0, i), flip), xv);
-        a1 = _mm512_dpbusd_epi32(a1, _mm512_xor_si512(load(r1, i), flip), xv);
-        a2 = _mm512_dpbusd_epi32(a2, _mm512_xor_si512(load(r2, i), flip), xv);
-        a3 = _mm512_dpbusd_epi32(a3, _mm512_xor_si512(load(r3, i), flip), xv);
+        // SAFETY: `i + 64 ≤ n`, and `n` is at most each slice's length.
+        let [xv, w0, w1, w2, w3] = unsafe { [load(xb, i), load(r0, i), load(r1, i), load(r2, i), load(r3, i)] };
+        a0 = _mm512_dpbusd_epi32(a0, _mm512_xor_si512(w0, flip), xv);
+        a1 = _mm512_dpbusd_epi32(a1, _mm512_xor_si512(w1, flip), xv);
+        a2 = _mm512_dpbusd_epi32(a2, _mm512_xor_si512(w2, flip), xv);
+        a3 = _mm512_dpbusd_epi32(a3, _mm512_xor_si512(w3, flip), xv);
         i += LANES;
     }
     if i < n {
         let m = chunk_mask(i, n);
-        let xv = load_masked(xb, i, m);
-        a0 = _mm512_dpbusd_epi32(a0, _mm512_xor_si512(load_masked(r0, i, m), flip), xv);
-        a1 = _mm512_dpbusd_epi32(a1, _mm512_xor_si512(load_masked(r1, i, m), flip), xv);
-        a2 = _mm512_dpbusd_epi32(a2, _mm512_xor_si512(load_masked(r2, i, m), flip), xv);
-        a3 = _mm512_dpbusd_epi32(a3, _mm512_xor_si512(load_masked(r3, i, m), flip), xv);
+        // SAFETY: `i < n`, and the mask sets lanes below `n − i` only.
+        let [xv, w0, w1, w2, w3] = unsafe {
+            [
+                load_masked(xb, i, m),
+                load_masked(r0, i, m),
+                load_masked(r1, i, m),
+                load_masked(r2, i, m),
+                load_masked(r3, i, m),
+            ]
+        };
+        a0 = _mm512_dpbusd_epi32(a0, _mm512_xor_si512(w0, flip), xv);
+        a1 = _mm512_dpbusd_epi32(a1, _mm512_xor_si512(w1, flip), xv);
+        a2 = _mm512_dpbusd_epi32(a2, _mm512_xor_si512(w2, flip), xv);
+        a3 = _mm512_dpbusd_epi32(a3, _mm512_xor_si512(w3, flip), xv);
     }
     [a0, a1, a2, a3]
 }
 
-/// 128 · Σ x over the first `n` bytes, the offset every row's sum carries.
+/// 128 · Σ x over the first `n` bytes (at most the slice's length), the offset every row's
+/// sum carries.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn offset(xb: &[u8], n: usize) -> i32 {
+    let n = n.min(xb.len());
     let ones = _mm512_set1_epi8(1);
     let mut sx = _mm512_setzero_si512();
     let mut i = 0;
     while i < n {
-        sx = _mm512_dpbusd_epi32(sx, ones, load_masked(xb, i, chunk_mask(i, n)));
+        // SAFETY: `i < n ≤ len`, and the mask sets lanes below `n − i` only.
+        sx = _mm512_dpbusd_epi32(sx, ones, unsafe { load_masked(xb, i, chunk_mask(i, n)) });
         i += LANES;
     }
     _mm512_reduce_add_epi32(sx).wrapping_mul(128)
@@ -128,18 +148,20 @@ fn bytes(x: &[i8]) -> &[u8] {
 pub(super) fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
     let n = rows.iter().fold(x.len(), |n, r| n.min(r.len()));
     let xb = bytes(x);
-    // The lane sums wrap like the portable kernel's i32 sum; the exact result fits i32
-    // (|x·w| ≤ 2^14, rows shorter than 2^17), so the wrapped difference is exact too.
+    // Every sum wraps modulo 2^32, as the portable kernel's i32 sum does, so the difference
+    // equals it for any length.
     let off = offset(xb, n);
     hsum4(dots4(xb, rows, n)).map(|a| a.wrapping_sub(off))
 }
 
 /// [`super::dot_i8_rows`] on AVX-512 VNNI: `out.len()` rows of the row-major `w`, each
-/// `x.len()` long (the caller has checked that `w` holds them all). The offset Σ x is taken
+/// `x.len()` long. The caller has checked that `w` holds them all: a missing row would
+/// give a wrong sum for its group (memory stays safe). The offset Σ x is taken
 /// once for all rows; a last group of fewer than four rows repeats its last row.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 pub(super) fn dot_i8_rows(x: &[i8], w: &[u8], out: &mut [i32]) {
     let cols = x.len();
+    debug_assert!(out.len() * cols <= w.len());
     let xb = bytes(x);
     let off = offset(xb, cols);
     for (g, o) in out.chunks_mut(4).enumerate() {
