@@ -18,6 +18,17 @@ const CONV_TOL_LSB: f64 = 1.0;
 /// LSTM hidden state after one update (one int8 step of 1/128 plus table error).
 const HIDDEN_TOL: f32 = 1.0 / 128.0 + 3.0 * LUT_TOL as f32;
 
+/// A xorshift byte stream from `seed` (the kernels' tests need any bytes, −128 included).
+fn random_bytes(seed: u64) -> impl FnMut() -> u8 {
+    let mut st = seed | 1;
+    move || {
+        st ^= st << 13;
+        st ^= st >> 7;
+        st ^= st << 17;
+        (st >> 24) as u8
+    }
+}
+
 proptest! {
     /// The dot products the policy runs (the AVX-512 VNNI or AVX2 kernels where the CPU has
     /// them, in std builds) equal the portable kernel the Cortex-M4F runs, exactly, for every
@@ -30,8 +41,7 @@ proptest! {
         minus128 in 0usize..3,
         seed in any::<u64>(),
     ) {
-        let mut st = seed | 1;
-        let mut rnd = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; (st >> 24) as u8 };
+        let mut rnd = random_bytes(seed);
         let mut x: Vec<i8> = (0..n).map(|_| rnd() as i8).collect();
         let mut rows: Vec<Vec<u8>> = (0..4).map(|_| (0..n).map(|_| rnd()).collect()).collect();
         // Extremes: a −128 activation, and (in some cases) −128 weights.
@@ -181,8 +191,7 @@ proptest! {
         missing in 0usize..2,
         seed in any::<u64>(),
     ) {
-        let mut st = seed | 1;
-        let mut rnd = move || { st ^= st << 13; st ^= st >> 7; st ^= st << 17; (st >> 24) as u8 };
+        let mut rnd = random_bytes(seed);
         let x: Vec<i8> = (0..cols + extra).map(|_| rnd() as i8).collect();
         let held = rows.saturating_sub(missing);
         let w: Vec<u8> = (0..held * cols).map(|_| rnd()).collect();

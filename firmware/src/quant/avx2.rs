@@ -103,7 +103,7 @@ pub(super) fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
 /// The four i32 sums of four vectors' lanes, in order.
 #[inline]
 #[target_feature(enable = "avx2")]
-fn hsum4(a0: __m256i, a1: __m256i, a2: __m256i, a3: __m256i) -> [i32; 4] {
+pub(super) fn hsum4(a0: __m256i, a1: __m256i, a2: __m256i, a3: __m256i) -> [i32; 4] {
     let s = _mm256_hadd_epi32(_mm256_hadd_epi32(a0, a1), _mm256_hadd_epi32(a2, a3));
     let s = _mm_add_epi32(_mm256_castsi256_si128(s), _mm256_extracti128_si256::<1>(s));
     let mut out = [0i32; 4];

@@ -149,21 +149,12 @@ fn dot_i8_avx2(x: &[i8], w: &[u8]) -> i32 {
 /// fastest [`DotKernel`] this CPU has.
 #[inline]
 pub fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
-    // The SIMD kernels take rows of one length (a matrix's last group may hold empty rows).
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if rows.iter().all(|r| r.len() == rows[0].len()) {
-        if DotKernel::Avx512Vnni.is_available() {
-            // SAFETY: the CPU supports AVX-512 F, BW and VNNI (checked just above).
-            #[allow(unsafe_code)]
-            return unsafe { vnni::dot_i8_x4(x, rows) };
-        }
-        if DotKernel::Avx2.is_available() {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            #[allow(unsafe_code)]
-            return unsafe { avx2::dot_i8_x4(x, rows) };
-        }
-    }
-    rows.map(|r| dot_i8_portable(x, r))
+    // The SIMD kernels decline rows of different lengths (a matrix's last group may hold
+    // empty rows); the portable one takes everything.
+    DotKernel::ALL
+        .into_iter()
+        .find_map(|k| dot_i8_x4_on(k, x, rows))
+        .unwrap_or_else(|| rows.map(|r| dot_i8_portable(x, r)))
 }
 
 /// The dot products of `x` with rows `0..out.len()` of the row-major matrix `w`, rows

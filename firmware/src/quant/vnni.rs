@@ -21,10 +21,9 @@
 #![allow(unsafe_code)]
 
 use core::arch::x86_64::{
-    __m512i, __mmask64, _mm_add_epi32, _mm_storeu_si128, _mm256_add_epi32, _mm256_castsi256_si128,
-    _mm256_extracti128_si256, _mm256_hadd_epi32, _mm512_castsi512_si256, _mm512_dpbusd_epi32,
-    _mm512_extracti64x4_epi64, _mm512_loadu_si512, _mm512_maskz_loadu_epi8, _mm512_reduce_add_epi32, _mm512_set1_epi8,
-    _mm512_setzero_si512, _mm512_xor_si512,
+    __m512i, __mmask64, _mm256_add_epi32, _mm512_castsi512_si256, _mm512_dpbusd_epi32, _mm512_extracti64x4_epi64,
+    _mm512_loadu_si512, _mm512_maskz_loadu_epi8, _mm512_reduce_add_epi32, _mm512_set1_epi8, _mm512_setzero_si512,
+    _mm512_xor_si512,
 };
 
 const LANES: usize = 64;
@@ -122,17 +121,13 @@ fn offset(xb: &[u8], n: usize) -> i32 {
     _mm512_reduce_add_epi32(sx).wrapping_mul(128)
 }
 
-/// The four i32 sums of four vectors' lanes, in order.
+/// The four i32 sums of four vectors' lanes, in order: each folded to 256 bits, then
+/// reduced as the AVX2 kernel reduces its own.
 #[inline]
 #[target_feature(enable = "avx512f")]
 fn hsum4(a: [__m512i; 4]) -> [i32; 4] {
     let half = |v: __m512i| _mm256_add_epi32(_mm512_castsi512_si256(v), _mm512_extracti64x4_epi64::<1>(v));
-    let s = _mm256_hadd_epi32(_mm256_hadd_epi32(half(a[0]), half(a[1])), _mm256_hadd_epi32(half(a[2]), half(a[3])));
-    let s = _mm_add_epi32(_mm256_castsi256_si128(s), _mm256_extracti128_si256::<1>(s));
-    let mut out = [0i32; 4];
-    // SAFETY: `out` is 16 bytes, storeu has no alignment requirement.
-    unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), s) };
-    out
+    super::avx2::hsum4(half(a[0]), half(a[1]), half(a[2]), half(a[3]))
 }
 
 /// The activations as bytes.
