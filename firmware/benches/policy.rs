@@ -179,33 +179,30 @@ fn end_to_end() {
     );
 }
 
-/// The LSTM's gate matrix-vector product alone (`quant::dot_i8_x4_on`, four rows at a time,
-/// on each kernel this CPU has) on matrices of 1 280 columns: 100 rows (128 KB) to 400 (the
-/// first layer's gates, 512 KB) and 1 600 (2 MB, beyond L2 on most CPUs). A rate that falls
-/// as the matrix grows is the memory's limit, not the kernel's. Without `std` only the
-/// portable kernel runs.
+/// The LSTM's gate matrix-vector product alone (`quant::dot_i8_rows_on`, as the policy
+/// runs it, on each kernel this CPU has) on matrices of 1 280 columns: 100 rows (128 KB) to
+/// 400 (the first layer's gates, 512 KB) and 1 600 (2 MB, beyond L2 on most CPUs). A rate
+/// that falls as the matrix grows is the memory's limit, not the kernel's. Without `std`
+/// only the portable kernel runs.
 fn gate_kernel() {
-    use crossroom_firmware::quant::{DotKernel, dot_i8_x4_on};
+    use crossroom_firmware::quant::{DotKernel, WeightRows, dot_i8_rows_on};
     let cols = 1280;
     let x: Vec<i8> = (0..cols).map(|i| ((i * 37) % 255) as i8).collect();
     for kernel in DotKernel::ALL.into_iter().filter(|k| k.is_available()) {
         for rows in [100usize, 200, 400, 800, 1600] {
-            // Weights in −127..=127, as the quantiser writes them (with −128 the AVX2 kernel
-            // computes the row again on the portable one).
+            // Weights in −127..=127, as the quantiser writes them (a matrix holding −128
+            // takes AVX2's checked four-row kernel instead).
             let wt: Vec<u8> =
                 (0..rows * cols).map(|i| ((((i * 2654435761usize) >> 7) % 255) as i16 - 127) as i8 as u8).collect();
-            let mut acc = [0i32; 4];
+            let m = WeightRows::new(&wt, cols);
+            let mut acc = vec![0i32; rows];
             let us = time(
                 || {
-                    for r in (0..rows).step_by(4) {
-                        let row = |k: usize| &wt[(r + k) * cols..(r + k + 1) * cols];
-                        let a = dot_i8_x4_on(kernel, black_box(&x), [row(0), row(1), row(2), row(3)]);
-                        acc[0] = acc[0].wrapping_add(a.map_or(0, |a| a[0]));
-                    }
+                    dot_i8_rows_on(kernel, black_box(&x), m, &mut acc);
+                    black_box(&acc);
                 },
                 if rows <= 400 { 20_000 } else { 4_000 },
             );
-            black_box(acc);
             let macs = (rows * cols) as f64;
             println!(
                 "gate kernel {:<10} {rows:>5} x {cols} ({:>5} KB): {us:8.2} µs, {:6.1} GMAC/s",

@@ -1,7 +1,7 @@
 //! The int8 policy against its float reference, and the blob's validation.
 
 use crossroom_firmware::policy::blob::write::{downgrade, upgrade};
-use crossroom_firmware::policy::blob::{Arch, BlobError, BlobView, INPUT_RECORD_AT, VERSION, crc32};
+use crossroom_firmware::policy::blob::{Arch, BlobError, BlobView, INPUT_RECORD_AT, LayerView, VERSION, crc32};
 use crossroom_firmware::policy::float::{FloatConv, FloatDense, FloatEncoder, FloatLayer, FloatLstm, FloatPolicy};
 use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy, PolicyError, PolicyInput};
 use proptest::prelude::*;
@@ -364,5 +364,53 @@ fn old_blobs_load_as_they_did_and_upgrade_to_the_same_policy() {
         a.step(x, &mut ya).expect("step");
         b.step(x, &mut yb).expect("step");
         assert_eq!(ya, yb);
+    }
+}
+
+/// The parser finds which weight matrices hold a −128 (the one weight the AVX2 matrix
+/// kernel cannot take without a check), matrix by matrix, and a policy with one planted
+/// still loads and steps.
+#[test]
+fn weight_matrices_holding_minus_128_are_found_by_the_parser() {
+    let net = network(Arch::Lstm, 48, 11);
+    let blob = net.quantize(&sequences(48, 2, 10, 3)).expect("quantize");
+    let view = BlobView::parse(&blob).expect("parse");
+    let layers: Vec<_> = view.layers().copied().collect();
+    // The quantiser writes weights in −127..=127.
+    for i in 0..layers.len() {
+        for w in view.weight_rows(i) {
+            assert!(!w.holds_min(), "layer {i}");
+        }
+    }
+    // Plant a −128 in each matrix in turn and re-sign the blob.
+    let offset = |s: &[u8]| s.as_ptr() as usize - blob.as_ptr() as usize;
+    for (i, layer) in layers.iter().enumerate() {
+        let mats: Vec<&[u8]> = match layer {
+            LayerView::Lstm(l) => vec![l.wx, l.wh],
+            LayerView::Dense(l) => vec![l.weights],
+            LayerView::Conv(_) => vec![],
+        };
+        for (k, m) in mats.iter().enumerate() {
+            let mut planted = blob.clone();
+            planted[offset(m) + m.len() / 2] = 0x80;
+            let n = planted.len() - 4;
+            let crc = crc32(&planted[..n]);
+            planted[n..].copy_from_slice(&crc.to_le_bytes());
+            let v = BlobView::parse(&planted).expect("parse planted");
+            for j in 0..layers.len() {
+                for (kk, w) in v.weight_rows(j).iter().enumerate() {
+                    assert_eq!(
+                        w.holds_min(),
+                        (j, kk) == (i, k),
+                        "planted in layer {i} matrix {k}; layer {j} matrix {kk}"
+                    );
+                    assert_eq!(w.holds_min(), w.bytes().contains(&0x80));
+                }
+            }
+            let mut p = Policy::load(&planted).expect("load planted");
+            let mut out = [0.0; CONTROLS];
+            p.step(&[0.5; 48], &mut out).expect("step");
+            assert!(out.iter().all(|v| v.is_finite()));
+        }
     }
 }

@@ -181,25 +181,110 @@ proptest! {
     }
 
     /// A matrix-vector product (the LSTM's gates, a dense layer) equals the portable kernel
-    /// row by row: any row count (a last group of one to three rows), any row length, an
-    /// activation vector longer than the rows, a matrix that does not hold every row.
+    /// row by row, on the dispatching entry point and on every kernel this CPU has that
+    /// takes the shapes: any row count (a last group of one to three rows), any row length
+    /// (a tail of 0 to 31 bytes past the whole chunks), an activation vector longer than the
+    /// rows, a matrix that does not hold every row, and matrices with and without −128
+    /// weights (the AVX2 kernel takes only those without).
     #[test]
     fn matrix_vector_products_equal_the_portable_kernel(
         rows in 0usize..40,
         cols in 0usize..300,
         extra in 0usize..3,
         missing in 0usize..2,
+        min_free in any::<bool>(),
         seed in any::<u64>(),
     ) {
         let mut rnd = random_bytes(seed);
         let x: Vec<i8> = (0..cols + extra).map(|_| rnd() as i8).collect();
         let held = rows.saturating_sub(missing);
-        let w: Vec<u8> = (0..held * cols).map(|_| rnd()).collect();
+        let w: Vec<u8> = (0..held * cols).map(|_| match rnd() { 0x80 if min_free => 0x81, b => b }).collect();
+        let m = quant::WeightRows::new(&w, cols);
+        prop_assert_eq!(m.holds_min(), w.contains(&0x80));
+        let want: Vec<i32> =
+            (0..rows).map(|r| quant::dot_i8_portable(&x, w.get(r * cols..(r + 1) * cols).unwrap_or(&[]))).collect();
         let mut out = vec![7i32; rows];
-        quant::dot_i8_rows(&x, &w, cols, &mut out);
-        for (r, &y) in out.iter().enumerate() {
-            let row = w.get(r * cols..(r + 1) * cols).unwrap_or(&[]);
-            prop_assert_eq!(y, quant::dot_i8_portable(&x, row), "row {}", r);
+        quant::dot_i8_rows(&x, m, &mut out);
+        prop_assert_eq!(&out, &want);
+        for k in quant::DotKernel::ALL {
+            let mut out = vec![7i32; rows];
+            if quant::dot_i8_rows_on(k, &x, m, &mut out) {
+                prop_assert_eq!(&out, &want, "{:?}", k);
+            } else {
+                prop_assert!(out.iter().all(|&y| y == 7), "{:?} declined but wrote", k);
+                // Only a SIMD kernel declines, and only for a reason it names.
+                prop_assert!(k != quant::DotKernel::Portable);
+                prop_assert!(!k.is_available() || held < rows || (k == quant::DotKernel::Avx2 && (cols < 32 || m.holds_min())));
+            }
+        }
+    }
+
+    /// The branch-free quantiser equals its definition, round(x / scale) + zero point clamped
+    /// to int8 (the zero point for non-finite x), for every bit pattern of x: tiny, huge,
+    /// subnormal, ±0, ±∞ and NaN included.
+    #[test]
+    fn quantize_equals_its_definition(bits in any::<u32>(), scale_bits in any::<u32>(), zp in -128i32..=127) {
+        let x = f32::from_bits(bits);
+        let scale = f32::from_bits(scale_bits).abs();
+        prop_assume!(scale.is_finite() && scale > 0.0);
+        let q = QParams { scale, zero_point: zp };
+        let want = if x.is_finite() { quant::round_i32(x / scale).saturating_add(zp) } else { zp }.clamp(-128, 127);
+        prop_assert_eq!(q.quantize(x) as i32, want, "x {} scale {}", x, scale);
+    }
+
+    /// A block of LSTM gate pre-activations (eight at a time on AVX2) equals the gate-by-gate
+    /// definition: any block length (a last group of fewer than eight), any accumulators,
+    /// multipliers and shifts beyond the blob's range on both sides (left shifts, shifts
+    /// past 62), and tables that run short (zeros past their ends).
+    #[test]
+    fn gate_preactivations_equal_the_gate_by_gate_definition(
+        n in 0usize..40,
+        short in 0usize..3,
+        blob_range in any::<bool>(),
+        seed in any::<u64>(),
+    ) {
+        let mut rnd = random_bytes(seed);
+        let mut word = move || u32::from_le_bytes([rnd(), rnd(), rnd(), rnd()]);
+        let mut acc = |big: bool| { let v = word() as i32; if big { v } else { v >> 12 } };
+        let ax: Vec<i32> = (0..n).map(|k| acc(k % 5 == 0)).collect();
+        let ah: Vec<i32> = (0..n).map(|k| acc(k % 7 == 0)).collect();
+        let bias: Vec<i32> = (0..n).map(|_| acc(false)).collect();
+        let mult: Vec<i32> = (0..2 * n).map(|_| acc(true) & i32::MAX).collect();
+        // The blob's shifts (−31..=62; AVX2 takes −30 on) or wider, for the fallbacks.
+        let span = if blob_range { (-30, 62) } else { (-40, 80) };
+        let shift: Vec<i32> =
+            (0..2 * n).map(|_| span.0 + (acc(false) & 0x7F) % (span.1 - span.0 + 1)).collect();
+        let le = |v: &[i32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let m = n.saturating_sub(short);
+        let (b, mx, sx, mh, sh) = (le(&bias), le(&mult[..n]), le(&shift[..n]), le(&mult[n..]), le(&shift[n..n + m]));
+        let t = quant::GateTables { bias: &b, mult_x: &mx, shift_x: &sx, mult_h: &mh, shift_h: &sh };
+        let mut out = vec![-7i16; n];
+        quant::gate_preactivations(&ax, &ah, t, &mut out);
+        for g in 0..n {
+            let at = |v: &[i32], k: usize, len: usize| if k < len { v[k] } else { 0 };
+            let want = quant::gate_preactivation(
+                ax[g],
+                bias[g],
+                Multiplier { mult: mult[g], shift: shift[g] },
+                ah[g],
+                Multiplier { mult: mult[n + g], shift: at(&shift[n..], g, m) },
+            );
+            prop_assert_eq!(out[g], want, "gate {} of {}", g, n);
+        }
+    }
+
+    /// Rows from a later first row, and rows past the end, as the policy's blocks take them.
+    #[test]
+    fn weight_rows_slice_by_row(rows in 0usize..20, cols in 1usize..70, first in 0usize..25, seed in any::<u64>()) {
+        let mut rnd = random_bytes(seed);
+        let w: Vec<u8> = (0..rows * cols).map(|_| rnd()).collect();
+        let m = quant::WeightRows::new(&w, cols);
+        prop_assert_eq!(m.rows(), rows);
+        let tail = m.from_row(first);
+        prop_assert_eq!(tail.rows(), rows.saturating_sub(first));
+        prop_assert_eq!(tail.holds_min(), m.holds_min());
+        for r in 0..rows + 2 {
+            prop_assert_eq!(tail.row(r), w.get((first + r) * cols..(first + r + 1) * cols).unwrap_or(&[]));
         }
     }
 

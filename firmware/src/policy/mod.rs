@@ -280,8 +280,8 @@ impl<'a> Policy<'a> {
         let mut cur = 0usize;
         let mut width = width;
         let mut lstm_index = 0usize;
-        let layers = self.blob;
-        for layer in layers.layers() {
+        // By reference: a copy of the view is a few KB a step.
+        for (i, layer) in self.blob.layers().enumerate() {
             match layer {
                 LayerView::Conv(_) => {}
                 LayerView::Dense(l) => {
@@ -296,7 +296,7 @@ impl<'a> Policy<'a> {
                                 dst[..l.outputs].chunks_mut(ROW_BLOCK).enumerate().map(|(i, c)| (ROW_BLOCK * i, c))
                             {
                                 let acc = &mut acc[..ys.len()];
-                                quant::dot_i8_rows(x, rows_from(l.weights, o0, l.inputs), l.inputs, acc);
+                                quant::dot_i8_rows(x, self.blob.weight_rows(i)[0].from_row(o0), acc);
                                 for (k, (y, &a)) in ys.iter_mut().zip(acc.iter()).enumerate() {
                                     let o = o0 + k;
                                     let a = a.wrapping_add(l.bias.i32(o));
@@ -306,8 +306,8 @@ impl<'a> Policy<'a> {
                         }
                         DenseOutput::Float { scale } => {
                             for (o, y) in out.iter_mut().enumerate().take(l.outputs.min(CONTROLS)) {
-                                let row = &l.weights[o * l.inputs..(o + 1) * l.inputs];
-                                let acc = quant::dot_i8(x, row).wrapping_add(l.bias.i32(o));
+                                let acc = quant::dot_i8(x, &l.weights[o * l.inputs..(o + 1) * l.inputs])
+                                    .wrapping_add(l.bias.i32(o));
                                 let v = scale.f32(o) * acc as f32;
                                 *y = if l.relu { v.max(0.0) } else { v };
                             }
@@ -319,6 +319,7 @@ impl<'a> Policy<'a> {
                 LayerView::Lstm(l) => {
                     let hdim = l.hidden;
                     let x = &self.act[cur][..width];
+                    let [wx, wh] = self.blob.weight_rows(i);
                     let h_prev = &self.h[lstm_index][..hdim];
                     // A block of gate rows at a time (4 · hidden of them), the input and
                     // the hidden state read once for four rows.
@@ -327,15 +328,16 @@ impl<'a> Policy<'a> {
                         self.gates[..4 * hdim].chunks_mut(ROW_BLOCK).enumerate().map(|(i, c)| (ROW_BLOCK * i, c))
                     {
                         let (ax, ah) = (&mut ax[..gates.len()], &mut ah[..gates.len()]);
-                        quant::dot_i8_rows(x, rows_from(l.wx, g0, l.inputs), l.inputs, ax);
-                        quant::dot_i8_rows(h_prev, rows_from(l.wh, g0, hdim), hdim, ah);
-                        for (k, (gate, (&ax, &ah))) in gates.iter_mut().zip(ax.iter().zip(ah.iter())).enumerate() {
-                            let g = g0 + k;
-                            let ax = ax.wrapping_add(l.bias.i32(g));
-                            let v = multiplier(l.mult_x, l.shift_x, g).apply(ax) as i64
-                                + multiplier(l.mult_h, l.shift_h, g).apply(ah) as i64;
-                            *gate = v.clamp(i16::MIN as i64, i16::MAX as i64) as i16;
-                        }
+                        quant::dot_i8_rows(x, wx.from_row(g0), ax);
+                        quant::dot_i8_rows(h_prev, wh.from_row(g0), ah);
+                        let t = quant::GateTables {
+                            bias: l.bias.bytes_from(g0),
+                            mult_x: l.mult_x.bytes_from(g0),
+                            shift_x: l.shift_x.bytes_from(g0),
+                            mult_h: l.mult_h.bytes_from(g0),
+                            shift_h: l.shift_h.bytes_from(g0),
+                        };
+                        quant::gate_preactivations(ax, ah, t, gates);
                     }
                     quant::lstm_cell(
                         &self.gates[..4 * hdim],
@@ -360,12 +362,6 @@ impl<'a> Policy<'a> {
 /// Rows of a weight matrix taken per call of [`quant::dot_i8_rows`]: the accumulators of a
 /// block live on the stack (256 bytes).
 const ROW_BLOCK: usize = 64;
-
-/// The row-major matrix `w` of rows `n` long from row `first` on (empty past the end; the
-/// loader has checked every matrix's size).
-fn rows_from(w: &[u8], first: usize, n: usize) -> &[u8] {
-    first.checked_mul(n).and_then(|a| w.get(a..)).unwrap_or(&[])
-}
 
 /// Q3.12 value of a real gate pre-activation (for the quantiser and tests).
 pub fn gate_scale() -> f32 {

@@ -99,7 +99,13 @@ pub struct QParams {
 impl QParams {
     /// Quantise one value.
     pub fn quantize(self, x: f32) -> i8 {
-        let q = if x.is_finite() { round_i32(x / self.scale).saturating_add(self.zero_point) } else { self.zero_point };
+        // Without branches, so that a loop of them vectorises (the policy's input layer):
+        // `round_i32` of the quotient, held to ±512 first. That changes no result: beyond
+        // ±512 the sum with any zero point in [−128, 127] clamps to −128 or 127 either way,
+        // and within it the sum cannot overflow.
+        let v = (x / self.scale).clamp(-512.0, 512.0);
+        let q = (v + 0.5f32.copysign(v)) as i32 + self.zero_point;
+        let q = if x.is_finite() { q } else { self.zero_point };
         q.clamp(-128, 127) as i8
     }
 
@@ -157,28 +163,109 @@ pub fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
         .unwrap_or_else(|| rows.map(|r| dot_i8_portable(x, r)))
 }
 
-/// The dot products of `x` with rows `0..out.len()` of the row-major matrix `w`, rows
-/// `cols` long, into `out` (a matrix-vector product; a row that `w` does not hold, or an `x`
-/// shorter than `cols`, is taken as [`dot_i8_x4`] takes them). On AVX-512 VNNI the rows go
-/// four at a time with the activations' sum taken once for all; elsewhere through
-/// [`dot_i8_x4`]. Same integers either way.
-pub fn dot_i8_rows(x: &[i8], w: &[u8], cols: usize, out: &mut [i32]) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if x.len() >= cols
-        && out.len().checked_mul(cols).is_some_and(|n| n <= w.len())
-        && DotKernel::Avx512Vnni.is_available()
-    {
-        // SAFETY: the CPU supports AVX-512 F, BW and VNNI (checked just above).
-        #[allow(unsafe_code)]
-        unsafe {
-            vnni::dot_i8_rows(&x[..cols], w, out)
-        };
+/// A row-major int8 weight matrix (two's-complement bytes, rows `cols` long) with what the
+/// SIMD kernels need to know of it: whether any weight is −128, found once when the matrix is
+/// made (the policy loader makes one per layer). The AVX2 kernel is exact without a check in
+/// its inner loop only where no weight is −128, which is what the quantiser writes.
+#[derive(Debug, Clone, Copy)]
+pub struct WeightRows<'a> {
+    bytes: &'a [u8],
+    cols: usize,
+    holds_min: bool,
+}
+
+impl<'a> WeightRows<'a> {
+    /// The matrix in `bytes` with rows `cols` long (a last partial row is never read as a
+    /// row); scans the bytes once for −128.
+    pub fn new(bytes: &'a [u8], cols: usize) -> Self {
+        WeightRows { bytes, cols, holds_min: bytes.contains(&0x80) }
+    }
+
+    /// The matrix whose −128 scan the blob parser has done (`holds_min` is what it found).
+    pub(crate) fn scanned(bytes: &'a [u8], cols: usize, holds_min: bool) -> Self {
+        WeightRows { bytes, cols, holds_min }
+    }
+
+    /// The weight bytes.
+    pub fn bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+
+    /// Row length.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Whole rows held.
+    pub fn rows(&self) -> usize {
+        self.bytes.len().checked_div(self.cols).unwrap_or(0)
+    }
+
+    /// Whether some weight is −128.
+    pub fn holds_min(&self) -> bool {
+        self.holds_min
+    }
+
+    /// Row `r` (empty past the end).
+    pub fn row(&self, r: usize) -> &'a [u8] {
+        r.checked_mul(self.cols).and_then(|a| self.bytes.get(a..a.checked_add(self.cols)?)).unwrap_or(&[])
+    }
+
+    /// The rows from `first` on (none past the end); the −128 flag stays the whole matrix's.
+    pub fn from_row(&self, first: usize) -> Self {
+        let bytes = first.checked_mul(self.cols).and_then(|a| self.bytes.get(a..)).unwrap_or(&[]);
+        WeightRows { bytes, ..*self }
+    }
+}
+
+/// The dot products of `x` with rows `0..out.len()` of `w` into `out` (a matrix-vector
+/// product; a row that `w` does not hold, or an `x` shorter than a row, is taken as
+/// [`dot_i8_x4`] takes them), on the fastest [`DotKernel`] this CPU has. Same integers on
+/// every kernel.
+pub fn dot_i8_rows(x: &[i8], w: WeightRows<'_>, out: &mut [i32]) {
+    if [DotKernel::Avx512Vnni, DotKernel::Avx2].into_iter().any(|k| dot_i8_rows_on(k, x, w, out)) {
         return;
     }
-    let row = |r: usize| r.checked_mul(cols).and_then(|a| w.get(a..a.checked_add(cols)?)).unwrap_or(&[]);
+    // Four rows at a time on the fastest kernel that takes them (AVX2's checks −128).
     for (g, o) in out.chunks_mut(4).enumerate() {
-        let d = dot_i8_x4(x, [row(4 * g), row(4 * g + 1), row(4 * g + 2), row(4 * g + 3)]);
+        let d = dot_i8_x4(x, [w.row(4 * g), w.row(4 * g + 1), w.row(4 * g + 2), w.row(4 * g + 3)]);
         o.copy_from_slice(&d[..o.len()]);
+    }
+}
+
+/// [`dot_i8_rows`] on the named kernel; `false` (nothing written) where this build or CPU
+/// cannot run it, or where a SIMD kernel does not take the shapes: an `x` shorter than a
+/// row, a `w` that does not hold every row, and for AVX2 also rows shorter than 32 bytes or
+/// a matrix holding −128. [`DotKernel::Portable`] takes everything.
+pub fn dot_i8_rows_on(kernel: DotKernel, x: &[i8], w: WeightRows<'_>, out: &mut [i32]) -> bool {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    let (cols, whole) = (w.cols, x.len() >= w.cols && out.len() <= w.rows());
+    match kernel {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        DotKernel::Avx512Vnni if whole && kernel.is_available() => {
+            // SAFETY: the CPU supports AVX-512 F, BW and VNNI (checked just above).
+            #[allow(unsafe_code)]
+            unsafe {
+                vnni::dot_i8_rows(&x[..cols], w.bytes, out)
+            };
+            true
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        DotKernel::Avx2 if whole && !w.holds_min && cols >= avx2::LANES && kernel.is_available() => {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            #[allow(unsafe_code)]
+            unsafe {
+                avx2::dot_i8_rows_min_free(&x[..cols], w.bytes, out)
+            };
+            true
+        }
+        DotKernel::Portable => {
+            for (r, y) in out.iter_mut().enumerate() {
+                *y = dot_i8_portable(x, w.row(r));
+            }
+            true
+        }
+        _ => false,
     }
 }
 
@@ -269,6 +356,61 @@ pub fn dot_i8_portable(x: &[i8], w: &[u8]) -> i32 {
 pub fn requantize_i8(acc: i32, m: Multiplier, out_zp: i32, relu: bool) -> i8 {
     let lo = if relu { out_zp.max(-128) } else { -128 };
     m.apply(acc).saturating_add(out_zp).clamp(lo, 127) as i8
+}
+
+/// An LSTM gate's pre-activation in Q3.12: the input path's accumulator plus its bias
+/// through `mx`, the recurrent path's through `mh`, summed and saturated to i16.
+#[inline]
+pub fn gate_preactivation(ax: i32, bias: i32, mx: Multiplier, ah: i32, mh: Multiplier) -> i16 {
+    let v = mx.apply(ax.wrapping_add(bias)) as i64 + mh.apply(ah) as i64;
+    v.clamp(i16::MIN as i64, i16::MAX as i64) as i16
+}
+
+/// A block of LSTM gates' tables as the blob stores them: little-endian i32 arrays, one
+/// value a gate, the block's first gate first.
+#[derive(Debug, Clone, Copy)]
+pub struct GateTables<'a> {
+    /// Biases in input-path accumulator units.
+    pub bias: &'a [u8],
+    /// Input-path Q31 mantissas.
+    pub mult_x: &'a [u8],
+    /// Input-path shifts.
+    pub shift_x: &'a [u8],
+    /// Recurrent-path Q31 mantissas.
+    pub mult_h: &'a [u8],
+    /// Recurrent-path shifts.
+    pub shift_h: &'a [u8],
+}
+
+impl GateTables<'_> {
+    /// Gate `g`'s bias and two multipliers (zeros past a table's end).
+    fn at(&self, g: usize) -> (i32, Multiplier, Multiplier) {
+        let v = |t: &[u8]| t.get(4 * g..4 * g + 4).map_or(0, |b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+        let mx = Multiplier { mult: v(self.mult_x), shift: v(self.shift_x) };
+        (v(self.bias), mx, Multiplier { mult: v(self.mult_h), shift: v(self.shift_h) })
+    }
+}
+
+/// [`gate_preactivation`] for gates `0..out.len()` of a block, from their two accumulators
+/// (`ax`, `ah`, at least `out.len()` each, else the rest of `out` is left as it was) and
+/// their tables; eight gates at a time on AVX2 where this build and CPU have it. Same
+/// integers either way.
+pub fn gate_preactivations(ax: &[i32], ah: &[i32], t: GateTables<'_>, out: &mut [i16]) {
+    let n = out.len().min(ax.len()).min(ah.len());
+    #[allow(unused_mut)]
+    let mut done = 0;
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if DotKernel::Avx2.is_available() {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        #[allow(unsafe_code)]
+        {
+            done = unsafe { avx2::gate_preactivations(&ax[..n], &ah[..n], t, &mut out[..n]) };
+        }
+    }
+    for g in done..n {
+        let (bias, mx, mh) = t.at(g);
+        out[g] = gate_preactivation(ax[g], bias, mx, ah[g], mh);
+    }
 }
 
 /// Sigmoid of a Q3.12 value, in Q0.15, by linear interpolation in [`lut::SIGMOID_Q15`].

@@ -45,7 +45,7 @@
 use core::fmt;
 
 use super::input::PolicyInput;
-use crate::quant::{ConvShape, MAX_CONV_TERMS, Multiplier, QParams, conv_patch_stride};
+use crate::quant::{ConvShape, MAX_CONV_TERMS, Multiplier, QParams, WeightRows, conv_patch_stride};
 
 #[cfg(feature = "alloc")]
 pub mod write;
@@ -247,6 +247,10 @@ impl<'a> Le32<'a> {
     pub fn i32(&self, i: usize) -> i32 {
         self.0.get(4 * i..4 * i + 4).map_or(0, |b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
     }
+    /// The little-endian bytes of the values from `first` on (none past the end).
+    pub fn bytes_from(&self, first: usize) -> &'a [u8] {
+        first.checked_mul(4).and_then(|a| self.0.get(a..)).unwrap_or(&[])
+    }
     /// Value `i` as f32 (0 if out of range).
     pub fn f32(&self, i: usize) -> f32 {
         f32::from_bits(self.i32(i) as u32)
@@ -356,6 +360,11 @@ pub struct BlobView<'a> {
     pub input_q: QParams,
     layers: [Option<LayerView<'a>>; MAX_LAYERS],
     n_layers: usize,
+    /// Which weight matrices hold a −128 (found once, here): bit 2i for layer i's input
+    /// matrix, bit 2i + 1 for an LSTM's recurrent one. A bit mask, not a flag in each view:
+    /// the views stay slices, and so does the code that moves them (a larger view once
+    /// made the Cortex-M4F run's stack 85 KB instead of 35 KB).
+    holds_min: u16,
 }
 
 struct Reader<'a> {
@@ -457,6 +466,7 @@ impl<'a> BlobView<'a> {
             return Err(BlobError::BadLayer(0));
         }
         let mut layers = [None; MAX_LAYERS];
+        let mut holds_min = 0u16;
         let mut width = input_dim * frames;
         let mut prev_conv = false;
         for (i, slot) in layers.iter_mut().enumerate().take(n_layers) {
@@ -572,6 +582,12 @@ impl<'a> BlobView<'a> {
                 }
                 _ => return Err(BlobError::BadLayer(i)),
             };
+            let (first, second) = match &layer {
+                LayerView::Dense(l) => (l.weights, &[][..]),
+                LayerView::Lstm(l) => (l.wx, l.wh),
+                LayerView::Conv(_) => (&[][..], &[][..]),
+            };
+            holds_min |= u16::from(first.contains(&0x80)) << (2 * i) | u16::from(second.contains(&0x80)) << (2 * i + 1);
             *slot = Some(layer);
             width = outputs;
         }
@@ -586,7 +602,7 @@ impl<'a> BlobView<'a> {
             Some(input) => input,
             None => PolicyInput::legacy(input_dim, image),
         };
-        Ok(BlobView { version, arch, input, frames, input_q, layers, n_layers })
+        Ok(BlobView { version, arch, input, frames, input_q, layers, n_layers, holds_min })
     }
 
     /// Values the policy reads per frame.
@@ -602,6 +618,18 @@ impl<'a> BlobView<'a> {
     /// The layers in order.
     pub fn layers(&self) -> impl Iterator<Item = &LayerView<'a>> {
         self.layers[..self.n_layers].iter().flatten()
+    }
+
+    /// Layer `i`'s weight matrices (a dense layer's, or an LSTM's input then recurrent
+    /// matrix; empty where the layer has none), with what the kernels need to know of them.
+    pub fn weight_rows(&self, i: usize) -> [WeightRows<'a>; 2] {
+        let held = |k: usize| 2 * i + k < 16 && self.holds_min >> (2 * i + k) & 1 == 1;
+        let rows = |b, cols, k| WeightRows::scanned(b, cols, held(k));
+        match self.layers.get(i).copied().flatten() {
+            Some(LayerView::Dense(l)) => [rows(l.weights, l.inputs, 0), rows(&[], 1, 1)],
+            Some(LayerView::Lstm(l)) => [rows(l.wx, l.inputs, 0), rows(l.wh, l.hidden, 1)],
+            _ => [rows(&[], 1, 0), rows(&[], 1, 1)],
+        }
     }
 }
 
