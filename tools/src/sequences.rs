@@ -136,7 +136,7 @@ pub fn load_rgb_views(
     source_offset: usize,
     recovery: bool,
 ) -> Result<SequenceSet, DatasetError> {
-    load_views(dir, stride, max_frames, source_offset, recovery, None, false)
+    load_views(dir, ViewLoad { stride, max_frames, source_offset, recovery, ..ViewLoad::default() })
 }
 
 /// [`load_rgb_views`] with the expert's depth image at each centre-camera frame
@@ -148,7 +148,7 @@ pub fn load_rgb_views_with_depth(
     source_offset: usize,
     recovery: bool,
 ) -> Result<SequenceSet, DatasetError> {
-    load_views(dir, stride, None, source_offset, recovery, None, true)
+    load_views(dir, ViewLoad { stride, source_offset, recovery, depth: true, ..ViewLoad::default() })
 }
 
 /// [`load_rgb_views`] of every frame through a frozen `encoder`: the sequences hold its
@@ -160,18 +160,28 @@ pub fn load_encoded_views(
     recovery: bool,
     encoder: &FrozenEncoder,
 ) -> Result<SequenceSet, DatasetError> {
-    load_views(dir, 1, None, source_offset, recovery, Some(encoder), false)
+    load_views(dir, ViewLoad { source_offset, recovery, encoder: Some(encoder), ..ViewLoad::default() })
 }
 
-fn load_views(
-    dir: &Path,
+/// What [`load_views`] reads of a data set's RGB views.
+#[derive(Clone, Copy, Default)]
+struct ViewLoad<'a> {
+    /// Every `stride`-th frame (0 and 1: every frame).
     stride: usize,
+    /// At most this many frames of each trajectory (before the stride).
     max_frames: Option<usize>,
+    /// Added to the trajectories' indices, to keep them distinct across data sets.
     source_offset: usize,
+    /// The recovery cameras' images too.
     recovery: bool,
-    encoder: Option<&FrozenEncoder>,
-    with_depth: bool,
-) -> Result<SequenceSet, DatasetError> {
+    /// The frozen encoder's features in place of the images.
+    encoder: Option<&'a FrozenEncoder>,
+    /// The expert's depth image at each centre-camera frame.
+    depth: bool,
+}
+
+fn load_views(dir: &Path, o: ViewLoad<'_>) -> Result<SequenceSet, DatasetError> {
+    let ViewLoad { stride, max_frames, source_offset, recovery, encoder, depth: with_depth } = o;
     let m = Manifest::verify(dir)?;
     let stride = stride.max(1);
     let views = if recovery { &RGB_VIEWS[..] } else { &RGB_VIEWS[..1] };
@@ -419,7 +429,7 @@ pub fn load_data_sets(
     }
     aggregate(dirs, |d| {
         if input == InputKind::Rgb {
-            load_views(d, stride, None, 0, recovery, None, depth)
+            load_views(d, ViewLoad { stride, recovery, depth, ..ViewLoad::default() })
         } else {
             load_sequences(d, input, recovery, 0)
         }
