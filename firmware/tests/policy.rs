@@ -376,7 +376,11 @@ fn weight_matrices_holding_minus_128_are_found_by_the_parser() {
     let blob = net.quantize(&sequences(48, 2, 10, 3)).expect("quantize");
     let view = BlobView::parse(&blob).expect("parse");
     let layers: Vec<_> = view.layers().copied().collect();
-    // The quantiser writes weights in −127..=127.
+    // The quantiser writes weights in −127..=127; layers past the last have no matrices,
+    // whatever their index.
+    for i in [layers.len(), 8, 9, 1000, usize::MAX] {
+        assert!(view.weight_rows(i).iter().all(|w| w.bytes().is_empty() && !w.holds_min()), "layer {i}");
+    }
     for i in 0..layers.len() {
         for w in view.weight_rows(i) {
             assert!(!w.holds_min(), "layer {i}");

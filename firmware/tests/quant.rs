@@ -183,20 +183,21 @@ proptest! {
     /// A matrix-vector product (the LSTM's gates, a dense layer) equals the portable kernel
     /// row by row, on the dispatching entry point and on every kernel this CPU has that
     /// takes the shapes: any row count (a last group of one to three rows), any row length
-    /// (a tail of 0 to 31 bytes past the whole chunks), an activation vector longer than the
-    /// rows, a matrix that does not hold every row, and matrices with and without −128
+    /// (a tail of 0 to 31 bytes past the whole chunks), an activation vector shorter or
+    /// longer than the rows, a matrix that does not hold every row, and matrices with and without −128
     /// weights (the AVX2 kernel takes only those without).
     #[test]
     fn matrix_vector_products_equal_the_portable_kernel(
         rows in 0usize..40,
         cols in 0usize..300,
-        extra in 0usize..3,
+        extra in 0usize..5,
         missing in 0usize..2,
         min_free in any::<bool>(),
         seed in any::<u64>(),
     ) {
         let mut rnd = random_bytes(seed);
-        let x: Vec<i8> = (0..cols + extra).map(|_| rnd() as i8).collect();
+        // Activations two shorter than the rows to two longer.
+        let x: Vec<i8> = (0..(cols + extra).saturating_sub(2)).map(|_| rnd() as i8).collect();
         let held = rows.saturating_sub(missing);
         let w: Vec<u8> = (0..held * cols).map(|_| match rnd() { 0x80 if min_free => 0x81, b => b }).collect();
         let m = quant::WeightRows::new(&w, cols);
@@ -214,16 +215,25 @@ proptest! {
                 prop_assert!(out.iter().all(|&y| y == 7), "{:?} declined but wrote", k);
                 // Only a SIMD kernel declines, and only for a reason it names.
                 prop_assert!(k != quant::DotKernel::Portable);
-                prop_assert!(!k.is_available() || held < rows || (k == quant::DotKernel::Avx2 && (cols < 32 || m.holds_min())));
+                prop_assert!(
+                    !k.is_available()
+                        || held < rows
+                        || x.len() < cols
+                        || (k == quant::DotKernel::Avx2 && (cols < 32 || m.holds_min()))
+                );
             }
         }
     }
 
     /// The branch-free quantiser equals its definition, round(x / scale) + zero point clamped
     /// to int8 (the zero point for non-finite x), for every bit pattern of x: tiny, huge,
-    /// subnormal, ±0, ±∞ and NaN included.
+    /// subnormal, ±0, ±∞ and NaN included, and any zero point (the blob's are in −128..=127).
     #[test]
-    fn quantize_equals_its_definition(bits in any::<u32>(), scale_bits in any::<u32>(), zp in -128i32..=127) {
+    fn quantize_equals_its_definition(
+        bits in any::<u32>(),
+        scale_bits in any::<u32>(),
+        zp in prop_oneof![-128i32..=127, any::<i32>()],
+    ) {
         let x = f32::from_bits(bits);
         let scale = f32::from_bits(scale_bits).abs();
         prop_assume!(scale.is_finite() && scale > 0.0);
@@ -249,17 +259,30 @@ proptest! {
         let ax: Vec<i32> = (0..n).map(|k| acc(k % 5 == 0)).collect();
         let ah: Vec<i32> = (0..n).map(|k| acc(k % 7 == 0)).collect();
         let bias: Vec<i32> = (0..n).map(|_| acc(false)).collect();
-        let mult: Vec<i32> = (0..2 * n).map(|_| acc(true) & i32::MAX).collect();
-        // The blob's shifts (−31..=62; AVX2 takes −30 on) or wider, for the fallbacks.
+        // The blob's multipliers are non-negative; any i32 is taken, i32::MIN with itself (the
+        // largest product, 2^62) included.
+        let mult: Vec<i32> = (0..2 * n)
+            .map(|k| match k % 11 { 0 => i32::MIN, 1 => i32::MAX, _ if blob_range => acc(true) & i32::MAX, _ => acc(true) })
+            .collect();
+        let ax: Vec<i32> = ax.iter().enumerate().map(|(k, &v)| if k % 11 == 0 { i32::MIN } else { v }).collect();
+        // The blob's shifts (−31..=62; AVX2 takes −30 on) or wider, for the fallbacks, up to
+        // i32's ends (where 31 + shift wraps in a 32-bit lane).
         let span = if blob_range { (-30, 62) } else { (-40, 80) };
-        let shift: Vec<i32> =
-            (0..2 * n).map(|_| span.0 + (acc(false) & 0x7F) % (span.1 - span.0 + 1)).collect();
+        let shift: Vec<i32> = (0..2 * n)
+            .map(|k| match k % 13 {
+                12 if !blob_range => i32::MAX - (k as i32 % 40),
+                11 if !blob_range => i32::MIN + (k as i32 % 3),
+                _ => span.0 + (acc(false) & 0x7F) % (span.1 - span.0 + 1),
+            })
+            .collect();
         let le = |v: &[i32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         let m = n.saturating_sub(short);
         let (b, mx, sx, mh, sh) = (le(&bias), le(&mult[..n]), le(&shift[..n]), le(&mult[n..]), le(&shift[n..n + m]));
         let t = quant::GateTables { bias: &b, mult_x: &mx, shift_x: &sx, mult_h: &mh, shift_h: &sh };
-        let mut out = vec![-7i16; n];
+        // Three gates more than the accumulators hold: they stay as they were.
+        let mut out = vec![-7i16; n + 3];
         quant::gate_preactivations(&ax, &ah, t, &mut out);
+        prop_assert_eq!(&out[n..], &[-7i16; 3][..]);
         for g in 0..n {
             let at = |v: &[i32], k: usize, len: usize| if k < len { v[k] } else { 0 };
             let want = quant::gate_preactivation(
@@ -270,6 +293,25 @@ proptest! {
                 Multiplier { mult: mult[n + g], shift: at(&shift[n..], g, m) },
             );
             prop_assert_eq!(out[g], want, "gate {} of {}", g, n);
+        }
+    }
+
+    /// The largest pair sums `vpmaddubsw` can meet without −128 weights: activations all
+    /// −128 against weights all +127 or all −127, on every tail length, stay exact.
+    #[test]
+    fn matrix_vector_products_at_the_largest_pair_sums(chunks in 1usize..5, tail in 0usize..32, neg in any::<bool>()) {
+        let cols = 32 * chunks + tail;
+        let x = vec![-128i8; cols];
+        let wv = if neg { -127i8 } else { 127 } as u8;
+        let w = vec![wv; 6 * cols];
+        let m = quant::WeightRows::new(&w, cols);
+        prop_assert!(!m.holds_min());
+        let want = -128 * (wv as i8 as i32) * cols as i32;
+        for k in quant::DotKernel::ALL {
+            let mut out = [0i32; 6];
+            if quant::dot_i8_rows_on(k, &x, m, &mut out) {
+                prop_assert_eq!(out, [want; 6], "{:?}", k);
+            }
         }
     }
 

@@ -73,7 +73,8 @@ impl Multiplier {
     /// `round(x · real)`, saturating to i32.
     pub fn apply(self, x: i32) -> i32 {
         let prod = x as i64 * self.mult as i64;
-        let total = 31 + self.shift;
+        // In i64: no shift overflows it (the blob's are within −31..=62).
+        let total = 31 + self.shift as i64;
         if total <= 0 {
             return prod.saturating_mul(1i64 << (-total).min(62)).clamp(i32::MIN as i64, i32::MAX as i64) as i32;
         }
@@ -100,11 +101,9 @@ impl QParams {
     /// Quantise one value.
     pub fn quantize(self, x: f32) -> i8 {
         // Without branches, so that a loop of them vectorises (the policy's input layer):
-        // `round_i32` of the quotient, held to ±512 first. That changes no result: beyond
-        // ±512 the sum with any zero point in [−128, 127] clamps to −128 or 127 either way,
-        // and within it the sum cannot overflow.
-        let v = (x / self.scale).clamp(-512.0, 512.0);
-        let q = (v + 0.5f32.copysign(v)) as i32 + self.zero_point;
+        // `round_i32` of the quotient (`as i32` saturates, and −0.0 rounds to 0 either way).
+        let v = x / self.scale;
+        let q = ((v + 0.5f32.copysign(v)) as i32).saturating_add(self.zero_point);
         let q = if x.is_finite() { q } else { self.zero_point };
         q.clamp(-128, 127) as i8
     }
@@ -340,12 +339,14 @@ pub fn dot_i8_portable(x: &[i8], w: &[u8]) -> i32 {
     let mut acc = [0i32; LANES];
     for (a, b) in x[..split].chunks_exact(LANES).zip(w[..split].chunks_exact(LANES)) {
         for k in 0..LANES {
-            acc[k] += a[k] as i16 as i32 * (b[k] as i8 as i16 as i32);
+            acc[k] = acc[k].wrapping_add(a[k] as i16 as i32 * (b[k] as i8 as i16 as i32));
         }
     }
-    let mut total: i32 = acc.iter().sum();
+    // Wrapping, as the SIMD kernels' lanes do: rows of 2^17 bytes or more give the same
+    // sum modulo 2^32 on every kernel, in debug builds as in release.
+    let mut total = acc.iter().fold(0i32, |t, &a| t.wrapping_add(a));
     for (&a, &b) in x[split..n].iter().zip(&w[split..n]) {
-        total += a as i32 * (b as i8 as i32);
+        total = total.wrapping_add(a as i32 * (b as i8 as i32));
     }
     total
 }

@@ -623,7 +623,8 @@ impl<'a> BlobView<'a> {
     /// Layer `i`'s weight matrices (a dense layer's, or an LSTM's input then recurrent
     /// matrix; empty where the layer has none), with what the kernels need to know of them.
     pub fn weight_rows(&self, i: usize) -> [WeightRows<'a>; 2] {
-        let held = |k: usize| 2 * i + k < 16 && self.holds_min >> (2 * i + k) & 1 == 1;
+        // `i < MAX_LAYERS` first: 2i + k stays within the mask's 16 bits, whatever `i` is.
+        let held = |k: usize| i < MAX_LAYERS && self.holds_min >> (2 * i + k) & 1 == 1;
         let rows = |b, cols, k| WeightRows::scanned(b, cols, held(k));
         match self.layers.get(i).copied().flatten() {
             Some(LayerView::Dense(l)) => [rows(l.weights, l.inputs, 0), rows(&[], 1, 1)],
