@@ -292,11 +292,12 @@ impl<'a> Policy<'a> {
                             // Zero points are folded into the biases by the quantiser.
                             // A block of rows at a time (the input read once for four).
                             let mut acc = [0i32; ROW_BLOCK];
+                            let [w, _] = self.blob.weight_rows(i);
                             for (o0, ys) in
                                 dst[..l.outputs].chunks_mut(ROW_BLOCK).enumerate().map(|(i, c)| (ROW_BLOCK * i, c))
                             {
                                 let acc = &mut acc[..ys.len()];
-                                quant::dot_i8_rows(x, self.blob.weight_rows(i)[0].from_row(o0), acc);
+                                quant::dot_i8_rows(x, w.from_row(o0), acc);
                                 for (k, (y, &a)) in ys.iter_mut().zip(acc.iter()).enumerate() {
                                     let o = o0 + k;
                                     let a = a.wrapping_add(l.bias.i32(o));

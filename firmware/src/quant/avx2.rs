@@ -285,13 +285,6 @@ fn clamp4(v: __m256i, lo: i64, hi: i64) -> __m256i {
     _mm256_blendv_epi8(v, lo, _mm256_cmpgt_epi64(lo, v))
 }
 
-/// Eight little-endian i32 from `t` at byte `i` (`i + 32 ≤ t.len()`, checked by the caller).
-#[inline]
-#[target_feature(enable = "avx2")]
-fn load_le32(t: &[u8], i: usize) -> __m256i {
-    load(t, i)
-}
-
 /// [`super::gate_preactivations`] on AVX2, eight gates at a time: the two paths'
 /// products in 64-bit lanes (even gates, then odd), rounded and clamped as
 /// [`super::Multiplier::apply`] does, summed and saturated to i16. Returns how many gates
@@ -306,17 +299,18 @@ pub(super) fn gate_preactivations(ax: &[i32], ah: &[i32], t: super::GateTables<'
     let (c31, c62, one) = (_mm256_set1_epi32(31), _mm256_set1_epi32(62), _mm256_set1_epi32(1));
     let mut g = 0;
     while g + G <= n && tables.iter().all(|t| t.len() >= 4 * (g + G)) {
+        // Eight little-endian i32 of each table from byte `i` (its length checked above).
         let i = 4 * g;
-        let tx = _mm256_min_epi32(_mm256_add_epi32(load_le32(t.shift_x, i), c31), c62);
-        let th = _mm256_min_epi32(_mm256_add_epi32(load_le32(t.shift_h, i), c31), c62);
+        let tx = _mm256_min_epi32(_mm256_add_epi32(load(t.shift_x, i), c31), c62);
+        let th = _mm256_min_epi32(_mm256_add_epi32(load(t.shift_h, i), c31), c62);
         if _mm256_movemask_epi8(_mm256_or_si256(_mm256_cmpgt_epi32(one, tx), _mm256_cmpgt_epi32(one, th))) != 0 {
             break;
         }
         // SAFETY: `g + 8 ≤ n`, the length of `ax` and `ah`; loadu has no alignment requirement.
         let (vx, vh) =
             unsafe { (_mm256_loadu_si256(ax.as_ptr().add(g).cast()), _mm256_loadu_si256(ah.as_ptr().add(g).cast())) };
-        let vx = _mm256_add_epi32(vx, load_le32(t.bias, i));
-        let (mx, mh) = (load_le32(t.mult_x, i), load_le32(t.mult_h, i));
+        let vx = _mm256_add_epi32(vx, load(t.bias, i));
+        let (mx, mh) = (load(t.mult_x, i), load(t.mult_h, i));
         let odd = |v: __m256i| _mm256_srli_epi64::<32>(v);
         let (i32lo, i32hi) = (i32::MIN as i64, i32::MAX as i64);
         let path = |v, m, t| clamp4(apply4(v, m, t), i32lo, i32hi);

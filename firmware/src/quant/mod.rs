@@ -190,11 +190,6 @@ impl<'a> WeightRows<'a> {
         self.bytes
     }
 
-    /// Row length.
-    pub fn cols(&self) -> usize {
-        self.cols
-    }
-
     /// Whole rows held.
     pub fn rows(&self) -> usize {
         self.bytes.len().checked_div(self.cols).unwrap_or(0)
