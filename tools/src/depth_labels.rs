@@ -176,6 +176,24 @@ pub fn load_depth_labels(dir: &Path, e: &Entry) -> Result<Vec<f32>, DatasetError
     }
 }
 
+/// [`load_depth_labels`], checked to hold one image per frame of the trajectory, which has
+/// `frames` frames.
+pub fn load_depth_images(dir: &Path, e: &Entry, frames: usize) -> Result<Vec<f32>, DatasetError> {
+    let all = load_depth_labels(dir, e)?;
+    let n = DEPTH_PIXELS;
+    if all.len() != frames * n {
+        return Err(labels_err(
+            &dir.join(depth_file(&e.file)),
+            format!(
+                "{} depth images for {frames} frames: run `crossroom dataset depth {}` again",
+                all.len() / n,
+                dir.display()
+            ),
+        ));
+    }
+    Ok(all)
+}
+
 /// Parse a depth-label file's `bytes` (read from `path`, named in errors), made from the
 /// trajectory whose file has sha256 `trajectory_sha256`: `[T][768]` depths in metres, each
 /// in [0, range].

@@ -247,19 +247,8 @@ fn load_views(dir: &Path, o: ViewLoad<'_>) -> Result<SequenceSet, DatasetError> 
                 encoded.push(x.clone());
             }
             let depth = if with_depth && view == RGB_VIEWS[0] {
-                let all = crate::depth_labels::load_depth_labels(dir, e)?;
+                let all = crate::depth_labels::load_depth_images(dir, e, traj.len())?;
                 let n = crossroom_train::net::DEPTH_PIXELS;
-                if all.len() != traj.len() * n {
-                    return Err(DatasetError::DepthLabels {
-                        path: dir.join(crate::depth_labels::depth_file(&e.file)).display().to_string(),
-                        message: format!(
-                            "{} depth images for {} frames: run `crossroom dataset depth {}` again",
-                            all.len() / n,
-                            traj.len(),
-                            dir.display()
-                        ),
-                    });
-                }
                 keep.iter().flat_map(|&t| all[t * n..(t + 1) * n].iter().copied()).collect()
             } else {
                 Vec::new()
@@ -354,6 +343,24 @@ pub fn load_sequences(
     for (i, e) in m.trajectories.iter().enumerate() {
         let traj = TrajectoryData::load(&dir.join(&e.file))?;
         let fp = dir.join(feature_file(&e.file));
+        // A depth network needs no backbone: without a features file, the ray-cast depth
+        // labels of `crossroom dataset depth` are the same images (tested against them).
+        if input == InputKind::Depth && !recovery && !fp.exists() {
+            let x = crate::depth_labels::load_depth_images(dir, e, traj.len()).map_err(|err| match err {
+                DatasetError::DepthLabels { path, message } => DatasetError::DepthLabels {
+                    path,
+                    message: format!(
+                        "{message} (a depth network reads `crossroom features` files or, without them, these labels)"
+                    ),
+                },
+                err => err,
+            })?;
+            let dim = crossroom_train::net::DEPTH_PIXELS;
+            set.dim = dim;
+            let y = traj.control.iter().flat_map(|r| r.iter().copied()).collect();
+            set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new() });
+            continue;
+        }
         let bytes = std::fs::read(&fp).map_err(|_| {
             corrupt(&fp, "missing: run `crossroom features` on the data set first (with --recovery for recovery views)")
         })?;

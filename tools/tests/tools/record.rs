@@ -351,6 +351,22 @@ fn features_are_rendered_deterministically_and_resume() {
     // A data set without labels names the command that makes them.
     let e = load_depth_labels(&a, &m.trajectories[0]).expect_err("unlabelled");
     assert!(e.to_string().contains("crossroom dataset depth"), "{e}");
+    // A depth network trains from the labels alone, with no backbone run: the same images
+    // as a feature file's, beside the expert's controls.
+    use crossroom_tools::sequences::{InputKind, load_sequences};
+    let c = tmp("depth-only");
+    record(&DatasetSpec::set("rc2", 9), &c, 2, &|_, _| {}).expect("record c");
+    let e = load_sequences(&c, InputKind::Depth, false, 0).expect_err("neither features nor labels");
+    assert!(e.to_string().contains("crossroom dataset depth"), "{e}");
+    label_depth(&c, 2, &|_| {}).expect("depth labels c");
+    let from_labels = load_sequences(&c, InputKind::Depth, false, 0).expect("depth from labels");
+    let from_features = load_sequences(&b, InputKind::Depth, false, 0).expect("depth from features");
+    assert_eq!((from_labels.dim, from_labels.seqs.len()), (px, m.trajectories.len()));
+    assert_eq!(from_labels.seqs[0].x, labels, "every frame's depth image");
+    assert_eq!(from_labels.seqs[0].x[..4 * px], from_features.seqs[0].x[..], "the feature file's images");
+    let traj = TrajectoryData::load(&c.join(&m.trajectories[0].file)).expect("trajectory");
+    assert_eq!(from_labels.seqs[0].y, traj.control.concat(), "the expert's controls as labels");
+    assert!(load_sequences(&c, InputKind::Depth, true, 0).is_err(), "no recovery views of depth");
     // A montage of frames with labels, for the eye.
     let png = a.join("montage.png");
     let n = crossroom_tools::features::montage(&a, 6, &png).expect("montage");
