@@ -180,13 +180,12 @@ pub fn load_depth_labels(dir: &Path, e: &Entry) -> Result<Vec<f32>, DatasetError
 /// `frames` frames.
 pub fn load_depth_images(dir: &Path, e: &Entry, frames: usize) -> Result<Vec<f32>, DatasetError> {
     let all = load_depth_labels(dir, e)?;
-    let n = DEPTH_PIXELS;
-    if all.len() != frames * n {
+    if all.len() != frames * DEPTH_PIXELS {
         return Err(labels_err(
             &dir.join(depth_file(&e.file)),
             format!(
                 "{} depth images for {frames} frames: run `crossroom dataset depth {}` again",
-                all.len() / n,
+                all.len() / DEPTH_PIXELS,
                 dir.display()
             ),
         ));

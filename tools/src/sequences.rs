@@ -343,9 +343,11 @@ pub fn load_sequences(
     for (i, e) in m.trajectories.iter().enumerate() {
         let traj = TrajectoryData::load(&dir.join(&e.file))?;
         let fp = dir.join(feature_file(&e.file));
-        // A depth network needs no backbone: without a features file, the ray-cast depth
-        // labels of `crossroom dataset depth` are the same images (tested against them).
+        // Each view's name, frame count, values per frame and values.
+        let mut views: Vec<(&str, usize, usize, Vec<f32>)> = Vec::new();
         if input == InputKind::Depth && !recovery && !fp.exists() {
+            // A depth network needs no backbone: without a features file, the ray-cast depth
+            // labels of `crossroom dataset depth` are the same images (tested against them).
             let x = crate::depth_labels::load_depth_images(dir, e, traj.len()).map_err(|err| match err {
                 DatasetError::DepthLabels { path, message } => DatasetError::DepthLabels {
                     path,
@@ -355,34 +357,38 @@ pub fn load_sequences(
                 },
                 err => err,
             })?;
-            let dim = crossroom_train::net::DEPTH_PIXELS;
-            set.dim = dim;
-            let y = traj.control.iter().flat_map(|r| r.iter().copied()).collect();
-            set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new() });
-            continue;
-        }
-        let bytes = std::fs::read(&fp).map_err(|_| {
-            corrupt(&fp, "missing: run `crossroom features` on the data set first (with --recovery for recovery views)")
-        })?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&fp, e))?;
-        let views: &[(&str, bool)] = match (input, recovery) {
-            (InputKind::Features, false) => &[("center", false)],
-            (InputKind::Features, true) => &[("center", false), ("left", true), ("right", true)],
-            (InputKind::Depth | InputKind::Rgb, _) => &[("depth", false)],
-        };
-        if input == InputKind::Depth && recovery {
-            return Err(corrupt(&fp, "recovery views have no depth image: train depth networks without --recovery"));
-        }
-        for &(name, is_recovery) in views {
-            let (shape, x) = f32s(&st, name, &fp).map_err(|e| match e {
-                DatasetError::Corrupt { path, message } if is_recovery => DatasetError::Corrupt {
-                    path,
-                    message: format!("{message} (featurise with `crossroom features --recovery`)"),
-                },
-                e => e,
+            views.push(("depth", traj.len(), crossroom_train::net::DEPTH_PIXELS, x));
+        } else {
+            let bytes = std::fs::read(&fp).map_err(|_| {
+                corrupt(
+                    &fp,
+                    "missing: run `crossroom features` on the data set first (with --recovery for recovery views)",
+                )
             })?;
-            let frames = shape.first().copied().unwrap_or(0);
-            let dim: usize = shape.iter().skip(1).product();
+            let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(&fp, e))?;
+            let names: &[(&str, bool)] = match (input, recovery) {
+                (InputKind::Features, false) => &[("center", false)],
+                (InputKind::Features, true) => &[("center", false), ("left", true), ("right", true)],
+                (InputKind::Depth | InputKind::Rgb, _) => &[("depth", false)],
+            };
+            if input == InputKind::Depth && recovery {
+                return Err(corrupt(
+                    &fp,
+                    "recovery views have no depth image: train depth networks without --recovery",
+                ));
+            }
+            for &(name, is_recovery) in names {
+                let (shape, x) = f32s(&st, name, &fp).map_err(|e| match e {
+                    DatasetError::Corrupt { path, message } if is_recovery => DatasetError::Corrupt {
+                        path,
+                        message: format!("{message} (featurise with `crossroom features --recovery`)"),
+                    },
+                    e => e,
+                })?;
+                views.push((name, shape.first().copied().unwrap_or(0), shape.iter().skip(1).product(), x));
+            }
+        }
+        for (name, frames, dim, x) in views {
             if frames == 0 || frames > traj.len() {
                 return Err(corrupt(&fp, format!("{name} has {frames} frames, the trajectory {}", traj.len())));
             }
