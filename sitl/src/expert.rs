@@ -56,6 +56,13 @@ pub struct ExpertParams {
     pub avoid_distance: f32,
     /// Noise on the yaw-rate command; `None` switches it off.
     pub noise: Option<NoiseParams>,
+    /// Turn toward a wall's opening only once the wall's near face is this close ahead (m);
+    /// farther away, hold the room's axis. `None` (the paper's expert): turn toward the next
+    /// opening from anywhere, however far. A horizon within the camera's sight makes the
+    /// turn a function of what the student's camera shows: from the start an opening 20 m
+    /// away is a few pixels of a 128 × 72 image, or hidden behind the block and overhang.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub turn_horizon: Option<f32>,
 }
 
 impl Default for ExpertParams {
@@ -71,6 +78,7 @@ impl Default for ExpertParams {
             corridor_half_height: 0.3,
             avoid_distance: 1.5,
             noise: Some(NoiseParams { theta: 1.0, std: 0.05 }),
+            turn_horizon: None,
         }
     }
 }
@@ -86,6 +94,9 @@ struct Goal {
     z_by_y: f32,
     /// The goal counts as passed once the drone's y exceeds this.
     pass_y: f32,
+    /// Where the obstacle that sets the heading begins (a wall's near face); −∞ for the
+    /// far side, which is always in sight.
+    near_y: f32,
 }
 
 /// The expert pilot.
@@ -158,9 +169,14 @@ impl Expert {
                     // Block and overhang: be at height before the near face, keep it until
                     // past the far face.
                     Some((ObstacleKind::Block | ObstacleKind::Overhang, b)) => {
-                        Goal { heading: None, z: w.z, z_by_y: b.min[1] - 0.5, pass_y: b.max[1] + 0.4 }
+                        Goal { heading: None, z: w.z, z_by_y: b.min[1] - 0.5, pass_y: b.max[1] + 0.4, near_y: b.min[1] }
                     }
-                    _ => Goal { heading: Some((w.x, w.y)), z: w.z, z_by_y: w.y, pass_y: w.y },
+                    Some((ObstacleKind::Wall, b)) => {
+                        Goal { heading: Some((w.x, w.y)), z: w.z, z_by_y: w.y, pass_y: w.y, near_y: b.min[1] }
+                    }
+                    None => {
+                        Goal { heading: Some((w.x, w.y)), z: w.z, z_by_y: w.y, pass_y: w.y, near_y: f32::NEG_INFINITY }
+                    }
                 }
             })
             .collect();
@@ -220,9 +236,17 @@ impl Expert {
         while self.next + 1 < self.goals.len() && y > self.goals[self.next].pass_y {
             self.next += 1;
         }
-        // Heading to the next waypoint that sets one (the last always does).
-        let (gx, gy) = self.goals[self.next..].iter().find_map(|g| g.heading).unwrap_or((x, y + 1.0));
-        let e_yaw = wrap((gy - y).atan2(gx - x) - pose.yaw);
+        // Heading to the next waypoint that sets one (the last always does), once its
+        // obstacle is within the turn horizon; until then straight down the room.
+        let (gx, gy, near_y) = self.goals[self.next..]
+            .iter()
+            .find_map(|g| g.heading.map(|(gx, gy)| (gx, gy, g.near_y)))
+            .unwrap_or((x, y + 1.0, f32::NEG_INFINITY));
+        let (hx, hy) = match p.turn_horizon {
+            Some(h) if near_y - y > h => (x, y + 1.0),
+            _ => (gx, gy),
+        };
+        let e_yaw = wrap((hy - y).atan2(hx - x) - pose.yaw);
         let yaw_goal = (p.goal_gain * e_yaw).clamp(-1.0, 1.0);
         // Height: this waypoint's, else the next constrained one's, else cruise.
         let (tz, ty) =

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Result, bail};
 
+use crossroom_sitl::expert::ExpertParams;
 use crossroom_sitl::room::Start;
 use crossroom_sitl::sim::SimConfig;
 use rand::{Rng, SeedableRng};
@@ -37,13 +38,20 @@ pub fn random_starts(n: usize, seed: u64) -> Vec<Start> {
 }
 
 /// Write `flights` (student flights annotated by the expert) into `dir` as a data set.
-/// `flights[i]` was flown from `starts[i]`; the spec recorded names the rooms and starts.
-pub fn write_annotated(dir: &Path, flights: &[FlightEval], starts: &[Start]) -> Result<Manifest, DatasetError> {
+/// `flights[i]` was flown from `starts[i]`; the spec recorded names the rooms and starts,
+/// and the turn horizon of the expert that labelled them (`None`: the paper's expert).
+pub fn write_annotated(
+    dir: &Path,
+    flights: &[FlightEval],
+    starts: &[Start],
+    expert_turn_horizon_m: Option<f32>,
+) -> Result<Manifest, DatasetError> {
     std::fs::create_dir_all(dir).map_err(|source| DatasetError::Io { path: dir.display().to_string(), source })?;
     let spec = DatasetSpec {
         set: None,
         rooms: flights.iter().map(|f| f.room.clone()).collect(),
         starts: starts.iter().map(|s| [s.x, s.z]).collect(),
+        expert_turn_horizon_m,
         ..DatasetSpec::set("rc2", 0)
     };
     let spec_hash = spec.hash();
@@ -250,6 +258,33 @@ pub const ROLLOUT_PART_SCHEMA: u32 = 1;
 
 crate::shard::impl_part!(RolloutPart, ROLLOUT_PART_KIND, ROLLOUT_PART_SCHEMA, |_p| ROLLOUT_PART_PREFIX);
 
+/// The expert the data sets in `data` were recorded with, which labels DAgger's flights
+/// too: data sets recorded by experts of different turn horizons are refused (their labels
+/// would disagree on the same frames).
+pub fn recorded_expert(data: &[PathBuf]) -> Result<ExpertParams> {
+    let mut horizon: Option<(Option<f32>, &Path)> = None;
+    for d in data {
+        let h = Manifest::read(d)?.spec.expert_turn_horizon_m;
+        match horizon {
+            Some((first, at)) if first != h => bail!(
+                "{} was recorded by an expert with turn horizon {} and {} by one with {}: DAgger labels \
+                 its flights with one expert, so train on data sets of one",
+                at.display(),
+                horizon_name(first),
+                d.display(),
+                horizon_name(h)
+            ),
+            Some(_) => {}
+            None => horizon = Some((h, d)),
+        }
+    }
+    Ok(ExpertParams { turn_horizon: horizon.and_then(|(h, _)| h), ..ExpertParams::default() })
+}
+
+fn horizon_name(h: Option<f32>) -> String {
+    h.map_or_else(|| "none (the paper's expert)".into(), |m| format!("{m} m"))
+}
+
 /// The student of iteration `it` (0: `student`, when given).
 fn student_of(o: &DaggerOptions, it: usize) -> PathBuf {
     match (&o.student, it) {
@@ -284,6 +319,7 @@ fn rollout_shard(o: &DaggerOptions, pool: &[String], it: usize, shard: Shard) ->
     let positions = shard.positions(rooms.len());
     let mut opts = EvalOptions::new(positions.iter().map(|&i| rooms[i].clone()).collect(), o.backbone.clone());
     opts.starts = positions.iter().map(|&i| starts[i]).collect();
+    opts.expert = recorded_expert(&o.data)?;
     let flights = eval_in_process(&StudentModel::load(&student)?, &opts, &|_| {})?;
     let part = RolloutPart {
         kind: ROLLOUT_PART_KIND.into(),
@@ -349,8 +385,13 @@ pub fn join_rollouts(
 /// Iteration `model`'s flights in the known and unknown rooms, kept in `run/scores.json`
 /// ([`eval_rooms_cached`]) so that a resumed run (a Slurm chain's next job) does not fly
 /// them again.
-fn scores(run: &Path, model: &Path, o: &DaggerOptions) -> Result<(Vec<FlightEval>, Vec<FlightEval>)> {
-    let mut sets = eval_rooms_cached(run, model, &[&o.known, &o.unknown], &o.backbone)?.into_iter();
+fn scores(
+    run: &Path,
+    model: &Path,
+    o: &DaggerOptions,
+    expert: &ExpertParams,
+) -> Result<(Vec<FlightEval>, Vec<FlightEval>)> {
+    let mut sets = eval_rooms_cached(run, model, &[&o.known, &o.unknown], &o.backbone, expert)?.into_iter();
     Ok((sets.next().unwrap_or_default(), sets.next().unwrap_or_default()))
 }
 
@@ -381,6 +422,7 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
     if let Some((it, shard)) = o.rollout {
         return rollout_shard(o, &pool, it, shard);
     }
+    let expert = recorded_expert(&o.data)?;
     let mut data = o.data.clone();
     let prep = Prep { input: s.input, backbone: &o.backbone, recovery: s.recovery };
     if o.looks > 0 {
@@ -413,10 +455,11 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
                     None => {
                         let mut opts = EvalOptions::new(rooms.clone(), o.backbone.clone());
                         opts.starts = starts.clone();
+                        opts.expert = expert;
                         eval_in_process(&StudentModel::load(&last.model)?, &opts, &|_| {})?
                     }
                 };
-                write_annotated(&dir, &flights, &starts)?;
+                write_annotated(&dir, &flights, &starts, expert.turn_horizon)?;
                 prep.run(&dir)?;
             }
             if o.looks > 0 {
@@ -438,7 +481,7 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
                 settings: TrainSettings { val_fraction: 0.0, ..*s },
             })?;
         }
-        let (known, unknown) = scores(&run, &model, o)?;
+        let (known, unknown) = scores(&run, &model, o, &expert)?;
         let (k, u) = (Summary::of(&known), Summary::of(&unknown));
         table += &format!(
             "| {it} | {} | {} | {:.3} | {:.3} | {:.1} | {:.1} |\n",

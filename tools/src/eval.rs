@@ -24,6 +24,7 @@ use crossroom_firmware::pilot::{Pilot, PilotConfig, PilotState};
 use crossroom_firmware::policy::float::FloatEncoder;
 use crossroom_firmware::policy::{CONTROLS, Policy, PolicyInput};
 use crossroom_sitl::camera::CameraConfig;
+use crossroom_sitl::expert::ExpertParams;
 use crossroom_sitl::plot::{FlightPlot, RoomPanel, plot_room_grid, ramp};
 use crossroom_sitl::room::{Room, Start, resolve_room};
 use crossroom_sitl::server::{ClockMode, ServeConfig, Server, body_setpoint, normalised, stamp};
@@ -182,6 +183,9 @@ pub struct EvalOptions {
     /// Rooms each worker flies at once in one [`SimBatch`] (in-process path): their
     /// cameras render in one submit. The flights do not depend on it.
     pub batch: usize,
+    /// The expert that labels every frame the student flies (the imitation loss, and
+    /// DAgger's labels): the one the student's data were recorded with.
+    pub expert: ExpertParams,
 }
 
 /// Rooms a worker flies at once by default: one. On the 2-core CPU machine the students
@@ -201,6 +205,7 @@ impl EvalOptions {
             pilot: PilotConfig::default(),
             workers: crate::progress::all_cores(),
             batch: DEFAULT_EVAL_BATCH,
+            expert: ExpertParams::default(),
         }
     }
 }
@@ -428,7 +433,7 @@ pub fn eval_in_process(
                     (*n - 1 < rooms.len()).then_some(*n - 1)
                 };
                 let setup = || -> Result<(SimBatch, Vec<Student<'_>>), EvalError> {
-                    let config = SimConfig { camera: Some(opts.camera), ..SimConfig::default() };
+                    let config = SimConfig { camera: Some(opts.camera), expert: opts.expert, ..SimConfig::default() };
                     let sim = SimBatch::new(config, batch).map_err(sim_err)?;
                     let frame = (opts.camera.width as usize, opts.camera.height as usize);
                     let students = (0..batch)
@@ -514,8 +519,8 @@ pub fn eval_in_process(
 
 /// Replay a flight's controls in process with the expert annotating every frame (the full
 /// stack's annotation: the simulator is deterministic, so the replay is the same flight).
-fn annotate(id: &str, room: Room, traj: &Trajectory) -> Result<Vec<[f32; CONTROLS]>, EvalError> {
-    let mut sim = Sim::new(SimConfig::default()).map_err(sim_err)?;
+fn annotate(id: &str, room: Room, traj: &Trajectory, expert: ExpertParams) -> Result<Vec<[f32; CONTROLS]>, EvalError> {
+    let mut sim = Sim::new(SimConfig { expert, ..SimConfig::default() }).map_err(sim_err)?;
     let mut obs = sim.reset(room, traj.start, 0).map_err(sim_err)?;
     let mut expert = Vec::new();
     for row in &traj.rows {
@@ -586,7 +591,7 @@ pub fn eval_full_stack(
         }
         let mut trajectory = served.trajectory;
         trajectory.room = id.clone();
-        let expert = annotate(id, room, &trajectory)?;
+        let expert = annotate(id, room, &trajectory, opts.expert)?;
         // The firmware does not report its raw outputs; score the shaped control it sent.
         let student =
             trajectory.rows.iter().take(expert.len()).map(|r| r.control.to_array()).collect::<Vec<[f32; CONTROLS]>>();
@@ -696,8 +701,13 @@ pub fn plot_flights(
 
 /// Evaluate a model in process on a room list (`rc1`, `rc2-unknown`, `rc1:3,rc2:12`, …)
 /// from the test start, on every core.
-pub fn eval_rooms(model: &Path, rooms: &str, backbone: &Path) -> anyhow::Result<Vec<FlightEval>> {
-    let opts = EvalOptions::new(room_list(rooms)?, backbone.to_path_buf());
+pub fn eval_rooms(
+    model: &Path,
+    rooms: &str,
+    backbone: &Path,
+    expert: &ExpertParams,
+) -> anyhow::Result<Vec<FlightEval>> {
+    let opts = EvalOptions { expert: *expert, ..EvalOptions::new(room_list(rooms)?, backbone.to_path_buf()) };
     Ok(eval_in_process(&StudentModel::load(model)?, &opts, &|_| {})?)
 }
 
@@ -711,6 +721,9 @@ struct Scores {
     backbone_sha256: String,
     /// The crossroom version that flew them (a simulator change flies them again).
     version: String,
+    /// The expert that labelled them (absent in files of before the option: the default).
+    #[serde(default)]
+    expert: ExpertParams,
     /// Each set's rooms, resolved.
     rooms: Vec<Vec<String>>,
     /// Each set's flights.
@@ -721,14 +734,15 @@ const SCORES_KIND: &str = "crossroom scores";
 const SCORES_SCHEMA: u32 = 1;
 
 /// [`eval_rooms`] of `model` on each of `sets`, kept in `dir/scores.json`: read back when
-/// the same model (by sha256) flew the same rooms with the same backbone and crossroom
-/// version, else flown and kept (atomically). A DAgger iteration's and a reproduced row's
+/// the same model (by sha256) flew the same rooms with the same backbone, labelling expert
+/// and crossroom version, else flown and kept (atomically). A DAgger iteration's and a reproduced row's
 /// scores, so that a later job of a chain does not fly them again.
 pub fn eval_rooms_cached(
     dir: &Path,
     model: &Path,
     sets: &[&str],
     backbone: &Path,
+    expert: &ExpertParams,
 ) -> anyhow::Result<Vec<Vec<FlightEval>>> {
     use crate::dataset::{sha256_file, sha256_hex};
     let path = dir.join("scores.json");
@@ -740,13 +754,14 @@ pub fn eval_rooms_cached(
         && let Ok(s) = serde_json::from_slice::<Scores>(&bytes)
         && (s.kind.as_str(), s.schema) == (SCORES_KIND, SCORES_SCHEMA)
         && (&s.model_sha256, &s.backbone_sha256, &s.version) == (&sha, &backbone_sha, &version)
+        && s.expert == *expert
         && s.rooms == rooms
         && s.flights.len() == rooms.len()
     {
         return Ok(s.flights.iter().map(|f| f.iter().map(crate::shard::PartFlight::to_flight).collect()).collect());
     }
     let flown: Vec<Vec<FlightEval>> =
-        sets.iter().map(|set| eval_rooms(model, set, backbone)).collect::<Result<_, _>>()?;
+        sets.iter().map(|set| eval_rooms(model, set, backbone, expert)).collect::<Result<_, _>>()?;
     let all = |f: &[FlightEval]| crate::shard::EvalPart::flights(f, &(0..f.len()).collect::<Vec<_>>());
     let s = Scores {
         kind: SCORES_KIND.into(),
@@ -754,6 +769,7 @@ pub fn eval_rooms_cached(
         model_sha256: sha,
         backbone_sha256: backbone_sha,
         version,
+        expert: *expert,
         rooms,
         flights: flown.iter().map(|f| all(f)).collect(),
     };
@@ -789,6 +805,10 @@ pub struct EvalRun {
     /// Fly only this shard's rooms and write them as a part (`out/parts/`), for
     /// [`merge_eval`] to join; no metrics, figure or card.
     pub shard: Option<crate::shard::Shard>,
+    /// The turn horizon of the expert whose labels the imitation loss compares with
+    /// ([`ExpertParams::turn_horizon`]; `None`: the paper's expert). Crossings do not depend
+    /// on it.
+    pub expert_turn_horizon: Option<f32>,
 }
 
 impl EvalRun {
@@ -805,6 +825,7 @@ impl EvalRun {
             batch: DEFAULT_EVAL_BATCH,
             out: PathBuf::from("out/eval"),
             update_card: false,
+            expert_turn_horizon: None,
             shard: None,
         }
     }
@@ -884,6 +905,7 @@ pub fn evaluate(o: &EvalRun, report: &dyn Fn(&str)) -> anyhow::Result<Vec<Policy
         opts.workers = j.max(1);
     }
     opts.batch = o.batch.max(1);
+    opts.expert.turn_horizon = o.expert_turn_horizon;
     let path = if o.full_stack { "full stack" } else { "in process" };
     let mut all = Vec::new();
     let mut part_policies = Vec::new();

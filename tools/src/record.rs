@@ -55,6 +55,11 @@ pub struct DatasetSpec {
     /// camera shows with a fixed yaw. Absent: none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub yaw_rate_noise: Option<NoiseParams>,
+    /// The expert turns toward a wall's opening only once the wall is this close ahead
+    /// (m; `ExpertParams::turn_horizon`), so that its turn is one the student's camera can
+    /// see coming. Absent: the paper's expert, which turns for the opening from the start.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expert_turn_horizon_m: Option<f32>,
     /// Set when the data set is another one's flights under new looks
     /// (`crossroom dataset looks`), not a recording.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -104,6 +109,7 @@ impl DatasetSpec {
             expert_noise: true,
             vertical_noise: None,
             yaw_rate_noise: None,
+            expert_turn_horizon_m: None,
             looks: None,
         }
     }
@@ -160,6 +166,11 @@ pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
                 n.std, n.theta
             )));
         }
+    }
+    if let Some(h) = spec.expert_turn_horizon_m
+        && !(h.is_finite() && h > 0.0)
+    {
+        return Err(bad(format!("expert_turn_horizon_m: must be finite and > 0 (metres), got {h}")));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
     let noise = spec.yaw_noise_deg.to_radians();
@@ -379,6 +390,7 @@ fn record_jobs(
                 if !spec.expert_noise {
                     config.expert.noise = None;
                 }
+                config.expert.turn_horizon = spec.expert_turn_horizon_m;
                 let mut sim = match Sim::new(config) {
                     Ok(sim) => sim,
                     Err(e) => {

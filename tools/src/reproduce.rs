@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use crossroom_sitl::expert::ExpertParams;
 use crossroom_sitl::plot::plot_lines;
 use crossroom_sitl::room::Start;
 use crossroom_train::Scheme;
@@ -356,7 +357,7 @@ fn train_one(o: &ReproduceOptions, name: &str, seed: u64) -> Result<Reproduced> 
     // Fly the row's rooms now and keep the flights: the table's job reads them back.
     let sets = table_rooms(o);
     let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
-    let flown = eval_rooms_cached(&o.run_dir(v, seed), &model, &sets, &o.backbone)?;
+    let flown = eval_rooms_cached(&o.run_dir(v, seed), &model, &sets, &o.backbone, &ExpertParams::default())?;
     let crossed: Vec<String> = flown.iter().map(|f| Summary::of(f).success()).collect();
     let markdown = format!(
         "{name} seed {seed}: validation loss {val:.4}, {} crossed → {}\n",
@@ -397,7 +398,9 @@ fn table1(o: &ReproduceOptions) -> Result<Reproduced> {
         let mut runs = Vec::new();
         for &seed in &seeds {
             let (model, val) = train_variant(v, &data, o, 0.1, seed)?;
-            let flights = eval_rooms_cached(&o.run_dir(v, seed), &model, &[rooms], &o.backbone)?.remove(0);
+            let flights =
+                eval_rooms_cached(&o.run_dir(v, seed), &model, &[rooms], &o.backbone, &ExpertParams::default())?
+                    .remove(0);
             let t = Summary::of(&flights);
             eprintln!(
                 "{} seed {seed}: validation loss {val:.4}, {} crossed, imitation loss {:.3}, max y {:.1}",
@@ -505,7 +508,13 @@ fn table2(o: &ReproduceOptions) -> Result<Reproduced> {
     for v in &variants {
         // Five training rooms: no room is held out; the lowest training loss is kept.
         let (model, _) = train_variant(v, &data, o, 0.0, o.seed)?;
-        let flights = eval_rooms_cached(&o.run_dir(v, o.seed), &model, &[&known, &unknown], &o.backbone)?;
+        let flights = eval_rooms_cached(
+            &o.run_dir(v, o.seed),
+            &model,
+            &[&known, &unknown],
+            &o.backbone,
+            &ExpertParams::default(),
+        )?;
         md += &row(&v.name, &flights[0], &flights[1], v.paper);
         crossroom_io::write_atomic(&path, md.as_bytes())?;
     }

@@ -114,3 +114,49 @@ fn a_start_outside_the_room_is_refused() {
     }
     sim.reset(room, Start { x: 0.5, z: 2.0, yaw_offset: 0.0 }, 0).expect("inside");
 }
+
+#[test]
+fn an_expert_with_a_turn_horizon_holds_the_rooms_axis_until_the_wall_is_near() {
+    use crossroom_sitl::room::{ObstacleKind, resolve_room};
+    const HORIZON: f32 = 8.0;
+    // The first of these training-range rooms whose wall begins more than 12 m past the
+    // start: 4 m of flight before the horizon is reached.
+    let (room, wall_near, opening_x) = (4000..4100)
+        .find_map(|i| {
+            let room = resolve_room(&format!("rc2:{i}"), 0).expect("room");
+            let k = room.obstacles.iter().position(|o| o.kind == ObstacleKind::Wall)?;
+            let near = room.obstacles[k].aabb.min[1];
+            (near - room.start_y > HORIZON + 4.0).then(|| (room.clone(), near, room.waypoints()[k].x))
+        })
+        .expect("a room with a far wall");
+    let fly = |horizon: Option<f32>| {
+        let mut config = SimConfig::default();
+        config.expert.noise = None;
+        config.expert.turn_horizon = horizon;
+        let mut sim = Sim::new(config).expect("sim");
+        fly_expert(&mut sim, room.clone(), Start::TEST, 3, None).expect("flight")
+    };
+    let (paper, near) = (fly(None), fly(Some(HORIZON)));
+    for t in [&paper, &near] {
+        assert_eq!(t.outcome(), FlightStatus::Crossed, "{}: max y {}", room.name, t.max_y());
+    }
+    // Heading off the room's axis (+y), in degrees, toward the opening's side.
+    let toward_opening = |r: &crossroom_sitl::sim::TrajectoryRow| {
+        (r.pose.yaw - std::f32::consts::FRAC_PI_2).to_degrees() * -opening_x.signum()
+    };
+    let before = |t: &crossroom_sitl::sim::Trajectory| {
+        t.rows.iter().filter(|r| wall_near - r.pose.position[1] > HORIZON + 0.5).map(toward_opening).fold(0.0, f32::max)
+    };
+    // Until the wall is within the horizon, the expert with one flies down the axis while
+    // the paper's has already turned for the opening, far away.
+    assert!(before(&near) < 3.0, "{}: turned {}° before the horizon", room.name, before(&near));
+    assert!(before(&paper) > 10.0, "{}: the paper's expert turned only {}°", room.name, before(&paper));
+    // Within it, it turns for the opening and goes through on its side.
+    let at_wall = near.rows.iter().find(|r| r.pose.position[1] > wall_near).expect("reached the wall");
+    assert!(
+        at_wall.pose.position[0] * opening_x.signum() > 1.0,
+        "{}: at the wall x = {}, opening at x = {opening_x}",
+        room.name,
+        at_wall.pose.position[0]
+    );
+}

@@ -41,7 +41,8 @@ fn an_annotated_student_flight_trains_the_end_to_end_fc_on_the_experts_labels() 
     let flight = FlightEval { room: "rc2:7".into(), trajectory: flown, expert: expert.clone(), student };
 
     let dir = tmp("rgb");
-    let m = crossroom_tools::dagger::write_annotated(&dir, std::slice::from_ref(&flight), &starts).expect("write");
+    let m =
+        crossroom_tools::dagger::write_annotated(&dir, std::slice::from_ref(&flight), &starts, None).expect("write");
     assert_eq!(Manifest::verify(&dir).expect("verify"), m);
     assert_eq!(m.trajectories.len(), 1);
     assert_eq!(m.trajectories[0].outcome, "crashed", "the flight's end, though its crash frame is not in the data");
@@ -99,4 +100,45 @@ fn dagger_refuses_an_input_it_cannot_annotate_and_a_missing_student() {
     let e = run(&["--input", "rgb", "--net", "fc", "--student", "no-such-policy.onnx"]);
     assert!(e.contains("--student no-such-policy.onnx: no such file"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn dagger_labels_with_the_expert_its_data_sets_were_recorded_by() {
+    use crossroom_tools::dagger::{recorded_expert, write_annotated};
+    use crossroom_tools::record::{DatasetSpec, record};
+    let one_flight = |name: &str, horizon: Option<f32>| {
+        let d = tmp(name);
+        let spec = DatasetSpec {
+            set: None,
+            rooms: vec!["rc2:7".into()],
+            starts: vec![[0.0, 1.5]],
+            expert_turn_horizon_m: horizon,
+            ..DatasetSpec::set("rc2", 0)
+        };
+        record(&spec, &d, 1, &|_, _| {}).expect("record");
+        d
+    };
+    let (paper, late, late2) =
+        (one_flight("paper", None), one_flight("late", Some(8.0)), one_flight("late2", Some(8.0)));
+    assert_eq!(recorded_expert(std::slice::from_ref(&paper)).expect("paper").turn_horizon, None);
+    assert_eq!(recorded_expert(&[late.clone(), late2.clone()]).expect("late").turn_horizon, Some(8.0));
+    // Data sets of two experts would label the same frames two ways: refused, naming both.
+    let e = recorded_expert(&[late.clone(), paper.clone()]).expect_err("mixed experts");
+    let msg = e.to_string();
+    assert!(msg.contains("8 m") && msg.contains("paper's expert") && msg.contains(&*paper.to_string_lossy()), "{msg}");
+    // The iteration's flights become a data set that says which expert labelled them.
+    let t = TrajectoryData::load(&late.join("traj-0000.safetensors")).expect("flight");
+    let starts = crossroom_tools::dagger::random_starts(1, 3);
+    let mut sim = Sim::new(SimConfig::default()).expect("sim");
+    let flown = fly_expert(&mut sim, resolve_room("rc2:7", 0).expect("room"), starts[0], 1, Some(FRAMES)).expect("fly");
+    let n = flown.rows.len() - 1;
+    let labels = t.control[..n].to_vec();
+    let flight = FlightEval { room: "rc2:7".into(), trajectory: flown, expert: labels.clone(), student: labels };
+    let dir = tmp("annotated-late");
+    let m = write_annotated(&dir, &[flight], &starts, Some(8.0)).expect("write");
+    assert_eq!(m.spec.expert_turn_horizon_m, Some(8.0));
+    assert_eq!(recorded_expert(&[late.clone(), dir.clone()]).expect("aggregated").turn_horizon, Some(8.0));
+    for d in [paper, late, late2, dir] {
+        std::fs::remove_dir_all(&d).ok();
+    }
 }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use crossroom_tools::dataset::{DatasetError, Manifest, TrajectoryData};
+use crossroom_tools::dataset::{DatasetError, FLAG_SUCCESS, Manifest, TrajectoryData};
 use crossroom_tools::record::{DatasetSpec, plan, record};
 
 fn tmp(name: &str) -> PathBuf {
@@ -551,4 +551,46 @@ fn yaw_exploration_flies_off_the_experts_heading_and_labels_the_turn_back() {
     }
     let spec = serde_json::to_value(DatasetSpec::set("rc2", 0)).expect("json");
     assert!(spec.get("yaw_rate_noise").is_none(), "{spec}");
+}
+
+#[test]
+fn a_turn_horizon_in_the_spec_records_the_expert_that_turns_late() {
+    // No start-yaw noise: both start on the room's axis.
+    let paper = flight_of_rc2_12("horizon-paper", "yaw_noise_deg = 0.0\n");
+    let late = flight_of_rc2_12("horizon-late", "yaw_noise_deg = 0.0\nexpert_turn_horizon_m = 6.0\n");
+    assert_ne!(late.pose, paper.pose, "the horizon changed the expert's flight");
+    assert_eq!(late.flags.last(), Some(&FLAG_SUCCESS), "the late-turning expert still crosses rc2:12");
+    // Its first frames hold the room's axis: no yaw-rate label while every obstacle that
+    // sets a heading is beyond the horizon (the paper's expert turns from the first frame).
+    let first_turn = |t: &TrajectoryData| t.control.iter().position(|c| c[5].abs() > 0.05).unwrap_or(t.len());
+    assert!(first_turn(&late) > first_turn(&paper), "late {} paper {}", first_turn(&late), first_turn(&paper));
+    // Absent, the spec serialises (and hashes) as before the option.
+    let spec = serde_json::to_value(DatasetSpec::set("rc2", 0)).expect("json");
+    assert!(spec.get("expert_turn_horizon_m").is_none(), "{spec}");
+    for bad in ["0.0", "-3.0", "nan", "inf"] {
+        let d = tmp("horizon-bad");
+        std::fs::create_dir_all(&d).expect("dir");
+        let p = d.join("spec.toml");
+        std::fs::write(&p, format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\nexpert_turn_horizon_m = {bad}\n"))
+            .expect("spec");
+        let e = plan(&DatasetSpec::load(&p).expect("load")).expect_err(bad);
+        assert!(e.to_string().contains("expert_turn_horizon_m"), "{bad}: {e}");
+    }
+    // `crossroom eval --expert-turn-horizon` takes a distance, and says so.
+    for bad in ["0", "nan", "far"] {
+        let o = Command::new(env!("CARGO_BIN_EXE_crossroom"))
+            .args(["eval", "--policy", "unused.q8", "--expert-turn-horizon", bad])
+            .output()
+            .expect("run crossroom eval");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("--expert-turn-horizon") && err.contains("metres"), "{bad}: {err}");
+    }
+    // docs/specs/rc2-4000-h8y1..y16 are y1..y16 with the 8 m horizon.
+    let specs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs");
+    for q in 1..=16 {
+        let load = |kind: &str| DatasetSpec::load(&specs.join(format!("rc2-4000-{kind}{q}.toml"))).expect("spec");
+        let (y, h) = (load("y"), load("h8y"));
+        assert_eq!(h.expert_turn_horizon_m, Some(8.0), "h8y{q}");
+        assert_eq!(DatasetSpec { expert_turn_horizon_m: None, ..h }, y, "h8y{q} is y{q} with the horizon");
+    }
 }

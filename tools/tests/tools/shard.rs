@@ -192,11 +192,12 @@ fn dagger_rollout_shards_join_into_the_flights_of_one_process_and_scores_are_kep
     let tmp = tempfile::tempdir().expect("tempdir");
     let models = workspace().join("models");
     let student = models.join("policy_e2e_fc.onnx");
-    let mut o = DaggerOptions::new(
-        vec![tmp.path().join("unused")],
-        tmp.path().join("dagger"),
-        models.join("mobilenet_v2_features.onnx"),
-    );
+    // The data set is not trained on (iteration 1 is rolled out only); DAgger reads which
+    // expert recorded it, the expert that labels the rollouts.
+    let data = tmp.path().join("data");
+    let spec = crossroom_tools::record::DatasetSpec { rooms: vec!["rc1:0".into()], ..small_spec() };
+    crossroom_tools::record::record(&spec, &data, 1, &|_, _| {}).expect("record");
+    let mut o = DaggerOptions::new(vec![data], tmp.path().join("dagger"), models.join("mobilenet_v2_features.onnx"));
     o.student = Some(student.clone());
     o.iterations = 1;
     o.rooms_per_iteration = 3;
@@ -228,6 +229,13 @@ fn dagger_rollout_shards_join_into_the_flights_of_one_process_and_scores_are_kep
     for (a, b) in joined.iter().zip(&one) {
         assert_eq!((&a.room, &a.trajectory, &a.expert, &a.student), (&b.room, &b.trajectory, &b.expert, &b.student));
     }
+    // Another labelling expert (one that turns late) changes the labels, not the flight.
+    let mut late = EvalOptions::new(rooms[..1].to_vec(), o.backbone.clone());
+    late.starts = starts[..1].to_vec();
+    late.expert.turn_horizon = Some(4.0);
+    let relabelled = eval_in_process(&StudentModel::load(&student).expect("student"), &late, &|_| {}).expect("late");
+    assert_eq!((&relabelled[0].trajectory, &relabelled[0].student), (&one[0].trajectory, &one[0].student));
+    assert_ne!(relabelled[0].expert, one[0].expert, "the late-turning expert labels the same frames otherwise");
     // A rollout of a room list the parts were not flown for is refused.
     let e = join_rollouts(&o.out.join("data-1"), 1, &rooms[..2], &starts[..2], &student_sha).expect_err("other rooms");
     assert!(e.to_string().contains("another run"), "{e}");

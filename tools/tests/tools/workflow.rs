@@ -122,7 +122,7 @@ fn reproduce_table_1_trains_each_row_and_reports_its_flights() {
         let tr = card.training.as_ref().expect("training");
         assert_eq!(tr.config.epochs, 2, "{name}: the run's epoch budget");
         assert!(tr.epochs_run <= 2);
-        let t = Summary::of(&eval_rooms(&model, "rc1:0", &backbone()).expect("flight"));
+        let t = Summary::of(&eval_rooms(&model, "rc1:0", &backbone(), &Default::default()).expect("flight"));
         let val = card.metrics.val_loss.unwrap_or(f64::NAN);
         let want =
             format!("| {name} | {val:.4} | {} | {:.3} | {:.1} | {paper} |", t.success(), t.imitation_loss, t.max_y);
@@ -166,7 +166,7 @@ fn record_train_and_dagger_refuse_the_reserved_rooms() {
     let n = t.rows.len() - 1;
     let labels: Vec<[f32; 6]> = t.rows[..n].iter().map(|r| r.control.to_array()).collect();
     let f = FlightEval { room: "rc2:3005+look2".into(), trajectory: t, expert: labels.clone(), student: labels };
-    crossroom_tools::dagger::write_annotated(&dir, &[f], &[start]).expect("write");
+    crossroom_tools::dagger::write_annotated(&dir, &[f], &[start], None).expect("write");
     let o = crossroom_tools::train::TrainOptions::new(vec![dir.clone()], dir.join("run"));
     let e = crossroom_tools::train::train(&o).expect_err("rc2-test100");
     let msg = format!("{e:#}");

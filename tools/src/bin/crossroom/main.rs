@@ -118,6 +118,7 @@ fn run(cli: Cli) -> Result<()> {
                 out: a.out,
                 update_card: a.update_card,
                 shard: a.shard,
+                expert_turn_horizon: a.expert_turn_horizon,
                 ..EvalRun::new(a.policy, &a.rooms, a.backbone)
             };
             t::eval::evaluate(&o, &|table| {

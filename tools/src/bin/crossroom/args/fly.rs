@@ -47,6 +47,11 @@ pub(crate) struct EvalArgs {
     /// joins the parts.
     #[arg(long)]
     pub(crate) shard: Option<crossroom_tools::shard::Shard>,
+    /// Score the imitation loss against the expert that turns for a wall's opening only
+    /// within this many metres of it (the `expert_turn_horizon_m` of the policy's data
+    /// sets); default: the paper's expert. Crossings do not depend on it.
+    #[arg(long, value_parser = super::parse_metres)]
+    pub(crate) expert_turn_horizon: Option<f32>,
 }
 
 #[derive(Args)]

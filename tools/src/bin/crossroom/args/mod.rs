@@ -129,6 +129,14 @@ pub(crate) fn parse_start(s: &str) -> Result<Start, String> {
     }
 }
 
+/// A distance in metres: finite and above zero.
+pub(crate) fn parse_metres(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(m) if m.is_finite() && m > 0.0 => Ok(m),
+        _ => Err(format!("`{s}`: expected a distance in metres above 0")),
+    }
+}
+
 /// A number of rooms or frames rendered in one submit: 1 to the renderer's most slots.
 fn slots() -> clap::builder::RangedU64ValueParser<usize> {
     clap::builder::RangedU64ValueParser::<usize>::new().range(1..=crossroom_sitl::camera::render::MAX_SLOTS as u64)
