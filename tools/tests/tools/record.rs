@@ -591,6 +591,11 @@ fn a_turn_horizon_in_the_spec_records_the_expert_that_turns_late() {
         let load = |kind: &str| DatasetSpec::load(&specs.join(format!("rc2-4000-{kind}{q}.toml"))).expect("spec");
         let (y, h) = (load("y"), load("h8y"));
         assert_eq!(h.expert_turn_horizon_m, Some(8.0), "h8y{q}");
-        assert_eq!(DatasetSpec { expert_turn_horizon_m: None, ..h }, y, "h8y{q} is y{q} with the horizon");
+        assert_eq!(DatasetSpec { expert_turn_horizon_m: None, ..h.clone() }, y, "h8y{q} is y{q} with the horizon");
+        // rc2-4000-h8w1..w16: h8y1..y16 with wider yaw exploration.
+        let w = load("h8w");
+        let wide = Some(crossroom_sitl::expert::NoiseParams { theta: 0.5, std: 0.6 });
+        assert_eq!(w.yaw_rate_noise, wide, "h8w{q}");
+        assert_eq!(DatasetSpec { yaw_rate_noise: h.yaw_rate_noise, ..w }, h, "h8w{q} is h8y{q} with std 0.6");
     }
 }
