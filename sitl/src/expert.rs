@@ -94,8 +94,8 @@ struct Goal {
     z_by_y: f32,
     /// The goal counts as passed once the drone's y exceeds this.
     pass_y: f32,
-    /// Where the obstacle that sets the heading begins (a wall's near face); −∞ for the
-    /// far side, which is always in sight.
+    /// Where the goal's obstacle begins (its near face: a wall's sets the turn horizon);
+    /// −∞ for the far side, which is always in sight.
     near_y: f32,
 }
 
