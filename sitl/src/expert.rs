@@ -88,14 +88,20 @@ impl Default for ExpertParams {
 struct Goal {
     /// Heading target; `None` for goals that only constrain height (block, overhang), so
     /// the drone already turns toward the next opening.
-    heading: Option<(f32, f32)>,
+    heading: Option<Heading>,
     /// Height to hold, and the y by which to have reached it.
     z: Option<f32>,
     z_by_y: f32,
     /// The goal counts as passed once the drone's y exceeds this.
     pass_y: f32,
-    /// Where the goal's obstacle begins (its near face: a wall's sets the turn horizon);
-    /// −∞ for the far side, which is always in sight.
+}
+
+/// Where a goal that sets the heading lies, and where its obstacle begins (a wall's near
+/// face, which sets the turn horizon; −∞ for the far side, always in sight).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Heading {
+    x: f32,
+    y: f32,
     near_y: f32,
 }
 
@@ -169,13 +175,15 @@ impl Expert {
                     // Block and overhang: be at height before the near face, keep it until
                     // past the far face.
                     Some((ObstacleKind::Block | ObstacleKind::Overhang, b)) => {
-                        Goal { heading: None, z: w.z, z_by_y: b.min[1] - 0.5, pass_y: b.max[1] + 0.4, near_y: b.min[1] }
+                        Goal { heading: None, z: w.z, z_by_y: b.min[1] - 0.5, pass_y: b.max[1] + 0.4 }
                     }
                     Some((ObstacleKind::Wall, b)) => {
-                        Goal { heading: Some((w.x, w.y)), z: w.z, z_by_y: w.y, pass_y: w.y, near_y: b.min[1] }
+                        let heading = Some(Heading { x: w.x, y: w.y, near_y: b.min[1] });
+                        Goal { heading, z: w.z, z_by_y: w.y, pass_y: w.y }
                     }
                     None => {
-                        Goal { heading: Some((w.x, w.y)), z: w.z, z_by_y: w.y, pass_y: w.y, near_y: f32::NEG_INFINITY }
+                        let heading = Some(Heading { x: w.x, y: w.y, near_y: f32::NEG_INFINITY });
+                        Goal { heading, z: w.z, z_by_y: w.y, pass_y: w.y }
                     }
                 }
             })
@@ -238,10 +246,10 @@ impl Expert {
         }
         // Heading to the next waypoint that sets one (the last always does), once its
         // obstacle is within the turn horizon; until then straight down the room.
-        let (gx, gy, near_y) = self.goals[self.next..]
+        let Heading { x: gx, y: gy, near_y } = self.goals[self.next..]
             .iter()
-            .find_map(|g| g.heading.map(|(gx, gy)| (gx, gy, g.near_y)))
-            .unwrap_or((x, y + 1.0, f32::NEG_INFINITY));
+            .find_map(|g| g.heading)
+            .unwrap_or(Heading { x, y: y + 1.0, near_y: f32::NEG_INFINITY });
         let (hx, hy) = match p.turn_horizon {
             Some(h) if near_y - y > h => (x, y + 1.0),
             _ => (gx, gy),

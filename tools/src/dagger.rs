@@ -302,7 +302,13 @@ fn iteration_rooms(o: &DaggerOptions, pool: &[String], it: usize) -> (Vec<String
 
 /// `--rollout I --shard K/N`: fly shard K/N of iteration I's new rooms with iteration I − 1's
 /// student (which must exist) and write the part.
-fn rollout_shard(o: &DaggerOptions, pool: &[String], it: usize, shard: Shard) -> Result<DaggerOutcome> {
+fn rollout_shard(
+    o: &DaggerOptions,
+    pool: &[String],
+    it: usize,
+    shard: Shard,
+    expert: ExpertParams,
+) -> Result<DaggerOutcome> {
     if it == 0 || it > o.iterations {
         bail!("--rollout {it}: the iterations that fly new rooms are 1 to {}", o.iterations);
     }
@@ -319,7 +325,7 @@ fn rollout_shard(o: &DaggerOptions, pool: &[String], it: usize, shard: Shard) ->
     let positions = shard.positions(rooms.len());
     let mut opts = EvalOptions::new(positions.iter().map(|&i| rooms[i].clone()).collect(), o.backbone.clone());
     opts.starts = positions.iter().map(|&i| starts[i]).collect();
-    opts.expert = recorded_expert(&o.data)?;
+    opts.expert = expert;
     let flights = eval_in_process(&StudentModel::load(&student)?, &opts, &|_| {})?;
     let part = RolloutPart {
         kind: ROLLOUT_PART_KIND.into(),
@@ -419,10 +425,10 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
     }
     std::fs::create_dir_all(&o.out)?;
     let s = &o.train;
-    if let Some((it, shard)) = o.rollout {
-        return rollout_shard(o, &pool, it, shard);
-    }
     let expert = recorded_expert(&o.data)?;
+    if let Some((it, shard)) = o.rollout {
+        return rollout_shard(o, &pool, it, shard, expert);
+    }
     let mut data = o.data.clone();
     let prep = Prep { input: s.input, backbone: &o.backbone, recovery: s.recovery };
     if o.looks > 0 {

@@ -443,6 +443,16 @@ fn flight_of_rc2_12(name: &str, extra: &str) -> TrajectoryData {
     TrajectoryData::load(&out.join(&m.trajectories[0].file)).expect("load")
 }
 
+/// Plan a spec of rc2:12 from (0, 1.5) with `field = value` added (TOML), as written to a
+/// file and loaded.
+fn plan_with(field: &str, value: &str) -> Result<Vec<crossroom_tools::record::Job>, DatasetError> {
+    let d = tmp(&format!("plan-{field}"));
+    std::fs::create_dir_all(&d).expect("dir");
+    let p = d.join("spec.toml");
+    std::fs::write(&p, format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\n{field} = {value}\n")).expect("spec");
+    plan(&DatasetSpec::load(&p).expect("load"))
+}
+
 /// For every frame of the disturbed flight, the undisturbed flight's frame nearest along the
 /// room: how far the vehicle is off the expert's own path there on pose index `axis`
 /// (measured by `off`), and how the expert's label on the same index (z and vz are 2, yaw
@@ -510,12 +520,7 @@ fn vertical_exploration_flies_off_the_experts_height_and_labels_the_way_back() {
     assert!(spec.get("vertical_noise").is_none(), "{spec}");
     for field in ["vertical_noise", "yaw_rate_noise"] {
         for bad in ["{ theta = 0.5, std = -0.1 }", "{ theta = 0.0, std = 0.1 }", "{ theta = nan, std = 0.1 }"] {
-            let d = tmp("vz-bad");
-            std::fs::create_dir_all(&d).expect("dir");
-            let p = d.join("spec.toml");
-            std::fs::write(&p, format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\n{field} = {bad}\n"))
-                .expect("spec");
-            let e = plan(&DatasetSpec::load(&p).expect("load")).expect_err(bad);
+            let e = plan_with(field, bad).expect_err(bad);
             assert!(e.to_string().contains(field), "{field} = {bad}: {e}");
         }
     }
@@ -568,12 +573,7 @@ fn a_turn_horizon_in_the_spec_records_the_expert_that_turns_late() {
     let spec = serde_json::to_value(DatasetSpec::set("rc2", 0)).expect("json");
     assert!(spec.get("expert_turn_horizon_m").is_none(), "{spec}");
     for bad in ["0.0", "-3.0", "nan", "inf"] {
-        let d = tmp("horizon-bad");
-        std::fs::create_dir_all(&d).expect("dir");
-        let p = d.join("spec.toml");
-        std::fs::write(&p, format!("rooms = [\"rc2:12\"]\nstarts = [[0.0, 1.5]]\nexpert_turn_horizon_m = {bad}\n"))
-            .expect("spec");
-        let e = plan(&DatasetSpec::load(&p).expect("load")).expect_err(bad);
+        let e = plan_with("expert_turn_horizon_m", bad).expect_err(bad);
         assert!(e.to_string().contains("expert_turn_horizon_m"), "{bad}: {e}");
     }
     // `crossroom eval --expert-turn-horizon` takes a distance, and says so.
