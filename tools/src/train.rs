@@ -9,7 +9,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use crossroom_sitl::plot::plot_lines;
 use crossroom_train::net::{Arch, FrozenEncoder, NetConfig};
-use crossroom_train::{Checkpoints, ClipScope, ComputeBackend, Sampling, Scheme, TrainConfig, TrainReport, onnx};
+use crossroom_train::{
+    Checkpoints, ClipScope, ComputeBackend, ControlLoss, Sampling, Scheme, TrainConfig, TrainReport, onnx,
+};
 use plotters::style::RGBColor;
 
 use crate::card::{DataRecord, Metrics, ModelCard, TrainingRecord, finite};
@@ -66,6 +68,8 @@ pub struct TrainSettings {
     /// Weight of the auxiliary depth loss (0: none; the end-to-end fc only, on data sets
     /// with depth labels; see [`TrainConfig::depth_aux`]).
     pub depth_aux: f32,
+    /// The control loss descended (the paper's ‖e‖₂; see [`ControlLoss`]).
+    pub loss: ControlLoss,
 }
 
 impl TrainSettings {
@@ -94,6 +98,7 @@ impl TrainSettings {
         init_scale: None,
         backend: ComputeBackend::Flex,
         depth_aux: 0.0,
+        loss: ControlLoss::Norm,
     };
 
     /// The authors' settings, as far as the paper and their code (`kkelchte/autopilot_p2_t7`
@@ -385,6 +390,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         clip_scope: s.clip_scope,
         init_scale: s.init_scale,
         depth_aux: s.depth_aux,
+        loss: s.loss,
     };
     let init = match &o.init {
         Some(p) => {

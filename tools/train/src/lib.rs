@@ -18,8 +18,8 @@ pub mod trainer;
 pub use backend::ComputeBackend;
 pub use net::{Arch, ControlNet, NetConfig};
 pub use trainer::{
-    Checkpoints, ClipScope, EpochStats, PAPER_WINDOWS_PER_EPOCH, Sampling, Scheme, Sequence, SequenceSet, TrainConfig,
-    TrainReport, train,
+    Checkpoints, ClipScope, ControlLoss, EpochStats, PAPER_WINDOWS_PER_EPOCH, Sampling, Scheme, Sequence, SequenceSet,
+    TrainConfig, TrainReport, train,
 };
 
 /// Flush denormal floats to zero on this thread (x86-64: MXCSR FTZ and DAZ; elsewhere a

@@ -236,6 +236,51 @@ pub enum ClipScope {
     Global,
 }
 
+/// What the control loss charges a frame for its error `e` (target − prediction, the six
+/// controls).
+///
+/// The choice decides which statistic of the expert's labels a network learns where its input
+/// does not determine them: the paper's ‖e‖₂ leads to their (geometric) median, ‖e‖₂² to
+/// their mean. Where the expert turns hard in a minority of the frames that look alike, the
+/// median is "do not turn" and the mean is a turn of that minority's share; issue 18 found
+/// the lstm head steering at a fifth of the expert's yaw-rate spread on its own flights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ControlLoss {
+    /// The paper's: the mean over frames of ‖e‖₂.
+    #[default]
+    Norm,
+    /// The mean over frames of ‖e‖₂² (the squared error summed over the controls).
+    Squared,
+}
+
+impl ControlLoss {
+    /// The paper's loss.
+    pub fn is_norm(&self) -> bool {
+        *self == ControlLoss::Norm
+    }
+}
+
+impl fmt::Display for ControlLoss {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            ControlLoss::Norm => "norm",
+            ControlLoss::Squared => "squared",
+        })
+    }
+}
+
+impl FromStr for ControlLoss {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "norm" => Ok(ControlLoss::Norm),
+            "squared" => Ok(ControlLoss::Squared),
+            _ => Err(format!("unknown control loss `{s}` (expected norm or squared)")),
+        }
+    }
+}
+
 /// Everything that shapes a training run.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {
@@ -287,6 +332,11 @@ pub struct TrainConfig {
     /// one norm that is clipped, so a large depth gradient also scales the control's down.
     #[serde(default)]
     pub depth_aux: f32,
+    /// The control loss descended ([`ControlLoss`]). Whatever it is, the losses a run reports
+    /// (training and validation, per epoch) are the paper's ‖e‖₂, comparable across runs.
+    // (Left out where it is the paper's, so that the cards of earlier runs read as written.)
+    #[serde(default, skip_serializing_if = "ControlLoss::is_norm")]
+    pub loss: ControlLoss,
 }
 
 fn no_augmentation() -> usize {
@@ -315,6 +365,7 @@ impl TrainConfig {
             clip_scope: ClipScope::PerTensor,
             init_scale: None,
             depth_aux: 0.0,
+            loss: ControlLoss::Norm,
         }
     }
 
@@ -568,6 +619,35 @@ fn loss_2norm<const D: usize>(pred: Tensor<D>, target: Tensor<D>, mask: Option<T
             (norm * m).sum() / total
         }
         None => norm.mean(),
+    }
+}
+
+/// The mean over frames of ‖target − prediction‖₂², frames weighted by `mask`.
+fn loss_squared<const D: usize>(pred: Tensor<D>, target: Tensor<D>, mask: Option<Tensor<D>>) -> Tensor<1> {
+    let sq = (pred - target).powi_scalar(2).sum_dim(D - 1);
+    match mask {
+        Some(m) => {
+            let total = m.clone().sum();
+            (sq * m).sum() / total
+        }
+        None => sq.mean(),
+    }
+}
+
+/// The loss `kind` to descend, and beside it the paper's ‖e‖₂ to report where that is another
+/// number (computed without a gradient).
+fn control_loss<const D: usize>(
+    kind: ControlLoss,
+    pred: Tensor<D>,
+    target: Tensor<D>,
+    mask: Option<Tensor<D>>,
+) -> (Tensor<1>, Option<Tensor<1>>) {
+    match kind {
+        ControlLoss::Norm => (loss_2norm(pred, target, mask), None),
+        ControlLoss::Squared => {
+            let report = loss_2norm(pred.clone().detach(), target.clone(), mask.clone());
+            (loss_squared(pred, target, mask), Some(report))
+        }
     }
 }
 
@@ -882,7 +962,8 @@ fn stbptt_group(
     group: &[usize],
     w: usize,
     ad: &Device,
-    mut step: impl FnMut(&mut ControlNet, Tensor<1>, usize, &NetState),
+    kind: ControlLoss,
+    mut step: impl FnMut(&mut ControlNet, (Tensor<1>, Option<Tensor<1>>), usize, &NetState),
 ) {
     let maxlen = group.iter().map(|&i| data.seqs[i].len()).max().unwrap_or(0);
     let mut state = net.zero_state(group.len(), ad);
@@ -898,7 +979,7 @@ fn stbptt_group(
         let (x, y, m) = window_batch(data, &windows, ad);
         let (pred, next) = net.forward_seq(x, state.clone());
         let live = windows.iter().filter(|w| w.2 > 0).count();
-        step(net, loss_2norm(pred, y, Some(m)), live, &state);
+        step(net, control_loss(kind, pred, y, Some(m)), live, &state);
         state = detach(next);
         t0 += w;
     }
@@ -919,8 +1000,9 @@ fn run_epoch(
     let mut steps = 0usize;
     let mut samples = 0usize;
     let mut replay_s = 0.0;
-    // `control`: the control loss where `loss` also holds the auxiliary depth loss; the
-    // epoch's training loss stays the control loss either way, comparable across runs.
+    // `control`: the paper's ‖e‖₂ where `loss` is another number (the auxiliary depth loss
+    // added, or another control loss); the epoch's training loss stays the paper's either
+    // way, comparable across runs.
     let mut step = |net: &mut ControlNet, loss: Tensor<1>, control: Option<Tensor<1>>, n: usize| -> f64 {
         let v = control.unwrap_or_else(|| loss.clone()).into_scalar::<f32>() as f64;
         let mut grads = GradientsParams::from_grads(loss.backward(), &*net);
@@ -959,16 +1041,17 @@ fn run_epoch(
                 let v = match (cfg.depth_aux > 0.0).then(|| depth_batch(data, chunk, &mirrored, ad)).flatten() {
                     Some((target, mask)) => {
                         let (pred, depth) = net.forward_frames_with_depth(x);
-                        let control = loss_2norm(pred, y, None);
+                        let (control, report) = control_loss(cfg.loss, pred, y, None);
+                        let report = report.unwrap_or_else(|| control.clone());
                         let total = match depth {
-                            Some(d) => control.clone() + depth_loss(d, target, mask).mul_scalar(cfg.depth_aux),
-                            None => control.clone(),
+                            Some(d) => control + depth_loss(d, target, mask).mul_scalar(cfg.depth_aux),
+                            None => control,
                         };
-                        step(net, total, Some(control), chunk.len())
+                        step(net, total, Some(report), chunk.len())
                     }
                     None => {
-                        let l = loss_2norm(net.forward_frames(x), y, None);
-                        step(net, l, None, chunk.len())
+                        let (l, report) = control_loss(cfg.loss, net.forward_frames(x), y, None);
+                        step(net, l, report, chunk.len())
                     }
                 };
                 pb.inc(1);
@@ -986,7 +1069,8 @@ fn run_epoch(
                     let windows: Vec<Window> = group.iter().map(|&i| (i, 0, data.seqs[i].len())).collect();
                     let (x, y, m) = window_batch(data, &windows, ad);
                     let (pred, _) = net.forward_seq(x, net.zero_state(windows.len(), ad));
-                    let v = step(net, loss_2norm(pred, y, Some(m)), None, windows.len());
+                    let (l, report) = control_loss(cfg.loss, pred, y, Some(m));
+                    let v = step(net, l, report, windows.len());
                     pb.inc(1);
                     pb.set_message(format!("loss {v:.4}"));
                 }
@@ -1008,7 +1092,8 @@ fn run_epoch(
                     let live = windows.iter().filter(|w| w.2 > 0).count();
                     let (x, y, m) = window_batch(data, windows, ad);
                     let (pred, _) = net.forward_seq(x, cache.initial(windows, ad));
-                    let v = step(net, loss_2norm(pred, y, Some(m)), None, live);
+                    let (l, report) = control_loss(cfg.loss, pred, y, Some(m));
+                    let v = step(net, l, report, live);
                     pb.inc(1);
                     pb.set_message(format!("loss {v:.4}"));
                 }
@@ -1024,8 +1109,8 @@ fn run_epoch(
                     .sum();
                 let pb = bar(total, 0);
                 for group in order.chunks(cfg.batch) {
-                    stbptt_group(net, data, group, w, ad, |net, loss, live, _| {
-                        let v = step(net, loss, None, live);
+                    stbptt_group(net, data, group, w, ad, cfg.loss, |net, (loss, report), live, _| {
+                        let v = step(net, loss, report, live);
                         pb.inc(1);
                         pb.set_message(format!("loss {v:.4}"));
                     });
@@ -1046,7 +1131,8 @@ fn run_epoch(
                     let (x, y, m) = window_batch(data, group, ad);
                     let init = cache.initial(group, ad);
                     let (pred, _) = net.forward_seq(x, init);
-                    let v = step(net, loss_2norm(pred, y, Some(m)), None, group.len());
+                    let (l, report) = control_loss(cfg.loss, pred, y, Some(m));
+                    let v = step(net, l, report, group.len());
                     pb.inc(1);
                     pb.set_message(format!("loss {v:.4}"));
                 }
@@ -1159,7 +1245,7 @@ mod tests {
         let mut windows = 0;
         // The network is not updated here, so that every window's start state must be the
         // forward pass's over the frames before it.
-        stbptt_group(&mut net, &data, &[0, 1], w, &ad, |net, loss, _, start| {
+        stbptt_group(&mut net, &data, &[0, 1], w, &ad, ControlLoss::Norm, |net, (loss, _), _, start| {
             let t0 = windows * w;
             // (A sequence that has ended is padded, and its state no longer matters.)
             for (n, _) in data.seqs.iter().enumerate().filter(|(_, s)| t0 < s.len()) {

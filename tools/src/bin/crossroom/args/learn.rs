@@ -6,7 +6,7 @@ use crossroom_tools::export::Checkpoint;
 use crossroom_tools::sequences::InputKind;
 use crossroom_tools::train::{Overrides, Preset, TrainSettings};
 use crossroom_train::net::Arch;
-use crossroom_train::{ComputeBackend, Sampling, Scheme};
+use crossroom_train::{ComputeBackend, ControlLoss, Sampling, Scheme};
 use std::path::PathBuf;
 
 /// The network and its data (shared by `train` and `dagger`).
@@ -44,6 +44,13 @@ pub(crate) struct NetArgs {
     /// need depth labels (`crossroom dataset depth DIR`). 0 is none.
     #[arg(long, default_value_t = D.depth_aux, value_name = "W")]
     pub(crate) depth_aux: f32,
+    /// Control loss: norm (the paper's, the mean over frames of the error's L2 norm, which
+    /// learns the median of the expert's labels where the image does not decide them) or
+    /// squared (the squared error, which learns their mean: a turn the expert makes in a
+    /// minority of look-alike frames is not averaged away). Reported losses stay the
+    /// paper's either way.
+    #[arg(long, default_value_t = D.loss)]
+    pub(crate) loss: ControlLoss,
     /// Optimisation settings: crossroom (lr 1e-3 ×0.9 an epoch, 30 epochs, batch 32 (64 for
     /// fc/fc5 on features or depth), early
     /// stop after 5) or paper (the authors' code: lr 1e-4 to epoch 50, then ÷1.15 an
@@ -89,6 +96,7 @@ impl NetArgs {
             seed: self.seed,
             backend: self.backend,
             depth_aux: self.depth_aux,
+            loss: self.loss,
             ..D
         }
         .with_preset_and(self.preset, Overrides { sampling: self.sampling, epochs: self.epochs, lr: self.lr, ..more })
