@@ -242,8 +242,9 @@ pub enum ClipScope {
 /// The choice decides which statistic of the expert's labels a network learns where its input
 /// does not determine them: the paper's ‖e‖₂ leads to their (geometric) median, ‖e‖₂² to
 /// their mean. Where the expert turns hard in a minority of the frames that look alike, the
-/// median is "do not turn" and the mean is a turn of that minority's share; issue 18 found
-/// the lstm head steering at a fifth of the expert's yaw-rate spread on its own flights.
+/// median is "do not turn" and the mean is a turn of that minority's share. (Issue 18 found
+/// the lstm head steering at a fifth of the expert's yaw-rate spread on its own flights; the
+/// squared error did not change that spread, `docs/results.md`, session 28.)
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ControlLoss {
