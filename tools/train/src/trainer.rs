@@ -613,25 +613,22 @@ fn tensor3(v: Vec<f32>, shape: [usize; 3], d: &Device) -> Tensor<3> {
 fn loss_2norm<const D: usize>(pred: Tensor<D>, target: Tensor<D>, mask: Option<Tensor<D>>) -> Tensor<1> {
     let sq = (pred - target).powi_scalar(2).sum_dim(D - 1);
     // The epsilon keeps the gradient of the square root finite at a perfect prediction.
-    let norm = (sq + 1e-8).sqrt();
-    match mask {
-        Some(m) => {
-            let total = m.clone().sum();
-            (norm * m).sum() / total
-        }
-        None => norm.mean(),
-    }
+    frame_mean((sq + 1e-8).sqrt(), mask)
 }
 
 /// The mean over frames of ‖target − prediction‖₂², frames weighted by `mask`.
 fn loss_squared<const D: usize>(pred: Tensor<D>, target: Tensor<D>, mask: Option<Tensor<D>>) -> Tensor<1> {
-    let sq = (pred - target).powi_scalar(2).sum_dim(D - 1);
+    frame_mean((pred - target).powi_scalar(2).sum_dim(D - 1), mask)
+}
+
+/// The mean of a per-frame loss (its last dimension 1), frames weighted by `mask`.
+fn frame_mean<const D: usize>(per_frame: Tensor<D>, mask: Option<Tensor<D>>) -> Tensor<1> {
     match mask {
         Some(m) => {
             let total = m.clone().sum();
-            (sq * m).sum() / total
+            (per_frame * m).sum() / total
         }
-        None => sq.mean(),
+        None => per_frame.mean(),
     }
 }
 
