@@ -418,6 +418,13 @@ pub fn dagger(o: &DaggerOptions) -> Result<DaggerOutcome> {
             o.train.depth_aux
         );
     }
+    if o.train.pose_aux != 0.0 {
+        bail!(
+            "--pose-aux {}: DAgger trains the student on its own and the expert's flights; shape the encoder with \
+             the pose loss (crossroom train) and run DAgger on it without",
+            o.train.pose_aux
+        );
+    }
     if let Some(s) = &o.student
         && !s.is_file()
     {

@@ -71,6 +71,7 @@ pub fn golden(o: &GoldenOptions) -> Result<(PathBuf, usize)> {
             y: s.y[..n * CONTROLS].to_vec(),
             source: 0,
             depth: Vec::new(),
+            pose: Vec::new(),
         }],
     };
     let g = golden_set(&blob, &onnx_bytes, &set)?;

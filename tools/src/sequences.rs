@@ -148,7 +148,8 @@ pub fn load_rgb_views_with_depth(
     source_offset: usize,
     recovery: bool,
 ) -> Result<SequenceSet, DatasetError> {
-    load_views(dir, ViewLoad { stride, source_offset, recovery, depth: true, ..ViewLoad::default() })
+    let labels = AuxLabels { depth: true, pose: false };
+    load_views(dir, ViewLoad { stride, source_offset, recovery, labels, ..ViewLoad::default() })
 }
 
 /// [`load_rgb_views`] of every frame through a frozen `encoder`: the sequences hold its
@@ -176,12 +177,22 @@ struct ViewLoad<'a> {
     recovery: bool,
     /// The frozen encoder's features in place of the images.
     encoder: Option<&'a FrozenEncoder>,
-    /// The expert's depth image at each centre-camera frame.
-    depth: bool,
+    /// The auxiliary targets at each centre-camera frame.
+    labels: AuxLabels,
+}
+
+/// Which auxiliary targets [`load_data_sets`] reads beside the RGB images, at each
+/// centre-camera frame (the recovery views have none).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AuxLabels {
+    /// The expert's depth image ([`Sequence::depth`], from `crossroom dataset depth`).
+    pub depth: bool,
+    /// The heading and lateral offset of the recorded pose ([`Sequence::pose`]).
+    pub pose: bool,
 }
 
 fn load_views(dir: &Path, o: ViewLoad<'_>) -> Result<SequenceSet, DatasetError> {
-    let ViewLoad { stride, max_frames, source_offset, recovery, encoder, depth: with_depth } = o;
+    let ViewLoad { stride, max_frames, source_offset, recovery, encoder, labels: aux } = o;
     let m = Manifest::verify(dir)?;
     let stride = stride.max(1);
     let views = if recovery { &RGB_VIEWS[..] } else { &RGB_VIEWS[..1] };
@@ -201,7 +212,7 @@ fn load_views(dir: &Path, o: ViewLoad<'_>) -> Result<SequenceSet, DatasetError> 
                 let frames = x.len() / c.features;
                 set.dim = c.features;
                 let y = labels[..frames].iter().flat_map(|r| r.iter().copied()).collect();
-                set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new() });
+                set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new(), pose: Vec::new() });
             }
             continue;
         }
@@ -246,14 +257,19 @@ fn load_views(dir: &Path, o: ViewLoad<'_>) -> Result<SequenceSet, DatasetError> 
             if cache.is_some() {
                 encoded.push(x.clone());
             }
-            let depth = if with_depth && view == RGB_VIEWS[0] {
+            let depth = if aux.depth && view == RGB_VIEWS[0] {
                 let all = crate::depth_labels::load_depth_images(dir, e, traj.len())?;
                 let n = crossroom_train::net::DEPTH_PIXELS;
                 keep.iter().flat_map(|&t| all[t * n..(t + 1) * n].iter().copied()).collect()
             } else {
                 Vec::new()
             };
-            set.seqs.push(Sequence { x, y, source: source_offset + i, depth });
+            let pose = if aux.pose && view == RGB_VIEWS[0] {
+                keep.iter().flat_map(|&t| crossroom_train::net::pose_targets(&traj.pose[t])).collect()
+            } else {
+                Vec::new()
+            };
+            set.seqs.push(Sequence { x, y, source: source_offset + i, depth, pose });
         }
         if let Some(c) = &cache {
             c.store(views, &encoded)?;
@@ -403,7 +419,7 @@ pub fn load_sequences(
             };
             let y: Vec<f32> = labels[..frames].iter().flat_map(|r| r.iter().copied()).collect();
             debug_assert_eq!(y.len(), frames * CONTROLS);
-            set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new() });
+            set.seqs.push(Sequence { x, y, source: source_offset + i, depth: Vec::new(), pose: Vec::new() });
         }
     }
     Ok(set)
@@ -432,17 +448,17 @@ pub fn load_data_sets(
     input: InputKind,
     recovery: bool,
     stride: usize,
-    depth: bool,
+    labels: AuxLabels,
 ) -> Result<SequenceSet, DatasetError> {
-    if depth && input != InputKind::Rgb {
+    if labels != AuxLabels::default() && input != InputKind::Rgb {
         return Err(DatasetError::Features {
-            what: "the depth labels".into(),
+            what: format!("the {} labels", if labels.depth { "depth" } else { "pose" }),
             message: format!("are targets for an encoder of RGB images, not for {input} data"),
         });
     }
     aggregate(dirs, |d| {
         if input == InputKind::Rgb {
-            load_views(d, ViewLoad { stride, recovery, depth, ..ViewLoad::default() })
+            load_views(d, ViewLoad { stride, recovery, labels, ..ViewLoad::default() })
         } else {
             load_sequences(d, input, recovery, 0)
         }

@@ -17,7 +17,7 @@ use plotters::style::RGBColor;
 use crate::card::{DataRecord, Metrics, ModelCard, TrainingRecord, finite};
 use crate::dataset::Manifest;
 use crate::progress::machine;
-use crate::sequences::{InputKind, data_input, load_data_sets, load_encoded_data_sets};
+use crate::sequences::{AuxLabels, InputKind, data_input, load_data_sets, load_encoded_data_sets};
 
 /// Every setting of a training run but its data and output (all `Copy`, so that other steps
 /// — DAgger, reproduce — and the command line share one set of defaults, [`Self::DEFAULT`]).
@@ -68,6 +68,9 @@ pub struct TrainSettings {
     /// Weight of the auxiliary depth loss (0: none; the end-to-end fc only, on data sets
     /// with depth labels; see [`TrainConfig::depth_aux`]).
     pub depth_aux: f32,
+    /// Weight of the auxiliary pose loss (0: none; the end-to-end fc only; see
+    /// [`TrainConfig::pose_aux`]).
+    pub pose_aux: f32,
     /// The control loss descended (the paper's ‖e‖₂; see [`ControlLoss`]).
     pub loss: ControlLoss,
 }
@@ -98,6 +101,7 @@ impl TrainSettings {
         init_scale: None,
         backend: ComputeBackend::Flex,
         depth_aux: 0.0,
+        pose_aux: 0.0,
         loss: ControlLoss::Norm,
     };
 
@@ -356,6 +360,14 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
             s.depth_aux
         );
     }
+    if !(s.pose_aux >= 0.0 && s.pose_aux.is_finite())
+        || (s.pose_aux > 0.0 && (s.input != InputKind::Rgb || s.net != Arch::Fc || o.encoder.is_some()))
+    {
+        bail!(
+            "--pose-aux {} shapes the encoder of the end-to-end fc (--input rgb --net fc, no --encoder), and is 0 or more",
+            s.pose_aux
+        );
+    }
     let t0 = Instant::now();
     let records = data_records(&o.data)?;
     let mut net = net_config(&o.data, s)?;
@@ -370,7 +382,10 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
             eprintln!("encoding the data sets' images with the frozen encoder ({} features an image)", e.features());
             load_encoded_data_sets(&o.data, s.recovery, e)?
         }
-        None => load_data_sets(&o.data, s.input, s.recovery, s.frame_stride, s.depth_aux > 0.0)?,
+        None => {
+            let labels = AuxLabels { depth: s.depth_aux > 0.0, pose: s.pose_aux > 0.0 };
+            load_data_sets(&o.data, s.input, s.recovery, s.frame_stride, labels)?
+        }
     };
     let (train_set, val) = all.split(s.val_fraction, s.seed);
     let cfg = TrainConfig {
@@ -390,6 +405,7 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
         clip_scope: s.clip_scope,
         init_scale: s.init_scale,
         depth_aux: s.depth_aux,
+        pose_aux: s.pose_aux,
         loss: s.loss,
     };
     let init = match &o.init {

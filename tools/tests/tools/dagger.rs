@@ -97,6 +97,16 @@ fn dagger_refuses_an_input_it_cannot_annotate_and_a_missing_student() {
     assert!(e.contains("--input depth"), "{e}");
     let e = run(&["--input", "rgb", "--net", "fc", "--depth-aux", "0.3"]);
     assert!(e.contains("--depth-aux 0.3") && e.contains("no depth labels"), "{e}");
+    let e = run(&["--input", "rgb", "--net", "fc", "--pose-aux", "1"]);
+    assert!(e.contains("--pose-aux 1") && e.contains("run DAgger on it without"), "{e}");
+    // `crossroom train` keeps the pose loss to the end-to-end fc's encoder.
+    let train = std::process::Command::new(env!("CARGO_BIN_EXE_crossroom"))
+        .args(["train", "--data", "no-such-data", "--input", "rgb", "--net", "lstm", "--pose-aux", "1", "--out"])
+        .arg(&dir)
+        .output()
+        .expect("crossroom");
+    let e = String::from_utf8_lossy(&train.stderr);
+    assert!(!train.status.success() && e.contains("--pose-aux 1 shapes the encoder of the end-to-end fc"), "{e}");
     let e = run(&["--input", "rgb", "--net", "fc", "--student", "no-such-policy.onnx"]);
     assert!(e.contains("--student no-such-policy.onnx: no such file"), "{e}");
     std::fs::remove_dir_all(&dir).ok();

@@ -83,8 +83,10 @@ fn every_shipped_policy_replays_its_golden_set() {
         let (_, float) = f32s(&st, GOLDEN_TENSORS[1]);
         let (_, int8) = f32s(&st, GOLDEN_TENSORS[2]);
         assert!(shape.len() == 2 && shape[1] == dim && shape[0] >= 8, "{name}: golden input shape {shape:?}");
-        let set =
-            SequenceSet { dim, seqs: vec![Sequence { x, y: vec![0.0; shape[0] * 6], source: 0, depth: Vec::new() }] };
+        let set = SequenceSet {
+            dim,
+            seqs: vec![Sequence { x, y: vec![0.0; shape[0] * 6], source: 0, depth: Vec::new(), pose: Vec::new() }],
+        };
         let (f, q) = run_both(&blob, &onnx_bytes, &set, 0).expect("replay");
         assert_eq!(q, int8, "{name}: the int8 policy's outputs changed");
         let old = downgrade(&blob).expect("the old layout");

@@ -341,6 +341,25 @@ fn features_are_rendered_deterministically_and_resume() {
     let frames_0_and_2: Vec<f32> = labels[..px].iter().chain(&labels[2 * px..3 * px]).copied().collect();
     assert_eq!(with.seqs[0].depth, frames_0_and_2, "every second frame's depth with every second image");
     assert!(with.seqs[1].depth.is_empty() && with.seqs[2].depth.is_empty(), "recovery views have none");
+    // Pose labels: the recorded pose's heading and lateral offset, beside the same frames of
+    // the centre camera only; with the depth labels or without them.
+    use crossroom_tools::sequences::{AuxLabels, load_data_sets};
+    let traj = TrajectoryData::load(&b.join(&m.trajectories[0].file)).expect("trajectory");
+    let both = AuxLabels { depth: true, pose: true };
+    let posed = load_data_sets(std::slice::from_ref(&b), InputKind::Rgb, true, 2, both).expect("with poses");
+    let every_second: Vec<f32> = (0..traj.len())
+        .step_by(2)
+        .take(posed.seqs[0].len())
+        .flat_map(|t| crossroom_train::net::pose_targets(&traj.pose[t]))
+        .collect();
+    assert_eq!(posed.seqs[0].len(), with.seqs[0].len());
+    assert_eq!(posed.seqs[0].pose, every_second, "every second frame's pose with every second image");
+    assert_eq!(posed.seqs[0].depth, with.seqs[0].depth);
+    assert!(posed.seqs[0].pose.iter().any(|v| *v != 0.0), "a flight that never leaves the axis says nothing");
+    assert!(posed.seqs[1].pose.is_empty() && posed.seqs[2].pose.is_empty(), "recovery views have none");
+    let pose_only = AuxLabels { depth: false, pose: true };
+    let e = load_data_sets(std::slice::from_ref(&b), InputKind::Features, false, 1, pose_only).expect_err("features");
+    assert!(e.to_string().contains("pose labels"), "{e}");
     // Another trajectory's labels are refused, and a rerun labels the trajectory again.
     let (f0, f1) = (depth_file(&m.trajectories[0].file), depth_file(&m.trajectories[1].file));
     std::fs::copy(b.join(&f1), b.join(&f0)).expect("copy labels");

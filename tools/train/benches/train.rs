@@ -33,6 +33,7 @@ fn data(seqs: usize, len: usize, dim: usize) -> SequenceSet {
                 y: (0..len * 6).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
                 source: i,
                 depth: Vec::new(),
+                pose: Vec::new(),
             })
             .collect(),
     }

@@ -37,6 +37,22 @@ pub const DEPTH_PIXELS: usize =
 /// The depth camera's range (m): depth targets are divided by it, to [0, 1].
 pub const DEPTH_RANGE_M: f32 = 4.0;
 
+/// Targets of the auxiliary pose head per frame: the heading off the room's axis (rad,
+/// wrapped to ±π) and the lateral offset from the axis as a fraction of
+/// [`POSE_LATERAL_SCALE_M`]; see [`pose_targets`].
+pub const POSE_TARGETS: usize = 2;
+/// The lateral offset's scale (m): half the rooms' default 20 m width, so the walls are ±1.
+pub const POSE_LATERAL_SCALE_M: f32 = 10.0;
+
+/// The pose head's targets of a recorded pose `[x, y, z, roll, pitch, yaw]` (the world's
+/// frame: the room's axis is x = 0, flown towards +y, yaw π/2): (yaw − π/2 wrapped to ±π,
+/// x / [`POSE_LATERAL_SCALE_M`]). Both change sign when the image is mirrored.
+pub fn pose_targets(pose: &[f32; 6]) -> [f32; POSE_TARGETS] {
+    use core::f32::consts::{FRAC_PI_2, PI, TAU};
+    let heading = (pose[5] - FRAC_PI_2 + PI).rem_euclid(TAU) - PI;
+    [heading, pose[0] / POSE_LATERAL_SCALE_M]
+}
+
 /// Which control network: the firmware's architecture enum, the one the blob, the ONNX
 /// export and the model card name.
 pub use crossroom_firmware::policy::Arch;
@@ -241,6 +257,9 @@ pub struct ControlNet {
     /// The auxiliary depth head (training only, never exported): encoder features →
     /// [`DEPTH_PIXELS`] depths as fractions of [`DEPTH_RANGE_M`].
     pub depth: Option<Dense>,
+    /// The auxiliary pose head (training only, never exported): encoder features → the
+    /// [`POSE_TARGETS`] of [`pose_targets`].
+    pub pose: Option<Dense>,
 }
 
 /// The recurrent state of a whole network (one entry per LSTM layer).
@@ -272,6 +291,8 @@ fn conv_id(layer: usize, k: u64) -> u64 {
 
 /// The depth head's weight id (its bias is the next).
 const DEPTH_ID: u64 = 4000;
+/// The pose head's weight id (its bias is the next).
+const POSE_ID: u64 = 4100;
 
 /// LSTM forget-gate bias at initialisation (the authors' 0.9).
 pub const FORGET_BIAS: f32 = 0.9;
@@ -332,60 +353,92 @@ impl ControlNet {
             weight: param(uniform(&mut rng, width * CONTROLS, bound), [width, CONTROLS], device, dense_id(k, 0)),
             bias: param(vec![0.0; CONTROLS], [CONTROLS], device, dense_id(k, 1)),
         });
-        ControlNet { conv, image: cfg.image(), lstm, dense, depth: None }
+        ControlNet { conv, image: cfg.image(), lstm, dense, depth: None, pose: None }
     }
 
     /// `self` with a freshly initialised auxiliary depth head (deterministic in `seed`), the
     /// one [`TrainConfig::depth_aux`](crate::TrainConfig::depth_aux) trains.
     pub fn with_depth_head(mut self, seed: u64, device: &Device) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xde97);
-        let width = self.encoded_dim();
-        let bound = 1.0 / (width as f32).sqrt();
-        self.depth = Some(Dense {
-            weight: param(uniform(&mut rng, width * DEPTH_PIXELS, bound), [width, DEPTH_PIXELS], device, DEPTH_ID),
-            bias: param(vec![0.5; DEPTH_PIXELS], [DEPTH_PIXELS], device, DEPTH_ID + 1),
-        });
+        self.depth = Some(self.aux_head(seed ^ 0xde97, DEPTH_PIXELS, 0.5, DEPTH_ID, device));
         self
     }
 
-    /// The depth head's weights as safetensors (`weight` `[features, DEPTH_PIXELS]`, `bias`
-    /// `[DEPTH_PIXELS]`, f32), for a checkpoint; `None` without the head.
-    pub fn depth_head_bytes(&self) -> Result<Option<Vec<u8>>, TrainError> {
-        let Some(d) = &self.depth else { return Ok(None) };
-        let (w, b) = (d.weight.val(), d.bias.val());
+    /// `self` with a freshly initialised auxiliary pose head (deterministic in `seed`), the
+    /// one [`TrainConfig::pose_aux`](crate::TrainConfig::pose_aux) trains.
+    pub fn with_pose_head(mut self, seed: u64, device: &Device) -> Self {
+        self.pose = Some(self.aux_head(seed ^ 0x905e, POSE_TARGETS, 0.0, POSE_ID, device));
+        self
+    }
+
+    fn aux_head(&self, seed: u64, outputs: usize, bias: f32, id: u64, device: &Device) -> Dense {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let width = self.encoded_dim();
+        let bound = 1.0 / (width as f32).sqrt();
+        Dense {
+            weight: param(uniform(&mut rng, width * outputs, bound), [width, outputs], device, id),
+            bias: param(vec![bias; outputs], [outputs], device, id + 1),
+        }
+    }
+
+    /// The auxiliary heads' weights as safetensors, for a checkpoint: the depth head's
+    /// `weight` `[features, DEPTH_PIXELS]` and `bias`, the pose head's `pose.weight`
+    /// `[features, POSE_TARGETS]` and `pose.bias`, f32; `None` without either head.
+    pub fn aux_heads_bytes(&self) -> Result<Option<Vec<u8>>, TrainError> {
+        let bad = |e: safetensors::SafeTensorError| TrainError::Io(format!("the auxiliary heads: {e}"));
         let le = |v: Vec<f32>| v.into_iter().flat_map(f32::to_le_bytes).collect::<Vec<u8>>();
-        let (wb, bb) = (le(values(&w)), le(values(&b)));
-        let bad = |e: safetensors::SafeTensorError| TrainError::Io(format!("the depth head: {e}"));
-        let views = [
-            (
-                "weight",
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, w.dims().to_vec(), &wb).map_err(bad)?,
-            ),
-            (
-                "bias",
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, b.dims().to_vec(), &bb).map_err(bad)?,
-            ),
-        ];
+        let mut tensors = Vec::new();
+        for (prefix, head) in [("", &self.depth), ("pose.", &self.pose)] {
+            if let Some(d) = head {
+                let (w, b) = (d.weight.val(), d.bias.val());
+                tensors.push((format!("{prefix}weight"), w.dims().to_vec(), le(values(&w))));
+                tensors.push((format!("{prefix}bias"), b.dims().to_vec(), le(values(&b))));
+            }
+        }
+        if tensors.is_empty() {
+            return Ok(None);
+        }
+        let views = tensors
+            .iter()
+            .map(|(name, shape, bytes)| {
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
+                    .map(|v| (name.clone(), v))
+                    .map_err(bad)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         safetensors::serialize(views, None).map(Some).map_err(bad)
     }
 
-    /// `self` with the depth head read from [`Self::depth_head_bytes`] (resuming a run).
-    pub fn with_depth_head_from(mut self, bytes: &[u8], device: &Device) -> Result<Self, TrainError> {
-        let bad = |m: String| TrainError::Io(format!("the checkpoint's depth head: {m}"));
+    /// `self` with the auxiliary heads read from [`Self::aux_heads_bytes`] (resuming a run):
+    /// the depth head if `depth`, the pose head if `pose`; a head asked for and missing is
+    /// an error.
+    pub fn with_aux_heads_from(
+        mut self,
+        bytes: &[u8],
+        depth: bool,
+        pose: bool,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
+        let bad = |m: String| TrainError::Io(format!("the checkpoint's auxiliary heads: {m}"));
         let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
         let width = self.encoded_dim();
         let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, TrainError> {
-            let v = st.tensor(name).map_err(|e| bad(e.to_string()))?;
+            let v = st.tensor(name).map_err(|e| bad(format!("`{name}`: {e}")))?;
             if v.dtype() != safetensors::Dtype::F32 || v.shape() != shape {
                 return Err(bad(format!("`{name}` is {:?} {:?}, not f32 {shape:?}", v.dtype(), v.shape())));
             }
             Ok(v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
         };
-        let (w, b) = (read("weight", &[width, DEPTH_PIXELS])?, read("bias", &[DEPTH_PIXELS])?);
-        self.depth = Some(Dense {
-            weight: param(w, [width, DEPTH_PIXELS], device, DEPTH_ID),
-            bias: param(b, [DEPTH_PIXELS], device, DEPTH_ID + 1),
-        });
+        let head = |prefix: &str, outputs: usize, id: u64| -> Result<Dense, TrainError> {
+            let w = read(&format!("{prefix}weight"), &[width, outputs])?;
+            let b = read(&format!("{prefix}bias"), &[outputs])?;
+            Ok(Dense { weight: param(w, [width, outputs], device, id), bias: param(b, [outputs], device, id + 1) })
+        };
+        if depth {
+            self.depth = Some(head("", DEPTH_PIXELS, DEPTH_ID)?);
+        }
+        if pose {
+            self.pose = Some(head("pose.", POSE_TARGETS, POSE_ID)?);
+        }
         Ok(self)
     }
 
@@ -398,18 +451,14 @@ impl ControlNet {
         }
     }
 
-    /// The auxiliary depth head's prediction `[N, DEPTH_PIXELS]` from encoder features
-    /// `[N, features]`, if the network has the head.
-    pub fn predict_depth(&self, features: Tensor<2>) -> Option<Tensor<2>> {
-        self.depth.as_ref().map(|d| d.forward(features))
-    }
-
-    /// Frame-wise networks with the depth head: `x` → (controls `[N, 6]`, depth `[N,
-    /// DEPTH_PIXELS]` or `None` without the head), one encoder pass for both.
-    pub fn forward_frames_with_depth(&self, x: Tensor<2>) -> (Tensor<2>, Option<Tensor<2>>) {
+    /// Frame-wise networks with their auxiliary heads: `x` → (controls `[N, 6]`, depth `[N,
+    /// DEPTH_PIXELS]`, pose `[N, POSE_TARGETS]`; `None` for a head the network lacks), one
+    /// encoder pass for all.
+    pub fn forward_frames_with_aux(&self, x: Tensor<2>) -> (Tensor<2>, Option<Tensor<2>>, Option<Tensor<2>>) {
         let f = self.encode(x);
-        let depth = self.predict_depth(f.clone());
-        (self.head(f), depth)
+        let depth = self.depth.as_ref().map(|d| d.forward(f.clone()));
+        let pose = self.pose.as_ref().map(|d| d.forward(f.clone()));
+        (self.head(f), depth, pose)
     }
 
     /// The encoder on `x` `[N, 3·H·W]` (channel-major images) → `[N, features]`; the
@@ -585,7 +634,7 @@ impl ControlNet {
         }
         Ok((
             NetConfig { kind, input: policy.input, hidden, layers },
-            ControlNet { conv, image, lstm, dense, depth: None },
+            ControlNet { conv, image, lstm, dense, depth: None, pose: None },
         ))
     }
 }

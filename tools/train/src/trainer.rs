@@ -18,7 +18,7 @@ use std::str::FromStr;
 use std::time::Instant;
 
 use crate::checkpoint::{self, CheckpointState};
-use crate::net::{Arch, ControlNet, DEPTH_PIXELS, DEPTH_RANGE_M, LayerState, NetConfig, NetState};
+use crate::net::{Arch, ControlNet, DEPTH_PIXELS, DEPTH_RANGE_M, LayerState, NetConfig, NetState, POSE_TARGETS};
 use crate::{TrainError, onnx};
 
 /// One trajectory's inputs and targets.
@@ -35,6 +35,11 @@ pub struct Sequence {
     /// the auxiliary depth loss, [`TrainConfig::depth_aux`]), or empty where there is none
     /// (feature data, recovery views).
     pub depth: Vec<f32>,
+    /// `[T][POSE_TARGETS]` the vehicle's heading and lateral offset at each frame
+    /// ([`pose_targets`](crate::net::pose_targets), the target of the auxiliary pose loss,
+    /// [`TrainConfig::pose_aux`]), or empty where there is none (feature data, recovery
+    /// views, whose camera looks elsewhere).
+    pub pose: Vec<f32>,
 }
 
 impl Sequence {
@@ -84,7 +89,14 @@ impl SequenceSet {
                     s.len()
                 )));
             }
-            if s.x.iter().chain(&s.y).chain(&s.depth).any(|v| !v.is_finite()) {
+            if !s.pose.is_empty() && s.pose.len() != s.len() * POSE_TARGETS {
+                return Err(TrainError::Data(format!(
+                    "sequence {i}: {} pose values for {} frames of {POSE_TARGETS} targets",
+                    s.pose.len(),
+                    s.len()
+                )));
+            }
+            if s.x.iter().chain(&s.y).chain(&s.depth).chain(&s.pose).any(|v| !v.is_finite()) {
                 return Err(TrainError::Data(format!("sequence {i} holds a non-finite value")));
             }
         }
@@ -333,6 +345,14 @@ pub struct TrainConfig {
     /// one norm that is clipped, so a large depth gradient also scales the control's down.
     #[serde(default)]
     pub depth_aux: f32,
+    /// Weight of the auxiliary pose loss of an end-to-end fc (0: none): a dense layer from
+    /// the encoder's features predicts the vehicle's heading off the room's axis and its
+    /// lateral offset ([`pose_targets`](crate::net::pose_targets)), and their mean squared
+    /// error times this joins the control loss. Like the depth head, it only shapes the
+    /// encoder: it is not exported, and validation scores the control loss alone.
+    // (Left out where it is 0, so that the cards of earlier runs read as written.)
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pose_aux: f32,
     /// The control loss descended ([`ControlLoss`]). Whatever it is, the losses a run reports
     /// (training and validation, per epoch) are the paper's ‖e‖₂, comparable across runs.
     // (Left out where it is the paper's, so that the cards of earlier runs read as written.)
@@ -342,6 +362,10 @@ pub struct TrainConfig {
 
 fn no_augmentation() -> usize {
     1
+}
+
+fn is_zero(w: &f32) -> bool {
+    *w == 0.0
 }
 
 impl TrainConfig {
@@ -366,6 +390,7 @@ impl TrainConfig {
             clip_scope: ClipScope::PerTensor,
             init_scale: None,
             depth_aux: 0.0,
+            pose_aux: 0.0,
             loss: ControlLoss::Norm,
         }
     }
@@ -401,6 +426,15 @@ impl TrainConfig {
         if self.depth_aux > 0.0 && (self.net.image().is_none() || self.net.kind != Arch::Fc) {
             return Err(TrainError::Config(format!(
                 "the auxiliary depth loss shapes the encoder of an end-to-end fc, not a {} on {}",
+                self.net.kind, self.net.input
+            )));
+        }
+        if !(self.pose_aux >= 0.0 && self.pose_aux.is_finite()) {
+            return Err(TrainError::Config(format!("the pose loss weight must be 0 or more, not {}", self.pose_aux)));
+        }
+        if self.pose_aux > 0.0 && (self.net.image().is_none() || self.net.kind != Arch::Fc) {
+            return Err(TrainError::Config(format!(
+                "the auxiliary pose loss shapes the encoder of an end-to-end fc, not a {} on {}",
                 self.net.kind, self.net.input
             )));
         }
@@ -482,6 +516,9 @@ pub fn train(
     if cfg.depth_aux > 0.0 && train.seqs.iter().all(|s| s.depth.is_empty()) {
         return Err(TrainError::Data("the auxiliary depth loss needs depth labels, and no sequence has them".into()));
     }
+    if cfg.pose_aux > 0.0 && train.seqs.iter().all(|s| s.pose.is_empty()) {
+        return Err(TrainError::Data("the auxiliary pose loss needs pose labels, and no sequence has them".into()));
+    }
     if !val.seqs.is_empty() {
         val.validate()?;
         cfg.check(val)?;
@@ -502,6 +539,9 @@ pub fn train(
     };
     if cfg.depth_aux > 0.0 {
         net = net.with_depth_head(cfg.seed, &ad);
+    }
+    if cfg.pose_aux > 0.0 {
+        net = net.with_pose_head(cfg.seed, &ad);
     }
     let per_tensor = match cfg.clip_scope {
         ClipScope::PerTensor => Some(GradientClippingConfig::Norm(cfg.clip)),
@@ -524,12 +564,11 @@ pub fn train(
             )));
         }
         net = ControlNet::from_float(&onnx::import(&set.last)?, &ad)?.1;
-        if cfg.depth_aux > 0.0 {
-            let aux = set
-                .aux
-                .as_deref()
-                .ok_or_else(|| TrainError::Io(format!("{} holds no depth head for the depth loss", dir.display())))?;
-            net = net.with_depth_head_from(aux, &ad)?;
+        if cfg.depth_aux > 0.0 || cfg.pose_aux > 0.0 {
+            let aux = set.aux.as_deref().ok_or_else(|| {
+                TrainError::Io(format!("{} holds no auxiliary heads for the auxiliary losses", dir.display()))
+            })?;
+            net = net.with_aux_heads_from(aux, cfg.depth_aux > 0.0, cfg.pose_aux > 0.0, &ad)?;
         }
         optim = optim
             .from_bytes(burn::tensor::Bytes::from_bytes_vec(set.optimizer))
@@ -583,7 +622,7 @@ pub fn train(
             let ob = optim.clone().into_bytes().map_err(|e| TrainError::Io(format!("optimizer state: {e:?}")))?;
             let state =
                 CheckpointState { config: cfg.clone(), history: history.clone(), best_epoch, best_val, files: None };
-            let aux = net.depth_head_bytes()?;
+            let aux = net.aux_heads_bytes()?;
             checkpoint::save(dir, epoch, &last, new_best.as_deref(), &ob[..], aux.as_deref(), state)?;
         }
     }
@@ -732,8 +771,39 @@ fn depth_batch(
     Some((tensor2(target, [chunk.len(), DEPTH_PIXELS], d), tensor2(mask, [chunk.len(), 1], d)))
 }
 
-/// The auxiliary depth loss: the mean squared error per pixel over the masked samples.
-fn depth_loss(pred: Tensor<2>, target: Tensor<2>, mask: Tensor<2>) -> Tensor<1> {
+/// The pose targets `[B, POSE_TARGETS]` (negated where the image was mirrored: the heading
+/// and the lateral offset change sign with it) and a mask `[B, 1]` of the samples that have
+/// them; `None` if none has.
+fn pose_batch(
+    data: &SequenceSet,
+    chunk: &[(usize, usize, usize)],
+    mirrored: &[bool],
+    d: &Device,
+) -> Option<(Tensor<2>, Tensor<2>)> {
+    if chunk.iter().all(|&(i, _, _)| data.seqs[i].pose.is_empty()) {
+        return None;
+    }
+    let mut target = vec![0.0f32; chunk.len() * POSE_TARGETS];
+    let mut mask = vec![0.0f32; chunk.len()];
+    for (k, (&(i, t, _), &flip)) in chunk.iter().zip(mirrored).enumerate() {
+        let s = &data.seqs[i];
+        if s.pose.is_empty() {
+            continue;
+        }
+        let sign = if flip { -1.0 } else { 1.0 };
+        for (o, v) in target[k * POSE_TARGETS..(k + 1) * POSE_TARGETS]
+            .iter_mut()
+            .zip(&s.pose[t * POSE_TARGETS..(t + 1) * POSE_TARGETS])
+        {
+            *o = sign * v;
+        }
+        mask[k] = 1.0;
+    }
+    Some((tensor2(target, [chunk.len(), POSE_TARGETS], d), tensor2(mask, [chunk.len(), 1], d)))
+}
+
+/// An auxiliary head's loss: the mean squared error per output over the masked samples.
+fn masked_mse(pred: Tensor<2>, target: Tensor<2>, mask: Tensor<2>) -> Tensor<1> {
     let per_sample = (pred - target).powi_scalar(2).mean_dim(1);
     let total = mask.clone().sum();
     (per_sample * mask).sum() / total
@@ -1009,7 +1079,7 @@ fn run_epoch(
         }
         let taken = std::mem::replace(
             net,
-            ControlNet { conv: Vec::new(), image: None, lstm: Vec::new(), dense: Vec::new(), depth: None },
+            ControlNet { conv: Vec::new(), image: None, lstm: Vec::new(), dense: Vec::new(), depth: None, pose: None },
         );
         *net = optim.step(lr, taken, grads);
         losses += v;
@@ -1036,18 +1106,23 @@ fn run_epoch(
                         (x, y, vec![false; chunk.len()])
                     }
                 };
-                let v = match (cfg.depth_aux > 0.0).then(|| depth_batch(data, chunk, &mirrored, ad)).flatten() {
-                    Some((target, mask)) => {
-                        let (pred, depth) = net.forward_frames_with_depth(x);
+                let depth = (cfg.depth_aux > 0.0).then(|| depth_batch(data, chunk, &mirrored, ad)).flatten();
+                let pose = (cfg.pose_aux > 0.0).then(|| pose_batch(data, chunk, &mirrored, ad)).flatten();
+                let v = match (depth, pose) {
+                    (depth, pose) if depth.is_some() || pose.is_some() => {
+                        let (pred, depth_pred, pose_pred) = net.forward_frames_with_aux(x);
                         let (control, report) = control_loss(cfg.loss, pred, y, None);
                         let report = report.unwrap_or_else(|| control.clone());
-                        let total = match depth {
-                            Some(d) => control + depth_loss(d, target, mask).mul_scalar(cfg.depth_aux),
-                            None => control,
-                        };
+                        let mut total = control;
+                        if let (Some(p), Some((target, mask))) = (depth_pred, depth) {
+                            total = total + masked_mse(p, target, mask).mul_scalar(cfg.depth_aux);
+                        }
+                        if let (Some(p), Some((target, mask))) = (pose_pred, pose) {
+                            total = total + masked_mse(p, target, mask).mul_scalar(cfg.pose_aux);
+                        }
                         step(net, total, Some(report), chunk.len())
                     }
-                    None => {
+                    _ => {
                         let (l, report) = control_loss(cfg.loss, net.forward_frames(x), y, None);
                         step(net, l, report, chunk.len())
                     }
@@ -1192,6 +1267,7 @@ mod tests {
                 y: (0..n * CONTROLS).map(|_| rng.random_range(-0.5f32..0.5)).collect(),
                 source: i,
                 depth: Vec::new(),
+                pose: Vec::new(),
             })
             .collect();
         SequenceSet { dim: 3, seqs }
@@ -1358,6 +1434,7 @@ mod tests {
                 y: vec![0.0; 20_000 * CONTROLS],
                 source: 0,
                 depth: Vec::new(),
+                pose: Vec::new(),
             }],
         };
         assert_eq!(paper_random_windows(&long, 5, &mut rng).len(), PAPER_WINDOWS_PER_EPOCH);
@@ -1441,7 +1518,8 @@ mod tests {
     fn depth_targets_follow_their_images() {
         let width = crossroom_firmware::policy::input::DEPTH_IMAGE.0;
         let depth: Vec<f32> = (0..2 * DEPTH_PIXELS).map(|k| (k % 97) as f32 / 97.0 * DEPTH_RANGE_M).collect();
-        let labelled = Sequence { x: vec![0.0; 2], y: vec![0.0; 2 * CONTROLS], source: 0, depth: depth.clone() };
+        let labelled =
+            Sequence { x: vec![0.0; 2], y: vec![0.0; 2 * CONTROLS], source: 0, depth: depth.clone(), pose: Vec::new() };
         let bare = Sequence { depth: Vec::new(), source: 1, ..labelled.clone() };
         let set = SequenceSet { dim: 1, seqs: vec![labelled, bare] };
         let dev = Device::flex();
@@ -1457,7 +1535,36 @@ mod tests {
         // The loss counts the labelled samples only.
         let pred = Tensor::<2>::zeros([3, DEPTH_PIXELS], &dev);
         let expected = plain.iter().map(|v| v * v).sum::<f32>() / DEPTH_PIXELS as f32;
-        let got = depth_loss(pred, target, mask).into_scalar::<f32>();
+        let got = masked_mse(pred, target, mask).into_scalar::<f32>();
         assert!((got - expected).abs() < SAME, "{got} vs {expected}");
+    }
+
+    /// The pose targets of a batch: negated with a mirrored image, masked where a sequence
+    /// has none; and the targets of a recorded pose, the heading wrapped.
+    #[test]
+    fn pose_targets_follow_their_images() {
+        use crate::net::pose_targets;
+        use core::f32::consts::{FRAC_PI_2, PI};
+        assert_eq!(pose_targets(&[5.0, 3.0, 1.0, 0.0, 0.0, FRAC_PI_2]), [0.0, 0.5]);
+        let [h, l] = pose_targets(&[-2.0, 0.0, 1.0, 0.0, 0.0, FRAC_PI_2 + 0.25]);
+        assert!((h - 0.25).abs() < SAME && l == -0.2, "{h} {l}");
+        // Flown back down the room, turned either way round: the offset is near ±π, not 2π.
+        for yaw in [-FRAC_PI_2 + 0.01, 3.0 * FRAC_PI_2 + 0.01, 3.0 * FRAC_PI_2 - 0.01] {
+            let [h, _] = pose_targets(&[0.0, 0.0, 1.0, 0.0, 0.0, yaw]);
+            assert!((-PI..PI).contains(&h) && h.abs() > PI - 0.02, "yaw {yaw}: {h}");
+        }
+        let pose = vec![0.1, -0.2, 0.3, 0.4];
+        let labelled = Sequence { x: vec![0.0; 2], y: vec![0.0; 2 * CONTROLS], source: 0, depth: Vec::new(), pose };
+        let bare = Sequence { pose: Vec::new(), source: 1, ..labelled.clone() };
+        let set = SequenceSet { dim: 1, seqs: vec![labelled, bare] };
+        let dev = Device::flex();
+        let (target, mask) =
+            pose_batch(&set, &[(0, 1, 0), (0, 0, 1), (1, 0, 0)], &[false, true, false], &dev).expect("labelled");
+        assert_eq!(values(&mask), [1.0, 1.0, 0.0]);
+        assert_eq!(values(&target), [0.3, 0.4, -0.1, 0.2, 0.0, 0.0]);
+        assert!(pose_batch(&set, &[(1, 0, 0)], &[false], &dev).is_none(), "no labels, no pose term");
+        let mut short = set.clone();
+        short.seqs[0].pose.pop();
+        assert!(short.validate().is_err_and(|e| e.to_string().contains("pose values")));
     }
 }

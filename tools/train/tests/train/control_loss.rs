@@ -45,7 +45,7 @@ fn flights(n: usize, seed: u64) -> SequenceSet {
                 }
                 y.extend(label);
             }
-            Sequence { x, y, source: i, depth: Vec::new() }
+            Sequence { x, y, source: i, depth: Vec::new(), pose: Vec::new() }
         })
         .collect();
     SequenceSet { dim: DIM, seqs }

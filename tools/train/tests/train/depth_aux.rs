@@ -58,7 +58,7 @@ fn scenes(n: usize, seed: u64) -> SequenceSet {
                     }
                 }
             }
-            Sequence { x, y, source: i, depth }
+            Sequence { x, y, source: i, depth, pose: Vec::new() }
         })
         .collect();
     SequenceSet { dim: 3 * w * h, seqs }

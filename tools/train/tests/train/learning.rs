@@ -30,7 +30,7 @@ fn synthetic(seqs: usize, len: usize, seed: u64) -> SequenceSet {
                 let sum: f32 = signal[t.saturating_sub(HISTORY - 1)..=t].iter().sum();
                 y.extend([sum / HISTORY as f32, 0.0, 0.0, 0.0, 0.0, 0.0]);
             }
-            Sequence { x, y, source: i, depth: Vec::new() }
+            Sequence { x, y, source: i, depth: Vec::new(), pose: Vec::new() }
         })
         .collect();
     SequenceSet { dim: DIM, seqs }
@@ -192,7 +192,7 @@ fn bar_images(n: usize, seed: u64, (w, h): (usize, usize), target: usize, cols: 
                 control[target] = 2.0 * col as f32 / (w - 3) as f32 - 1.0;
                 y.extend(control);
             }
-            Sequence { x, y, source: i, depth: Vec::new() }
+            Sequence { x, y, source: i, depth: Vec::new(), pose: Vec::new() }
         })
         .collect();
     SequenceSet { dim: 3 * w * h, seqs }

@@ -9,4 +9,5 @@ mod depth_aux;
 mod learning;
 mod onnx_input;
 mod parity;
+mod pose_aux;
 mod schemes;

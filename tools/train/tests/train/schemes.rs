@@ -29,6 +29,7 @@ fn tiny(seqs: usize, len: usize) -> SequenceSet {
                     y: (0..n * 6).map(|_| rng.random_range(-0.5f32..0.5)).collect(),
                     source: i,
                     depth: Vec::new(),
+                    pose: Vec::new(),
                 }
             })
             .collect(),

@@ -44,6 +44,12 @@ pub(crate) struct NetArgs {
     /// need depth labels (`crossroom dataset depth DIR`). 0 is none.
     #[arg(long, default_value_t = D.depth_aux, value_name = "W")]
     pub(crate) depth_aux: f32,
+    /// Weight of an auxiliary pose loss (end-to-end fc only): a training-only head predicts
+    /// the vehicle's heading off the room's axis (rad) and its lateral offset (a fraction of
+    /// 10 m) from the encoder's features, and their mean squared error times W joins the
+    /// control loss. The targets come from the recorded poses. 0 is none.
+    #[arg(long, default_value_t = D.pose_aux, value_name = "W")]
+    pub(crate) pose_aux: f32,
     /// Control loss: norm (the paper's, the mean over frames of the error's L2 norm, which
     /// learns the median of the expert's labels where the image does not decide them) or
     /// squared (the squared error, which learns their mean: a turn the expert makes in a
@@ -96,6 +102,7 @@ impl NetArgs {
             seed: self.seed,
             backend: self.backend,
             depth_aux: self.depth_aux,
+            pose_aux: self.pose_aux,
             loss: self.loss,
             ..D
         }
