@@ -2,7 +2,7 @@
 //!
 //! An epoch writes its weights (`last-NNNN.onnx`), Adam's state (`optimizer-NNNN.bin`),
 //! when it is the best so far `best-NNNN.onnx`, and when the run trains weights the ONNX does
-//! not hold (the auxiliary depth head) `aux-NNNN.safetensors`, each crash-consistently under
+//! not hold (the auxiliary depth and pose heads) `aux-NNNN.safetensors`, each crash-consistently under
 //! a name of its own; then `state.json`, which names the set's files with their sha256, replaces the
 //! previous one: that rename is the commit. Only then are the previous epoch's files
 //! removed. A crash at any moment leaves the last committed set intact, and resuming checks
@@ -53,7 +53,7 @@ pub struct SetFiles {
     /// The best weights so far (absent until an epoch was scored).
     pub best: Option<SetFile>,
     /// The last epoch's training-only weights, which the ONNX does not hold (the auxiliary
-    /// depth head; absent without one).
+    /// depth and pose heads; absent without either).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub aux: Option<SetFile>,
 }
