@@ -748,27 +748,23 @@ fn depth_batch(
     mirrored: &[bool],
     d: &Device,
 ) -> Option<(Tensor<2>, Tensor<2>)> {
-    if chunk.iter().all(|&(i, _, _)| data.seqs[i].depth.is_empty()) {
-        return None;
-    }
     let width = crossroom_firmware::policy::input::DEPTH_IMAGE.0;
-    let mut target = vec![0.0f32; chunk.len() * DEPTH_PIXELS];
-    let mut mask = vec![0.0f32; chunk.len()];
-    for (k, (&(i, t, _), &flip)) in chunk.iter().zip(mirrored).enumerate() {
-        let s = &data.seqs[i];
-        if s.depth.is_empty() {
-            continue;
-        }
-        let out = &mut target[k * DEPTH_PIXELS..(k + 1) * DEPTH_PIXELS];
-        for (o, v) in out.iter_mut().zip(&s.depth[t * DEPTH_PIXELS..(t + 1) * DEPTH_PIXELS]) {
-            *o = v / DEPTH_RANGE_M;
-        }
-        if flip {
-            out.chunks_exact_mut(width).for_each(<[f32]>::reverse);
-        }
-        mask[k] = 1.0;
-    }
-    Some((tensor2(target, [chunk.len(), DEPTH_PIXELS], d), tensor2(mask, [chunk.len(), 1], d)))
+    aux_batch(
+        data,
+        chunk,
+        mirrored,
+        DEPTH_PIXELS,
+        |s| &s.depth,
+        d,
+        |out, labels, flip| {
+            for (o, v) in out.iter_mut().zip(labels) {
+                *o = v / DEPTH_RANGE_M;
+            }
+            if flip {
+                out.chunks_exact_mut(width).for_each(<[f32]>::reverse);
+            }
+        },
+    )
 }
 
 /// The pose targets `[B, POSE_TARGETS]` (negated where the image was mirrored: the heading
@@ -780,26 +776,48 @@ fn pose_batch(
     mirrored: &[bool],
     d: &Device,
 ) -> Option<(Tensor<2>, Tensor<2>)> {
-    if chunk.iter().all(|&(i, _, _)| data.seqs[i].pose.is_empty()) {
+    aux_batch(
+        data,
+        chunk,
+        mirrored,
+        POSE_TARGETS,
+        |s| &s.pose,
+        d,
+        |out, labels, flip| {
+            let sign = if flip { -1.0 } else { 1.0 };
+            for (o, v) in out.iter_mut().zip(labels) {
+                *o = sign * v;
+            }
+        },
+    )
+}
+
+/// An auxiliary head's targets `[B, width]` for the samples of `chunk`, each frame's
+/// `width` labels (of `labels`) written by `fill` (told whether its image was mirrored), and
+/// a mask `[B, 1]` of the samples whose sequence has labels; `None` if none has.
+fn aux_batch(
+    data: &SequenceSet,
+    chunk: &[(usize, usize, usize)],
+    mirrored: &[bool],
+    width: usize,
+    labels: impl Fn(&Sequence) -> &[f32],
+    d: &Device,
+    fill: impl Fn(&mut [f32], &[f32], bool),
+) -> Option<(Tensor<2>, Tensor<2>)> {
+    if chunk.iter().all(|&(i, _, _)| labels(&data.seqs[i]).is_empty()) {
         return None;
     }
-    let mut target = vec![0.0f32; chunk.len() * POSE_TARGETS];
+    let mut target = vec![0.0f32; chunk.len() * width];
     let mut mask = vec![0.0f32; chunk.len()];
     for (k, (&(i, t, _), &flip)) in chunk.iter().zip(mirrored).enumerate() {
-        let s = &data.seqs[i];
-        if s.pose.is_empty() {
+        let l = labels(&data.seqs[i]);
+        if l.is_empty() {
             continue;
         }
-        let sign = if flip { -1.0 } else { 1.0 };
-        for (o, v) in target[k * POSE_TARGETS..(k + 1) * POSE_TARGETS]
-            .iter_mut()
-            .zip(&s.pose[t * POSE_TARGETS..(t + 1) * POSE_TARGETS])
-        {
-            *o = sign * v;
-        }
+        fill(&mut target[k * width..(k + 1) * width], &l[t * width..(t + 1) * width], flip);
         mask[k] = 1.0;
     }
-    Some((tensor2(target, [chunk.len(), POSE_TARGETS], d), tensor2(mask, [chunk.len(), 1], d)))
+    Some((tensor2(target, [chunk.len(), width], d), tensor2(mask, [chunk.len(), 1], d)))
 }
 
 /// An auxiliary head's loss: the mean squared error per output over the masked samples.
@@ -1108,24 +1126,20 @@ fn run_epoch(
                 };
                 let depth = (cfg.depth_aux > 0.0).then(|| depth_batch(data, chunk, &mirrored, ad)).flatten();
                 let pose = (cfg.pose_aux > 0.0).then(|| pose_batch(data, chunk, &mirrored, ad)).flatten();
-                let v = match (depth, pose) {
-                    (depth, pose) if depth.is_some() || pose.is_some() => {
-                        let (pred, depth_pred, pose_pred) = net.forward_frames_with_aux(x);
-                        let (control, report) = control_loss(cfg.loss, pred, y, None);
-                        let report = report.unwrap_or_else(|| control.clone());
-                        let mut total = control;
-                        if let (Some(p), Some((target, mask))) = (depth_pred, depth) {
-                            total = total + masked_mse(p, target, mask).mul_scalar(cfg.depth_aux);
+                let v = if depth.is_some() || pose.is_some() {
+                    let (pred, depth_pred, pose_pred) = net.forward_frames_with_aux(x);
+                    let (control, report) = control_loss(cfg.loss, pred, y, None);
+                    let report = report.unwrap_or_else(|| control.clone());
+                    let mut total = control;
+                    for (p, batch, weight) in [(depth_pred, depth, cfg.depth_aux), (pose_pred, pose, cfg.pose_aux)] {
+                        if let (Some(p), Some((target, mask))) = (p, batch) {
+                            total = total + masked_mse(p, target, mask).mul_scalar(weight);
                         }
-                        if let (Some(p), Some((target, mask))) = (pose_pred, pose) {
-                            total = total + masked_mse(p, target, mask).mul_scalar(cfg.pose_aux);
-                        }
-                        step(net, total, Some(report), chunk.len())
                     }
-                    _ => {
-                        let (l, report) = control_loss(cfg.loss, net.forward_frames(x), y, None);
-                        step(net, l, report, chunk.len())
-                    }
+                    step(net, total, Some(report), chunk.len())
+                } else {
+                    let (l, report) = control_loss(cfg.loss, net.forward_frames(x), y, None);
+                    step(net, l, report, chunk.len())
                 };
                 pb.inc(1);
                 pb.set_message(format!("loss {v:.4}"));

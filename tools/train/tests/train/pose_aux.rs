@@ -70,11 +70,12 @@ fn scenes(n: usize, seed: u64) -> SequenceSet {
     SequenceSet { dim: 3 * w * h, seqs }
 }
 
-/// The pose loss's weight, chosen by [`pose_weight_scan`] on scenes of data seeds the test
-/// does not use. On 10 training sequences (200 images) over six seeds the ratio of the
+/// The pose loss's weight, chosen on scenes of data seeds the test does not use (session 29:
+/// [`pair`] for each weight over training seeds 20–25 on data seeds 500–505, a one-off scan
+/// not kept as a test). On 10 training sequences (200 images) over six seeds the ratio of the
 /// control losses with and without the head was: weight 0.1, mean 0.940 (lower on 6 of 6);
 /// 0.3, mean 0.876 (5 of 6); on 16 sequences 0.3 gave 0.913 (5 of 6) and 1 gave 0.980; on 4
-/// or 6 sequences no weight did better than 0.95. The effect is real but noisy from seed to
+/// or 6 sequences no weight did better than 0.949. The effect is real but noisy from seed to
 /// seed, so the test asserts a mean over four seeds and a majority, not every seed.
 const POSE_WEIGHT: f32 = 0.3;
 
@@ -123,22 +124,6 @@ fn a_pose_head_lowers_the_control_loss_of_the_same_network_trained_on_few_images
     assert!(lower >= 3, "the pose head lowered the control loss on {lower} of 4 seeds: {ratios:.3?}");
     let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
     assert!(mean < MEAN_RATIO, "mean ratio {mean:.3} is not below {MEAN_RATIO} ({ratios:.3?})");
-}
-
-/// How the weight was chosen (`cargo test --release --test train -- --ignored pose_weight_scan
-/// --nocapture`): each weight on six seeds of scenes that the test above does not use.
-#[test]
-#[ignore]
-fn pose_weight_scan() {
-    for weight in [0.1f32, 0.3, 1.0] {
-        let r: Vec<f64> = (0..6u64)
-            .map(|k| {
-                let (plain, aux) = pair(20 + k, 500 + k, weight);
-                aux / plain
-            })
-            .collect();
-        eprintln!("weight {weight}: ratios {r:.3?}, mean {:.3}", r.iter().sum::<f64>() / r.len() as f64);
-    }
 }
 
 #[test]
