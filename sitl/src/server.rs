@@ -421,6 +421,12 @@ pub struct Server {
     height: f32,
 }
 
+/// Receive buffer asked for on the API socket (bytes). Linux's default, 208 KiB, holds three
+/// of the 64 KiB datagrams anyone on the network may send to the port: a burst of them while
+/// the server renders a frame would push out the firmware's answers, and a lockstep flight
+/// would wait for one that the kernel dropped.
+pub const API_RECV_BUFFER: usize = 4 << 20;
+
 /// `time_boot_ms` of an observation.
 pub fn stamp(obs: &Observation) -> u32 {
     BOOT_OFFSET_MS + (obs.time * 1000.0).round() as u32
@@ -434,6 +440,9 @@ impl Server {
         // Non-blocking: socket read timeouts round up to a kernel tick (4–10 ms), which would
         // cap lockstep at a few tens of frames per second; the loop sleeps 100 µs instead.
         api.set_nonblocking(true).map_err(io("socket option"))?;
+        // Best effort: where the OS refuses the size (or caps it, as Linux does at
+        // net.core.rmem_max), the default buffer still serves an unflooded link.
+        let _ = socket2::SockRef::from(&api).set_recv_buffer_size(API_RECV_BUFFER);
         let gcs_bind = config.gcs_bind.unwrap_or(SocketAddr::new(config.api.ip(), 0));
         let gcs = UdpSocket::bind(gcs_bind).map_err(io(format!("binding the ground-station socket {gcs_bind}")))?;
         gcs.set_nonblocking(true).map_err(io("socket option"))?;

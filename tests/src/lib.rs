@@ -33,14 +33,15 @@ pub fn fw_binary() -> std::path::PathBuf {
     workspace_binary("crossroom-fw")
 }
 
-/// `crossroom-fw` flying the shipped int8 lstm (`models/`) against an autopilot on loopback
-/// `port` for at most `max_wall_s`, its output piped; add arguments, then spawn.
-pub fn shipped_fw(port: u16, max_wall_s: u32) -> std::process::Command {
+/// `crossroom-fw` flying the shipped int8 blob `models/POLICY` (the backbone beside it, for
+/// a feature policy) against an autopilot on loopback `port` for at most `max_wall_s`, its
+/// output piped; add arguments, then spawn.
+pub fn shipped_fw(policy: &str, port: u16, max_wall_s: u32) -> std::process::Command {
     let models = workspace().join("models");
     let mut c = std::process::Command::new(fw_binary());
     c.args(["--link", &format!("udp:127.0.0.1:{port}"), "--max-wall-s", &max_wall_s.to_string()])
         .arg("--policy")
-        .arg(models.join("policy_lstm.q8"))
+        .arg(models.join(policy))
         .arg("--backbone")
         .arg(models.join("mobilenet_v2_features.onnx"))
         .stdout(std::process::Stdio::piped())

@@ -16,7 +16,7 @@ fn main() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let x: Vec<f32> = (0..FEATURES).map(|i| ((i * 37 % 101) as f32) / 101.0).collect();
     println!("one step, D = {FEATURES} (median of 5 runs of 2000 steps)");
-    for name in ["policy_lstm", "policy_fc"] {
+    for name in ["policy_rc1_lstm", "policy_fc"] {
         let blob = std::fs::read(models.join(format!("{name}.q8"))).expect("blob");
         let onnx = std::fs::read(models.join(format!("{name}.onnx"))).expect("onnx");
         let mut q = Policy::load(&blob).expect("int8 policy");

@@ -84,6 +84,10 @@ pub struct ModelCard {
     /// The commands that made it, in order (for policies shipped in `models/`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub lineage: Vec<String>,
+    /// The named room set this policy was chosen on among the others tried (`rc2-val` for a
+    /// shipped policy): its scores there are not held-out scores. `None`: not chosen.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chosen_on: Option<String>,
 }
 
 fn one() -> usize {
@@ -248,6 +252,7 @@ impl ModelCard {
             int8: None,
             exported_from: None,
             lineage: Vec::new(),
+            chosen_on: None,
         }
     }
 

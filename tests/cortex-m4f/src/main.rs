@@ -1,5 +1,6 @@
 //! The firmware's `no_std` core on a Cortex-M4F (QEMU `mps2-an386`): the shipped int8 LSTM
-//! steps through its 40 golden frames, and each output must equal the host's bit for bit
+//! (`models/policy_lstm.q8`) steps through its golden frames, camera images through the
+//! int8 encoder for an end-to-end policy, and each output must equal the host's bit for bit
 //! (`models/testdata/policy_lstm.golden.safetensors`, the int8 tensor). Prints the outputs'
 //! agreement, the flash and RAM used (static data and the stack's high-water mark), then
 //! exits through semihosting with status 0 only if every output matched.
@@ -7,22 +8,25 @@
 #![no_std]
 #![no_main]
 
-use core::ptr::addr_of;
+use core::ptr::{addr_of, addr_of_mut};
 
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hprintln};
-use crossroom_firmware::policy::{CONTROLS, Policy};
+use crossroom_firmware::policy::{CONTROLS, ConvScratch, Policy};
 use panic_semihosting as _;
 
 /// The shipped blob, aligned like the host's heap buffers would be (the reader needs none).
 #[repr(C, align(16))]
 struct Aligned<T: ?Sized>(T);
 static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!(concat!(env!("OUT_DIR"), "/policy.q8")));
-static FEATURES: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/features.f32"));
+/// Each golden frame as the policy takes it: RGB8 bytes, or f32 features (see `build.rs`).
+static INPUT: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/input.bin"));
 static EXPECTED: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/int8.f32"));
 
-/// Feature width of the shipped LSTM (MobileNetV2's pooled features).
+/// Feature width of a feature policy (MobileNetV2's pooled features).
 const D: usize = 1280;
+/// The convolution encoder's working memory, in RAM beside the stack (about 160 KB).
+static mut SCRATCH: ConvScratch = ConvScratch::new();
 /// Pattern the unused stack is painted with, to find its high-water mark.
 const PAINT: u32 = 0xdead_beef;
 
@@ -50,15 +54,31 @@ fn run() -> (usize, usize, f32) {
             return (0, 0, 0.0);
         }
     };
-    let frames = FEATURES.len() / (4 * D);
+    let frames = EXPECTED.len() / (4 * CONTROLS);
     let (mut same, mut worst) = (0usize, 0.0f32);
     let mut x = [0.0f32; D];
+    // SAFETY: `run` is called once, from `main`, with no interrupts: the only reference.
+    let scratch = unsafe { &mut *addr_of_mut!(SCRATCH) };
     for t in 0..frames {
-        for (k, v) in x.iter_mut().enumerate() {
-            *v = f32_at(FEATURES, t * D + k);
-        }
         let mut out = [0.0f32; CONTROLS];
-        if let Err(e) = policy.step(&x, &mut out) {
+        let stepped = match policy.image_size() {
+            Some((w, h)) => {
+                let n = w * h * 3;
+                let Some(rgb) = INPUT.get(t * n..(t + 1) * n) else {
+                    hprintln!("frame {}: the golden input ends", t);
+                    debug::exit(debug::EXIT_FAILURE);
+                    return (0, 0, 0.0);
+                };
+                policy.step_image(rgb, w, h, scratch, &mut out)
+            }
+            None => {
+                for (k, v) in x.iter_mut().enumerate() {
+                    *v = f32_at(INPUT, t * D + k);
+                }
+                policy.step(&x, &mut out)
+            }
+        };
+        if let Err(e) = stepped {
             hprintln!("frame {}: {:?}", t, e);
             debug::exit(debug::EXIT_FAILURE);
         }
@@ -96,13 +116,13 @@ fn main() -> ! {
     let (sdata, edata, sidata) = (addr_of!(__sdata) as usize, addr_of!(__edata) as usize, addr_of!(__sidata) as usize);
     hprintln!("outputs equal to the host's bit for bit: {}/{}", same, total);
     let flash = sidata + (edata - sdata);
-    let data = BLOB.0.len() + FEATURES.len() + EXPECTED.len();
+    let data = BLOB.0.len() + INPUT.len() + EXPECTED.len();
     hprintln!(
         "flash used: {} bytes: {} of code and constants, the {}-byte blob, the {}-byte golden set",
         flash,
         flash - data,
         BLOB.0.len(),
-        FEATURES.len() + EXPECTED.len()
+        INPUT.len() + EXPECTED.len()
     );
     hprintln!("RAM used: {} bytes static, {} bytes stack high-water", ebss - 0x2000_0000, top - low);
     if same == total && total > 0 {

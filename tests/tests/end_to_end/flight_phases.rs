@@ -1,7 +1,8 @@
 //! Whole flights from the floor, for both autopilot profiles: the SITL (landing gear, the
-//! vehicle standing on the floor) and a `crossroom-fw` process flying the shipped int8 LSTM
-//! over MAVLink/UDP in lockstep take off, cross an RC1 room, hold at the goal and land; the
-//! firmware exits done once the autopilot has disarmed on the floor.
+//! vehicle standing on the floor) and a `crossroom-fw` process flying the shipped RC1 int8
+//! LSTM (`models/policy_rc1_lstm.q8`) over MAVLink/UDP in lockstep take off, cross an RC1
+//! room, hold at the goal and land; the firmware exits done once the autopilot has disarmed
+//! on the floor.
 
 use std::time::Duration;
 
@@ -27,7 +28,7 @@ fn fly_from_the_floor(autopilot: Autopilot) {
         ..ServeConfig::default()
     };
     let mut server = Server::bind(sim, config).expect("bind");
-    let fw = crossroom_tests::shipped_fw(port, 400).spawn().expect("start crossroom-fw");
+    let fw = crossroom_tests::shipped_fw("policy_rc1_lstm.q8", port, 400).spawn().expect("start crossroom-fw");
     let served = server.run(RoomSet::Rc1.room(0).expect("room"), Start { z: 0.0, ..Start::TEST }, 0).expect("served");
     let out = fw.wait_with_output().expect("crossroom-fw");
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));

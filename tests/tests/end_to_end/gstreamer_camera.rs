@@ -1,8 +1,8 @@
 //! The companion computer's camera through GStreamer: the SITL streams its camera as RTP raw
 //! video (`serve --video-out udp:…`, an appsrc pipeline) and `crossroom-fw --camera gst:…`
-//! flies the shipped int8 LSTM on those frames across an RC1 room, frame for frame as the
-//! in-process evaluation does; a replay of recorded frames through `multifilesrc` gives the
-//! in-process controls bit for bit.
+//! flies the shipped RC1 int8 LSTM (`models/policy_rc1_lstm.q8`, the backbone policy) on
+//! those frames across an RC1 room, frame for frame as the in-process evaluation does; a
+//! replay of recorded frames through `multifilesrc` gives the in-process controls bit for bit.
 
 use std::time::{Duration, Instant};
 
@@ -17,11 +17,11 @@ use crossroom_sitl::vehicle::Control;
 use crossroom_sitl::video::{VideoOut, rtp_raw_receiver};
 use crossroom_tools::eval::{EvalOptions, StudentModel, eval_in_process};
 
-/// The shipped lstm crosses it in process (as in `shipped_policy.rs`).
+/// The RC1 lstm crosses it in process (as in `shipped_policy.rs`).
 const ROOM: &str = "rc1:1";
 
 #[test]
-fn the_shipped_lstm_crosses_on_frames_from_a_gstreamer_pipeline_as_in_process() {
+fn the_rc1_lstm_crosses_on_frames_from_a_gstreamer_pipeline_as_in_process() {
     let models = crossroom_tests::workspace().join("models");
     let (port, video_port) = (crossroom_tests::free_udp_port(), crossroom_tests::free_udp_port());
     let cam = CameraConfig::default();
@@ -38,7 +38,7 @@ fn the_shipped_lstm_crosses_on_frames_from_a_gstreamer_pipeline_as_in_process() 
     let receiver = video.receiver(cam.width, cam.height).expect("a udp stream has a receiver");
     assert_eq!(receiver, rtp_raw_receiver(video_port, cam.width, cam.height));
     let mut server = Server::bind(sim, config).expect("bind").with_frame_sink(Box::new(video));
-    let fw = crossroom_tests::shipped_fw(port, 300)
+    let fw = crossroom_tests::shipped_fw("policy_rc1_lstm.q8", port, 300)
         .arg("--camera")
         .arg(format!("gst:{receiver}"))
         .spawn()
@@ -58,7 +58,7 @@ fn the_shipped_lstm_crosses_on_frames_from_a_gstreamer_pipeline_as_in_process() 
     let backbone = models.join("mobilenet_v2_features.onnx");
     let mut opts = EvalOptions::new(vec![ROOM.to_string()], backbone);
     opts.workers = 1;
-    let model = StudentModel::load(&models.join("policy_lstm.q8")).expect("blob");
+    let model = StudentModel::load(&models.join("policy_rc1_lstm.q8")).expect("blob");
     let local = eval_in_process(&model, &opts, &|_| {}).expect("in-process flight").remove(0);
     assert_eq!(local.trajectory.rows.len(), t.rows.len(), "same number of frames");
     for (a, b) in local.trajectory.rows.iter().zip(&t.rows) {
@@ -79,7 +79,7 @@ fn a_replay_through_multifilesrc_gives_the_in_process_controls_bit_for_bit() {
         frames.push(obs.rgb[0].data.clone());
         obs = sim.step(Control { vx: 0.6, yaw_rate: 0.2, ..Control::default() }).expect("step");
     }
-    let blob = std::fs::read(models.join("policy_lstm.q8")).expect("blob");
+    let blob = std::fs::read(models.join("policy_rc1_lstm.q8")).expect("blob");
     let backbone = models.join("mobilenet_v2_features.onnx");
     let size = (cam.width as usize, cam.height as usize);
     let mut direct = FramePolicy::new(Int8Net::load(&blob).expect("load"), &backbone, size).expect("policy");

@@ -1,15 +1,23 @@
-//! The shipped int8 lstm flies: through the full stack (the SITL server and a `crossroom-fw`
-//! process over MAVLink/UDP, lockstep) it crosses an RC1 room, and the in-process
-//! evaluation of the same blob gives the same trajectory frame for frame; the float ONNX
-//! policy the blob was quantised from ends the flight the same way. The shipped RC2
+//! The shipped int8 lstm (`models/policy_lstm.q8`, the end-to-end encoder with an lstm head,
+//! trained on 400 RC2 rooms) flies: through the full stack (the SITL server and a
+//! `crossroom-fw` process over MAVLink/UDP, lockstep) it crosses an `rc2-val` room, and the
+//! in-process evaluation of the same blob gives the same trajectory frame for frame; the
+//! float ONNX policy the blob was quantised from ends the flight the same way. The RC1 lstm
+//! (`policy_rc1_lstm`, backbone features) does the same in an RC1 room. The shipped RC2
 //! end-to-end fc crosses a room it never trained on, and an rc2-val room through the full
 //! stack as in process.
 
 use crossroom_sitl::sim::FlightStatus;
 use crossroom_tools::eval::{EvalOptions, FlightEval, StudentModel, eval_full_stack, eval_in_process};
 
-/// The room flown (the shipped lstm crosses it in the in-process evaluation).
+/// The RC1 room the RC1 lstm flies (it crosses it in the in-process evaluation).
 const ROOM: &str = "rc1:1";
+
+/// The `rc2-val` room the shipped lstm flies. rc2-val is where no policy trains (record,
+/// train and dagger refuse it); of the 39 of its 50 rooms this blob crossed in process
+/// (docs/results.md), it crossed this one most cleanly (imitation loss 0.094), so the test
+/// is about the stack, not about a hard room.
+const VAL_ROOM: &str = "rc2:2017";
 
 /// One room from the test start, on one worker.
 fn one_room(room: &str) -> EvalOptions {
@@ -27,35 +35,59 @@ fn full_stack_and_in_process(name: &str, room: &str) -> (FlightEval, FlightEval)
     (stack.into_iter().next().expect("one flight"), local.into_iter().next().expect("one flight"))
 }
 
-#[test]
-fn the_shipped_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
-    let (f, l) = full_stack_and_in_process("policy_lstm.q8", ROOM);
-    assert_eq!(f.outcome(), FlightStatus::Crossed, "the shipped lstm should cross {ROOM}; max y {}", f.max_y());
-    assert!(f.imitation_loss().is_finite());
-    assert_eq!(l.trajectory.rows.len(), f.trajectory.rows.len(), "same number of frames");
+/// `full_stack_and_in_process(name, room)` flew the same frames with the same controls.
+fn assert_same_flight(f: &FlightEval, l: &FlightEval, room: &str) {
+    assert_eq!(l.trajectory.rows.len(), f.trajectory.rows.len(), "{room}: same number of frames");
     for (a, b) in l.trajectory.rows.iter().zip(&f.trajectory.rows) {
-        assert_eq!(a.pose, b.pose, "frame {} differs between in-process and full stack", a.frame);
-        assert_eq!(a.control, b.control, "frame {} control differs", a.frame);
+        assert_eq!(a.pose, b.pose, "{room}: frame {} differs between in-process and full stack", a.frame);
+        assert_eq!(a.control, b.control, "{room}: frame {} control differs", a.frame);
     }
     assert_eq!(l.trajectory.digest(), f.trajectory.digest());
 }
 
-#[test]
-fn the_float_policy_ends_the_flight_as_the_int8_one_does() {
-    let opts = one_room(ROOM);
+/// The int8 blob `models/NAME.q8` and its float ONNX `models/NAME.onnx` end a flight in
+/// `room` the same way, crossing, and end it less than `max_apart_m` apart across the room.
+fn int8_and_float_both_cross(name: &str, room: &str, max_apart_m: f32) {
+    let opts = one_room(room);
     let fly = |file: &str| {
         let model = StudentModel::load(&crossroom_tests::workspace().join("models").join(file)).expect("model");
         eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0)
     };
-    let (int8, float) = (fly("policy_lstm.q8"), fly("policy_lstm.onnx"));
-    assert_eq!(int8.outcome(), float.outcome(), "int8 and float end {ROOM} differently");
-    assert_eq!(int8.outcome(), FlightStatus::Crossed);
+    let (int8, float) = (fly(&format!("{name}.q8")), fly(&format!("{name}.onnx")));
+    assert_eq!(int8.outcome(), float.outcome(), "{name}: int8 and float end {room} differently");
+    assert_eq!(int8.outcome(), FlightStatus::Crossed, "{name}: {room}");
     // Not the same numbers: the two flights take their own lines across the room.
-    let end =
-        |f: &crossroom_tools::eval::FlightEval| f.trajectory.rows.last().map(|r| r.pose.position).unwrap_or_default();
+    let end = |f: &FlightEval| f.trajectory.rows.last().map(|r| r.pose.position).unwrap_or_default();
     let apart = (end(&int8)[0] - end(&float)[0]).abs();
-    // Measured 2.58 m here (2026-12-15); the room is 20 m wide and its opening 5–10 m.
-    assert!(apart < 5.0, "the int8 and float flights end {apart:.2} m apart across the room");
+    assert!(apart < max_apart_m, "{name}: the int8 and float flights end {apart:.2} m apart across {room}");
+}
+
+#[test]
+fn the_shipped_lstm_crosses_an_rc2_val_room_through_the_full_stack_as_in_process() {
+    let (f, l) = full_stack_and_in_process("policy_lstm.q8", VAL_ROOM);
+    assert_eq!(f.outcome(), FlightStatus::Crossed, "the shipped lstm should cross {VAL_ROOM}; max y {}", f.max_y());
+    assert!(f.imitation_loss().is_finite());
+    assert_same_flight(&f, &l, VAL_ROOM);
+}
+
+#[test]
+fn the_shipped_lstm_float_policy_ends_the_flight_as_the_int8_one_does() {
+    // The room is 20 m wide and its openings 5–10 m; see docs/results.md for the measured gap.
+    int8_and_float_both_cross("policy_lstm", VAL_ROOM, 5.0);
+}
+
+#[test]
+fn the_rc1_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
+    let (f, l) = full_stack_and_in_process("policy_rc1_lstm.q8", ROOM);
+    assert_eq!(f.outcome(), FlightStatus::Crossed, "the RC1 lstm should cross {ROOM}; max y {}", f.max_y());
+    assert!(f.imitation_loss().is_finite());
+    assert_same_flight(&f, &l, ROOM);
+}
+
+#[test]
+fn the_rc1_lstm_float_policy_ends_the_flight_as_the_int8_one_does() {
+    // Measured 2.58 m apart here (2026-12-15); the room is 20 m wide and its opening 5–10 m.
+    int8_and_float_both_cross("policy_rc1_lstm", ROOM, 5.0);
 }
 
 #[test]
@@ -71,11 +103,10 @@ fn the_shipped_rc2_end_to_end_fc_crosses_a_room_it_never_trained_on() {
 
 #[test]
 fn the_shipped_rc2_end_to_end_fc_crosses_an_rc2_val_room_through_the_full_stack_as_in_process() {
-    // rc2:2022 is in rc2-val, where no policy trains (record, train and dagger refuse it).
-    // Of the 20 rc2-val rooms this blob crossed in process (docs/results.md), it is the one
-    // it crossed most cleanly (imitation loss 0.10), so the test is about the stack.
-    const VAL_ROOM: &str = "rc2:2022";
-    let (f, local) = full_stack_and_in_process("policy_rc2_e2e_fc.q8", VAL_ROOM);
-    assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {VAL_ROOM}; max y {}", f.max_y());
-    assert_eq!(local.trajectory.digest(), f.trajectory.digest(), "the full stack flies {VAL_ROOM} as in process");
+    // rc2:2022 is in rc2-val too. Of the 20 rc2-val rooms this blob crossed in process
+    // (docs/results.md), it is the one it crossed most cleanly (imitation loss 0.10).
+    const FC_VAL_ROOM: &str = "rc2:2022";
+    let (f, local) = full_stack_and_in_process("policy_rc2_e2e_fc.q8", FC_VAL_ROOM);
+    assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {FC_VAL_ROOM}; max y {}", f.max_y());
+    assert_eq!(local.trajectory.digest(), f.trajectory.digest(), "the full stack flies {FC_VAL_ROOM} as in process");
 }

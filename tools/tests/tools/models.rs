@@ -100,9 +100,10 @@ fn every_shipped_policy_replays_its_golden_set() {
 
 #[test]
 fn a_schema_1_card_reads_as_its_migrated_copy() {
-    // The shipped lstm's card as it was before schemas (kept in testdata).
-    let old = ModelCard::load(&models().join("testdata/policy_lstm.card-schema1.json")).expect("schema 1 reads");
-    let new = ModelCard::load(&models().join("policy_lstm.json")).expect("schema 2 reads");
+    // The RC1 lstm's card as it was before schemas (kept in testdata; only the file names
+    // changed when `policy_lstm` became `policy_rc1_lstm`).
+    let old = ModelCard::load(&models().join("testdata/policy_rc1_lstm.card-schema1.json")).expect("schema 1 reads");
+    let new = ModelCard::load(&models().join("policy_rc1_lstm.json")).expect("schema 2 reads");
     assert_eq!(old.schema, CARD_SCHEMA);
     assert_eq!(
         (old.architecture, old.training.as_ref().map(|t| &t.config)),
@@ -111,4 +112,24 @@ fn a_schema_1_card_reads_as_its_migrated_copy() {
     assert_eq!(old.metrics, new.metrics);
     // Only the blob's record moved on (format 3: new bytes, the same weights).
     assert_eq!(old.onnx, new.onnx);
+}
+
+#[test]
+fn the_shipped_lstm_was_chosen_on_rc2_val_trained_on_no_reserved_room_and_scored_on_rc2_test100() {
+    let card = ModelCard::load(&models().join("policy_lstm.json")).expect("the shipped lstm's card");
+    assert_eq!(card.architecture.kind, crossroom_train::Arch::Lstm, "models/policy_lstm is an lstm");
+    assert_eq!(card.chosen_on.as_deref(), Some("rc2-val"), "the card names the rooms it was chosen on");
+    let training = card.training.as_ref().expect("a training record");
+    let rooms: Vec<&str> = training
+        .data
+        .iter()
+        .flat_map(|d| {
+            d.spec.as_ref().map(|s| s.rooms.iter().map(String::as_str).collect::<Vec<_>>()).unwrap_or_default()
+        })
+        .collect();
+    assert!(rooms.len() >= 400, "the card lists the rooms it trained on: {}", rooms.len());
+    crossroom_tools::rooms::refuse_held_out(rooms.iter().copied(), "train").expect("no reserved room trained on");
+    for key in ["rc2-val int8 in process", "rc2-test100 int8 full stack", "rc2-test100 float in process"] {
+        assert!(card.metrics.flights.contains_key(key), "the card records `{key}`: {:?}", card.metrics.flights.keys());
+    }
 }
