@@ -433,6 +433,12 @@ pub fn stamp(obs: &Observation) -> u32 {
 }
 
 impl Server {
+    /// The API socket's receive buffer as the OS granted it (bytes; Linux reports twice
+    /// what it reserves for data and caps the request at `net.core.rmem_max`).
+    pub fn api_recv_buffer(&self) -> Option<usize> {
+        socket2::SockRef::from(&self.api).recv_buffer_size().ok()
+    }
+
     /// Bind the sockets. `sim` must have a camera.
     pub fn bind(sim: Sim, config: ServeConfig) -> Result<Self, ServeError> {
         let cam = sim.config().camera.ok_or(ServeError::NoCamera)?;

@@ -30,6 +30,7 @@ fn main() {
             // The golden images are the encoder's [3][h][w] input in [0, 1]; the camera gives
             // the firmware RGB8, the bytes the host's replay quantised them back to.
             ("features", Some((w, h))) => {
+                assert_eq!(t.shape().get(1), Some(&(3 * w * h)), "golden images of {w}x{h}: shape {:?}", t.shape());
                 let frame = 4 * 3 * w * h;
                 let f32s = |b: &[u8]| b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
                 let frames: Vec<Vec<f32>> = t.data().chunks_exact(frame).map(f32s).collect();

@@ -1,6 +1,7 @@
-//! The shipped policies, one control step each: the firmware's int8 kernels against tract
-//! running the float ONNX export of the same network (S = 1, N = 1, state fed back); and the
-//! end-to-end fc on a 128 × 72 image (int8 encoder and head against tract's Conv/MaxPool).
+//! The shipped feature policies (the RC1 lstm and fc), one control step each: the firmware's
+//! int8 kernels against tract running the float ONNX export of the same network (S = 1,
+//! N = 1, state fed back); and the end-to-end fc on a 128 × 72 image (int8 encoder and head
+//! against tract's Conv/MaxPool), whose encoder is the shipped lstm's kind.
 //!
 //! `cargo bench -p crossroom-tools --bench policy_vs_tract`
 
@@ -46,7 +47,7 @@ fn main() {
         int8.sort_by(f64::total_cmp);
         tract.sort_by(f64::total_cmp);
         println!(
-            "{name:12} int8 {:7.1} µs   tract f32 {:7.1} µs   speed-up {:.1}×   blob {} bytes",
+            "{name:16} int8 {:7.1} µs   tract f32 {:7.1} µs   speed-up {:.1}×   blob {} bytes",
             int8[2],
             tract[2],
             tract[2] / int8[2],

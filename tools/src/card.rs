@@ -84,8 +84,10 @@ pub struct ModelCard {
     /// The commands that made it, in order (for policies shipped in `models/`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub lineage: Vec<String>,
-    /// The named room set this policy was chosen on among the others tried (`rc2-val` for a
-    /// shipped policy): its scores there are not held-out scores. `None`: not chosen.
+    /// The named room set this policy was chosen on among the others tried (`rc2-val`;
+    /// `rc2-unknown` for `policy_rc2_e2e_fc`, chosen before `rc2-val` existed): its scores
+    /// there are not held-out scores. `None`: not recorded. Written by hand when a policy
+    /// ships, with its `lineage`; an optional field, so the schema stays 2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chosen_on: Option<String>,
 }

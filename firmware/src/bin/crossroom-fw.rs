@@ -1,7 +1,9 @@
 //! `crossroom-fw`: the firmware on a companion computer. Camera frames arrive over MAVLink
 //! (UDP or a serial line) or from a GStreamer pipeline (`--camera gst:…`, the companion
-//! computer's own camera), MobileNetV2 (tract-onnx) turns each into features, the int8
-//! policy into a control, and the pilot into a body-velocity setpoint.
+//! computer's own camera); the int8 policy turns each into a control (an end-to-end policy,
+//! the default `models/policy_lstm.q8`, through its own int8 encoder on the resized image; a
+//! feature policy after MobileNetV2 on tract-onnx), and the pilot the control into a
+//! body-velocity setpoint.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -28,13 +30,14 @@ struct Args {
     /// Link to the autopilot: udp:HOST:PORT or serial:DEVICE:BAUD.
     #[arg(long, default_value = "udp:127.0.0.1:14540")]
     link: String,
-    /// int8 policy blob (from `crossroom quantize`).
+    /// int8 policy blob (from `crossroom quantize`); the default is the end-to-end lstm.
     #[arg(long, default_value = "models/policy_lstm.q8")]
     policy: PathBuf,
-    /// Backbone ONNX.
+    /// Backbone ONNX (feature policies only; an end-to-end policy loads none).
     #[arg(long, default_value = "models/mobilenet_v2_features.onnx")]
     backbone: PathBuf,
-    /// Backbone input size WxH (camera frames are resized to it).
+    /// Backbone input size WxH, camera frames are resized to it (feature policies only; an
+    /// end-to-end policy resizes them to its own image size).
     #[arg(long, default_value = "160x120")]
     input: String,
     /// Where camera frames come from: `mavlink` (ENCAPSULATED_DATA from the vehicle's camera

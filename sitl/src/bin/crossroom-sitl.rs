@@ -426,6 +426,13 @@ fn serve(a: ServeArgs) -> Result<()> {
         signing_key: a.signing_key.as_deref().map(crossroom_firmware::link::signing::read_key_file).transpose()?,
     };
     let mut server = Server::bind(sim, config)?;
+    if let Some(granted) = server.api_recv_buffer().filter(|&n| n < crossroom_sitl::server::API_RECV_BUFFER) {
+        eprintln!(
+            "note: the API socket's receive buffer is {granted} bytes, under the {} asked: the OS capped it \
+             (Linux: net.core.rmem_max), so a flood of large datagrams can push out the firmware's frames",
+            crossroom_sitl::server::API_RECV_BUFFER
+        );
+    }
     if let Some(spec) = &a.video_out {
         server = with_video_out(server, spec, cam)?;
     }

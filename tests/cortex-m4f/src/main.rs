@@ -8,7 +8,7 @@
 #![no_std]
 #![no_main]
 
-use core::ptr::{addr_of, addr_of_mut};
+use core::ptr::addr_of;
 
 use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hprintln};
@@ -25,8 +25,6 @@ static EXPECTED: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/int8.f32"));
 
 /// Feature width of a feature policy (MobileNetV2's pooled features).
 const D: usize = 1280;
-/// The convolution encoder's working memory, in RAM beside the stack (about 160 KB).
-static mut SCRATCH: ConvScratch = ConvScratch::new();
 /// Pattern the unused stack is painted with, to find its high-water mark.
 const PAINT: u32 = 0xdead_beef;
 
@@ -45,7 +43,7 @@ fn f32_at(bytes: &[u8], i: usize) -> f32 {
 }
 
 #[inline(never)]
-fn run() -> (usize, usize, f32) {
+fn run(scratch: &mut ConvScratch) -> (usize, usize, f32) {
     let mut policy = match Policy::load(&BLOB.0) {
         Ok(p) => p,
         Err(e) => {
@@ -56,9 +54,6 @@ fn run() -> (usize, usize, f32) {
     };
     let frames = EXPECTED.len() / (4 * CONTROLS);
     let (mut same, mut worst) = (0usize, 0.0f32);
-    let mut x = [0.0f32; D];
-    // SAFETY: `run` is called once, from `main`, with no interrupts: the only reference.
-    let scratch = unsafe { &mut *addr_of_mut!(SCRATCH) };
     for t in 0..frames {
         let mut out = [0.0f32; CONTROLS];
         let stepped = match policy.image_size() {
@@ -72,6 +67,7 @@ fn run() -> (usize, usize, f32) {
                 policy.step_image(rgb, w, h, scratch, &mut out)
             }
             None => {
+                let mut x = [0.0f32; D];
                 for (k, v) in x.iter_mut().enumerate() {
                     *v = f32_at(INPUT, t * D + k);
                 }
@@ -81,6 +77,7 @@ fn run() -> (usize, usize, f32) {
         if let Err(e) = stepped {
             hprintln!("frame {}: {:?}", t, e);
             debug::exit(debug::EXIT_FAILURE);
+            return (0, 0, 0.0);
         }
         for (c, got) in out.iter().enumerate() {
             let want = f32_at(EXPECTED, t * CONTROLS + c);
@@ -99,6 +96,9 @@ fn run() -> (usize, usize, f32) {
 
 #[entry]
 fn main() -> ! {
+    // The convolution encoder's working memory (about 160 KB), static rather than on the
+    // stack; cortex-m-rt hands `main` the one `&'static mut` to it.
+    static mut SCRATCH: ConvScratch = ConvScratch::new();
     // Paint the free stack below us, so that its deepest use shows afterwards.
     let ebss = addr_of!(__ebss) as usize;
     let sp = cortex_m::register::msp::read() as usize;
@@ -107,7 +107,7 @@ fn main() -> ! {
         unsafe { (p as *mut u32).write_volatile(PAINT) };
         p += 4;
     }
-    let (same, total, worst) = run();
+    let (same, total, worst) = run(SCRATCH);
     let top = addr_of!(_stack_start) as usize;
     let mut low = (ebss + 3) & !3;
     while low < sp && unsafe { (low as *const u32).read_volatile() } == PAINT {

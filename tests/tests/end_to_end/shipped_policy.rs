@@ -15,8 +15,9 @@ const ROOM: &str = "rc1:1";
 
 /// The `rc2-val` room the shipped lstm flies. rc2-val is where no policy trains (record,
 /// train and dagger refuse it); of the 39 of its 50 rooms this blob crossed in process
-/// (docs/results.md), it crossed this one most cleanly (imitation loss 0.094), so the test
-/// is about the stack, not about a hard room.
+/// (`crossroom eval --rooms rc2-val`, docs/results.md), it crossed this one most cleanly
+/// (imitation loss 0.094 in that run's metrics.md), so the test is about the stack, not
+/// about a hard room.
 const VAL_ROOM: &str = "rc2:2017";
 
 /// One room from the test start, on one worker.
@@ -72,7 +73,7 @@ fn the_shipped_lstm_crosses_an_rc2_val_room_through_the_full_stack_as_in_process
 
 #[test]
 fn the_shipped_lstm_float_policy_ends_the_flight_as_the_int8_one_does() {
-    // The room is 20 m wide and its openings 5–10 m; see docs/results.md for the measured gap.
+    // Measured 0.07 m apart here (2026-12-24); the room is 20 m wide and its openings 5–10 m.
     int8_and_float_both_cross("policy_lstm", VAL_ROOM, 5.0);
 }
 

@@ -75,6 +75,10 @@ fn every_shipped_policy_replays_its_golden_set() {
         assert_eq!(o.sha256, sha256_hex(&onnx_bytes), "{name}: ONNX sha256");
         assert_eq!(q.sha256, sha256_hex(&blob), "{name}: blob sha256");
         assert!(card.metrics.val_loss.is_some(), "{name}: the card has no validation loss");
+        if let Some(set) = &card.chosen_on {
+            crossroom_tools::rooms::room_list(set)
+                .unwrap_or_else(|e| panic!("{name}: chosen_on names no room set: {e}"));
+        }
         // The golden set.
         let g = models().join("testdata").join(format!("{name}.golden.safetensors"));
         let bytes = std::fs::read(&g).unwrap_or_else(|_| panic!("{name}: {} is missing", g.display()));
@@ -128,6 +132,8 @@ fn the_shipped_lstm_was_chosen_on_rc2_val_trained_on_no_reserved_room_and_scored
         })
         .collect();
     assert!(rooms.len() >= 400, "the card lists the rooms it trained on: {}", rooms.len());
+    // The lstm head's data; the frozen encoder's own rooms are in its ancestors' cards
+    // (`policy_rc2_e2e_fc`, RC2's training and DAgger rooms) and the lineage.
     crossroom_tools::rooms::refuse_held_out(rooms.iter().copied(), "train").expect("no reserved room trained on");
     for key in ["rc2-val int8 in process", "rc2-test100 int8 full stack", "rc2-test100 float in process"] {
         assert!(card.metrics.flights.contains_key(key), "the card records `{key}`: {:?}", card.metrics.flights.keys());
