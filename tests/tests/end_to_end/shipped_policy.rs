@@ -26,18 +26,26 @@ fn one_room(room: &str) -> EvalOptions {
     EvalOptions { workers: 1, ..EvalOptions::new(vec![room.to_string()], backbone) }
 }
 
+/// The shipped policy `models/FILE` (blob or ONNX) flown in process with `opts`.
+fn fly_in_process(file: &str, opts: &EvalOptions) -> FlightEval {
+    let model = StudentModel::load(&crossroom_tests::workspace().join("models").join(file)).expect("model");
+    eval_in_process(&model, opts, &|_| {}).expect("in-process flight").remove(0)
+}
+
 /// The shipped blob `models/NAME` flown in `room` through the full stack, then in process.
 fn full_stack_and_in_process(name: &str, room: &str) -> (FlightEval, FlightEval) {
     let policy = crossroom_tests::workspace().join("models").join(name);
     let opts = one_room(room);
     let stack = eval_full_stack(&crossroom_tests::fw_binary(), &policy, &opts, &|_| {}).expect("full-stack flight");
-    let model = StudentModel::load(&policy).expect("blob");
-    let local = eval_in_process(&model, &opts, &|_| {}).expect("in-process flight");
-    (stack.into_iter().next().expect("one flight"), local.into_iter().next().expect("one flight"))
+    (stack.into_iter().next().expect("one flight"), fly_in_process(name, &opts))
 }
 
-/// `full_stack_and_in_process(name, room)` flew the same frames with the same controls.
-fn assert_same_flight(f: &FlightEval, l: &FlightEval, room: &str) {
+/// The shipped blob `models/NAME` crosses `room` through the full stack with the same frames
+/// and controls as in process.
+fn crosses_through_the_full_stack_as_in_process(name: &str, room: &str) {
+    let (f, l) = full_stack_and_in_process(name, room);
+    assert_eq!(f.outcome(), FlightStatus::Crossed, "{name} should cross {room}; max y {}", f.max_y());
+    assert!(f.imitation_loss().is_finite());
     assert_eq!(l.trajectory.rows.len(), f.trajectory.rows.len(), "{room}: same number of frames");
     for (a, b) in l.trajectory.rows.iter().zip(&f.trajectory.rows) {
         assert_eq!(a.pose, b.pose, "{room}: frame {} differs between in-process and full stack", a.frame);
@@ -50,11 +58,7 @@ fn assert_same_flight(f: &FlightEval, l: &FlightEval, room: &str) {
 /// `room` the same way, crossing, and end it less than `max_apart_m` apart across the room.
 fn int8_and_float_both_cross(name: &str, room: &str, max_apart_m: f32) {
     let opts = one_room(room);
-    let fly = |file: &str| {
-        let model = StudentModel::load(&crossroom_tests::workspace().join("models").join(file)).expect("model");
-        eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0)
-    };
-    let (int8, float) = (fly(&format!("{name}.q8")), fly(&format!("{name}.onnx")));
+    let (int8, float) = (fly_in_process(&format!("{name}.q8"), &opts), fly_in_process(&format!("{name}.onnx"), &opts));
     assert_eq!(int8.outcome(), float.outcome(), "{name}: int8 and float end {room} differently");
     assert_eq!(int8.outcome(), FlightStatus::Crossed, "{name}: {room}");
     // Not the same numbers: the two flights take their own lines across the room.
@@ -65,10 +69,7 @@ fn int8_and_float_both_cross(name: &str, room: &str, max_apart_m: f32) {
 
 #[test]
 fn the_shipped_lstm_crosses_an_rc2_val_room_through_the_full_stack_as_in_process() {
-    let (f, l) = full_stack_and_in_process("policy_lstm.q8", VAL_ROOM);
-    assert_eq!(f.outcome(), FlightStatus::Crossed, "the shipped lstm should cross {VAL_ROOM}; max y {}", f.max_y());
-    assert!(f.imitation_loss().is_finite());
-    assert_same_flight(&f, &l, VAL_ROOM);
+    crosses_through_the_full_stack_as_in_process("policy_lstm.q8", VAL_ROOM);
 }
 
 #[test]
@@ -79,10 +80,7 @@ fn the_shipped_lstm_float_policy_ends_the_flight_as_the_int8_one_does() {
 
 #[test]
 fn the_rc1_lstm_crosses_a_room_through_the_full_stack_as_in_process() {
-    let (f, l) = full_stack_and_in_process("policy_rc1_lstm.q8", ROOM);
-    assert_eq!(f.outcome(), FlightStatus::Crossed, "the RC1 lstm should cross {ROOM}; max y {}", f.max_y());
-    assert!(f.imitation_loss().is_finite());
-    assert_same_flight(&f, &l, ROOM);
+    crosses_through_the_full_stack_as_in_process("policy_rc1_lstm.q8", ROOM);
 }
 
 #[test]
@@ -96,9 +94,7 @@ fn the_shipped_rc2_end_to_end_fc_crosses_a_room_it_never_trained_on() {
     // rc2:14 is one of the paper's four unknown RC2 rooms: neither the recorded flights nor
     // the DAgger flights the policy trained on were flown there.
     const UNKNOWN_ROOM: &str = "rc2:14";
-    let opts = one_room(UNKNOWN_ROOM);
-    let model = StudentModel::load(&crossroom_tests::workspace().join("models/policy_rc2_e2e_fc.q8")).expect("blob");
-    let f = eval_in_process(&model, &opts, &|_| {}).expect("flight").remove(0);
+    let f = fly_in_process("policy_rc2_e2e_fc.q8", &one_room(UNKNOWN_ROOM));
     assert_eq!(f.outcome(), FlightStatus::Crossed, "it should cross {UNKNOWN_ROOM}; max y {}", f.max_y());
 }
 

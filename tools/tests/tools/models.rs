@@ -124,13 +124,8 @@ fn the_shipped_lstm_was_chosen_on_rc2_val_trained_on_no_reserved_room_and_scored
     assert_eq!(card.architecture.kind, crossroom_train::Arch::Lstm, "models/policy_lstm is an lstm");
     assert_eq!(card.chosen_on.as_deref(), Some("rc2-val"), "the card names the rooms it was chosen on");
     let training = card.training.as_ref().expect("a training record");
-    let rooms: Vec<&str> = training
-        .data
-        .iter()
-        .flat_map(|d| {
-            d.spec.as_ref().map(|s| s.rooms.iter().map(String::as_str).collect::<Vec<_>>()).unwrap_or_default()
-        })
-        .collect();
+    let rooms: Vec<&str> =
+        training.data.iter().filter_map(|d| d.spec.as_ref()).flat_map(|s| &s.rooms).map(String::as_str).collect();
     assert!(rooms.len() >= 400, "the card lists the rooms it trained on: {}", rooms.len());
     // The lstm head's data; the frozen encoder's own rooms are in its ancestors' cards
     // (`policy_rc2_e2e_fc`, RC2's training and DAgger rooms) and the lineage.
