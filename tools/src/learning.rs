@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use crossroom_firmware::policy::PolicyInput;
 use crossroom_sitl::plot::{Series, plot_points};
+use crossroom_train::ControlLoss;
 
 use crate::card::{CardError, FlightRecord, ModelCard};
 use crate::record::DatasetSpec;
@@ -96,7 +97,7 @@ pub fn training_rooms(card: &ModelCard) -> Option<usize> {
 }
 
 /// The line a card's policy belongs to: its network, what it sees and whether its data
-/// was flown with vertical or yaw exploration noise.
+/// was flown with vertical or yaw exploration noise, and the control loss it descended.
 pub fn series_of(card: &ModelCard) -> String {
     let a = &card.architecture;
     let frozen = card.training.as_ref().is_some_and(|t| t.frozen_encoder.is_some());
@@ -112,7 +113,11 @@ pub fn series_of(card: &ModelCard) -> String {
     };
     let vertical = if explored(|s| s.vertical_noise.is_some()) { ", vertical noise" } else { "" };
     let yaw = if explored(|s| s.yaw_rate_noise.is_some()) { ", yaw noise" } else { "" };
-    format!("{} {what}{recovery}{vertical}{yaw}", a.kind)
+    // The squared error learns the labels' mean, the paper's norm their median: other
+    // policies from the same data.
+    let squared = card.training.as_ref().is_some_and(|t| t.config.loss == ControlLoss::Squared);
+    let squared = if squared { ", squared error" } else { "" };
+    format!("{} {what}{recovery}{vertical}{yaw}{squared}", a.kind)
 }
 
 /// The card's flights on `rooms`, preferring int8 in process, then int8 through the full

@@ -31,6 +31,12 @@ fn rooms_are_counted_once_across_expert_and_dagger_data() {
     let spec = vertical.training.as_mut().expect("training").data[0].spec.as_mut().expect("spec");
     spec.yaw_rate_noise = Some(crossroom_sitl::expert::NoiseParams { theta: 0.5, std: 0.2 });
     assert_eq!(learning::series_of(&vertical), "fc end to end, recovery cameras, vertical noise, yaw noise");
+    // So does the squared error in place of the paper's norm (the same data, another policy).
+    vertical.training.as_mut().expect("training").config.loss = crossroom_train::ControlLoss::Squared;
+    assert_eq!(
+        learning::series_of(&vertical),
+        "fc end to end, recovery cameras, vertical noise, yaw noise, squared error"
+    );
 }
 
 #[test]

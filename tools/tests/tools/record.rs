@@ -604,13 +604,16 @@ fn a_turn_horizon_in_the_spec_records_the_expert_that_turns_late() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains("--expert-turn-horizon") && err.contains("metres"), "{bad}: {err}");
     }
-    // docs/specs/rc2-4000-h8y1..y16 are y1..y16 with the 8 m horizon.
+    // docs/specs/rc2-4000-h8y1..y32 are y1..y32 with the 8 m horizon.
     let specs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/specs");
-    for q in 1..=16 {
+    for q in 1..=32 {
         let load = |kind: &str| DatasetSpec::load(&specs.join(format!("rc2-4000-{kind}{q}.toml"))).expect("spec");
         let (y, h) = (load("y"), load("h8y"));
         assert_eq!(h.expert_turn_horizon_m, Some(8.0), "h8y{q}");
         assert_eq!(DatasetSpec { expert_turn_horizon_m: None, ..h.clone() }, y, "h8y{q} is y{q} with the horizon");
+        if q > 16 {
+            continue;
+        }
         // rc2-4000-h8w1..w16: h8y1..y16 with wider yaw exploration.
         let w = load("h8w");
         let wide = Some(crossroom_sitl::expert::NoiseParams { theta: 0.5, std: 0.6 });
