@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 
 use crossroom_firmware::policy::PolicyInput;
 use crossroom_sitl::plot::{Series, plot_points};
-use crossroom_train::ControlLoss;
 
 use crate::card::{CardError, FlightRecord, ModelCard};
 use crate::record::DatasetSpec;
@@ -100,7 +99,8 @@ pub fn training_rooms(card: &ModelCard) -> Option<usize> {
 /// was flown with vertical or yaw exploration noise, and the control loss it descended.
 pub fn series_of(card: &ModelCard) -> String {
     let a = &card.architecture;
-    let frozen = card.training.as_ref().is_some_and(|t| t.frozen_encoder.is_some());
+    let training = card.training.as_ref();
+    let frozen = training.is_some_and(|t| t.frozen_encoder.is_some());
     let what = match a.input {
         PolicyInput::Rgb { .. } if frozen => "head on a frozen end-to-end encoder".to_string(),
         PolicyInput::Rgb { .. } => "end to end".to_string(),
@@ -109,14 +109,13 @@ pub fn series_of(card: &ModelCard) -> String {
     let recovery = if card.recovery_cameras { ", recovery cameras" } else { "" };
     // Data flown with exploration noise is another line: other training states.
     let explored = |which: fn(&DatasetSpec) -> bool| {
-        card.training.as_ref().is_some_and(|t| t.data.iter().any(|d| d.spec.as_ref().is_some_and(which)))
+        training.is_some_and(|t| t.data.iter().any(|d| d.spec.as_ref().is_some_and(which)))
     };
     let vertical = if explored(|s| s.vertical_noise.is_some()) { ", vertical noise" } else { "" };
     let yaw = if explored(|s| s.yaw_rate_noise.is_some()) { ", yaw noise" } else { "" };
     // The squared error learns the labels' mean, the paper's norm their median: other
     // policies from the same data.
-    let squared = card.training.as_ref().is_some_and(|t| t.config.loss == ControlLoss::Squared);
-    let squared = if squared { ", squared error" } else { "" };
+    let squared = if training.is_some_and(|t| !t.config.loss.is_norm()) { ", squared error" } else { "" };
     format!("{} {what}{recovery}{vertical}{yaw}{squared}", a.kind)
 }
 
