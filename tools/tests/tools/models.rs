@@ -126,11 +126,21 @@ fn the_shipped_lstm_was_chosen_on_rc2_val_trained_on_no_reserved_room_and_scored
     let training = card.training.as_ref().expect("a training record");
     let rooms: Vec<&str> =
         training.data.iter().filter_map(|d| d.spec.as_ref()).flat_map(|s| &s.rooms).map(String::as_str).collect();
-    assert!(rooms.len() >= 400, "the card lists the rooms it trained on: {}", rooms.len());
+    assert!(rooms.len() >= 800, "the card lists the RC2 rooms it trained on: {}", rooms.len());
+    // Beside them RC1's own training flights (`set = "rc1"`, docs/specs/rc1-h8.toml), so
+    // that one blob flies both sets (docs/results.md, session 32).
+    let sets: Vec<&str> =
+        training.data.iter().filter_map(|d| d.spec.as_ref()).filter_map(|s| s.set.as_deref()).collect();
+    assert_eq!(sets, ["rc1"], "the card lists RC1's flights as a data set of its own");
     // The lstm head's data; the frozen encoder's own rooms are in its ancestors' cards
     // (`policy_rc2_e2e_fc`, RC2's training and DAgger rooms) and the lineage.
     crossroom_tools::rooms::refuse_held_out(rooms.iter().copied(), "train").expect("no reserved room trained on");
-    for key in ["rc2-val int8 in process", "rc2-test100 int8 full stack", "rc2-test100 float in process"] {
+    for key in [
+        "rc2-val int8 in process",
+        "rc2-test100 int8 full stack",
+        "rc2-test100 float in process",
+        "rc1 int8 in process",
+    ] {
         assert!(card.metrics.flights.contains_key(key), "the card records `{key}`: {:?}", card.metrics.flights.keys());
     }
 }

@@ -620,4 +620,15 @@ fn a_turn_horizon_in_the_spec_records_the_expert_that_turns_late() {
         assert_eq!(w.yaw_rate_noise, wide, "h8w{q}");
         assert_eq!(DatasetSpec { yaw_rate_noise: h.yaw_rate_noise, ..w }, h, "h8w{q} is h8y{q} with std 0.6");
     }
+    // docs/specs/rc1-h8.toml (the shipped lstm's RC1 data): RC1's 108 training flights, as
+    // `--set rc1` plans them, under the h8y sets' expert and exploration noise.
+    let rc1 = DatasetSpec::load(&specs.join("rc1-h8.toml")).expect("rc1-h8.toml");
+    let h8y1 = DatasetSpec::load(&specs.join("rc2-4000-h8y1.toml")).expect("h8y1");
+    assert_eq!(
+        (rc1.vertical_noise, rc1.yaw_rate_noise, rc1.expert_turn_horizon_m),
+        (h8y1.vertical_noise, h8y1.yaw_rate_noise, h8y1.expert_turn_horizon_m),
+        "rc1-h8 flies h8y's expert and noise"
+    );
+    assert_eq!(plan(&rc1).expect("plan"), plan(&DatasetSpec::set("rc1", rc1.seed)).expect("plan"), "RC1's own flights");
+    assert_eq!(plan(&rc1).expect("plan").len(), 108);
 }
