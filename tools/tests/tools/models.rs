@@ -124,13 +124,12 @@ fn the_shipped_lstm_was_chosen_on_rc2_val_trained_on_no_reserved_room_and_scored
     assert_eq!(card.architecture.kind, crossroom_train::Arch::Lstm, "models/policy_lstm is an lstm");
     assert_eq!(card.chosen_on.as_deref(), Some("rc2-val"), "the card names the rooms it was chosen on");
     let training = card.training.as_ref().expect("a training record");
-    let rooms: Vec<&str> =
-        training.data.iter().filter_map(|d| d.spec.as_ref()).flat_map(|s| &s.rooms).map(String::as_str).collect();
+    let specs: Vec<_> = training.data.iter().filter_map(|d| d.spec.as_ref()).collect();
+    let rooms: Vec<&str> = specs.iter().flat_map(|s| &s.rooms).map(String::as_str).collect();
     assert!(rooms.len() >= 800, "the card lists the RC2 rooms it trained on: {}", rooms.len());
     // Beside them RC1's own training flights (`set = "rc1"`, docs/specs/rc1-h8.toml), so
     // that one blob flies both sets (docs/results.md, session 32).
-    let sets: Vec<&str> =
-        training.data.iter().filter_map(|d| d.spec.as_ref()).filter_map(|s| s.set.as_deref()).collect();
+    let sets: Vec<&str> = specs.iter().filter_map(|s| s.set.as_deref()).collect();
     assert_eq!(sets, ["rc1"], "the card lists RC1's flights as a data set of its own");
     // The lstm head's data; the frozen encoder's own rooms are in its ancestors' cards
     // (`policy_rc2_e2e_fc`, RC2's training and DAgger rooms) and the lineage.

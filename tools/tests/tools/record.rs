@@ -629,6 +629,7 @@ fn a_turn_horizon_in_the_spec_records_the_expert_that_turns_late() {
         (h8y1.vertical_noise, h8y1.yaw_rate_noise, h8y1.expert_turn_horizon_m),
         "rc1-h8 flies h8y's expert and noise"
     );
-    assert_eq!(plan(&rc1).expect("plan"), plan(&DatasetSpec::set("rc1", rc1.seed)).expect("plan"), "RC1's own flights");
-    assert_eq!(plan(&rc1).expect("plan").len(), 108);
+    let flights = plan(&rc1).expect("plan");
+    assert_eq!(flights, plan(&DatasetSpec::set("rc1", rc1.seed)).expect("plan"), "RC1's own flights");
+    assert_eq!(flights.len(), 108);
 }
