@@ -242,6 +242,52 @@ proptest! {
         prop_assert_eq!(q.quantize(x) as i32, want, "x {} scale {}", x, scale);
     }
 
+    /// The input layer's quantiser over a whole slice (sixteen lanes at a time on AVX-512)
+    /// equals [`QParams::quantize`] value by value: any length (a partial last group), any
+    /// bit pattern (NaN, infinities and values far past int8 among them), any scale (0, NaN
+    /// and infinities too) and any zero point, the saturating add at i32's ends included.
+    #[test]
+    fn quantize_into_equals_quantize_value_by_value(
+        n in 0usize..70,
+        out_len in 0usize..70,
+        scale_bits in prop_oneof![any::<u32>(), 1u32..0x7f7f_ffff, Just(0u32), Just(1.0f32.to_bits()), Just(f32::NAN.to_bits()), Just(f32::INFINITY.to_bits())],
+        zp in prop_oneof![-128i32..=127, any::<i32>(), Just(i32::MIN), Just(i32::MAX)],
+        seed in any::<u64>(),
+    ) {
+        let mut rnd = random_bytes(seed);
+        let x: Vec<f32> = (0..n)
+            .map(|k| match k % 9 {
+                0 => f32::from_bits(u32::from_le_bytes([rnd(), rnd(), rnd(), rnd()])),
+                1 => (rnd() as i8) as f32 * 0.37,
+                2 => [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0, 2.1e9, -2.2e9, 0.5, -0.5, 2_147_483_648.0, -2_147_483_648.0, 3e9, -3e9][rnd() as usize % 13],
+                _ => ((rnd() as i8) as f32 - 0.5) * 0.003 * (1 + rnd() % 8) as f32,
+            })
+            .collect();
+        let q = QParams { scale: f32::from_bits(scale_bits), zero_point: zp };
+        let mut got = vec![99i8; out_len];
+        q.quantize_into(&x, &mut got);
+        for (k, g) in got.iter().enumerate() {
+            let want = if k < n { q.quantize(x[k]) } else { 99 };
+            prop_assert_eq!(*g, want, "value {} ({:e}) of {}, scale {:e}, zp {}", k, x.get(k).copied().unwrap_or(0.0), n, q.scale, zp);
+        }
+    }
+
+    /// The LSTM cell update (compiled for AVX-512 where the CPU has it) equals the portable
+    /// code the Cortex-M4F runs: any width, any gate pre-activations and cell states (the
+    /// tables' ends and the cell's saturation included).
+    #[test]
+    fn lstm_cell_equals_the_portable_cell(n in 0usize..140, seed in any::<u64>()) {
+        let mut rnd = random_bytes(seed);
+        let mut word = move || i16::from_le_bytes([rnd(), rnd()]);
+        let gates: Vec<i16> = (0..4 * n).map(|k| if k % 7 == 0 { [i16::MIN, i16::MAX][k % 2] } else { word() }).collect();
+        let c0: Vec<i16> = (0..n).map(|_| word()).collect();
+        let (mut c, mut h) = (c0.clone(), vec![0i8; n]);
+        let (mut c_ref, mut h_ref) = (c0, vec![0i8; n]);
+        quant::lstm_cell(&gates, &mut c, &mut h);
+        quant::lstm_cell_portable(&gates, &mut c_ref, &mut h_ref);
+        prop_assert_eq!((c, h), (c_ref, h_ref));
+    }
+
     /// A block of LSTM gate pre-activations (eight at a time on AVX2) equals the gate-by-gate
     /// definition: any block length (a last group of fewer than eight), any accumulators,
     /// multipliers and shifts beyond the blob's range on both sides (left shifts, shifts

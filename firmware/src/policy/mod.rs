@@ -253,9 +253,7 @@ impl<'a> Policy<'a> {
                 // Shift the ring by one frame; until five frames arrived, repeat the first.
                 let n = d * FC5_FRAMES;
                 self.ring.copy_within(d..n, 0);
-                for (dst, &x) in self.ring[n - d..n].iter_mut().zip(features) {
-                    *dst = q.quantize(x);
-                }
+                q.quantize_into(features, &mut self.ring[n - d..n]);
                 if self.ring_filled == 0 {
                     for k in 0..FC5_FRAMES - 1 {
                         self.ring.copy_within(n - d..n, k * d);
@@ -266,9 +264,7 @@ impl<'a> Policy<'a> {
                 n
             }
             _ => {
-                for (dst, &x) in self.act[0][..d].iter_mut().zip(features) {
-                    *dst = q.quantize(x);
-                }
+                q.quantize_into(features, &mut self.act[0][..d]);
                 d
             }
         };

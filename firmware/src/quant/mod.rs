@@ -14,6 +14,8 @@
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod avx2;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod avx512;
 pub mod lut;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod vnni;
@@ -99,6 +101,7 @@ pub struct QParams {
 
 impl QParams {
     /// Quantise one value.
+    #[inline]
     pub fn quantize(self, x: f32) -> i8 {
         // Without branches, so that a loop of them vectorises (the policy's input layer):
         // `round_i32` of the quotient (`as i32` saturates, and −0.0 rounds to 0 either way).
@@ -106,6 +109,22 @@ impl QParams {
         let q = ((v + 0.5f32.copysign(v)) as i32).saturating_add(self.zero_point);
         let q = if x.is_finite() { q } else { self.zero_point };
         q.clamp(-128, 127) as i8
+    }
+
+    /// Quantise `x` into `out`, element by element (up to the shorter of the two), as
+    /// [`QParams::quantize`] does; on x86 std builds with AVX-512 the same loop runs compiled
+    /// for it (the same integers).
+    pub fn quantize_into(self, x: &[f32], out: &mut [i8]) {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if avx512::available() {
+            // SAFETY: the CPU supports AVX-512 F, BW and VL (checked just above).
+            #[allow(unsafe_code)]
+            unsafe {
+                avx512::quantize(self, x, out)
+            };
+            return;
+        }
+        quantize_portable(self, x, out)
     }
 
     /// Dequantise one value.
@@ -119,6 +138,15 @@ impl QParams {
         let scale = if hi > lo { (hi - lo) / 255.0 } else { 1.0 };
         let zp = round_i32(-128.0 - lo / scale);
         QParams { scale, zero_point: zp.clamp(-128, 127) }
+    }
+}
+
+/// [`QParams::quantize_into`] in plain Rust, every target; public so that tests hold the
+/// vectorised copy to it.
+#[inline(always)]
+pub fn quantize_portable(q: QParams, x: &[f32], out: &mut [i8]) {
+    for (d, &v) in out.iter_mut().zip(x) {
+        *d = q.quantize(v);
     }
 }
 
@@ -433,7 +461,24 @@ fn interpolate(t: &[i16; 257], x: i16) -> i16 {
 /// One LSTM cell update in fixed point. `gates` holds the four Q3.12 pre-activations per
 /// unit in ONNX order (input, output, forget, cell); `c` is the Q4.11 cell state (updated in
 /// place); the new hidden state goes to `h` as int8 with scale 1/128.
+/// On x86 std builds with AVX-512 the same loop runs compiled for it (the same integers).
 pub fn lstm_cell(gates: &[i16], c: &mut [i16], h: &mut [i8]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if avx512::available() {
+        // SAFETY: the CPU supports AVX-512 F, BW and VL (checked just above).
+        #[allow(unsafe_code)]
+        unsafe {
+            avx512::lstm_cell(gates, c, h)
+        };
+        return;
+    }
+    lstm_cell_portable(gates, c, h)
+}
+
+/// [`lstm_cell`] in plain Rust, every target; public so that tests hold the vectorised copy
+/// to it.
+#[inline(always)]
+pub fn lstm_cell_portable(gates: &[i16], c: &mut [i16], h: &mut [i8]) {
     let n = c.len().min(h.len()).min(gates.len() / 4);
     for u in 0..n {
         let i = sigmoid_q15(gates[u]) as i32;
