@@ -387,7 +387,8 @@ pub fn train(o: &TrainOptions) -> Result<TrainOutcome> {
             load_data_sets(&o.data, s.input, s.recovery, s.frame_stride, labels)?
         }
     };
-    let (train_set, val) = all.split(s.val_fraction, s.seed);
+    // Moved, not copied: the features of many rooms are held once.
+    let (train_set, val) = all.into_split(s.val_fraction, s.seed);
     let cfg = TrainConfig {
         net,
         scheme: s.scheme,

@@ -104,8 +104,26 @@ impl SequenceSet {
     }
 
     /// Split by source trajectory: about `fraction` of the trajectories (at least one, when
-    /// there are two or more) go to validation, chosen by `seed`.
+    /// there are two or more) go to validation, chosen by `seed`. The set is copied; see
+    /// [`SequenceSet::into_split`] for the same split without the copy.
     pub fn split(&self, fraction: f64, seed: u64) -> (SequenceSet, SequenceSet) {
+        let val = self.validation_sources(fraction, seed);
+        let (v, t): (Vec<_>, Vec<_>) = self.seqs.iter().cloned().partition(|s| val.contains(&s.source));
+        (SequenceSet { dim: self.dim, seqs: t }, SequenceSet { dim: self.dim, seqs: v })
+    }
+
+    /// [`SequenceSet::split`], moving the sequences instead of copying them: a training on a
+    /// frozen encoder's features holds them once (1 200 rooms of 2 048 features a frame are
+    /// about 11 GB), not twice.
+    pub fn into_split(self, fraction: f64, seed: u64) -> (SequenceSet, SequenceSet) {
+        let val = self.validation_sources(fraction, seed);
+        let dim = self.dim;
+        let (v, t): (Vec<_>, Vec<_>) = self.seqs.into_iter().partition(|s| val.contains(&s.source));
+        (SequenceSet { dim, seqs: t }, SequenceSet { dim, seqs: v })
+    }
+
+    /// The source trajectories [`SequenceSet::split`] holds out.
+    fn validation_sources(&self, fraction: f64, seed: u64) -> std::collections::BTreeSet<usize> {
         let mut sources: Vec<usize> = self.seqs.iter().map(|s| s.source).collect();
         sources.sort_unstable();
         sources.dedup();
@@ -115,9 +133,7 @@ impl SequenceSet {
         if fraction > 0.0 && n_val == 0 && sources.len() > 1 {
             n_val = 1;
         }
-        let val: std::collections::BTreeSet<usize> = sources.into_iter().take(n_val).collect();
-        let (v, t): (Vec<_>, Vec<_>) = self.seqs.iter().cloned().partition(|s| val.contains(&s.source));
-        (SequenceSet { dim: self.dim, seqs: t }, SequenceSet { dim: self.dim, seqs: v })
+        sources.into_iter().take(n_val).collect()
     }
 
     /// The mean target (the predict-the-mean baseline).
@@ -1580,5 +1596,26 @@ mod tests {
         let mut short = set.clone();
         short.seqs[0].pose.pop();
         assert!(short.validate().is_err_and(|e| e.to_string().contains("pose values")));
+    }
+
+    /// The split that moves the sequences holds out the same trajectories as the one that
+    /// copies them, every camera of a trajectory on the same side.
+    #[test]
+    fn into_split_equals_split() {
+        let mut set = data();
+        // Twelve trajectories, each seen by two cameras (two sequences of one source).
+        set.seqs = (0..24).map(|k| Sequence { source: k / 2, ..set.seqs[k % 2].clone() }).collect();
+        for (fraction, seed) in [(0.1, 0), (0.25, 7), (0.5, 3), (0.0, 1), (1.0, 2)] {
+            let (train, val) = set.split(fraction, seed);
+            assert_eq!(
+                set.clone().into_split(fraction, seed),
+                (train.clone(), val.clone()),
+                "fraction {fraction}, seed {seed}"
+            );
+            assert_eq!(train.seqs.len() + val.seqs.len(), 24);
+            let held: std::collections::BTreeSet<usize> = val.seqs.iter().map(|q| q.source).collect();
+            assert!(train.seqs.iter().all(|q| !held.contains(&q.source)), "a trajectory on both sides");
+            assert_eq!(held.len(), (12.0 * fraction).round() as usize);
+        }
     }
 }
