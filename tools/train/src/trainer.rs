@@ -107,9 +107,7 @@ impl SequenceSet {
     /// there are two or more) go to validation, chosen by `seed`. The set is copied; see
     /// [`SequenceSet::into_split`] for the same split without the copy.
     pub fn split(&self, fraction: f64, seed: u64) -> (SequenceSet, SequenceSet) {
-        let val = self.validation_sources(fraction, seed);
-        let (v, t): (Vec<_>, Vec<_>) = self.seqs.iter().cloned().partition(|s| val.contains(&s.source));
-        (SequenceSet { dim: self.dim, seqs: t }, SequenceSet { dim: self.dim, seqs: v })
+        self.clone().into_split(fraction, seed)
     }
 
     /// [`SequenceSet::split`], moving the sequences instead of copying them: a training on a
@@ -122,7 +120,7 @@ impl SequenceSet {
         (SequenceSet { dim, seqs: t }, SequenceSet { dim, seqs: v })
     }
 
-    /// The source trajectories [`SequenceSet::split`] holds out.
+    /// The source trajectories [`SequenceSet::into_split`] holds out.
     fn validation_sources(&self, fraction: f64, seed: u64) -> std::collections::BTreeSet<usize> {
         let mut sources: Vec<usize> = self.seqs.iter().map(|s| s.source).collect();
         sources.sort_unstable();
@@ -1598,24 +1596,30 @@ mod tests {
         assert!(short.validate().is_err_and(|e| e.to_string().contains("pose values")));
     }
 
-    /// The split that moves the sequences holds out the same trajectories as the one that
-    /// copies them, every camera of a trajectory on the same side.
+    /// The split holds out whole trajectories (every camera of one on the same side), as
+    /// many as the fraction asks, and the same ones it drew when it still copied the set (the
+    /// draw's code did not change; pinned here so that it does not, since a run's card reports
+    /// losses on the split its seed drew).
     #[test]
-    fn into_split_equals_split() {
+    fn the_split_holds_out_whole_trajectories_as_it_always_drew_them() {
         let mut set = data();
         // Twelve trajectories, each seen by two cameras (two sequences of one source).
         set.seqs = (0..24).map(|k| Sequence { source: k / 2, ..set.seqs[k % 2].clone() }).collect();
-        for (fraction, seed) in [(0.1, 0), (0.25, 7), (0.5, 3), (0.0, 1), (1.0, 2)] {
-            let (train, val) = set.split(fraction, seed);
-            assert_eq!(
-                set.clone().into_split(fraction, seed),
-                (train.clone(), val.clone()),
-                "fraction {fraction}, seed {seed}"
-            );
+        let drawn: [(f64, u64, &[usize]); 5] = [
+            (0.1, 0, &[6]),
+            (0.25, 7, &[4, 6, 7]),
+            (0.5, 3, &[0, 2, 4, 8, 9, 11]),
+            (0.0, 1, &[]),
+            (1.0, 2, &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11]),
+        ];
+        for (fraction, seed, want) in drawn {
+            let (train, val) = set.clone().into_split(fraction, seed);
+            assert_eq!(set.split(fraction, seed), (train.clone(), val.clone()), "fraction {fraction}, seed {seed}");
             assert_eq!(train.seqs.len() + val.seqs.len(), 24);
             let held: std::collections::BTreeSet<usize> = val.seqs.iter().map(|q| q.source).collect();
             assert!(train.seqs.iter().all(|q| !held.contains(&q.source)), "a trajectory on both sides");
-            assert_eq!(held.len(), (12.0 * fraction).round() as usize);
+            assert_eq!(val.seqs.len(), 2 * held.len(), "a trajectory's cameras split up");
+            assert_eq!(held.into_iter().collect::<Vec<_>>(), want, "fraction {fraction}, seed {seed}");
         }
     }
 }
