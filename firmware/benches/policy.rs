@@ -38,11 +38,19 @@ fn lstm(i: usize, h: usize, seed: usize) -> FloatLayer {
     })
 }
 
-/// Microseconds a call: the median of five runs of `iters` calls (after a warm-up), which
-/// neighbours on a shared machine disturb less than a single mean.
+/// How long each measurement first runs unmeasured, so that no measured call pays for
+/// cold caches (a count of calls alone is 3 ms for the lstm step).
+const WARM_UP: std::time::Duration = std::time::Duration::from_millis(300);
+
+/// Microseconds a call: the median of five runs of `iters` calls (after [`WARM_UP`] and at
+/// least `iters / 10` calls), which neighbours on a shared machine disturb less than a
+/// single mean.
 fn time(mut f: impl FnMut(), iters: u32) -> f64 {
-    for _ in 0..iters / 10 {
+    let t = Instant::now();
+    let mut n = 0;
+    while n < iters / 10 || t.elapsed() < WARM_UP {
         f();
+        n += 1;
     }
     let mut runs: Vec<f64> = (0..5)
         .map(|_| {

@@ -182,13 +182,14 @@ proptest! {
 
     /// A matrix-vector product (the LSTM's gates, a dense layer) equals the portable kernel
     /// row by row, on the dispatching entry point and on every kernel this CPU has that
-    /// takes the shapes: any row count (a last group of one to three rows), any row length
+    /// takes the shapes: any row count (blocks of sixteen rows, then a last group of one to
+    /// three rows), any row length
     /// (a tail of 0 to 31 bytes past the whole chunks), an activation vector shorter or
     /// longer than the rows, a matrix that does not hold every row, and matrices with and without −128
     /// weights (the AVX2 kernel takes only those without).
     #[test]
     fn matrix_vector_products_equal_the_portable_kernel(
-        rows in 0usize..40,
+        rows in 0usize..72,
         cols in 0usize..300,
         extra in 0usize..5,
         missing in 0usize..2,
@@ -217,10 +218,52 @@ proptest! {
                 prop_assert!(k != quant::DotKernel::Portable);
                 prop_assert!(
                     !k.is_available()
-                        || held < rows
+                        || m.rows() < rows
                         || x.len() < cols
                         || (k == quant::DotKernel::Avx2 && (cols < 32 || m.holds_min()))
                 );
+            }
+        }
+    }
+
+    /// The convolution's dot products (four weight rows against a row of patches, plus the
+    /// bias) equal their definition on every kernel this CPU has: strides of one to twelve
+    /// 32-byte halves (so VNNI's 64-byte chunks end in a half chunk or not), any patch
+    /// count (blocks of four and a last one to three), rows that run on past the stride as
+    /// the convolution reads them in place, and any bytes, −128 weights included where the
+    /// kernel takes them (AVX2 only without). Every kernel the CPU has takes these shapes.
+    #[test]
+    fn conv_dot_products_equal_the_portable_kernel(
+        halves in 1usize..13,
+        patches in 0usize..11,
+        overrun in 0usize..70,
+        min_free in any::<bool>(),
+        bias in any::<[i32; 4]>(),
+        seed in any::<u64>(),
+    ) {
+        let mut rnd = random_bytes(seed);
+        let stride = 32 * halves;
+        let p: Vec<i8> = (0..patches * stride).map(|_| rnd() as i8).collect();
+        let rows: Vec<Vec<u8>> = (0..4)
+            .map(|_| (0..stride + overrun).map(|_| match rnd() { 0x80 if min_free => 0x81, b => b }).collect())
+            .collect();
+        let holds_min = rows.iter().any(|r| r[..stride].contains(&0x80));
+        let r = [&rows[0][..], &rows[1][..], &rows[2][..], &rows[3][..]];
+        let (p_ref, rows_ref) = (&p, &rows);
+        let want: Vec<i32> = (0..4)
+            .flat_map(|j| {
+                (0..patches).map(move |xx| {
+                    let patch = &p_ref[xx * stride..(xx + 1) * stride];
+                    quant::dot_i8_portable(patch, &rows_ref[j][..stride]).wrapping_add(bias[j])
+                })
+            })
+            .collect();
+        for k in quant::DotKernel::ALL {
+            let mut out = vec![7i32; 4 * patches];
+            let took = quant::conv_dots_x4_on(k, &p, stride, r, &mut out, bias);
+            prop_assert!(took || !k.is_available(), "{:?} declined", k);
+            if took && !(k == quant::DotKernel::Avx2 && holds_min) {
+                prop_assert_eq!(&out, &want, "{:?}", k);
             }
         }
     }

@@ -6,7 +6,19 @@
 //! `cargo bench -p crossroom-tools --bench policy_vs_tract`
 
 use std::path::Path;
-use std::time::Instant;
+use std::time::{Duration, Instant};
+
+/// How long each policy first runs unmeasured, so that no measured step pays for cold
+/// caches.
+const WARM_UP: Duration = Duration::from_millis(300);
+
+/// Runs `f` for [`WARM_UP`].
+fn warm_up(mut f: impl FnMut()) {
+    let t = Instant::now();
+    while t.elapsed() < WARM_UP {
+        f();
+    }
+}
 
 use crossroom_firmware::backbone::FEATURES;
 use crossroom_firmware::policy::float::FloatEncoder;
@@ -27,6 +39,11 @@ fn main() {
         let steps = 2000;
         let mut int8 = Vec::new();
         let mut tract = Vec::new();
+        let mut out = [0.0; 6];
+        warm_up(|| q.step(std::hint::black_box(&x), &mut out).expect("step"));
+        warm_up(|| {
+            std::hint::black_box(f.run(std::hint::black_box(&x), &h, &c).expect("run"));
+        });
         for _ in 0..5 {
             let t = Instant::now();
             let mut out = [0.0; 6];
@@ -64,6 +81,11 @@ fn main() {
     let mut scratch = Box::new(ConvScratch::new());
     let steps = 100;
     let (mut int8, mut tract) = (Vec::new(), Vec::new());
+    let mut out = [0.0; 6];
+    warm_up(|| q.step_image(std::hint::black_box(&img), w, h, &mut scratch, &mut out).expect("step"));
+    warm_up(|| {
+        std::hint::black_box(f.run(std::hint::black_box(&x), &[], &[]).expect("run"));
+    });
     for _ in 0..5 {
         let t = Instant::now();
         let mut out = [0.0; 6];

@@ -681,29 +681,77 @@ pub fn conv_relu_pool(
 
 /// The dot products of `patches.len() / stride` consecutive patches with four weight rows
 /// (each at least `stride` long; `stride` a multiple of 32), plus `bias`: patch `xx` with
-/// row `j` goes to `out[j · out.len() / 4 + xx]`. With `no_min_weight` (no weight of the
-/// rows is −128) AVX2 runs two patches at a time without the −128 check; otherwise each
-/// patch goes through [`dot_i8_x4`]. Same integers either way.
+/// row `j` goes to `out[j · out.len() / 4 + xx]`. AVX-512 VNNI runs four patches at a time
+/// for any weights; AVX2 two at a time where `no_min_weight` (no weight of the rows is
+/// −128, so it can skip the check); otherwise each patch goes through [`dot_i8_x4`]. Same
+/// integers on every kernel.
 fn conv_dots_x4(patches: &[i8], stride: usize, rows: [&[u8]; 4], out: &mut [i32], bias: [i32; 4], no_min_weight: bool) {
-    let cols = patches.len().checked_div(stride).unwrap_or(0);
-    let to = out.len() / 4;
-    // The AVX2 kernel checks the stride, the rows and `out` itself, and declines (false)
-    // what it cannot take.
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if no_min_weight && std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        #[allow(unsafe_code)]
-        if unsafe { avx2::conv_dots_x4(patches, stride, cols, rows, out, bias) } {
+    for kernel in [DotKernel::Avx512Vnni, DotKernel::Avx2] {
+        if (kernel != DotKernel::Avx2 || no_min_weight) && conv_dots_x4_on(kernel, patches, stride, rows, out, bias) {
             return;
         }
     }
-    let _ = no_min_weight;
+    // The −128 check where AVX2 has it (a matrix with −128 weights on a CPU without VNNI).
+    conv_dots_each(patches, stride, rows, out, bias, dot_i8_x4);
+}
+
+/// [`conv_dots_x4_on`] one patch at a time through `dot`.
+fn conv_dots_each(
+    patches: &[i8],
+    stride: usize,
+    rows: [&[u8]; 4],
+    out: &mut [i32],
+    bias: [i32; 4],
+    dot: impl Fn(&[i8], [&[u8]; 4]) -> [i32; 4],
+) {
+    let cols = patches.len().checked_div(stride).unwrap_or(0);
+    let to = out.len() / 4;
     let rows = rows.map(|r| &r[..stride.min(r.len())]);
     for xx in 0..cols.min(to) {
-        let d = dot_i8_x4(&patches[xx * stride..(xx + 1) * stride], rows);
+        let d = dot(&patches[xx * stride..(xx + 1) * stride], rows);
         for j in 0..4 {
             out[j * to + xx] = d[j].wrapping_add(bias[j]);
         }
+    }
+}
+
+/// The convolution's dot products of [`conv_relu_pool`] (four weight rows against
+/// `patches.len() / stride` patches, plus `bias`, patch `xx` with row `j` to
+/// `out[j · out.len() / 4 + xx]`) on the named kernel; `false` (nothing written) where this
+/// build or CPU cannot run it, or where a SIMD kernel does not take the shapes: a stride
+/// that is not whole 32-byte chunks, rows shorter than it, an `out` too short. The AVX2
+/// kernel is exact only where no weight is −128 (the caller checks);
+/// [`DotKernel::Portable`] takes everything.
+pub fn conv_dots_x4_on(
+    kernel: DotKernel,
+    patches: &[i8],
+    stride: usize,
+    rows: [&[u8]; 4],
+    out: &mut [i32],
+    bias: [i32; 4],
+) -> bool {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    let cols = patches.len().checked_div(stride).unwrap_or(0);
+    match kernel {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        // SAFETY: the CPU supports AVX-512 F, BW and VNNI (checked first); the kernel checks
+        // the stride, the rows and `out` itself, and declines what it cannot take.
+        #[allow(unsafe_code)]
+        DotKernel::Avx512Vnni => {
+            kernel.is_available() && unsafe { vnni::conv_dots_x4(patches, stride, cols, rows, out, bias) }
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        // SAFETY: the CPU supports AVX2 (checked first); the kernel checks the shapes.
+        #[allow(unsafe_code)]
+        DotKernel::Avx2 => {
+            kernel.is_available() && unsafe { avx2::conv_dots_x4(patches, stride, cols, rows, out, bias) }
+        }
+        DotKernel::Portable => {
+            conv_dots_each(patches, stride, rows, out, bias, |p, rows| rows.map(|r| dot_i8_portable(p, r)));
+            true
+        }
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        _ => false,
     }
 }
 

@@ -1,29 +1,33 @@
-//! Four int8 dot products at once with AVX-512 VNNI (`vpdpbusd`: 64 byte products summed
-//! into sixteen i32 lanes in one instruction), for x86 companion computers that have it
-//! (Intel since Ice Lake and Sapphire Rapids, AMD since Zen 4); chosen at run time by
-//! [`super::dot_i8_x4`] before the AVX2 kernel. The same integers as the portable kernel
-//! for every input (`firmware/tests/quant.rs` holds each kernel to it).
+//! int8 dot products with AVX-512 VNNI (`vpdpbusd`: 64 byte products summed into sixteen
+//! i32 lanes in one instruction), for x86 companion computers that have it (Intel since Ice
+//! Lake and Sapphire Rapids, AMD since Zen 4); chosen at run time by [`super::dot_i8_x4`],
+//! [`super::dot_i8_rows`] and the convolution before the AVX2 kernels. The same integers as
+//! the portable kernel for every input (`firmware/tests/quant.rs` holds each kernel to it).
 //!
 //! Written by hand because no crate offers an exact int8 dot product on this instruction.
 //! `vpdpbusd` multiplies unsigned bytes by signed ones and, unlike `vpmaddubsw`, never
-//! saturates (each product fits 16 bits, four of them sum into an i32 lane). The weight
-//! goes on the unsigned side with its sign bit flipped, w + 128 ∈ [0, 255], and the
-//! activation stays signed, so
+//! saturates (each product fits 16 bits, four of them sum into an i32 lane). One side goes
+//! on the unsigned side with its sign bit flipped, v + 128 ∈ [0, 255], and the other stays
+//! signed. For the matrix-vector products (the LSTM's gates, the dense layers) that is the
+//! weight:
 //!
 //!   Σ x·w = Σ x·(w + 128) − 128 · Σ x,
 //!
-//! where Σ x is one more `vpdpbusd` (against ones) per activation chunk, shared by the four
-//! rows. There is no exception for any weight (−128 included) and no per-row work outside
-//! the loop. The last, partial chunk is a masked load (AVX-512 suppresses faults on masked
-//! lanes): the activations' masked lanes read as zero, so their products vanish whatever
-//! the weight lanes hold.
+//! where Σ x is one more `vpdpbusd` (against ones) per activation chunk, shared by every
+//! row. Rows go sixteen at a time (sixteen independent accumulators keep the unit busy; four
+//! left it waiting on each one's latency), then four. For the convolution it is the patch,
+//! shared by four weight rows, with Σ w folded into the bias ([`conv_dots_x4`]). There is no
+//! exception for any weight (−128 included) and no per-row work outside the loop. A last,
+//! partial chunk is a masked load (AVX-512 suppresses faults on masked lanes): the masked
+//! lanes read as zero, so their products vanish whatever the other side holds.
 
 #![allow(unsafe_code)]
 
 use core::arch::x86_64::{
-    __m512i, __mmask64, _mm256_add_epi32, _mm512_castsi512_si256, _mm512_dpbusd_epi32, _mm512_extracti64x4_epi64,
-    _mm512_loadu_si512, _mm512_maskz_loadu_epi8, _mm512_reduce_add_epi32, _mm512_set1_epi8, _mm512_setzero_si512,
-    _mm512_xor_si512,
+    __m512i, __mmask64, _mm256_add_epi32, _mm512_add_epi32, _mm512_castsi512_si256, _mm512_dpbusd_epi32,
+    _mm512_extracti64x4_epi64, _mm512_loadu_si512, _mm512_maskz_loadu_epi8, _mm512_reduce_add_epi32, _mm512_set1_epi8,
+    _mm512_set1_epi32, _mm512_setzero_si512, _mm512_shuffle_i32x4, _mm512_storeu_si512, _mm512_sub_epi32,
+    _mm512_unpackhi_epi32, _mm512_unpackhi_epi64, _mm512_unpacklo_epi32, _mm512_unpacklo_epi64, _mm512_xor_si512,
 };
 
 const LANES: usize = 64;
@@ -149,19 +153,90 @@ pub(super) fn dot_i8_x4(x: &[i8], rows: [&[u8]; 4]) -> [i32; 4] {
     hsum4(dots4(xb, rows, n)).map(|a| a.wrapping_sub(off))
 }
 
+/// Rows a block of [`dot_i8_rows`] takes at once: sixteen chains of `vpdpbusd` in flight
+/// (four left the unit waiting on each one's latency), and one vector of sixteen sums.
+const BLOCK_ROWS: usize = 16;
+
+/// The sixteen accumulators of the rows of `block` (row k at `k · cols`), each
+/// Σ x·(w + 128) in sixteen lanes, over `cols` bytes.
+///
+/// # Safety
+/// `block.len() ≥ 16 · cols`, `xb.len() ≥ cols`, and the CPU has AVX-512 F, BW and VNNI.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn dots16(xb: &[u8], block: &[u8], cols: usize) -> [__m512i; BLOCK_ROWS] {
+    debug_assert!(block.len() >= BLOCK_ROWS * cols && xb.len() >= cols);
+    let flip = _mm512_set1_epi8(i8::MIN);
+    let mut a = [_mm512_setzero_si512(); BLOCK_ROWS];
+    let mut i = 0;
+    while i + LANES <= cols {
+        // SAFETY: `i + 64 ≤ cols ≤ xb.len()`, and row k's chunk ends at
+        // `k · cols + i + 64 ≤ 16 · cols ≤ block.len()`.
+        let xv = unsafe { load(xb, i) };
+        for (k, acc) in a.iter_mut().enumerate() {
+            let wv = unsafe { load(block, k * cols + i) };
+            *acc = _mm512_dpbusd_epi32(*acc, _mm512_xor_si512(wv, flip), xv);
+        }
+        i += LANES;
+    }
+    if i < cols {
+        let m = chunk_mask(i, cols);
+        // SAFETY: `i < cols`, and the mask sets lanes below `cols − i` only, so every
+        // lane read lies in `x` and in row k.
+        let xv = unsafe { load_masked(xb, i, m) };
+        for (k, acc) in a.iter_mut().enumerate() {
+            let wv = unsafe { load_masked(block, k * cols + i, m) };
+            *acc = _mm512_dpbusd_epi32(*acc, _mm512_xor_si512(wv, flip), xv);
+        }
+    }
+    a
+}
+
+/// The sixteen lane sums of sixteen vectors, as one vector in row order: pairs of rows
+/// interleaved and added (32-bit, then 64-bit lanes), then the four 128-bit quarters
+/// gathered and added twice. Integer adds wrap, so the order does not change a sum.
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn hsum16(a: [__m512i; BLOCK_ROWS]) -> __m512i {
+    // Per 128-bit quarter: [r0₀+r0₂, r1₀+r1₂, r0₁+r0₃, r1₁+r1₃] for each pair of rows.
+    let pair = |x: __m512i, y: __m512i| _mm512_add_epi32(_mm512_unpacklo_epi32(x, y), _mm512_unpackhi_epi32(x, y));
+    let b: [__m512i; 8] = core::array::from_fn(|k| pair(a[2 * k], a[2 * k + 1]));
+    // Per quarter: rows 4k..4k+4, each the sum of that quarter's four lanes.
+    let quad = |x: __m512i, y: __m512i| _mm512_add_epi32(_mm512_unpacklo_epi64(x, y), _mm512_unpackhi_epi64(x, y));
+    let c: [__m512i; 4] = core::array::from_fn(|k| quad(b[2 * k], b[2 * k + 1]));
+    // Quarters [x₀+x₁, x₂+x₃, y₀+y₁, y₂+y₃], twice: each quarter then holds four rows' sums.
+    let halves = |x: __m512i, y: __m512i| {
+        _mm512_add_epi32(_mm512_shuffle_i32x4::<0b10_00_10_00>(x, y), _mm512_shuffle_i32x4::<0b11_01_11_01>(x, y))
+    };
+    let d = [halves(c[0], c[1]), halves(c[2], c[3])];
+    halves(d[0], d[1])
+}
+
 /// [`super::dot_i8_rows`] on AVX-512 VNNI: `out.len()` rows of the row-major `w`, each
 /// `x.len()` long. The caller has checked that `w` holds them all: a missing row would
-/// give a wrong sum for its group (memory stays safe). The offset Σ x is taken
-/// once for all rows; a last group of fewer than four rows repeats its last row.
+/// give a wrong sum for its group (memory stays safe). The offset Σ x is taken once for
+/// all rows. Blocks of sixteen rows first, then groups of four; a last group of fewer than
+/// four rows repeats its last row.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 pub(super) fn dot_i8_rows(x: &[i8], w: &[u8], out: &mut [i32]) {
     let cols = x.len();
     debug_assert!(out.len() * cols <= w.len());
     let xb = bytes(x);
     let off = offset(xb, cols);
-    for (g, o) in out.chunks_mut(4).enumerate() {
+    let mut done = 0;
+    while done + BLOCK_ROWS <= out.len() {
+        let Some(block) = w.get(done * cols..(done + BLOCK_ROWS) * cols) else { break };
+        // SAFETY: the block holds sixteen rows of `cols` bytes, `xb` is `cols` long, and the
+        // CPU has the features this function is compiled for.
+        let sums = _mm512_sub_epi32(hsum16(unsafe { dots16(xb, block, cols) }), _mm512_set1_epi32(off));
+        let o = &mut out[done..done + BLOCK_ROWS];
+        // SAFETY: `o` is sixteen i32s, 64 bytes; storeu has no alignment requirement.
+        unsafe { _mm512_storeu_si512(o.as_mut_ptr().cast(), sums) };
+        done += BLOCK_ROWS;
+    }
+    for (g, o) in out[done..].chunks_mut(4).enumerate() {
         let row = |k: usize| {
-            let r = 4 * g + k.min(o.len() - 1);
+            let r = done + 4 * g + k.min(o.len() - 1);
             w.get(r * cols..(r + 1) * cols).unwrap_or(&[])
         };
         let rows = [row(0), row(1), row(2), row(3)];
@@ -171,4 +246,97 @@ pub(super) fn dot_i8_rows(x: &[i8], w: &[u8], out: &mut [i32]) {
             *y = d.wrapping_sub(off);
         }
     }
+}
+
+/// [`super::conv_dots_x4`] on AVX-512 VNNI: four patches at a time against the four rows
+/// (sixteen accumulators), so each weight chunk is loaded once for four patches and each
+/// patch chunk once for four rows. Here the patch goes on the unsigned side, p + 128 (one
+/// `vpxord` a chunk, shared by the rows), and the weight stays signed:
+///
+///   Σ p·w = Σ (p + 128)·w − 128 · Σ w,
+///
+/// where Σ w runs over the row's `stride` bytes as they are read (a row read in place runs
+/// into the next one: the patch's zero tail no longer cancels those bytes, the correction
+/// does), once a call. Exact for every weight, −128 included. A stride that is an odd
+/// number of 32-byte halves ends in a masked chunk whose weight lanes read as zero. `false`
+/// (nothing written) for a stride that is not whole 32-byte chunks, rows shorter than it or
+/// `out` too short for `cols`: the caller then takes another kernel.
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+pub(super) fn conv_dots_x4(
+    patches: &[i8],
+    stride: usize,
+    cols: usize,
+    rows: [&[u8]; 4],
+    out: &mut [i32],
+    bias: [i32; 4],
+) -> bool {
+    let n = cols.min(patches.len().checked_div(stride).unwrap_or(0));
+    let to = out.len() / 4;
+    if stride == 0 || !stride.is_multiple_of(32) || rows.iter().any(|r| r.len() < stride) || n > to {
+        return false;
+    }
+    let rows = rows.map(|r| &r[..stride]);
+    let pb = bytes(patches);
+    let flip = _mm512_set1_epi8(i8::MIN);
+    let ones = _mm512_set1_epi8(1);
+    // The correction 128 · Σ w of each row, folded into its bias.
+    let b: [i32; 4] = core::array::from_fn(|j| {
+        let mut s = _mm512_setzero_si512();
+        let mut i = 0;
+        while i < stride {
+            // SAFETY: `i < stride = len`, and the mask sets lanes below `stride − i` only.
+            s = _mm512_dpbusd_epi32(s, ones, unsafe { load_masked(rows[j], i, chunk_mask(i, stride)) });
+            i += LANES;
+        }
+        bias[j].wrapping_sub(_mm512_reduce_add_epi32(s).wrapping_mul(128))
+    });
+    let mut put = |xx: usize, d: [i32; 4]| {
+        for (j, d) in d.into_iter().enumerate() {
+            out[j * to + xx] = d.wrapping_add(b[j]);
+        }
+    };
+    let whole = stride / LANES * LANES;
+    // The last chunk's lanes where the stride is an odd number of halves (used only then).
+    let tail = if whole < stride { chunk_mask(whole, stride) } else { 0 };
+    let mut xx = 0;
+    while xx + 4 <= n {
+        let p = &pb[xx * stride..(xx + 4) * stride];
+        let mut a = [[_mm512_setzero_si512(); 4]; 4];
+        let mut i = 0;
+        while i < stride {
+            let m = if i < whole { !0 } else { tail };
+            // SAFETY: patch q's chunk lies in `p` (`q · stride + i` plus the mask's lanes,
+            // below `stride − i`), and row j's in the row, `stride` long.
+            let xv: [__m512i; 4] =
+                core::array::from_fn(|q| _mm512_xor_si512(unsafe { load_masked(p, q * stride + i, m) }, flip));
+            let wv: [__m512i; 4] = core::array::from_fn(|j| unsafe { load_masked(rows[j], i, m) });
+            for (aq, xq) in a.iter_mut().zip(xv) {
+                for (acc, wj) in aq.iter_mut().zip(wv) {
+                    *acc = _mm512_dpbusd_epi32(*acc, xq, wj);
+                }
+            }
+            i += LANES;
+        }
+        for (q, aq) in a.into_iter().enumerate() {
+            put(xx + q, hsum4(aq));
+        }
+        xx += 4;
+    }
+    while xx < n {
+        let p = &pb[xx * stride..(xx + 1) * stride];
+        let mut a = [_mm512_setzero_si512(); 4];
+        let mut i = 0;
+        while i < stride {
+            let m = chunk_mask(i, stride);
+            // SAFETY: as above, for one patch.
+            let xv = _mm512_xor_si512(unsafe { load_masked(p, i, m) }, flip);
+            for (acc, r) in a.iter_mut().zip(rows) {
+                *acc = _mm512_dpbusd_epi32(*acc, xv, unsafe { load_masked(r, i, m) });
+            }
+            i += LANES;
+        }
+        put(xx, hsum4(a));
+        xx += 1;
+    }
+    true
 }
