@@ -8,6 +8,11 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use crossroom_firmware::backbone::FEATURES;
+use crossroom_firmware::policy::float::FloatEncoder;
+use crossroom_firmware::policy::{ConvScratch, Policy};
+use crossroom_train::runtime::OnnxPolicy;
+
 /// How long each policy first runs unmeasured, so that no measured step pays for cold
 /// caches.
 const WARM_UP: Duration = Duration::from_millis(300);
@@ -19,11 +24,6 @@ fn warm_up(mut f: impl FnMut()) {
         f();
     }
 }
-
-use crossroom_firmware::backbone::FEATURES;
-use crossroom_firmware::policy::float::FloatEncoder;
-use crossroom_firmware::policy::{ConvScratch, Policy};
-use crossroom_train::runtime::OnnxPolicy;
 
 fn main() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");

@@ -193,8 +193,9 @@ unsafe fn dots16(xb: &[u8], block: &[u8], cols: usize) -> [__m512i; BLOCK_ROWS] 
 }
 
 /// The sixteen lane sums of sixteen vectors, as one vector in row order: pairs of rows
-/// interleaved and added (32-bit, then 64-bit lanes), then the four 128-bit quarters
-/// gathered and added twice. Integer adds wrap, so the order does not change a sum.
+/// interleaved by 32-bit lanes and added, pairs of those interleaved by 64-bit lanes and
+/// added, then the four 128-bit quarters gathered and added twice. Every add is a 32-bit
+/// one, and integer adds wrap, so the order does not change a sum.
 #[inline]
 #[target_feature(enable = "avx512f")]
 fn hsum16(a: [__m512i; BLOCK_ROWS]) -> __m512i {
