@@ -331,13 +331,14 @@ proptest! {
         prop_assert_eq!((c, h), (c_ref, h_ref));
     }
 
-    /// A block of LSTM gate pre-activations (eight at a time on AVX2) equals the gate-by-gate
-    /// definition: any block length (a last group of fewer than eight), any accumulators,
+    /// A block of LSTM gate pre-activations (sixteen at a time on AVX-512, then eight on
+    /// AVX2) equals the gate-by-gate definition: any block length (groups of sixteen, of
+    /// eight, and a last few gates), any accumulators,
     /// multipliers and shifts beyond the blob's range on both sides (left shifts, shifts
     /// past 62), and tables that run short (zeros past their ends).
     #[test]
     fn gate_preactivations_equal_the_gate_by_gate_definition(
-        n in 0usize..40,
+        n in 0usize..72,
         short in 0usize..3,
         blob_range in any::<bool>(),
         seed in any::<u64>(),

@@ -79,3 +79,69 @@ pub(super) unsafe fn quantize(q: QParams, x: &[f32], out: &mut [i8]) {
 pub(super) unsafe fn lstm_cell(gates: &[i16], c: &mut [i16], h: &mut [i8]) {
     super::lstm_cell_portable(gates, c, h)
 }
+
+/// [`super::gate_preactivations`] sixteen gates at a time: the AVX2 kernel's algorithm
+/// (`avx2::gate_preactivations`, eight at a time) on 512-bit vectors, where AVX-512 has the
+/// 64-bit arithmetic shift and min/max that AVX2 builds from compares and blends. The two
+/// paths' products go in 64-bit lanes (even gates, then odd), rounded half away from zero
+/// and clamped as [`super::Multiplier::apply`] does, then summed and saturated to i16.
+/// Returns how many gates it wrote, from the first: it stops before a group whose tables
+/// run short or whose shifts need `apply`'s left-shift path (31 + shift ≤ 0), and the
+/// caller does the rest.
+///
+/// # Safety
+/// As [`quantize`].
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub(super) unsafe fn gate_preactivations(ax: &[i32], ah: &[i32], t: super::GateTables<'_>, out: &mut [i16]) -> usize {
+    use core::arch::x86_64::{
+        __m512i, _mm256_storeu_si256, _mm512_add_epi32, _mm512_add_epi64, _mm512_and_si512, _mm512_cmplt_epi32_mask,
+        _mm512_cvtepi32_epi16, _mm512_loadu_si512, _mm512_mask_blend_epi32, _mm512_max_epi64, _mm512_min_epi32,
+        _mm512_min_epi64, _mm512_mul_epi32, _mm512_set1_epi32, _mm512_set1_epi64, _mm512_slli_epi64, _mm512_sllv_epi64,
+        _mm512_srai_epi64, _mm512_srli_epi64, _mm512_srlv_epi64, _mm512_sub_epi64, _mm512_xor_si512,
+    };
+    const G: usize = 16;
+    let n = out.len().min(ax.len()).min(ah.len());
+    let tables = [t.bias, t.mult_x, t.shift_x, t.mult_h, t.shift_h];
+    let (c31, c62, one) = (_mm512_set1_epi32(31), _mm512_set1_epi32(62), _mm512_set1_epi32(1));
+    // x · m >> t in 64-bit lanes, rounded half away from zero on the magnitude (|x · m| ≤
+    // 2⁶², t in 1..=62 in each lane's low half), clamped to i32.
+    let apply = |x: __m512i, m: __m512i, t: __m512i| {
+        let t = _mm512_and_si512(t, _mm512_set1_epi64(0xFFFF_FFFF));
+        let prod = _mm512_mul_epi32(x, m);
+        let sign = _mm512_srai_epi64::<63>(prod);
+        let mag = _mm512_sub_epi64(_mm512_xor_si512(prod, sign), sign);
+        let half = _mm512_sllv_epi64(_mm512_set1_epi64(1), _mm512_sub_epi64(t, _mm512_set1_epi64(1)));
+        let r = _mm512_srlv_epi64(_mm512_add_epi64(mag, half), t);
+        let r = _mm512_sub_epi64(_mm512_xor_si512(r, sign), sign);
+        _mm512_min_epi64(_mm512_max_epi64(r, _mm512_set1_epi64(i32::MIN as i64)), _mm512_set1_epi64(i32::MAX as i64))
+    };
+    let odd = |v: __m512i| _mm512_srli_epi64::<32>(v);
+    let to_i16 = |v: __m512i| {
+        _mm512_min_epi64(_mm512_max_epi64(v, _mm512_set1_epi64(i16::MIN as i64)), _mm512_set1_epi64(i16::MAX as i64))
+    };
+    let mut g = 0;
+    while g + G <= n && tables.iter().all(|t| t.len() >= 4 * (g + G)) {
+        // Sixteen little-endian i32 of a table from byte `4g` (its length checked above).
+        // SAFETY: `4g + 64 ≤ len`; loadu has no alignment requirement.
+        let ld = |s: &[u8]| unsafe { _mm512_loadu_si512(s.as_ptr().add(4 * g).cast()) };
+        let tx = _mm512_min_epi32(_mm512_add_epi32(ld(t.shift_x), c31), c62);
+        let th = _mm512_min_epi32(_mm512_add_epi32(ld(t.shift_h), c31), c62);
+        if _mm512_cmplt_epi32_mask(tx, one) | _mm512_cmplt_epi32_mask(th, one) != 0 {
+            break;
+        }
+        // SAFETY: `g + 16 ≤ n`, the length of `ax` and `ah`.
+        let (vx, vh) =
+            unsafe { (_mm512_loadu_si512(ax.as_ptr().add(g).cast()), _mm512_loadu_si512(ah.as_ptr().add(g).cast())) };
+        let vx = _mm512_add_epi32(vx, ld(t.bias));
+        let (mx, mh) = (ld(t.mult_x), ld(t.mult_h));
+        let even = to_i16(_mm512_add_epi64(apply(vx, mx, tx), apply(vh, mh, th)));
+        let odds = to_i16(_mm512_add_epi64(apply(odd(vx), odd(mx), odd(tx)), apply(odd(vh), odd(mh), odd(th))));
+        // Even gates in the even lanes' low halves, odd ones moved up beside them; each in
+        // i16 range, so the narrowing truncation keeps it.
+        let v = _mm512_mask_blend_epi32(0xAAAA, even, _mm512_slli_epi64::<32>(odds));
+        // SAFETY: `g + 16 ≤ n ≤ out.len()`: sixteen i16, 32 bytes.
+        unsafe { _mm256_storeu_si256(out.as_mut_ptr().add(g).cast(), _mm512_cvtepi32_epi16(v)) };
+        g += G;
+    }
+    g
+}

@@ -406,7 +406,20 @@ pub struct GateTables<'a> {
     pub shift_h: &'a [u8],
 }
 
-impl GateTables<'_> {
+impl<'a> GateTables<'a> {
+    /// The tables from gate `g` on (empty past a table's end).
+    #[cfg_attr(not(all(feature = "std", target_arch = "x86_64")), allow(dead_code))]
+    fn skip_gates(&self, g: usize) -> GateTables<'a> {
+        let skip = |t: &'a [u8]| t.get(4 * g..).unwrap_or(&[]);
+        GateTables {
+            bias: skip(self.bias),
+            mult_x: skip(self.mult_x),
+            shift_x: skip(self.shift_x),
+            mult_h: skip(self.mult_h),
+            shift_h: skip(self.shift_h),
+        }
+    }
+
     /// Gate `g`'s bias and two multipliers (zeros past a table's end).
     fn at(&self, g: usize) -> (i32, Multiplier, Multiplier) {
         let v = |t: &[u8]| t.get(4 * g..4 * g + 4).map_or(0, |b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]));
@@ -423,12 +436,25 @@ pub fn gate_preactivations(ax: &[i32], ah: &[i32], t: GateTables<'_>, out: &mut 
     let n = out.len().min(ax.len()).min(ah.len());
     #[allow(unused_mut)]
     let mut done = 0;
+    // Sixteen gates at a time where the CPU has AVX-512, then eight with AVX2; each stops
+    // where its tables or shifts stop it, and the next takes over from there.
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if DotKernel::Avx2.is_available() {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        #[allow(unsafe_code)]
-        {
-            done = unsafe { avx2::gate_preactivations(&ax[..n], &ah[..n], t, &mut out[..n]) };
+    {
+        if avx512::available() {
+            // SAFETY: the CPU supports AVX-512 F, BW and VL (checked just above).
+            #[allow(unsafe_code)]
+            {
+                done = unsafe { avx512::gate_preactivations(&ax[..n], &ah[..n], t, &mut out[..n]) };
+            }
+        }
+        if DotKernel::Avx2.is_available() {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            #[allow(unsafe_code)]
+            {
+                done += unsafe {
+                    avx2::gate_preactivations(&ax[done..n], &ah[done..n], t.skip_gates(done), &mut out[done..n])
+                };
+            }
         }
     }
     for g in done..n {
