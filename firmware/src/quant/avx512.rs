@@ -1,12 +1,12 @@
 //! The LSTM step's element-wise loops for x86 CPUs with AVX-512 (sixteen lanes, masked
-//! tails), chosen at run time on x86 std builds: the input quantiser and the cell update.
-//! They compute the same integers as the portable code the Cortex-M4F runs;
-//! `firmware/tests/quant.rs` holds each to it.
+//! tails), chosen at run time on x86 std builds: the input quantiser, the gates'
+//! requantisation and the cell update. They compute the same integers as the portable code
+//! the Cortex-M4F runs; `firmware/tests/quant.rs` holds each to it.
 //!
 //! The cell is the portable Rust compiled a second time with the features enabled (an
 //! `#[inline(always)]` body), which LLVM vectorises itself; the base x86-64 target (SSE2)
-//! gives it four lanes and no masked tails. The quantiser is written with intrinsics (see
-//! [`quantize`] for why).
+//! gives it four lanes and no masked tails. The quantiser and the requantisation are
+//! written with intrinsics (see [`quantize`] and [`gate_preactivations`] for why).
 
 #![allow(unsafe_code)]
 
