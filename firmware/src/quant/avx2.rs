@@ -133,18 +133,12 @@ fn step_unchecked(acc: __m256i, ax: __m256i, x: __m256i, w: __m256i) -> __m256i 
 /// (eight accumulators). Exact only where no weight the patches meet with a negative
 /// activation is −128; [`super::conv_dots_x4`] checks the weights before calling it.
 /// `false` (nothing written) for a stride that is not whole chunks, rows shorter than it or
-/// `out` too short for `cols`: the caller then takes the portable loop.
+/// `out` too short for the `patches.len() / stride` patches: the caller then takes the
+/// portable loop.
 #[target_feature(enable = "avx2")]
-pub(super) fn conv_dots_x4(
-    patches: &[i8],
-    stride: usize,
-    cols: usize,
-    rows: [&[u8]; 4],
-    out: &mut [i32],
-    bias: [i32; 4],
-) -> bool {
+pub(super) fn conv_dots_x4(patches: &[i8], stride: usize, rows: [&[u8]; 4], out: &mut [i32], bias: [i32; 4]) -> bool {
     let chunks = stride / LANES;
-    let n = cols.min(patches.len() / stride.max(1));
+    let n = patches.len() / stride.max(1);
     let to = out.len() / 4;
     if chunks == 0 || chunks * LANES != stride || rows.iter().any(|r| r.len() < stride) || n > to {
         return false;

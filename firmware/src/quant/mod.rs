@@ -756,22 +756,18 @@ pub fn conv_dots_x4_on(
     out: &mut [i32],
     bias: [i32; 4],
 ) -> bool {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    let cols = patches.len().checked_div(stride).unwrap_or(0);
     match kernel {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         // SAFETY: the CPU supports AVX-512 F, BW and VNNI (checked first); the kernel checks
         // the stride, the rows and `out` itself, and declines what it cannot take.
         #[allow(unsafe_code)]
         DotKernel::Avx512Vnni => {
-            kernel.is_available() && unsafe { vnni::conv_dots_x4(patches, stride, cols, rows, out, bias) }
+            kernel.is_available() && unsafe { vnni::conv_dots_x4(patches, stride, rows, out, bias) }
         }
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         // SAFETY: the CPU supports AVX2 (checked first); the kernel checks the shapes.
         #[allow(unsafe_code)]
-        DotKernel::Avx2 => {
-            kernel.is_available() && unsafe { avx2::conv_dots_x4(patches, stride, cols, rows, out, bias) }
-        }
+        DotKernel::Avx2 => kernel.is_available() && unsafe { avx2::conv_dots_x4(patches, stride, rows, out, bias) },
         DotKernel::Portable => {
             conv_dots_each(patches, stride, rows, out, bias, |p, rows| rows.map(|r| dot_i8_portable(p, r)));
             true

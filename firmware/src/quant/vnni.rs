@@ -249,36 +249,64 @@ pub(super) fn dot_i8_rows(x: &[i8], w: &[u8], out: &mut [i32]) {
     }
 }
 
+/// The four rows' sums with `P` consecutive patches of `p` (each `stride` long, the patch on
+/// the unsigned side): Σ (p + 128)·w per patch and row. Every chunk is a masked load, the
+/// last one partial where the stride is an odd number of 32-byte halves, so the weight lanes
+/// past the stride read as zero.
+///
+/// # Safety
+/// `p.len() ≥ P · stride`, every row at least `stride` long, and the CPU has AVX-512 F, BW
+/// and VNNI.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn patch_dots<const P: usize>(p: &[u8], stride: usize, rows: [&[u8]; 4]) -> [[i32; 4]; P] {
+    debug_assert!(p.len() >= P * stride && rows.iter().all(|r| r.len() >= stride));
+    let flip = _mm512_set1_epi8(i8::MIN);
+    let mut a = [[_mm512_setzero_si512(); 4]; P];
+    let mut i = 0;
+    while i < stride {
+        let m = chunk_mask(i, stride);
+        // SAFETY: patch q's chunk lies in `p` (`q · stride + i` plus the mask's lanes, below
+        // `stride − i`), and row j's in the row, at least `stride` long.
+        let xv: [__m512i; P] =
+            core::array::from_fn(|q| _mm512_xor_si512(unsafe { load_masked(p, q * stride + i, m) }, flip));
+        let wv: [__m512i; 4] = core::array::from_fn(|j| unsafe { load_masked(rows[j], i, m) });
+        for (aq, xq) in a.iter_mut().zip(xv) {
+            for (acc, wj) in aq.iter_mut().zip(wv) {
+                *acc = _mm512_dpbusd_epi32(*acc, xq, wj);
+            }
+        }
+        i += LANES;
+    }
+    let mut sums = [[0; 4]; P];
+    for (s, aq) in sums.iter_mut().zip(a) {
+        *s = hsum4(aq);
+    }
+    sums
+}
+
 /// [`super::conv_dots_x4`] on AVX-512 VNNI: four patches at a time against the four rows
 /// (sixteen accumulators), so each weight chunk is loaded once for four patches and each
-/// patch chunk once for four rows. Here the patch goes on the unsigned side, p + 128 (one
-/// `vpxord` a chunk, shared by the rows), and the weight stays signed:
+/// patch chunk once for four rows; a last one to three patches one at a time. Here the
+/// patch goes on the unsigned side, p + 128 (one `vpxord` a chunk, shared by the rows), and
+/// the weight stays signed:
 ///
 ///   Σ p·w = Σ (p + 128)·w − 128 · Σ w,
 ///
 /// where Σ w runs over the row's `stride` bytes as they are read (a row read in place runs
 /// into the next one: the patch's zero tail no longer cancels those bytes, the correction
-/// does), once a call. Exact for every weight, −128 included. A stride that is an odd
-/// number of 32-byte halves ends in a masked chunk whose weight lanes read as zero. `false`
-/// (nothing written) for a stride that is not whole 32-byte chunks, rows shorter than it or
-/// `out` too short for `cols`: the caller then takes another kernel.
+/// does), once a call. Exact for every weight, −128 included. `false` (nothing written) for
+/// a stride that is not whole 32-byte chunks, rows shorter than it or `out` too short for
+/// the `patches.len() / stride` patches: the caller then takes another kernel.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-pub(super) fn conv_dots_x4(
-    patches: &[i8],
-    stride: usize,
-    cols: usize,
-    rows: [&[u8]; 4],
-    out: &mut [i32],
-    bias: [i32; 4],
-) -> bool {
-    let n = cols.min(patches.len().checked_div(stride).unwrap_or(0));
+pub(super) fn conv_dots_x4(patches: &[i8], stride: usize, rows: [&[u8]; 4], out: &mut [i32], bias: [i32; 4]) -> bool {
+    let n = patches.len().checked_div(stride).unwrap_or(0);
     let to = out.len() / 4;
     if stride == 0 || !stride.is_multiple_of(32) || rows.iter().any(|r| r.len() < stride) || n > to {
         return false;
     }
     let rows = rows.map(|r| &r[..stride]);
     let pb = bytes(patches);
-    let flip = _mm512_set1_epi8(i8::MIN);
     let ones = _mm512_set1_epi8(1);
     // The correction 128 · Σ w of each row, folded into its bias.
     let b: [i32; 4] = core::array::from_fn(|j| {
@@ -296,48 +324,19 @@ pub(super) fn conv_dots_x4(
             out[j * to + xx] = d.wrapping_add(b[j]);
         }
     };
-    let whole = stride / LANES * LANES;
-    // The last chunk's lanes where the stride is an odd number of halves (used only then).
-    let tail = if whole < stride { chunk_mask(whole, stride) } else { 0 };
     let mut xx = 0;
     while xx + 4 <= n {
-        let p = &pb[xx * stride..(xx + 4) * stride];
-        let mut a = [[_mm512_setzero_si512(); 4]; 4];
-        let mut i = 0;
-        while i < stride {
-            let m = if i < whole { !0 } else { tail };
-            // SAFETY: patch q's chunk lies in `p` (`q · stride + i` plus the mask's lanes,
-            // below `stride − i`), and row j's in the row, `stride` long.
-            let xv: [__m512i; 4] =
-                core::array::from_fn(|q| _mm512_xor_si512(unsafe { load_masked(p, q * stride + i, m) }, flip));
-            let wv: [__m512i; 4] = core::array::from_fn(|j| unsafe { load_masked(rows[j], i, m) });
-            for (aq, xq) in a.iter_mut().zip(xv) {
-                for (acc, wj) in aq.iter_mut().zip(wv) {
-                    *acc = _mm512_dpbusd_epi32(*acc, xq, wj);
-                }
-            }
-            i += LANES;
-        }
-        for (q, aq) in a.into_iter().enumerate() {
-            put(xx + q, hsum4(aq));
+        // SAFETY: four patches of `stride` bytes (`xx + 4 ≤ n`), rows `stride` long.
+        let d = unsafe { patch_dots::<4>(&pb[xx * stride..(xx + 4) * stride], stride, rows) };
+        for (q, d) in d.into_iter().enumerate() {
+            put(xx + q, d);
         }
         xx += 4;
     }
-    while xx < n {
-        let p = &pb[xx * stride..(xx + 1) * stride];
-        let mut a = [_mm512_setzero_si512(); 4];
-        let mut i = 0;
-        while i < stride {
-            let m = chunk_mask(i, stride);
-            // SAFETY: as above, for one patch.
-            let xv = _mm512_xor_si512(unsafe { load_masked(p, i, m) }, flip);
-            for (acc, r) in a.iter_mut().zip(rows) {
-                *acc = _mm512_dpbusd_epi32(*acc, xv, unsafe { load_masked(r, i, m) });
-            }
-            i += LANES;
-        }
-        put(xx, hsum4(a));
-        xx += 1;
+    for xx in xx..n {
+        // SAFETY: one patch of `stride` bytes (`xx < n`), rows `stride` long.
+        let [d] = unsafe { patch_dots::<1>(&pb[xx * stride..(xx + 1) * stride], stride, rows) };
+        put(xx, d);
     }
     true
 }
