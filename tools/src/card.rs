@@ -90,6 +90,23 @@ pub struct ModelCard {
     /// ships, with its `lineage`; an optional field, so the schema stays 2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chosen_on: Option<String>,
+    /// The policies this one averages (`crossroom ensemble`), each with its card: the
+    /// merged network has no training run of its own. An optional field, so the schema
+    /// stays 2.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ensemble: Vec<EnsembleMember>,
+}
+
+/// A member of an ensemble ([`ModelCard::ensemble`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnsembleMember {
+    /// The member's ONNX file, as it was given.
+    pub file: String,
+    /// Its sha256.
+    pub sha256: String,
+    /// Its card, as it was when merged.
+    pub card: Box<ModelCard>,
 }
 
 fn one() -> usize {
@@ -255,7 +272,18 @@ impl ModelCard {
             exported_from: None,
             lineage: Vec::new(),
             chosen_on: None,
+            ensemble: Vec::new(),
         }
+    }
+
+    /// The training runs behind the policy: its own, or each ensemble member's (in order,
+    /// through nested ensembles).
+    pub fn trainings(&self) -> Vec<&TrainingRecord> {
+        let mut all: Vec<&TrainingRecord> = self.training.iter().collect();
+        for m in &self.ensemble {
+            all.extend(m.card.trainings());
+        }
+        all
     }
 
     /// What the policy takes each frame.

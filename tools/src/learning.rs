@@ -80,11 +80,14 @@ pub fn card_path(model: &Path) -> PathBuf {
 }
 
 /// Distinct rooms in the card's training data (each data set's spec expanded as `record`
-/// plans it); `None` without a training record.
+/// plans it; an ensemble's, over its members); `None` without a training record.
 pub fn training_rooms(card: &ModelCard) -> Option<usize> {
-    let t = card.training.as_ref()?;
+    let trainings = card.trainings();
+    if trainings.is_empty() {
+        return None;
+    }
     let mut rooms = BTreeSet::new();
-    for d in &t.data {
+    for d in trainings.iter().flat_map(|t| &t.data) {
         let Some(spec) = &d.spec else { continue };
         match crate::record::plan(spec) {
             Ok(jobs) => rooms.extend(jobs.into_iter().map(|j| j.room)),
@@ -99,7 +102,9 @@ pub fn training_rooms(card: &ModelCard) -> Option<usize> {
 /// was flown with vertical or yaw exploration noise, and the control loss it descended.
 pub fn series_of(card: &ModelCard) -> String {
     let a = &card.architecture;
-    let training = card.training.as_ref();
+    // An ensemble's members share one recipe (`crossroom ensemble` merges one shape): the
+    // first member's run names it.
+    let training = card.trainings().first().copied();
     let frozen = training.is_some_and(|t| t.frozen_encoder.is_some());
     let what = match a.input {
         PolicyInput::Rgb { .. } if frozen => "head on a frozen end-to-end encoder".to_string(),
@@ -116,7 +121,11 @@ pub fn series_of(card: &ModelCard) -> String {
     // The squared error learns the labels' mean, the paper's norm their median: other
     // policies from the same data.
     let squared = if training.is_some_and(|t| !t.config.loss.is_norm()) { ", squared error" } else { "" };
-    format!("{} {what}{recovery}{vertical}{yaw}{squared}", a.kind)
+    let members = match card.ensemble.len() {
+        0 => String::new(),
+        m => format!(", mean of {m}"),
+    };
+    format!("{} {what}{recovery}{vertical}{yaw}{squared}{members}", a.kind)
 }
 
 /// The card's flights on `rooms`, preferring int8 in process, then int8 through the full

@@ -25,6 +25,7 @@ pub mod card;
 pub mod dagger;
 pub mod dataset;
 pub mod depth_labels;
+pub mod ensemble;
 pub mod eval;
 pub mod export;
 pub mod features;

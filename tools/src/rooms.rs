@@ -36,8 +36,9 @@ pub enum RoomsError {
 }
 
 /// The room ids of `s`: a set name (`rc1`, `rc2`, `rc2-known`, `rc2-dagger`,
-/// `rc2-unknown`, `rc2-val`, `rc2-test100`) or a comma list of ids (`rc1:4,rc2:12,my-room.toml`). Every id is
-/// resolved, so a bad one is an error naming it.
+/// `rc2-unknown`, `rc2-val`, `rc2-test100`) or a comma list of ids and inclusive ranges
+/// (`rc1:4,rc2:12,my-room.toml`, `rc2:9000-9099`). Every id is resolved, so a bad one is an
+/// error naming it.
 pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
     let ids: Vec<String> = match s {
         "rc1" => (0..RoomSet::Rc1.len()).map(|i| format!("rc1:{i}")).collect(),
@@ -47,7 +48,16 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
         "rc2-unknown" => rc2_group::UNKNOWN.map(|i| format!("rc2:{i}")).collect(),
         "rc2-val" => rc2_group::VALIDATION.map(|i| format!("rc2:{i}")).collect(),
         "rc2-test100" => rc2_group::TEST.map(|i| format!("rc2:{i}")).collect(),
-        list => list.split(',').map(|x| x.trim().to_string()).filter(|x| !x.is_empty()).collect(),
+        list => {
+            let mut ids = Vec::new();
+            for x in list.split(',').map(str::trim).filter(|x| !x.is_empty()) {
+                match range(x)? {
+                    Some((set, a, b)) => ids.extend((a..=b).map(|i| format!("{set}:{i}"))),
+                    None => ids.push(x.to_string()),
+                }
+            }
+            ids
+        }
     };
     if ids.is_empty() {
         return Err(RoomsError::Empty(s.into()));
@@ -56,6 +66,26 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
         resolve_room(id, 0).map_err(|e| RoomsError::Unknown { id: id.clone(), message: e.to_string() })?;
     }
     Ok(ids)
+}
+
+/// Most rooms one range names: far above any evaluation, so a typo (`rc2:1-99999999`) is
+/// an error rather than a long list.
+pub const MAX_RANGE: u64 = 10_000;
+
+/// `SET:A-B` (a set of procedural rooms, `rc1` or `rc2`, and A ≤ B) as its parts; `None`
+/// for anything else (an id, a file name with a dash in it).
+fn range(x: &str) -> Result<Option<(&str, u64, u64)>, RoomsError> {
+    let Some((set, rest)) = x.split_once(':').filter(|(s, _)| matches!(s.to_ascii_lowercase().as_str(), "rc1" | "rc2"))
+    else {
+        return Ok(None);
+    };
+    let Some((a, b)) = rest.split_once('-') else { return Ok(None) };
+    let (Ok(a), Ok(b)) = (a.parse::<u64>(), b.parse::<u64>()) else { return Ok(None) };
+    if a > b || b - a >= MAX_RANGE {
+        let message = format!("a range runs from its first room to its last, at most {MAX_RANGE} rooms");
+        return Err(RoomsError::Unknown { id: x.into(), message });
+    }
+    Ok(Some((set, a, b)))
 }
 
 /// Refuse, for `step`, any of `ids` in `rc2-val` or `rc2-test100` (looks and mirrored copies
@@ -97,5 +127,20 @@ mod tests {
         // Their neighbours, the paper's rooms and RC1 are anyone's.
         refuse_held_out(["rc2:1999", "rc2:2050", "rc2:2999", "rc2:3100", "rc2:12", "rc1:3", "rc2:40+look3"], "train")
             .expect("not reserved");
+    }
+
+    #[test]
+    fn a_range_names_its_rooms_and_a_bad_one_is_an_error_naming_it() {
+        let ids = room_list("rc2:9000-9099").expect("a range");
+        assert_eq!((ids.len(), ids[0].as_str(), ids[99].as_str()), (100, "rc2:9000", "rc2:9099"));
+        assert_eq!(room_list("rc1:2, rc2:5-6").expect("mixed"), ["rc1:2", "rc2:5", "rc2:6"]);
+        // Reversed, too long, and past RC1's last room (the error names the room).
+        for (bad, named) in [("rc2:9-3", "rc2:9-3"), ("rc2:0-10000", "rc2:0-10000"), ("rc1:17-18", "rc1:18")] {
+            let e = room_list(bad).expect_err(bad);
+            assert!(e.to_string().contains(named), "{bad}: {e}");
+        }
+        // Ranges expand before the reserved rooms are checked.
+        let ids = room_list("rc2:2990-3010").expect("a range over rc2-test100's first rooms");
+        assert!(refuse_held_out(ids.iter().map(String::as_str), "record").is_err());
     }
 }

@@ -37,6 +37,22 @@ fn rooms_are_counted_once_across_expert_and_dagger_data() {
         learning::series_of(&vertical),
         "fc end to end, recovery cameras, vertical noise, yaw noise, squared error"
     );
+    // An ensemble (`crossroom ensemble`) has no run of its own: its rooms are its members'
+    // together, its line theirs with the members counted.
+    let member = |card: &ModelCard| crossroom_tools::card::EnsembleMember {
+        file: "m.onnx".into(),
+        sha256: String::new(),
+        card: Box::new(card.clone()),
+    };
+    let mut mean = ModelCard::new(card.architecture);
+    assert_eq!(learning::training_rooms(&mean), None, "no members, no training");
+    let mut fewer = card.clone();
+    fewer.training.as_mut().expect("training").data.truncate(1);
+    mean.ensemble = vec![member(&fewer), member(&card)];
+    mean.recovery_cameras = true;
+    assert_eq!(learning::training_rooms(&mean), Some(190));
+    assert_eq!(mean.trainings().len(), 2);
+    assert_eq!(learning::series_of(&mean), "fc end to end, recovery cameras, mean of 2");
 }
 
 #[test]

@@ -5,6 +5,7 @@
 //! is what was a file of its own; `cargo test --test tools -- MODULE::` runs one.
 
 mod dagger;
+mod ensemble;
 mod learning;
 mod looks;
 mod models;

@@ -123,17 +123,21 @@ fn the_shipped_lstm_was_chosen_on_rc2_val_trained_on_no_reserved_room_and_scored
     let card = ModelCard::load(&models().join("policy_lstm.json")).expect("the shipped lstm's card");
     assert_eq!(card.architecture.kind, crossroom_train::Arch::Lstm, "models/policy_lstm is an lstm");
     assert_eq!(card.chosen_on.as_deref(), Some("rc2-val"), "the card names the rooms it was chosen on");
-    let training = card.training.as_ref().expect("a training record");
-    let specs: Vec<_> = training.data.iter().filter_map(|d| d.spec.as_ref()).collect();
-    let rooms: Vec<&str> = specs.iter().flat_map(|s| &s.rooms).map(String::as_str).collect();
-    assert!(rooms.len() >= 800, "the card lists the RC2 rooms it trained on: {}", rooms.len());
-    // Beside them RC1's own training flights (`set = "rc1"`, docs/specs/rc1-h8.toml), so
-    // that one blob flies both sets (docs/results.md, session 32).
-    let sets: Vec<&str> = specs.iter().filter_map(|s| s.set.as_deref()).collect();
-    assert_eq!(sets, ["rc1"], "the card lists RC1's flights as a data set of its own");
-    // The lstm head's data; the frozen encoder's own rooms are in its ancestors' cards
-    // (`policy_rc2_e2e_fc`, RC2's training and DAgger rooms) and the lineage.
-    crossroom_tools::rooms::refuse_held_out(rooms.iter().copied(), "train").expect("no reserved room trained on");
+    // Its own training run, or (an ensemble, `crossroom ensemble`) each member's.
+    let trainings = card.trainings();
+    assert!(!trainings.is_empty(), "the card records how it was trained");
+    for training in trainings {
+        let specs: Vec<_> = training.data.iter().filter_map(|d| d.spec.as_ref()).collect();
+        let rooms: Vec<&str> = specs.iter().flat_map(|s| &s.rooms).map(String::as_str).collect();
+        assert!(rooms.len() >= 800, "the card lists the RC2 rooms it trained on: {}", rooms.len());
+        // Beside them RC1's own training flights (`set = "rc1"`, docs/specs/rc1-h8.toml), so
+        // that one blob flies both sets (docs/results.md, session 32).
+        let sets: Vec<&str> = specs.iter().filter_map(|s| s.set.as_deref()).collect();
+        assert_eq!(sets, ["rc1"], "the card lists RC1's flights as a data set of its own");
+        // The lstm head's data; the frozen encoder's own rooms are in its ancestors' cards
+        // (`policy_rc2_e2e_fc`, RC2's training and DAgger rooms) and the lineage.
+        crossroom_tools::rooms::refuse_held_out(rooms.iter().copied(), "train").expect("no reserved room trained on");
+    }
     for key in [
         "rc2-val int8 in process",
         "rc2-test100 int8 full stack",

@@ -94,6 +94,7 @@ fn run(cli: Cli) -> Result<()> {
             let from = t::export::export(&o)?;
             outln!("{} → {} (+ {})", from.display(), o.out.display(), o.out.with_extension("json").display())?;
         }
+        Command::Ensemble(a) => outln!("{}", t::ensemble::ensemble(&a.models, &a.out)?)?,
         Command::Quantize(a) => {
             let o = QuantizeOptions {
                 calibration: a.calibration,

@@ -166,6 +166,16 @@ pub(crate) struct ExportArgs {
 }
 
 #[derive(Args)]
+pub(crate) struct EnsembleArgs {
+    /// The member ONNX policies (two or more; each with its card beside it).
+    #[arg(long = "model", required = true)]
+    pub(crate) models: Vec<PathBuf>,
+    /// Destination ONNX (its model card goes beside it as .json).
+    #[arg(long)]
+    pub(crate) out: PathBuf,
+}
+
+#[derive(Args)]
 pub(crate) struct QuantizeArgs {
     /// The ONNX policy.
     #[arg(long)]

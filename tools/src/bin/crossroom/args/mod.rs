@@ -48,6 +48,9 @@ pub(crate) enum Command {
     Train(TrainArgs),
     /// Copy a training checkpoint to an ONNX policy with its model card.
     Export(ExportArgs),
+    /// Merge policies of one shape (other seeds or data, one frozen encoder) into one wider
+    /// policy that steers as the mean of theirs; its card holds theirs.
+    Ensemble(EnsembleArgs),
     /// Quantise an ONNX policy to the firmware's int8 blob and report its error.
     Quantize(QuantizeArgs),
     /// Rewrite an int8 blob of an older format version in the current one (input recorded).

@@ -1,0 +1,92 @@
+//! `crossroom ensemble` on the shipped lstm: the merged ONNX, on tract, steers as the mean
+//! of its members frame for frame on the golden camera frames; its int8 blob stays within
+//! the shipped policies' bound of its float model; its card names its members.
+
+use std::path::{Path, PathBuf};
+
+use crossroom_firmware::frame_policy::StepNet;
+use crossroom_firmware::policy::float::{FloatEncoder, FloatLayer};
+use crossroom_tools::card::ModelCard;
+use crossroom_tools::dataset::sha256_hex;
+use crossroom_tools::eval::OnnxNet;
+use crossroom_tools::golden::GOLDEN_TENSORS;
+use crossroom_tools::quantize::run_both;
+use crossroom_train::{Sequence, SequenceSet};
+
+/// tract against the members' mean: other summation orders in a 200-unit LSTM.
+const MEAN_TOL: f32 = 1e-4;
+/// The shipped policies' int8-against-float bound (`models.rs`).
+const INT8_VS_FLOAT_RMS: f64 = 0.05;
+
+fn models() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
+}
+
+/// The golden camera frames of `models/policy_lstm` as RGB8 images, and the float inputs.
+fn golden_frames() -> (Vec<Vec<u8>>, SequenceSet) {
+    let bytes = std::fs::read(models().join("testdata/policy_lstm.golden.safetensors")).expect("golden set");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("golden parses");
+    let t = st.tensor(GOLDEN_TENSORS[0]).expect("inputs");
+    let (n, dim) = (t.shape()[0], t.shape()[1]);
+    let x: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let images = x.chunks_exact(dim).map(|f| FloatEncoder::image_bytes(f, 128, 72)).collect();
+    let set = SequenceSet {
+        dim,
+        seqs: vec![Sequence { x, y: vec![0.0; n * 6], source: 0, depth: Vec::new(), pose: Vec::new() }],
+    };
+    (images, set)
+}
+
+fn fly(onnx: &Path, images: &[Vec<u8>]) -> Vec<[f32; 6]> {
+    let mut net = OnnxNet::load(&std::fs::read(onnx).expect("onnx")).expect("loads on tract");
+    images.iter().map(|rgb| net.step_image(rgb).expect("steps")).collect()
+}
+
+#[test]
+fn the_merged_shipped_lstm_flies_as_its_members_mean_and_quantises() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let a = models().join("policy_lstm.onnx");
+    // A second member of the same shape: the shipped head with other weights.
+    let mut other = crossroom_train::onnx::import(&std::fs::read(&a).expect("onnx")).expect("imports");
+    for layer in &mut other.layers {
+        match layer {
+            FloatLayer::Lstm(l) => l.wx.iter_mut().for_each(|w| *w *= 0.8),
+            FloatLayer::Dense(d) => d.b.iter_mut().for_each(|b| *b += 0.05),
+        }
+    }
+    let b = dir.path().join("other.onnx");
+    let card = ModelCard::load(&a.with_extension("json")).expect("the shipped card");
+    crossroom_tools::export::write_policy(&b, &other, card.clone()).expect("writes");
+    let e = dir.path().join("mean.onnx");
+    let written = crossroom_tools::ensemble::ensemble(&[a.clone(), b.clone()], &e).expect("merges");
+    assert_eq!((written.members, written.hidden), (2, 200));
+
+    let (images, set) = golden_frames();
+    let (fa, fb, fe) = (fly(&a, &images), fly(&b, &images), fly(&e, &images));
+    let mut apart = 0.0f32;
+    for (i, ((ya, yb), ye)) in fa.iter().zip(&fb).zip(&fe).enumerate() {
+        for k in 0..6 {
+            let mean = 0.5 * (ya[k] + yb[k]);
+            assert!((ye[k] - mean).abs() <= MEAN_TOL, "frame {i}, control {k}: {} against the mean {mean}", ye[k]);
+            apart = apart.max((ya[k] - yb[k]).abs());
+        }
+    }
+    assert!(apart > 0.01, "the two members must steer apart for the mean to say anything ({apart})");
+
+    // The merged card holds both members' cards and checksums; the network is 200 wide.
+    let merged = ModelCard::load(&e.with_extension("json")).expect("the merged card");
+    assert_eq!(merged.architecture.hidden, 200);
+    assert!(merged.training.is_none(), "no run of its own");
+    let sums: Vec<&str> = merged.ensemble.iter().map(|m| m.sha256.as_str()).collect();
+    let sum = |p: &Path| sha256_hex(&std::fs::read(p).expect("member"));
+    assert_eq!(sums, [sum(&a), sum(&b)]);
+    assert_eq!(*merged.ensemble[0].card, card);
+
+    // Its int8 blob (calibrated on the golden frames) against its float model on them.
+    let policy = crossroom_train::onnx::import(&std::fs::read(&e).expect("onnx")).expect("imports");
+    let frames: Vec<Vec<f32>> = set.seqs[0].x.chunks_exact(set.dim).map(<[f32]>::to_vec).collect();
+    let blob = policy.quantize(&[frames]).expect("quantises");
+    let (f, q) = run_both(&blob, &std::fs::read(&e).expect("onnx"), &set, 0).expect("replays");
+    let rms = (q.iter().zip(&f).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / q.len() as f64).sqrt();
+    assert!(rms < INT8_VS_FLOAT_RMS, "int8 against float RMS {rms}");
+}
