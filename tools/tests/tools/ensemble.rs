@@ -1,5 +1,6 @@
 //! `crossroom ensemble` on the shipped lstm: the merged ONNX, on tract, steers as the mean
-//! of its members frame for frame on the golden camera frames; its int8 blob stays within
+//! of its members frame for frame on the golden camera frames, and onnxruntime agrees with
+//! tract on it; its int8 blob stays within
 //! the shipped policies' bound of its float model; its card names its members.
 
 use std::path::{Path, PathBuf};
@@ -42,6 +43,37 @@ fn fly(onnx: &Path, images: &[Vec<u8>]) -> Vec<[f32; 6]> {
     images.iter().map(|rgb| net.step_image(rgb).expect("steps")).collect()
 }
 
+/// `y` of the LSTM policy at `onnx` on `set`'s one sequence from a zero state, run by
+/// onnxruntime (`tests/python/onnx_run.py`).
+fn onnxruntime_outputs(onnx: &Path, set: &SequenceSet, hidden: usize) -> Vec<f32> {
+    let py = std::env::var_os("CROSSROOM_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"));
+    assert!(py.exists(), "no Python with onnxruntime: run ./run test (creates .venv) or set CROSSROOM_PYTHON");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let x = &set.seqs[0].x;
+    let zeros = vec![0.0f32; 2 * hidden];
+    let bytes = |v: &[f32]| v.iter().flat_map(|f| f.to_le_bytes()).collect::<Vec<u8>>();
+    let (xb, zb) = (bytes(x), bytes(&zeros));
+    fn view(shape: Vec<usize>, b: &[u8]) -> safetensors::tensor::TensorView<'_> {
+        safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape, b).expect("a tensor view")
+    }
+    let tensors = vec![
+        ("0/x".to_string(), view(vec![x.len() / set.dim, 1, set.dim], &xb)),
+        ("0/h0".to_string(), view(vec![2, 1, hidden], &zb)),
+        ("0/c0".to_string(), view(vec![2, 1, hidden], &zb)),
+    ];
+    let (inp, outp) = (dir.path().join("in.safetensors"), dir.path().join("out.safetensors"));
+    std::fs::write(&inp, safetensors::serialize(tensors, None).expect("serialises")).expect("writes");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/onnx_run.py");
+    let out = std::process::Command::new(&py).arg(script).arg(&inp).arg(&outp).arg(onnx).output().expect("python");
+    assert!(out.status.success(), "onnxruntime failed: {}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(&outp).expect("outputs");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("outputs parse");
+    let y = st.tensor("0/y").expect("onnxruntime gave y");
+    y.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
 #[test]
 fn the_merged_shipped_lstm_flies_as_its_members_mean_and_quantises() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -72,6 +104,11 @@ fn the_merged_shipped_lstm_flies_as_its_members_mean_and_quantises() {
         }
     }
     assert!(apart > 0.01, "the two members must steer apart for the mean to say anything ({apart})");
+    // onnxruntime, the second consumer of the export, on the same frames as one sequence.
+    let ort = onnxruntime_outputs(&e, &set, 200);
+    let tract: Vec<f32> = fe.iter().flatten().copied().collect();
+    let diff = ort.iter().zip(&tract).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(ort.len() == tract.len() && diff <= MEAN_TOL, "onnxruntime against tract: {diff}");
 
     // The merged card holds both members' cards and checksums; the network is 200 wide.
     let merged = ModelCard::load(&e.with_extension("json")).expect("the merged card");

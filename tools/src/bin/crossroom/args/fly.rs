@@ -13,7 +13,7 @@ pub(crate) struct EvalArgs {
     #[arg(long, required = true)]
     pub(crate) policy: Vec<PathBuf>,
     /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, rc2-val, rc2-test100, or a comma list of
-    /// ids (rc1:4,rc2:12,FILE).
+    /// ids and inclusive ranges (rc1:4,rc2:12,FILE,rc2:9000-9099).
     #[arg(long, default_value = "rc1")]
     pub(crate) rooms: String,
     /// Start as X,Z (default: the test start 0,1.5).
