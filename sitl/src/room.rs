@@ -787,16 +787,22 @@ pub mod rc2_group {
     /// `rc2-val`: fifty rooms kept for every choice (epochs, iterations, settings, which
     /// checkpoint ships). Nothing trains on them (not in the paper).
     pub const VALIDATION: Range<usize> = 2000..2050;
+    /// `rc2-val2`: a hundred more rooms for choices, since session 37 (first flown as fresh
+    /// rooms, then used to choose between two policies that `rc2-val` could not tell
+    /// apart). Nothing trains on them either (not in the paper).
+    pub const VALIDATION2: Range<usize> = 9000..9100;
     /// `rc2-test100`: a hundred rooms flown once per shipped policy and never used to
     /// choose (not in the paper).
     pub const TEST: Range<usize> = 3000..3100;
 
     /// The reserved set an RC2 room id (`rc2:2003`, `rc2:3012+look4`, `rc2:2001+mirror`)
-    /// falls in: `rc2-val` or `rc2-test100`; `None` for any other room.
+    /// falls in: `rc2-val`, `rc2-val2` or `rc2-test100`; `None` for any other room.
     pub fn held_out(id: &str) -> Option<&'static str> {
         let index = rc2_index(id)?;
         if VALIDATION.contains(&index) {
             Some("rc2-val")
+        } else if VALIDATION2.contains(&index) {
+            Some("rc2-val2")
         } else if TEST.contains(&index) {
             Some("rc2-test100")
         } else {

@@ -148,7 +148,7 @@ pub struct Job {
 }
 
 /// Expand a spec into flights; an unknown room is an error naming it, and so is a room of
-/// `rc2-val` or `rc2-test100` (nothing is recorded there).
+/// `rc2-val`, `rc2-val2` or `rc2-test100` (nothing is recorded there).
 pub fn plan(spec: &DatasetSpec) -> Result<Vec<Job>, DatasetError> {
     let bad = |m: String| DatasetError::Manifest { path: "spec".into(), message: m };
     if let Some(l) = &spec.looks {

@@ -1,7 +1,8 @@
-//! Named room sets, as every tool that takes rooms reads them, and the two reserved sets
-//! that keep scores honest: `rc2-val` (rc2:2000–2049), on which every choice is made, and
-//! `rc2-test100` (rc2:3000–3099), flown once per shipped policy. Recording, training and
-//! DAgger refuse their rooms ([`refuse_held_out`]); evaluation flies them.
+//! Named room sets, as every tool that takes rooms reads them, and the reserved sets that
+//! keep scores honest: `rc2-val` (rc2:2000–2049) and, since session 37, `rc2-val2`
+//! (rc2:9000–9099), on which every choice is made, and `rc2-test100` (rc2:3000–3099), flown
+//! once per shipped policy. Recording, training and DAgger refuse their rooms
+//! ([`refuse_held_out`]); evaluation flies them.
 
 use crossroom_sitl::room::{RoomSet, rc2_group, resolve_room};
 
@@ -35,30 +36,30 @@ pub enum RoomsError {
     },
 }
 
-/// The room ids of `s`: a set name (`rc1`, `rc2`, `rc2-known`, `rc2-dagger`,
-/// `rc2-unknown`, `rc2-val`, `rc2-test100`) or a comma list of ids and inclusive ranges
-/// (`rc1:4,rc2:12,my-room.toml`, `rc2:9000-9099`). Every id is resolved, so a bad one is an
-/// error naming it.
+/// The room ids of `s`, a comma list of set names (`rc1`, `rc2`, `rc2-known`, `rc2-dagger`,
+/// `rc2-unknown`, `rc2-val`, `rc2-val2`, `rc2-test100`), ids and inclusive ranges
+/// (`rc1:4,rc2:12,my-room.toml`, `rc2:9000-9099`, `rc2-val,rc2-val2`). Every id is resolved,
+/// so a bad one is an error naming it.
 pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
-    let ids: Vec<String> = match s {
-        "rc1" => (0..RoomSet::Rc1.len()).map(|i| format!("rc1:{i}")).collect(),
-        "rc2" => (0..RoomSet::Rc2.len()).map(|i| format!("rc2:{i}")).collect(),
-        "rc2-known" => rc2_group::TRAINING.map(|i| format!("rc2:{i}")).collect(),
-        "rc2-dagger" => rc2_group::DAGGER.map(|i| format!("rc2:{i}")).collect(),
-        "rc2-unknown" => rc2_group::UNKNOWN.map(|i| format!("rc2:{i}")).collect(),
-        "rc2-val" => rc2_group::VALIDATION.map(|i| format!("rc2:{i}")).collect(),
-        "rc2-test100" => rc2_group::TEST.map(|i| format!("rc2:{i}")).collect(),
-        list => {
-            let mut ids = Vec::new();
-            for x in list.split(',').map(str::trim).filter(|x| !x.is_empty()) {
-                match range(x)? {
-                    Some((set, a, b)) => ids.extend((a..=b).map(|i| format!("{set}:{i}"))),
-                    None => ids.push(x.to_string()),
-                }
-            }
-            ids
+    let mut ids = Vec::new();
+    for x in s.split(',').map(str::trim).filter(|x| !x.is_empty()) {
+        let set: Option<Vec<String>> = match x {
+            "rc1" => Some((0..RoomSet::Rc1.len()).map(|i| format!("rc1:{i}")).collect()),
+            "rc2" => Some((0..RoomSet::Rc2.len()).map(|i| format!("rc2:{i}")).collect()),
+            "rc2-known" => Some(rc2_group::TRAINING.map(|i| format!("rc2:{i}")).collect()),
+            "rc2-dagger" => Some(rc2_group::DAGGER.map(|i| format!("rc2:{i}")).collect()),
+            "rc2-unknown" => Some(rc2_group::UNKNOWN.map(|i| format!("rc2:{i}")).collect()),
+            "rc2-val" => Some(rc2_group::VALIDATION.map(|i| format!("rc2:{i}")).collect()),
+            "rc2-val2" => Some(rc2_group::VALIDATION2.map(|i| format!("rc2:{i}")).collect()),
+            "rc2-test100" => Some(rc2_group::TEST.map(|i| format!("rc2:{i}")).collect()),
+            _ => None,
+        };
+        match (set, range(x)?) {
+            (Some(set), _) => ids.extend(set),
+            (None, Some((set, a, b))) => ids.extend((a..=b).map(|i| format!("{set}:{i}"))),
+            (None, None) => ids.push(x.to_string()),
         }
-    };
+    }
     if ids.is_empty() {
         return Err(RoomsError::Empty(s.into()));
     }
@@ -95,6 +96,8 @@ pub fn refuse_held_out<'a>(ids: impl IntoIterator<Item = &'a str>, step: &'stati
         if let Some(set) = rc2_group::held_out(id) {
             let purpose = if set == "rc2-val" {
                 "choosing epochs, iterations, settings and the shipped checkpoint (rc2:2000–2049)"
+            } else if set == "rc2-val2" {
+                "choosing, beside rc2-val (rc2:9000–9099)"
             } else {
                 "scoring shipped policies once (rc2:3000–3099)"
             };
@@ -124,9 +127,16 @@ mod tests {
         assert!(e.to_string().contains("rc2-val"), "{e}");
         let e = refuse_held_out(["rc2:3001"], "dagger").expect_err("rc2:3001");
         assert!(e.to_string().contains("rc2-test100"), "{e}");
+        let val2 = room_list("rc2-val2").expect("rc2-val2");
+        assert_eq!((val2.len(), val2[0].as_str(), val2[99].as_str()), (100, "rc2:9000", "rc2:9099"));
+        let e = refuse_held_out(["rc2:9099+look2"], "train").expect_err("rc2:9099");
+        assert!(e.to_string().contains("rc2-val2"), "{e}");
         // Their neighbours, the paper's rooms and RC1 are anyone's.
-        refuse_held_out(["rc2:1999", "rc2:2050", "rc2:2999", "rc2:3100", "rc2:12", "rc1:3", "rc2:40+look3"], "train")
-            .expect("not reserved");
+        refuse_held_out(
+            ["rc2:1999", "rc2:2050", "rc2:2999", "rc2:3100", "rc2:8999", "rc2:9100", "rc2:12", "rc1:3", "rc2:40+look3"],
+            "train",
+        )
+        .expect("not reserved");
     }
 
     #[test]
@@ -134,6 +144,8 @@ mod tests {
         let ids = room_list("rc2:9000-9099").expect("a range");
         assert_eq!((ids.len(), ids[0].as_str(), ids[99].as_str()), (100, "rc2:9000", "rc2:9099"));
         assert_eq!(room_list("rc1:2, rc2:5-6").expect("mixed"), ["rc1:2", "rc2:5", "rc2:6"]);
+        let both = room_list("rc2-val,rc2-val2").expect("two sets");
+        assert_eq!((both.len(), both[50].as_str()), (150, "rc2:9000"));
         // Reversed, too long, and past RC1's last room (the error names the room).
         for (bad, named) in [("rc2:9-3", "rc2:9-3"), ("rc2:0-10000", "rc2:0-10000"), ("rc1:17-18", "rc1:18")] {
             let e = room_list(bad).expect_err(bad);

@@ -302,7 +302,7 @@ impl fmt::Display for TrainOutcome {
 }
 
 /// The data sets as the card records them (from their typed manifests). A data set with a
-/// flight in `rc2-val` or `rc2-test100` is refused: nothing trains on those rooms.
+/// flight in `rc2-val`, `rc2-val2` or `rc2-test100` is refused: nothing trains on those rooms.
 fn data_records(dirs: &[PathBuf]) -> Result<Vec<DataRecord>> {
     dirs.iter()
         .map(|d| {

@@ -1,5 +1,5 @@
-//! The shipped int8 lstm (`models/policy_lstm.q8`, the end-to-end encoder with an lstm head,
-//! trained on 800 RC2 rooms and RC1's) flies: through the full stack (the SITL server and a
+//! The shipped int8 lstm (`models/policy_lstm.q8`, the end-to-end encoder with an lstm head:
+//! two heads trained on 800 RC2 rooms and RC1's, with two seeds, merged into one) flies: through the full stack (the SITL server and a
 //! `crossroom-fw` process over MAVLink/UDP, lockstep) it crosses an `rc2-val` room, and the
 //! in-process evaluation of the same blob gives the same trajectory frame for frame; the
 //! float ONNX policy the blob was quantised from ends the flight the same way. The RC1 lstm
@@ -15,9 +15,9 @@ const ROOM: &str = "rc1:1";
 
 /// The `rc2-val` room the shipped lstm flies. rc2-val is where no policy trains (record,
 /// train and dagger refuse it); of the 42 of its 50 rooms this blob crossed in process
-/// (`crossroom eval --rooms rc2-val`, docs/results.md, session 32), it crossed this one most
-/// cleanly (imitation loss 0.049 in that run's metrics.md; its float ONNX 0.058), so the test
-/// is about the stack, not about a hard room.
+/// (`crossroom eval --rooms rc2-val`, docs/results.md, session 37), it crossed this one most
+/// cleanly (imitation loss 0.058 in that run's metrics.md), as the blob before it did, so the
+/// test is about the stack, not about a hard room.
 const VAL_ROOM: &str = "rc2:2044";
 
 /// One room from the test start, on one worker.

@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use crossroom_firmware::frame_policy::StepNet;
+use crossroom_firmware::policy::PolicyInput;
 use crossroom_firmware::policy::float::{FloatEncoder, FloatLayer};
 use crossroom_tools::card::ModelCard;
 use crossroom_tools::dataset::sha256_hex;
@@ -23,24 +24,32 @@ fn models() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
 }
 
-/// The golden camera frames of `models/policy_lstm` as RGB8 images, and the float inputs.
-fn golden_frames() -> (Vec<Vec<u8>>, SequenceSet) {
-    let bytes = std::fs::read(models().join("testdata/policy_lstm.golden.safetensors")).expect("golden set");
+/// The golden frames of `models/NAME` as one sequence.
+fn golden_frames(name: &str) -> SequenceSet {
+    let bytes = std::fs::read(models().join(format!("testdata/{name}.golden.safetensors"))).expect("golden set");
     let st = safetensors::SafeTensors::deserialize(&bytes).expect("golden parses");
     let t = st.tensor(GOLDEN_TENSORS[0]).expect("inputs");
     let (n, dim) = (t.shape()[0], t.shape()[1]);
     let x: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let images = x.chunks_exact(dim).map(|f| FloatEncoder::image_bytes(f, 128, 72)).collect();
-    let set = SequenceSet {
-        dim,
-        seqs: vec![Sequence { x, y: vec![0.0; n * 6], source: 0, depth: Vec::new(), pose: Vec::new() }],
-    };
-    (images, set)
+    SequenceSet { dim, seqs: vec![Sequence { x, y: vec![0.0; n * 6], source: 0, depth: Vec::new(), pose: Vec::new() }] }
 }
 
-fn fly(onnx: &Path, images: &[Vec<u8>]) -> Vec<[f32; 6]> {
+/// The policy at `onnx` on tract, from a zero state, on `set`'s one sequence (as camera
+/// bytes for an end-to-end policy).
+fn fly(onnx: &Path, set: &SequenceSet) -> Vec<[f32; 6]> {
     let mut net = OnnxNet::load(&std::fs::read(onnx).expect("onnx")).expect("loads on tract");
-    images.iter().map(|rgb| net.step_image(rgb).expect("steps")).collect()
+    let input = net.input();
+    set.seqs[0]
+        .x
+        .chunks_exact(set.dim)
+        .map(|x| match input {
+            PolicyInput::Rgb { width, height } => {
+                net.step_image(&FloatEncoder::image_bytes(x, width as usize, height as usize))
+            }
+            _ => net.step(x),
+        })
+        .map(|y| y.expect("steps"))
+        .collect()
 }
 
 /// `y` of the LSTM policy at `onnx` on `set`'s one sequence from a zero state, run by
@@ -75,9 +84,9 @@ fn onnxruntime_outputs(onnx: &Path, set: &SequenceSet, hidden: usize) -> Vec<f32
 }
 
 #[test]
-fn the_merged_shipped_lstm_flies_as_its_members_mean_and_quantises() {
+fn the_merged_rc1_lstm_flies_as_its_members_mean_and_quantises() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let a = models().join("policy_lstm.onnx");
+    let a = models().join("policy_rc1_lstm.onnx");
     // A second member of the same shape: the shipped head with other weights.
     let mut other = crossroom_train::onnx::import(&std::fs::read(&a).expect("onnx")).expect("imports");
     for layer in &mut other.layers {
@@ -93,8 +102,8 @@ fn the_merged_shipped_lstm_flies_as_its_members_mean_and_quantises() {
     let written = crossroom_tools::ensemble::ensemble(&[a.clone(), b.clone()], &e).expect("merges");
     assert_eq!((written.members, written.hidden), (2, 200));
 
-    let (images, set) = golden_frames();
-    let (fa, fb, fe) = (fly(&a, &images), fly(&b, &images), fly(&e, &images));
+    let set = golden_frames("policy_rc1_lstm");
+    let (fa, fb, fe) = (fly(&a, &set), fly(&b, &set), fly(&e, &set));
     let mut apart = 0.0f32;
     for (i, ((ya, yb), ye)) in fa.iter().zip(&fb).zip(&fe).enumerate() {
         for k in 0..6 {
@@ -104,11 +113,6 @@ fn the_merged_shipped_lstm_flies_as_its_members_mean_and_quantises() {
         }
     }
     assert!(apart > 0.01, "the two members must steer apart for the mean to say anything ({apart})");
-    // onnxruntime, the second consumer of the export, on the same frames as one sequence.
-    let ort = onnxruntime_outputs(&e, &set, 200);
-    let tract: Vec<f32> = fe.iter().flatten().copied().collect();
-    let diff = ort.iter().zip(&tract).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(ort.len() == tract.len() && diff <= MEAN_TOL, "onnxruntime against tract: {diff}");
 
     // The merged card holds both members' cards and checksums; the network is 200 wide.
     let merged = ModelCard::load(&e.with_extension("json")).expect("the merged card");
@@ -126,4 +130,18 @@ fn the_merged_shipped_lstm_flies_as_its_members_mean_and_quantises() {
     let (f, q) = run_both(&blob, &std::fs::read(&e).expect("onnx"), &set, 0).expect("replays");
     let rms = (q.iter().zip(&f).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / q.len() as f64).sqrt();
     assert!(rms < INT8_VS_FLOAT_RMS, "int8 against float RMS {rms}");
+}
+
+#[test]
+fn onnxruntime_flies_the_shipped_ensemble_as_tract_does() {
+    let onnx = models().join("policy_lstm.onnx");
+    let card = ModelCard::load(&onnx.with_extension("json")).expect("the shipped card");
+    assert_eq!((card.ensemble.len(), card.architecture.hidden), (2, 200), "two 100-unit heads as one");
+    // onnxruntime, the second consumer of the export, on the golden camera frames as one
+    // sequence, against tract stepping them one by one.
+    let set = golden_frames("policy_lstm");
+    let ort = onnxruntime_outputs(&onnx, &set, card.architecture.hidden);
+    let tract: Vec<f32> = fly(&onnx, &set).into_iter().flatten().collect();
+    let diff = ort.iter().zip(&tract).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(ort.len() == tract.len() && diff <= MEAN_TOL, "onnxruntime against tract: {diff}");
 }

@@ -74,7 +74,13 @@ fn every_shipped_policy_replays_its_golden_set() {
         let (o, q) = (card.onnx.as_ref().expect("onnx record"), card.int8.as_ref().expect("int8 record"));
         assert_eq!(o.sha256, sha256_hex(&onnx_bytes), "{name}: ONNX sha256");
         assert_eq!(q.sha256, sha256_hex(&blob), "{name}: blob sha256");
-        assert!(card.metrics.val_loss.is_some(), "{name}: the card has no validation loss");
+        // An ensemble (`crossroom ensemble`) has no run of its own: each member's card holds one.
+        let losses = if card.ensemble.is_empty() {
+            vec![card.metrics.val_loss]
+        } else {
+            card.ensemble.iter().map(|m| m.card.metrics.val_loss).collect()
+        };
+        assert!(losses.iter().all(Option::is_some), "{name}: the card has no validation loss");
         if let Some(set) = &card.chosen_on {
             crossroom_tools::rooms::room_list(set)
                 .unwrap_or_else(|e| panic!("{name}: chosen_on names no room set: {e}"));
@@ -122,7 +128,14 @@ fn a_schema_1_card_reads_as_its_migrated_copy() {
 fn the_shipped_lstm_was_chosen_on_rc2_val_trained_on_no_reserved_room_and_scored_on_rc2_test100() {
     let card = ModelCard::load(&models().join("policy_lstm.json")).expect("the shipped lstm's card");
     assert_eq!(card.architecture.kind, crossroom_train::Arch::Lstm, "models/policy_lstm is an lstm");
-    assert_eq!(card.chosen_on.as_deref(), Some("rc2-val"), "the card names the rooms it was chosen on");
+    // Chosen on rc2-val (and, since session 37, rc2-val2 beside it): never on rc2-test100.
+    let chosen =
+        crossroom_tools::rooms::room_list(card.chosen_on.as_deref().expect("the card names where it was chosen"))
+            .expect("chosen_on names rooms");
+    let val = crossroom_tools::rooms::room_list("rc2-val").expect("rc2-val");
+    assert!(val.iter().all(|r| chosen.contains(r)), "chosen on rc2-val: {:?}", card.chosen_on);
+    let test = crossroom_tools::rooms::room_list("rc2-test100").expect("rc2-test100");
+    assert!(!test.iter().any(|r| chosen.contains(r)), "never chosen on rc2-test100: {:?}", card.chosen_on);
     // Its own training run, or (an ensemble, `crossroom ensemble`) each member's.
     let trainings = card.trainings();
     assert!(!trainings.is_empty(), "the card records how it was trained");

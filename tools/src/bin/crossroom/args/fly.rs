@@ -12,8 +12,8 @@ pub(crate) struct EvalArgs {
     /// Policies to fly (.q8 int8 blobs or .onnx); each gets its colour in the figure.
     #[arg(long, required = true)]
     pub(crate) policy: Vec<PathBuf>,
-    /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, rc2-val, rc2-test100, or a comma list of
-    /// ids and inclusive ranges (rc1:4,rc2:12,FILE,rc2:9000-9099).
+    /// Rooms: rc1, rc2-known, rc2-unknown, rc2-dagger, rc2-val, rc2-val2, rc2-test100, or a comma list of
+    /// ids and inclusive ranges (rc1:4,rc2:12,FILE,rc2:9000-9099,rc2-val,rc2-val2).
     #[arg(long, default_value = "rc1")]
     pub(crate) rooms: String,
     /// Start as X,Z (default: the test start 0,1.5).
