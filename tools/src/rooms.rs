@@ -54,6 +54,15 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
             "rc2-test100" => Some(rc2_group::TEST.map(|i| format!("rc2:{i}")).collect()),
             _ => None,
         };
+        let more = match (&set, range(x)?) {
+            (Some(set), _) => set.len() as u64,
+            (None, Some((_, a, b))) => b - a + 1,
+            (None, None) => 1,
+        };
+        if ids.len() as u64 + more > MAX_ROOMS {
+            let message = format!("a room list names at most {MAX_ROOMS} rooms");
+            return Err(RoomsError::Unknown { id: x.into(), message });
+        }
         match (set, range(x)?) {
             (Some(set), _) => ids.extend(set),
             (None, Some((set, a, b))) => ids.extend((a..=b).map(|i| format!("{set}:{i}"))),
@@ -69,9 +78,9 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
     Ok(ids)
 }
 
-/// Most rooms one range names: far above any evaluation, so a typo (`rc2:1-99999999`) is
-/// an error rather than a long list.
-pub const MAX_RANGE: u64 = 10_000;
+/// Most rooms a list names, its ranges and sets included: far above any evaluation, so a
+/// typo (`rc2:1-99999999`) is an error rather than a long list.
+pub const MAX_ROOMS: u64 = 10_000;
 
 /// `SET:A-B` (a set of procedural rooms, `rc1` or `rc2`, and A ≤ B) as its parts; `None`
 /// for anything else (an id, a file name with a dash in it).
@@ -82,8 +91,8 @@ fn range(x: &str) -> Result<Option<(&str, u64, u64)>, RoomsError> {
     };
     let Some((a, b)) = rest.split_once('-') else { return Ok(None) };
     let (Ok(a), Ok(b)) = (a.parse::<u64>(), b.parse::<u64>()) else { return Ok(None) };
-    if a > b || b - a >= MAX_RANGE {
-        let message = format!("a range runs from its first room to its last, at most {MAX_RANGE} rooms");
+    if a > b || b - a >= MAX_ROOMS {
+        let message = format!("a range runs from its first room to its last, at most {MAX_ROOMS} rooms");
         return Err(RoomsError::Unknown { id: x.into(), message });
     }
     Ok(Some((set, a, b)))
@@ -151,6 +160,9 @@ mod tests {
             let e = room_list(bad).expect_err(bad);
             assert!(e.to_string().contains(named), "{bad}: {e}");
         }
+        // The cap holds for the list, not only for each range.
+        let e = room_list("rc2:0-5999,rc2:6000-9999,rc2:10000").expect_err("10 001 rooms");
+        assert!(e.to_string().contains("at most 10000 rooms"), "{e}");
         // Ranges expand before the reserved rooms are checked.
         let ids = room_list("rc2:2990-3010").expect("a range over rc2-test100's first rooms");
         assert!(refuse_held_out(ids.iter().map(String::as_str), "record").is_err());

@@ -4,7 +4,8 @@
 //!
 //! Checked: no panic and no hang (obstacles are capped); a spec that validates survives a
 //! TOML round trip unchanged; a room resolved from it has finite boxes inside the room and
-//! finite waypoints.
+//! finite waypoints. And the room lists every tool takes (`--rooms`: set names, ids and
+//! ranges): no panic, at most `MAX_ROOMS` rooms, every id one that resolves.
 
 use arbitrary::{Arbitrary, Unstructured};
 use crossroom_sitl::room::{AppearanceMode, ObstacleSpec, Param, Room, RoomSpec, Side};
@@ -14,6 +15,7 @@ enum Input {
     Toml(String),
     Json(String),
     Built { spec: Spec, seeds: [u8; 2] },
+    List(String),
 }
 
 /// A number: mostly on the scale of a room (centimetres in ±327 m), sometimes any f32.
@@ -130,6 +132,13 @@ pub fn run(data: &[u8]) {
                 check_room(&spec, 0);
             }
         }
+        // File names are left out: a list naming files would read this machine's.
+        Input::List(text) if !text.contains(['.', '/', '\\']) => {
+            if let Ok(ids) = crossroom_tools::rooms::room_list(&text) {
+                assert!(!ids.is_empty() && ids.len() as u64 <= crossroom_tools::rooms::MAX_ROOMS, "{text}");
+            }
+        }
+        Input::List(_) => {}
         Input::Built { spec, seeds } => {
             let spec = spec.get();
             if spec.validate().is_err() {
