@@ -386,3 +386,62 @@ fn the_paper_preset_trains_with_the_authors_settings_and_explicit_options_win() 
     assert!(e.to_string().contains("history.csv"), "{e}");
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn two_seeds_merged_by_ensemble_fly_a_held_out_flight_with_less_loss_than_their_mean() {
+    use crossroom_tools::train::{TrainOptions, train};
+    let out = tmp("ensemble");
+    let (data, held) = (out.join("data"), out.join("held"));
+    // Two training flights and a third, from another start, that no head trains on.
+    let spec = DatasetSpec { starts: vec![[0.0, 1.5], [0.3, 1.3]], ..one_room("rc1:0") };
+    record(&spec, &data, 2, &|_, _| {}).expect("record");
+    record(&DatasetSpec { starts: vec![[-0.3, 1.7]], ..one_room("rc1:0") }, &held, 1, &|_, _| {}).expect("record");
+    for d in [&data, &held] {
+        Prep { input: InputKind::Rgb, backbone: &backbone(), recovery: false }.run(d).expect("render");
+    }
+    let encoder = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/policy_rc2_e2e_fc.onnx");
+    let head = |seed: u64| {
+        let mut o = TrainOptions::new(vec![data.clone()], out.join(format!("lstm-s{seed}")));
+        o.encoder = Some(encoder.clone());
+        o.settings = TrainSettings {
+            net: Arch::Lstm,
+            input: InputKind::Rgb,
+            epochs: 8,
+            batch: 8,
+            lr: 3e-3,
+            patience: 8,
+            val_fraction: 0.0,
+            seed,
+            ..TrainSettings::DEFAULT
+        };
+        train(&o).expect("an lstm head").model
+    };
+    let members = [head(0), head(1)];
+    let merged = out.join("mean.onnx");
+    crossroom_tools::ensemble::ensemble(&members, &merged).expect("the two heads merge");
+
+    // The paper's loss (the mean over frames of the control error's L2 norm) on the held-out
+    // flight. It is convex in the controls, so the mean of two policies' controls can only
+    // do as well as the mean of their losses or better; a merge that did not steer as
+    // the members' mean would not keep to that.
+    let flight = crossroom_tools::sequences::load_rgb_sequences(&held, 1, None, 0).expect("the held-out flight");
+    let seq = &flight.seqs[0];
+    let fly = |model: &Path| -> Vec<[f32; 6]> {
+        let p = crossroom_train::onnx::import(&std::fs::read(model).expect("model")).expect("onnx");
+        let mut s = p.new_state();
+        seq.x.chunks_exact(flight.dim).map(|x| p.step(&mut s, x)).collect()
+    };
+    let loss = |u: &[[f32; 6]]| {
+        let errors = u
+            .iter()
+            .zip(seq.y.chunks_exact(6))
+            .map(|(u, y)| u.iter().zip(y).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt());
+        errors.sum::<f64>() / u.len() as f64
+    };
+    let (ua, ub, um) = (fly(&members[0]), fly(&members[1]), fly(&merged));
+    let apart = ua.iter().zip(&ub).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0.0, f32::max);
+    assert!(apart > 1e-3, "the seeds must give two heads that steer apart ({apart})");
+    let (a, b, m) = (loss(&ua), loss(&ub), loss(&um));
+    assert!(m <= 0.5 * (a + b) + 1e-6, "the ensemble's held-out loss {m} against its members' {a} and {b}");
+    let _ = std::fs::remove_dir_all(&out);
+}
