@@ -54,7 +54,8 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
             "rc2-test100" => Some(rc2_group::TEST.map(|i| format!("rc2:{i}")).collect()),
             _ => None,
         };
-        let more = match (&set, range(x)?) {
+        let range = if set.is_some() { None } else { range(x)? };
+        let more = match (&set, range) {
             (Some(set), _) => set.len() as u64,
             (None, Some((_, a, b))) => b - a + 1,
             (None, None) => 1,
@@ -63,7 +64,7 @@ pub fn room_list(s: &str) -> Result<Vec<String>, RoomsError> {
             let message = format!("a room list names at most {MAX_ROOMS} rooms");
             return Err(RoomsError::Unknown { id: x.into(), message });
         }
-        match (set, range(x)?) {
+        match (set, range) {
             (Some(set), _) => ids.extend(set),
             (None, Some((set, a, b))) => ids.extend((a..=b).map(|i| format!("{set}:{i}"))),
             (None, None) => ids.push(x.to_string()),

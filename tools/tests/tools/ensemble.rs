@@ -28,9 +28,8 @@ fn models() -> PathBuf {
 fn golden_frames(name: &str) -> SequenceSet {
     let bytes = std::fs::read(models().join(format!("testdata/{name}.golden.safetensors"))).expect("golden set");
     let st = safetensors::SafeTensors::deserialize(&bytes).expect("golden parses");
-    let t = st.tensor(GOLDEN_TENSORS[0]).expect("inputs");
-    let (n, dim) = (t.shape()[0], t.shape()[1]);
-    let x: Vec<f32> = t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let (shape, x) = crate::models::f32s(&st, GOLDEN_TENSORS[0]);
+    let (n, dim) = (shape[0], shape[1]);
     SequenceSet { dim, seqs: vec![Sequence { x, y: vec![0.0; n * 6], source: 0, depth: Vec::new(), pose: Vec::new() }] }
 }
 

@@ -12,7 +12,7 @@ use crossroom_tools::eval::{EvalOptions, StudentModel, Summary, eval_in_process,
 use crossroom_tools::record::{DatasetSpec, record};
 use crossroom_tools::reproduce::{ReproduceOptions, Table, reproduce};
 use crossroom_tools::sequences::InputKind;
-use crossroom_tools::train::TrainSettings;
+use crossroom_tools::train::{TrainOptions, TrainSettings};
 use crossroom_train::net::Arch;
 
 fn tmp(name: &str) -> PathBuf {
@@ -27,6 +27,26 @@ fn backbone() -> PathBuf {
 
 fn one_room(room: &str) -> DatasetSpec {
     DatasetSpec { set: None, rooms: vec![room.into()], starts: vec![[0.0, 1.5]], ..DatasetSpec::set("rc1", 0) }
+}
+
+/// An lstm head on the frozen `encoder`, trained on every flight of `data` (no validation
+/// split) for `epochs`, patient throughout.
+fn frozen_lstm_head(data: &Path, encoder: &Path, out: PathBuf, epochs: usize, seed: u64) -> TrainOptions {
+    let mut o = TrainOptions::new(vec![data.to_path_buf()], out);
+    o.encoder = Some(encoder.to_path_buf());
+    o.settings = TrainSettings {
+        net: Arch::Lstm,
+        input: InputKind::Rgb,
+        // Two flights make 88 windows: small batches for enough steps.
+        epochs,
+        batch: 8,
+        lr: 3e-3,
+        patience: epochs,
+        val_fraction: 0.0,
+        seed,
+        ..TrainSettings::DEFAULT
+    };
+    o
 }
 
 fn modified(p: &Path) -> SystemTime {
@@ -257,7 +277,7 @@ fn a_run_killed_in_the_middle_of_a_checkpoint_resumes_to_the_uninterrupted_resul
 #[test]
 fn a_head_trained_on_a_frozen_encoder_keeps_the_encoder_and_learns() {
     use crossroom_firmware::policy::PolicyInput;
-    use crossroom_tools::train::{TrainOptions, train};
+    use crossroom_tools::train::train;
     use crossroom_train::net::FrozenEncoder;
     let out = tmp("frozen");
     let data = out.join("data");
@@ -268,19 +288,7 @@ fn a_head_trained_on_a_frozen_encoder_keeps_the_encoder_and_learns() {
     // The shipped RC2 end-to-end fc's encoder, under an lstm head.
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let encoder = models.join("policy_rc2_e2e_fc.onnx");
-    let mut head = TrainOptions::new(vec![data.clone()], out.join("lstm"));
-    head.encoder = Some(encoder.clone());
-    head.settings = TrainSettings {
-        net: Arch::Lstm,
-        input: InputKind::Rgb,
-        // Two flights make 88 windows: small batches for enough steps.
-        epochs: 20,
-        batch: 8,
-        lr: 3e-3,
-        patience: 20,
-        val_fraction: 0.0,
-        ..TrainSettings::DEFAULT
-    };
+    let head = frozen_lstm_head(&data, &encoder, out.join("lstm"), 20, 0);
     let lstm = train(&head).expect("lstm head");
 
     // The shipped policy is the fc's encoder, bit for bit, with an lstm head.
@@ -389,7 +397,7 @@ fn the_paper_preset_trains_with_the_authors_settings_and_explicit_options_win() 
 
 #[test]
 fn two_seeds_merged_by_ensemble_fly_a_held_out_flight_with_less_loss_than_their_mean() {
-    use crossroom_tools::train::{TrainOptions, train};
+    use crossroom_tools::train::train;
     let out = tmp("ensemble");
     let (data, held) = (out.join("data"), out.join("held"));
     // Two training flights and a third, from another start, that no head trains on.
@@ -401,19 +409,7 @@ fn two_seeds_merged_by_ensemble_fly_a_held_out_flight_with_less_loss_than_their_
     }
     let encoder = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/policy_rc2_e2e_fc.onnx");
     let head = |seed: u64| {
-        let mut o = TrainOptions::new(vec![data.clone()], out.join(format!("lstm-s{seed}")));
-        o.encoder = Some(encoder.clone());
-        o.settings = TrainSettings {
-            net: Arch::Lstm,
-            input: InputKind::Rgb,
-            epochs: 8,
-            batch: 8,
-            lr: 3e-3,
-            patience: 8,
-            val_fraction: 0.0,
-            seed,
-            ..TrainSettings::DEFAULT
-        };
+        let o = frozen_lstm_head(&data, &encoder, out.join(format!("lstm-s{seed}")), 8, seed);
         train(&o).expect("an lstm head").model
     };
     let members = [head(0), head(1)];
